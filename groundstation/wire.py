@@ -502,3 +502,55 @@ def statustext_chunks(text: str) -> list[bytes]:
 def join_statustext(chunks: list) -> str:
     text = "".join(c.decode("ascii", errors="replace") if isinstance(c, bytes) else c for c in chunks)
     return text.split("\x00", 1)[0].rstrip("\t")
+
+
+# --------------------------------------------------------------------------------------------
+# Added for sim_link (issue 5): Euler angles, BODY_NED setpoints, local NED <-> geodetic
+# --------------------------------------------------------------------------------------------
+
+def euler_zyx_from_matrix(R) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of a world-from-body rotation, ZYX convention (as PX4's ATTITUDE for
+    the NED-from-FRD matrix)."""
+    R = np.asarray(R, dtype=float)
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+def body_ned_to_local_ned(vec_body, yaw_ned: float) -> np.ndarray:
+    """A MAV_FRAME_BODY_NED vector (x forward, y right, z down, heading-aligned) -> local NED,
+    by the vehicle's NED heading (PX4 rotates BODY_NED setpoints by the current yaw)."""
+    v = np.asarray(vec_body, dtype=float)
+    c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+EARTH_RADIUS = 6371000.0
+
+
+def ned_to_geodetic(ned, lat0_deg: float, lon0_deg: float, alt0_m: float) -> tuple[float, float, float]:
+    """Local NED (m) about a reference point -> (lat deg, lon deg, alt m AMSL), azimuthal
+    equidistant projection as PX4's map_projection (exact enough over a few km)."""
+    n, e, d = (float(x) for x in np.asarray(ned, dtype=float)[:3])
+    lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+    x, y = n / EARTH_RADIUS, e / EARTH_RADIUS
+    c = math.hypot(x, y)
+    if c < 1e-12:
+        return lat0_deg, lon0_deg, alt0_m - d
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
+    lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
+    return math.degrees(lat), math.degrees(lon), alt0_m - d
+
+
+def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, lat0_deg: float, lon0_deg: float,
+                    alt0_m: float) -> np.ndarray:
+    """The inverse of ``ned_to_geodetic``."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+    cos_c = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * math.cos(lon - lon0)
+    cos_c = max(-1.0, min(1.0, cos_c))
+    c = math.acos(cos_c)
+    k = 1.0 if c < 1e-12 else c / math.sin(c)
+    n = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(lon - lon0)) * EARTH_RADIUS
+    e = k * math.cos(lat) * math.sin(lon - lon0) * EARTH_RADIUS
+    return np.array([n, e, alt0_m - alt_m])

@@ -1,0 +1,234 @@
+"""What the vehicle received and did: counters that tests (in-process or across the process
+boundary, via the JSON stats file) assert on.
+
+Incoming traffic is split into
+- read-only: HEARTBEAT, PARAM_REQUEST_READ / _LIST, COMMAND_LONG/INT requests that only ask for
+  information (REQUEST_MESSAGE 512, legacy 520, SET_MESSAGE_INTERVAL 511, 519, 521),
+  TIMESYNC, PING, other messages that do not act on the vehicle;
+- state-changing: PARAM_SET, every other COMMAND_LONG / COMMAND_INT (arm, mode, take-off, land,
+  RTL, ... counted when received, accepted or not), SET_POSITION_TARGET_LOCAL_NED (valid or not),
+  the private setpoint messages, and any other message that would act on a vehicle
+  (SET_ATTITUDE_TARGET, MANUAL_CONTROL, MISSION uploads, ...);
+- bad: garbage bytes, bad CRC, truncated packets, messages addressed to another system (counted
+  and dropped; the vehicle never crashes on input).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+# COMMAND ids that only request information.
+READ_ONLY_COMMANDS = frozenset({511, 512, 519, 520, 521, 2504, 2505})
+READ_ONLY_MESSAGES = frozenset({
+    "HEARTBEAT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_EXT_REQUEST_READ",
+    "PARAM_EXT_REQUEST_LIST", "TIMESYNC", "PING", "SYSTEM_TIME", "MISSION_REQUEST_LIST",
+    "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "REQUEST_DATA_STREAM",
+    "FILE_TRANSFER_PROTOCOL", "LOG_REQUEST_LIST", "STATUSTEXT", "COMMAND_ACK",
+})
+STATE_CHANGING_MESSAGES = frozenset({
+    "PARAM_SET", "PARAM_EXT_SET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
+    "SET_ATTITUDE_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_MODE", "MISSION_COUNT",
+    "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
+    "SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN", "GS_SETPOINT_JERK", "GS_SETPOINT_SEQ",
+})
+
+
+def classify(msg_type: str, command: int | None = None) -> str:
+    """'read_only' or 'state_changing' for an incoming, well-formed, correctly addressed message."""
+    if msg_type in ("COMMAND_LONG", "COMMAND_INT"):
+        return "read_only" if command in READ_ONLY_COMMANDS else "state_changing"
+    if msg_type in STATE_CHANGING_MESSAGES:
+        return "state_changing"
+    return "read_only"
+
+
+@dataclass(frozen=True)
+class FailsafeRecord:
+    """One failsafe: which, when (sim time, s) and, for an offboard loss, the delay from the last
+    valid setpoint to the failsafe on the vehicle's clock."""
+
+    kind: str            # "offboard_loss", "rc_loss"
+    t: float
+    last_setpoint_t: float | None
+    delay_s: float | None
+    action: str          # e.g. "POSCTL (descend, no RC)", "AUTO.LAND"
+    mode: str            # mode label entered
+
+
+@dataclass(frozen=True)
+class ModeTransition:
+    t: float
+    from_mode: str
+    to_mode: str
+    reason: str          # "command", "rc", "failsafe", "takeoff_done", "disarm", ...
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    t: float
+    command: int
+    source: tuple[int, int]
+    results: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class StatsSnapshot:
+    """A frozen copy of the counters (``SimVehicle.stats()``); ``to_json()`` for the stats file."""
+
+    sim_time: float
+    wall_time: float
+    rx_datagrams: int
+    rx_bytes: int
+    rx_messages: int
+    rx_by_type: dict[str, int]
+    read_only: dict[str, int]
+    read_only_total: int
+    state_changing: dict[str, int]
+    state_changing_total: int
+    bad: dict[str, int]
+    bad_total: int
+    tx_messages: int
+    tx_by_type: dict[str, int]
+    tx_dropped_by_fault: int
+    rx_dropped_by_fault: int
+    setpoints_valid: int
+    setpoints_invalid: int
+    setpoints_skipped: int
+    setpoints_jerk_matched: int
+    setpoints_jerk_unmatched: int
+    setpoints_per_second: tuple[int, ...]
+    commands: tuple[CommandRecord, ...]
+    failsafes: tuple[FailsafeRecord, ...]
+    mode_transitions: tuple[ModeTransition, ...]
+    arm_events: tuple[tuple[float, bool, str], ...]
+    statustexts: tuple[tuple[float, int, str], ...]
+    params_set: tuple[tuple[float, str, float], ...]
+    control_ticks: int
+    late_ticks: int          # control steps that started more than one period late
+    max_lateness_s: float    # worst start delay of a control step behind its deadline (host load)
+    max_tick_s: float        # longest control step itself (state machine + physics + telemetry)
+    max_rx_s: float          # longest handling of one incoming datagram
+    position_resets: int
+    gcs_seen: bool
+    process_cpu_s: float     # CPU time of the whole process so far (user + system), s
+
+    @property
+    def failsafe_delays(self) -> tuple[float, ...]:
+        return tuple(f.delay_s for f in self.failsafes if f.delay_s is not None)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["failsafe_delays"] = list(self.failsafe_delays)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1, default=_json_default)
+
+
+def _json_default(o):
+    if isinstance(o, float) and o != o:
+        return None
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+@dataclass
+class Stats:
+    """The mutable counters the vehicle updates (single-threaded: the asyncio loop)."""
+
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_by_type: Counter = field(default_factory=Counter)
+    read_only: Counter = field(default_factory=Counter)
+    state_changing: Counter = field(default_factory=Counter)
+    bad: Counter = field(default_factory=Counter)
+    tx_by_type: Counter = field(default_factory=Counter)
+    tx_dropped_by_fault: int = 0
+    rx_dropped_by_fault: int = 0
+    setpoints_valid: int = 0
+    setpoints_invalid: int = 0
+    setpoints_skipped: int = 0
+    jerk_matched: int = 0
+    jerk_unmatched: int = 0
+    setpoints_per_second: list = field(default_factory=list)   # index = whole sim second
+    commands: list = field(default_factory=list)
+    failsafes: list = field(default_factory=list)
+    mode_transitions: list = field(default_factory=list)
+    arm_events: list = field(default_factory=list)
+    statustexts: list = field(default_factory=list)
+    params_set: list = field(default_factory=list)
+    control_ticks: int = 0
+    late_ticks: int = 0
+    max_lateness_s: float = 0.0
+    max_tick_s: float = 0.0
+    max_rx_s: float = 0.0
+    position_resets: int = 0
+    gcs_seen: bool = False
+
+    _MAX_LIST = 5000
+
+    def count_rx(self, msg_type: str, category: str, key: str | None = None) -> None:
+        self.rx_by_type[msg_type] += 1
+        (self.read_only if category == "read_only" else self.state_changing)[key or msg_type] += 1
+
+    def count_setpoint_second(self, t: float) -> None:
+        s = int(t)
+        if s >= 36000:  # ten hours of per-second counts is plenty
+            return
+        while len(self.setpoints_per_second) <= s:
+            self.setpoints_per_second.append(0)
+        self.setpoints_per_second[s] += 1
+
+    def append(self, name: str, item) -> None:
+        lst = getattr(self, name)
+        if len(lst) < self._MAX_LIST:
+            lst.append(item)
+
+    def snapshot(self, sim_time: float, wall_time: float) -> StatsSnapshot:
+        return StatsSnapshot(
+            sim_time=sim_time, wall_time=wall_time,
+            rx_datagrams=self.rx_datagrams, rx_bytes=self.rx_bytes,
+            rx_messages=sum(self.rx_by_type.values()), rx_by_type=dict(self.rx_by_type),
+            read_only=dict(self.read_only), read_only_total=sum(self.read_only.values()),
+            state_changing=dict(self.state_changing),
+            state_changing_total=sum(self.state_changing.values()),
+            bad=dict(self.bad), bad_total=sum(self.bad.values()),
+            tx_messages=sum(self.tx_by_type.values()), tx_by_type=dict(self.tx_by_type),
+            tx_dropped_by_fault=self.tx_dropped_by_fault, rx_dropped_by_fault=self.rx_dropped_by_fault,
+            setpoints_valid=self.setpoints_valid, setpoints_invalid=self.setpoints_invalid,
+            setpoints_skipped=self.setpoints_skipped, setpoints_jerk_matched=self.jerk_matched,
+            setpoints_jerk_unmatched=self.jerk_unmatched,
+            setpoints_per_second=tuple(self.setpoints_per_second),
+            commands=tuple(self.commands), failsafes=tuple(self.failsafes),
+            mode_transitions=tuple(self.mode_transitions), arm_events=tuple(self.arm_events),
+            statustexts=tuple(self.statustexts), params_set=tuple(self.params_set),
+            control_ticks=self.control_ticks, late_ticks=self.late_ticks,
+            max_lateness_s=self.max_lateness_s, max_tick_s=self.max_tick_s, max_rx_s=self.max_rx_s,
+            position_resets=self.position_resets,
+            gcs_seen=self.gcs_seen, process_cpu_s=time.process_time())
+
+
+def write_json_atomic(path: str, text: str) -> None:
+    """Write a file so that a reader never sees a half-written one."""
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".stats-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def load_stats_file(path: str) -> dict[str, Any]:
+    """Read a stats file written by a sim_link process (a dict with StatsSnapshot's fields)."""
+    with open(path) as f:
+        return json.load(f)
