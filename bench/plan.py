@@ -1,0 +1,179 @@
+"""Planner speed: one dynamics-aware window (N = 300 steps, 5 waypoints, learned penalty, SE(3) on
+the hummingbird, rho = 10), warm and cold, and the other solvers in the same run.
+
+    .venv/bin/python bench/plan.py [--quick]
+
+Measures (the last line of output is one JSON object with these keys):
+- warm_median_ms, warm_p95_ms: the default solver (optax L-BFGS, hard waypoints, <= 50
+  iterations) on held-out Lissajous windows, compiled once beforehand;
+- cold_s: the first solve in a fresh process with an empty persistent compilation cache
+  (compilation included; imports_s reported separately); cached_cold_s: the same in a second
+  fresh process that finds the program in the persistent cache (planner.compile_cache);
+- min_jerk_median_ms: planner.plan.plan_min_jerk of one window (host float64, warm);
+- ilqr_median_ms: the unicycle iLQR of planner.unicycle.easy_reference (warm);
+- lbfgsb_median_ms / lbfgsb_objective vs default_objective: the paper's jaxopt L-BFGS-B on the
+  same windows (same iteration cap), and the objective each reaches (normalised to 1 at the
+  minimum-jerk warm start);
+- exact_warm_median_ms: the exact-bound solve (rollout gradient) for comparison.
+The penalty is the shipped checkpoint if present; otherwise a network of the shipped
+architecture fitted for a few steps in this run (timing only: "penalty" says which).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _penalty(log):
+    from groundstation import penalty_io as pio
+    from planner.params import HUMMINGBIRD
+    from planner.se3 import SE3Policy
+    try:
+        p = pio.load_shipped("quadrotor", SE3Policy(), HUMMINGBIRD)
+        return p, "shipped"
+    except pio.CheckpointError as e:
+        log(f"no shipped checkpoint ({e}); fitting the shipped architecture for a few steps")
+    from planner import dataset as dsm
+    from planner import training as tr
+    cfg = dsm.DatasetConfig(n_sets=4, refs_per_set=4, chunk=16)
+    out = tr.fit_penalty(dsm.generate(cfg, seed=41), dsm.generate(cfg, seed=42), tr.PenaltySpec(),
+                         tr.TrainConfig(batch=8, max_steps=2, eval_every=1, warmup=1), code_version="bench")
+    return out.penalty, "fitted-in-bench (untrained quality, shipped architecture)"
+
+
+def _windows(n, seed=123):
+    import jax
+    from planner import lissajous as liss
+    import numpy as np
+    amps = np.asarray(liss.sample_amplitudes(jax.random.PRNGKey(seed), n))
+    return [liss.lissajous_waypoints(a) for a in amps]
+
+
+def child(mode: str, penalty_stem: str) -> None:
+    """One fresh process: imports, cache, first solve. Prints one JSON line."""
+    t0 = time.perf_counter()
+    import jax  # noqa: F401
+    from groundstation import penalty_io as pio
+    from planner import compile_cache
+    from planner import dynamics_aware as da
+    from planner.params import HUMMINGBIRD
+    from planner.quadrotor import hover_state
+    t_imp = time.perf_counter() - t0
+    compile_cache.enable()
+    penalty = pio.load_penalty(penalty_stem)
+    w = _windows(1)[0]
+    cfg = da.DynamicsAwareConfig()
+    t1 = time.perf_counter()
+    win = da.build_window(w, cfg)
+    sol = da.solve_window(win, hover_state(HUMMINGBIRD), cfg, penalty=penalty)
+    t_first = time.perf_counter() - t1
+    print(json.dumps({"mode": mode, "imports_s": t_imp, "first_solve_s": t_first,
+                      "iterations": sol.iterations}))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute when warm)")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--penalty-stem", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(args.child, args.penalty_stem)
+        return 0
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from groundstation import penalty_io as pio
+    from planner import compile_cache
+    from planner import dynamics_aware as da
+    from planner import plan as planmod
+    from planner import unicycle as uni
+    from planner.params import HUMMINGBIRD
+    from planner.quadrotor import Quadrotor, hover_state
+    from planner.se3 import SE3Policy
+    from planner.solvers import SolverConfig
+
+    reps = 8 if args.quick else 30
+    penalty, source = _penalty(log)
+    result = {"penalty": source, "N": 300, "waypoints": 5, "rho": 10.0, "maxiter": 50}
+    # cold and cached-cold in fresh processes sharing a fresh cache folder
+    with tempfile.TemporaryDirectory() as tmp:
+        stem = Path(tmp) / "penalty"
+        pio.save_penalty(penalty, stem)
+        env = dict(os.environ, DYNAWARE_JAX_CACHE=str(Path(tmp) / "jax-cache"))
+        runs = []
+        for mode in ("cold", "cached"):
+            out = subprocess.run([sys.executable, __file__, "--child", mode, "--penalty-stem", str(stem)],
+                                 env=env, capture_output=True, text=True, check=True)
+            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        result["cold_s"] = runs[0]["first_solve_s"]
+        result["cached_cold_s"] = runs[1]["first_solve_s"]
+        result["imports_s"] = runs[1]["imports_s"]
+    compile_cache.enable()
+    x0 = hover_state(HUMMINGBIRD)
+    windows = _windows(reps)
+    wins = [da.build_window(w, da.DynamicsAwareConfig()) for w in windows]
+
+    def timed(cfg, **kw):
+        da.solve_window(wins[0], x0, cfg, **kw)  # compile
+        ts, objs = [], []
+        for win in wins:
+            s = da.solve_window(win, x0, cfg, **kw)
+            ts.append(s.solve_time_s * 1e3)
+            objs.append(s.after.total / max(s.before.total, 1e-12))
+        return np.asarray(ts), float(np.mean(objs))
+
+    ts, obj_default = timed(da.DynamicsAwareConfig(), penalty=penalty)
+    result["warm_median_ms"] = float(np.median(ts))
+    result["warm_p95_ms"] = float(np.percentile(ts, 95))
+    result["default_objective"] = obj_default
+    ts_b, obj_b = timed(da.DynamicsAwareConfig(solver=SolverConfig(name="lbfgsb", maxiter=50)), penalty=penalty)
+    result["lbfgsb_median_ms"] = float(np.median(ts_b))
+    result["lbfgsb_p95_ms"] = float(np.percentile(ts_b, 95))
+    result["lbfgsb_objective"] = obj_b
+    # minimum jerk (host float64 plan of one window)
+    planmod.plan_min_jerk(windows[0])
+    tm = []
+    for w in windows:
+        t0 = time.perf_counter()
+        planmod.plan_min_jerk(w)
+        tm.append((time.perf_counter() - t0) * 1e3)
+    result["min_jerk_median_ms"] = float(np.median(tm))
+    # unicycle iLQR
+    tasks = uni.sample_tasks(jax.random.PRNGKey(5), reps, n_waypoints=1)
+    ilqr = jax.jit(lambda t: uni.easy_reference(t, uni.UnicyclePolicy()).ref)
+    one = lambda i: jax.tree_util.tree_map(lambda a: a[i], tasks)
+    jax.block_until_ready(ilqr(one(0)))
+    ti = []
+    for i in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(ilqr(one(i)))
+        ti.append((time.perf_counter() - t0) * 1e3)
+    result["ilqr_median_ms"] = float(np.median(ti))
+    # the exact bound (a few windows: each solve rolls the model out ~100 times)
+    cfg_e = da.DynamicsAwareConfig(penalty="exact")
+    sysm, pol = Quadrotor(HUMMINGBIRD), SE3Policy()
+    da.solve_window(wins[0], x0, cfg_e, system=sysm, policy=pol)
+    te = [da.solve_window(w, x0, cfg_e, system=sysm, policy=pol).solve_time_s * 1e3 for w in wins[:3]]
+    result["exact_warm_median_ms"] = float(np.median(te))
+    targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
+    result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
+    for k in ("warm_median_ms", "warm_p95_ms", "cold_s", "cached_cold_s", "imports_s", "min_jerk_median_ms",
+              "ilqr_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms"):
+        log(f"{k:>22}: {result[k]:.4g}")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

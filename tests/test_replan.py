@@ -1,0 +1,105 @@
+"""Receding-horizon replanning (planner.replan): exact splices, solving ahead in a worker, the
+Plan of a long mission."""
+from __future__ import annotations
+
+import concurrent.futures as cf
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from planner import dataset as dsm
+from planner import dynamics_aware as da
+from planner import feasibility as fz
+from planner import lissajous as liss
+from planner import replan as rp
+from planner import training as tr
+from planner.params import HUMMINGBIRD
+from planner.quadrotor import Quadrotor, hover_state
+from planner.se3 import SE3Policy
+from planner.solvers import SolverConfig
+
+SYSTEM, POLICY = Quadrotor(HUMMINGBIRD), SE3Policy()
+X0 = hover_state(HUMMINGBIRD)
+AMPS = jnp.array([[0.5, 0.4, 0.3, 1.0], [-0.4, 0.5, -0.2, -1.0], [0.3, -0.3, 0.4, 0.5]])
+WINDOWS = liss.lissajous_windows(AMPS)
+
+
+@pytest.fixture(scope="module")
+def tiny_penalty():
+    cfg = dsm.DatasetConfig(n_sets=4, refs_per_set=4, chunk=16)
+    out = tr.fit_penalty(dsm.generate(cfg, seed=31), dsm.generate(cfg, seed=32),
+                         tr.PenaltySpec(hidden=(16,), flown_hidden=(8,)),
+                         tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
+                         code_version="test")
+    return out.penalty
+
+
+def _jumps(plan, t):
+    """Largest |left - right| of p, v, a at a splice time t, from the two segments' own polynomials."""
+    a, b = plan.segment_at(t - 1e-3), plan.segment_at(t + 1e-3)
+    from planner.plan import Plan
+    ra = Plan.from_segments([a], plan.diagnostics).setpoint(t)
+    rb = Plan.from_segments([b], plan.diagnostics).setpoint(t)
+    return np.abs(ra[:9] - rb[:9])
+
+
+@pytest.mark.parametrize("end", ["anchored", "free"])
+def test_spliced_windows_are_continuous_in_p_v_a(tiny_penalty, end):
+    cfg = da.DynamicsAwareConfig(penalty="learned", solver=SolverConfig(maxiter=10))
+    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, end=end) as planner:
+        x = X0
+        for k in range(planner.n_windows):
+            planner.submit(k, x)
+            sol = planner.result(k, timeout=300)
+            if k + 1 < planner.n_windows:
+                x = rp.predict_state(SYSTEM, POLICY, x, sol.ref)
+        plan = planner.plan()
+    assert plan.names == ("mission[0]", "mission[1]", "mission[2]")
+    for t in (3.0, 6.0):
+        assert np.max(_jumps(plan, t)) < 1e-9
+    # the whole plan is C^2, at rest at both ends, through every waypoint
+    report = fz.check(plan, fz.VehicleLimits())
+    assert report.ok, report.first_violation()
+    np.testing.assert_allclose(plan.setpoint(9.0)[3:9], 0.0, atol=1e-9)
+    for k in range(3):
+        r = plan.evaluate(np.asarray(WINDOWS.t[k]))
+        np.testing.assert_allclose(r[:, :3], np.asarray(WINDOWS.p[k]), atol=1e-6)
+    if end == "free":  # the optimiser used the freedom: the splice is not at rest
+        assert np.max(np.abs(plan.setpoint(3.0)[3:6])) > 1e-3
+
+
+def test_solves_run_ahead_in_the_worker_and_fallback_splices(tiny_penalty):
+    cfg = da.DynamicsAwareConfig(penalty="learned", solver=SolverConfig(maxiter=10))
+    planner = rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty)
+    try:
+        with pytest.raises(rp.ReplanError, match="needs window 0"):
+            planner.submit(1, X0)
+        fut = planner.submit(0, X0)
+        assert isinstance(fut, cf.Future)  # returned at once; the solve runs in the worker
+        planner.submit(1, X0)  # queued behind window 0 (its start is window 0's end)
+        with pytest.raises(rp.ReplanError, match="already"):
+            planner.submit(1, X0)
+        s0, s1 = planner.result(0, timeout=300), planner.result(1, timeout=300)
+        # the minimum-jerk substitute for window 1 starts exactly where window 0 ends
+        fb = planner.fallback(1)
+        v0, b0 = rp.end_values(s0.poly)
+        br = np.asarray(fb.poly.breaks)
+        c = np.asarray(fb.poly.coefficients)[:, 0, :]
+        h = br[1] - br[0]
+        np.testing.assert_allclose(c @ da._row(0.0, h, 0, 6), v0, atol=1e-9)
+        np.testing.assert_allclose(c @ da._row(0.0, h, 1, 6), b0.v, atol=1e-9)
+        np.testing.assert_allclose(c @ da._row(0.0, h, 2, 6), b0.a, atol=1e-9)
+        assert s1.window.breaks[0] == pytest.approx(3.0)
+    finally:
+        planner.close()
+    with pytest.raises(rp.ReplanError, match="not submitted"):
+        rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty).result(2)
+
+
+def test_split_windows_requires_waypoints_on_the_window_boundaries():
+    long = liss.concatenate_windows(WINDOWS)
+    ws = rp.split_windows(long, 300, 0.01)
+    assert len(ws) == 3 and [float(w.t[0]) for w in ws] == pytest.approx([0.0, 3.0, 6.0])
+    with pytest.raises(rp.ReplanError, match="window"):
+        rp.split_windows(long, 250, 0.01)
