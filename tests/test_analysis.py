@@ -1,0 +1,165 @@
+"""groundstation.analysis and groundstation.review on real flights.
+
+One rehearsal per module (module-scoped fixture): ``python -m groundstation rehearse`` flies a one-
+window mission against sim_link (a separate process, loopback UDP, ephemeral ports) with sim_link's
+sensor noise off and no added link latency; the window starts after a 4 s hover so that PX4's take-
+off ramp is over. Its analysis must reproduce, within 5 %, the tracking cost of a direct
+planner.rollout of the same reference with the same vehicle and policy from the x_0 logged at the
+window start. The rest runs on the same folder or on synthetic real-file flights
+(tests/test_logdata.py's Recorder-written flights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from groundstation import analysis, logdata, review
+
+from test_logdata import simulate, synthetic_flight, window_truth
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _mission_file(tmp: Path) -> Path:
+    raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
+    raw["name"] = "analysis_rehearsal"
+    raw["trajectory"]["lissajous"]["windows"] = 1
+    raw["timing"].update(hover_before_s=4.0, hover_after_s=1.0)
+    # The machine is shared: generous watchdogs keep a slow host from aborting the flight (the
+    # watchdogs have their own tests); the analysis is what is tested here.
+    raw["safety"].update(odometry_max_age_s=5.0, heartbeat_timeout_s=10.0)
+    raw["logging"]["root"] = str(tmp / "logs")
+    path = tmp / "analysis_rehearsal.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def rehearsal(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("rehearsal")
+    mission = _mission_file(tmp)
+    out = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet",
+                          "--sim-arg=--no-noise"], cwd=REPO, capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
+    assert m, out.stdout
+    return Path(m.group(1))
+
+
+def _args(fn, *argv):
+    p = argparse.ArgumentParser()
+    fn(p)
+    return p.parse_args(list(argv))
+
+
+@pytest.fixture(scope="module")
+def analysed(rehearsal):
+    code = analysis.run_analyze(_args(analysis.add_analyze_arguments, str(rehearsal), "--quiet"))
+    assert code == 0
+    return rehearsal, json.loads((rehearsal / analysis.JSON_NAME).read_text())
+
+
+def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
+    folder, a = analysed
+    assert a["time_alignment"]["aligned"] is True
+    (w,) = a["windows"]
+    assert w["usable"], w["reason"]
+    assert w["U_samples"] > 0 and w["U"] is not None and not w["g_is_rho_E_only"]
+    assert w["g"] == pytest.approx(a["rho"] * w["E"] + w["U"])
+    # the rollout is planner.rollout of the same 100 Hz reference from the logged x_0
+    assert w["rollout_g"] is not None
+    rel = abs(w["g"] - w["rollout_g"]) / w["rollout_g"]
+    print(f"\nrehearsal (noise and latency off): measured g {w['g']:.4g}, rollout g {w['rollout_g']:.4g}, "
+          f"discrepancy {rel * 100:.2f} %")
+    assert rel < 0.05
+    assert abs(w["E"] - w["rollout_E"]) / w["rollout_E"] < 0.05
+    # a lagging vehicle: PX4's cascade on the draggy SIH trails the reference
+    assert 0.0 < w["lag_s"] < 0.5
+
+
+def test_report_plots_and_json_are_written(analysed):
+    folder, a = analysed
+    md = (folder / analysis.REPORT_NAME).read_text()
+    assert "| mission[0] | yes |" in md and "## Time alignment" in md and "## Setpoint timing" in md
+    for name in (analysis.PLOT_XYZ, analysis.PLOT_ERROR, analysis.PLOT_COST, analysis.PLOT_TIMING):
+        assert (folder / name).stat().st_size > 10_000, name
+        assert f"]({name})" in md
+        assert (folder / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    st = a["setpoint_timing"]
+    assert st["count"] > 500 and st["rate_hz_nominal"] == 100
+    assert st["period_deviation"]["p99_ms"] is not None
+    assert [p["phase"] for p in a["phases"]] == ["takeoff", "mission", "land"]
+    assert a["thrust_model"]["MPC_THR_HOVER_source"].startswith("PARAM_VALUE")
+    assert a["flight"]["rms_position_m"] > 0
+    assert a["saturation"]["tilt_at_limit_s"] == 0.0
+
+
+def test_a_checkpoint_that_cannot_be_loaded_is_reported_not_fatal(rehearsal, tmp_path):
+    folder = tmp_path / rehearsal.name
+    shutil.copytree(rehearsal, folder)
+    (folder / "checkpoint.json").write_text(json.dumps({"path": str(tmp_path / "nowhere" / "ck")}))
+    a = analysis.analyze(logdata.load_flight(folder), analysis.AnalysisOptions(rollout=False))
+    assert a.penalty["available"] is False and "not found" in a.penalty["reason"]
+    assert any("learned penalty not evaluated" in n for n in a.notes)
+    assert all(w.g_hat is None for w in a.windows)
+
+
+def test_missing_or_corrupt_flight_files_exit_8(rehearsal, tmp_path, capsys):
+    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(tmp_path / "none"))) == 8
+    assert "no such flight folder" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    shutil.copytree(rehearsal, bad)
+    (bad / "flight.mcap").write_bytes(b"\x00" * 4096)
+    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(bad))) == 8
+    assert "not an MCAP file" in capsys.readouterr().err
+    (bad / "flight.mcap").unlink()
+    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(bad))) == 8
+    assert "no flight.mcap" in capsys.readouterr().err
+
+
+def test_review_without_a_display_says_what_to_run(analysed, capsys):
+    folder, _ = analysed
+    args = _args(review.add_review_arguments, str(folder))
+    assert review.run_review(args, env={}) == review.EXIT_NOT_SHOWN
+    out = capsys.readouterr()
+    assert "analysis: g =" in out.out
+    assert "no display" in out.err and f"rerun {folder.name}/flight.rrd" in out.err
+    assert review.run_review(_args(review.add_review_arguments, str(folder), "--print-command"), env={}) == 0
+    assert capsys.readouterr().out.strip().endswith(f"{folder / 'flight.rrd'}")
+
+
+def test_review_refuses_a_missing_or_damaged_recording(rehearsal, tmp_path, capsys):
+    folder = tmp_path / "f"
+    shutil.copytree(rehearsal, folder)
+    rrd = folder / "flight.rrd"
+    rrd.write_bytes(b"RRF2" + os.urandom(2048))
+    assert review.run_review(_args(review.add_review_arguments, str(folder)), env={}) == 8
+    assert "damaged" in capsys.readouterr().err
+    rrd.unlink()
+    assert review.run_review(_args(review.add_review_arguments, str(folder)), env={}) == 8
+    assert "no flight.rrd" in capsys.readouterr().err
+
+
+def test_model_rollout_of_a_synthetic_se3_flight_matches_its_truth(tmp_path):
+    """The stateless SE(3) loop re-rolled from the logged x_0 is the flight itself (up to the
+    thrust state, which the log only shows as the command)."""
+    truth = simulate("se3")
+    folder = synthetic_flight(tmp_path, truth)
+    a = analysis.analyze(logdata.load_flight(folder))
+    assert a.rollout["windows"] == 2
+    for w in a.windows:
+        E, U, _ = window_truth(truth, w.name)
+        assert w.rollout_E == pytest.approx(E, rel=0.02)
+        assert w.E == pytest.approx(E, rel=0.01)

@@ -1,0 +1,326 @@
+"""The flight log of a real rehearsal read back with the libraries' own readers (issue 7).
+
+One rehearsal of flight_configs/default.yaml (watchdog loosened, see ``flight``; module-scoped:
+``python -m groundstation rehearse``,
+i.e. ``groundstation.cli.main``, against sim_link as another process over loopback UDP on ephemeral
+ports, logging into tmp). flight.mcap is read with mcap's reader (``groundstation.mcaplog``),
+flight.rrd with Rerun's (``groundstation.rrdlog``), and the counts are compared with three
+independent witnesses: the link's per-type receive/send counters and the streamer's counters (both
+written into summary.json by the mission), and the vehicle's own counters (sim_link's stats file,
+vehicle_stats.json in the flight folder).
+
+The exact relations asserted:
+- every message the link counted (``rx_by_type``) is one ``/mavlink/in/TYPE`` record, and every
+  message it sent from the event loop (``tx_by_type``) one ``/mavlink/out/TYPE`` record;
+- setpoint records = SET_POSITION_TARGET_LOCAL_NED the streamer's socket accepted = what the
+  vehicle received (loopback loses nothing from the ground station to the vehicle);
+- odometry records = ODOMETRY messages received from the autopilot component. (A previous run had
+  807 ODOMETRY in and 775 odometry records: like PX4 SITL, sim_link streams telemetry from 0.5 s
+  but sends its first HEARTBEAT at 1.65 s, and the link learned the autopilot's component only from
+  that HEARTBEAT, so VehicleState, and the odometry records derived from it, ignored the first
+  ~1 s of ODOMETRY (32 messages). The link now pins the mission's ``link.target_compid``.)
+- tracking records = the odometry records from the first one after the first setpoint on.
+
+Also here: the mission's ``logging`` switches reach the recorder, the penalty checkpoint's
+metadata and path reach checkpoint.json, and a failure inside one of the flight's tasks (the safety
+monitor) ends in the safe state (AUTO.LAND commanded, streamer stopped, recorder closed).
+"""
+
+from __future__ import annotations
+
+import collections
+import gc
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from groundstation import cli, logdata, mcaplog, penalty_io, rrdlog, wire
+from groundstation.config import load_mission
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT = REPO / "flight_configs" / "default.yaml"
+SPT = "SET_POSITION_TARGET_LOCAL_NED"
+pytestmark = pytest.mark.slow
+
+
+def _mission_file(tmp: Path, name: str, **changes) -> Path:
+    """default.yaml with sections updated (a dict per section), logging into tmp."""
+    raw = yaml.safe_load(DEFAULT.read_text())
+    raw["name"] = name
+    raw["logging"]["root"] = str(tmp / "logs")
+    for section, values in changes.items():
+        raw[section].update(values)
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# One rehearsal of the default mission
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("flight_log")
+    # default.yaml as it is, but for the odometry watchdog (0.3 s -> 2 s): sim_link shares two
+    # cores with everything else on a test machine and was seen to stall 0.96 s under load, which
+    # the 0.3 s watchdog rightly calls stale odometry (exit 6). The log is what is tested here;
+    # tests/test_mission_e2e.py flies default.yaml unchanged.
+    text = DEFAULT.read_text()
+    assert "odometry_max_age_s: 0.3" in text
+    mission = tmp / "default.yaml"
+    mission.write_text(text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 2.0"))
+    out = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet",
+                          "--log-root", str(tmp / "logs")], cwd=REPO, capture_output=True, text=True,
+                         timeout=300, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    folders = list((tmp / "logs").iterdir())
+    assert len(folders) == 1, folders
+    folder = folders[0]
+    summary = json.loads((folder / "summary.json").read_text())
+    vehicle = json.loads((folder / "vehicle_stats.json").read_text())
+    by_topic = collections.defaultdict(list)
+    for m in mcaplog.read_messages(folder / "flight.mcap"):
+        by_topic[m.topic].append(m.data)
+    return folder, summary, vehicle, by_topic
+
+
+def _per_type(counts: dict, prefix: str) -> dict:
+    return {k[len(prefix):]: n for k, n in counts.items() if k.startswith(prefix)}
+
+
+def test_every_mavlink_message_received_or_sent_is_one_record(flight):
+    folder, summary, vehicle, by_topic = flight
+    counts, metadata = mcaplog.read_summary(folder / "flight.mcap")
+    link = summary["link"]
+    assert summary["exit_status"] == 0 and summary["dropped_records"] == 0 and summary["writer_errors"] == 0
+    # The summary section's statistics and the messages actually decoded agree...
+    assert {t: len(v) for t, v in by_topic.items()} == {t: n for t, n in counts.items() if n}
+    # ...and equal, type by type, what the link counted.
+    rx = link["rx_by_type"]
+    assert len(rx) >= 20 and rx["ODOMETRY"] > 500 and rx["HEARTBEAT"] >= 10
+    assert _per_type(counts, mcaplog.TOPIC_MAVLINK_IN) == rx
+    assert sum(rx.values()) == link["rx_messages"] == summary["records"]["mavlink_in"]
+    tx = link["tx_by_type"]
+    assert _per_type(counts, mcaplog.TOPIC_MAVLINK_OUT) == tx
+    assert sum(tx.values()) == summary["records"]["mavlink_out"]
+    # What the ground station sent from its event loop is what the vehicle received.
+    for kind, n in tx.items():
+        assert vehicle["rx_by_type"][kind] == n, kind
+    # The vehicle sent at least every message that arrived (its stream starts before the ground
+    # station reads its socket and goes on after the link has closed).
+    for kind, n in rx.items():
+        assert vehicle["tx_by_type"][kind] >= n, kind
+    assert metadata[mcaplog.METADATA_NAME]["mission"] == "default"
+
+
+def test_setpoint_records_equal_setpoints_sent_and_received(flight):
+    folder, summary, vehicle, by_topic = flight
+    st = summary["streamer"]
+    n = len(by_topic[mcaplog.TOPIC_SETPOINT])
+    assert n > 1000
+    assert st["send_failed"] == 0
+    assert n == st["sent"] == st["sent_by_type"][SPT] == summary["records"]["setpoint"]
+    assert n == vehicle["rx_by_type"][SPT] == vehicle["setpoints_valid"]
+    # sim_link understands the private dialect: the jerk and sequence messages followed each one.
+    assert st["sent_by_type"]["GS_SETPOINT_JERK"] == st["sent_by_type"]["GS_SETPOINT_SEQ"] == n
+    assert vehicle["rx_by_type"]["GS_SETPOINT_JERK"] == vehicle["rx_by_type"]["GS_SETPOINT_SEQ"] == n
+    seq = [r["seq"] for r in by_topic[mcaplog.TOPIC_SETPOINT]]
+    assert seq == list(range(n))
+
+
+def test_odometry_records_equal_odometry_received(flight):
+    folder, summary, vehicle, by_topic = flight
+    raw = by_topic[mcaplog.TOPIC_MAVLINK_IN + "ODOMETRY"]
+    compid = summary["link"]["target_component"]
+    assert compid == 1
+    from_autopilot = [r for r in raw if r["compid"] == compid]
+    odo = by_topic[mcaplog.TOPIC_ODOMETRY]
+    assert len(odo) == len(from_autopilot) == len(raw) == summary["link"]["rx_by_type"]["ODOMETRY"]
+    assert len(odo) == summary["records"]["odometry"]
+    assert len(by_topic[mcaplog.TOPIC_POSE]) == len(by_topic[mcaplog.TOPIC_TF]) == len(odo)
+    # One for one, in order: the same receive times and vehicle times.
+    assert [r["t"] for r in odo] == [r["t"] for r in from_autopilot]
+    assert [r["t_vehicle"] for r in odo] == [r["msg"]["time_usec"] * 1e-6 for r in from_autopilot]
+    # The first ODOMETRY came before the first HEARTBEAT (PX4's order): it is recorded all the same.
+    first_hb = by_topic[mcaplog.TOPIC_MAVLINK_IN + "HEARTBEAT"][0]["t"]
+    assert odo[0]["t"] < first_hb
+    # Tracking errors: at every odometry sample from the first setpoint on.
+    track = by_topic[mcaplog.TOPIC_TRACKING]
+    assert 0 < len(track) < len(odo)
+    assert [r["t"] for r in track] == [r["t"] for r in odo[len(odo) - len(track):]]
+    assert track[0]["setpoint_seq"] == 0 or track[0]["t"] - by_topic[mcaplog.TOPIC_SETPOINT][0]["t"] < 0.1
+
+
+def test_rrd_rows_equal_the_records(flight):
+    folder, summary, vehicle, by_topic = flight
+    rows = rrdlog.rrd_timeline_rows(folder / "flight.rrd")
+    n_sp = len(by_topic[mcaplog.TOPIC_SETPOINT])
+    n_odo = len(by_topic[mcaplog.TOPIC_ODOMETRY])
+    n_track = len(by_topic[mcaplog.TOPIC_TRACKING])
+    for axis in rrdlog.AXES:
+        assert rows[rrdlog.ENT_SERIES_REF[axis]] == n_sp, axis
+        assert rows[rrdlog.ENT_SERIES_ODOM[axis]] == n_odo, axis
+    assert rows[rrdlog.ENT_TIMING] == n_sp
+    assert rows[rrdlog.ENT_VEHICLE] == n_odo
+    assert rows[rrdlog.ENT_TRACK_POS] == rows[rrdlog.ENT_TRACK_YAW] == n_track
+    assert rows[rrdlog.ENT_EVENTS] == len(by_topic[mcaplog.TOPIC_EVENTS])
+    assert rows[rrdlog.ENT_PLAN] == 1 and rows[rrdlog.ENT_WINDOWS] == 2
+    # What the writer says it sent is what Rerun's reader finds.
+    assert {k: v for k, v in rows.items() if k in summary["rrd_rows"]} == summary["rrd_rows"]
+    # Same samples on both files: the reference x series against the MCAP setpoints.
+    t, x = rrdlog.rrd_column(folder / "flight.rrd", rrdlog.ENT_SERIES_REF["x"])
+    sp = by_topic[mcaplog.TOPIC_SETPOINT]
+    assert np.allclose(t, [r["t"] for r in sp], atol=1e-6)
+    assert np.allclose(np.ravel(x), [r["p"]["x"] for r in sp])
+
+
+# ---------------------------------------------------------------------------------------------
+# logging.mcap / logging.rerun reach the recorder
+# ---------------------------------------------------------------------------------------------
+def _feed(rec) -> None:
+    """A few real records: a parsed HEARTBEAT, odometry, setpoints, an event."""
+    veh, rx = wire.make_codec(1, 1), wire.make_codec(217, 190)
+    hb = veh.heartbeat_encode(2, 12, 0x81, wire.PX4Mode.OFFBOARD.custom_mode, 4)
+    t = rec.t0
+    for k in range(20):
+        rec.record_mavlink_in(wire.parse_datagram(rx, hb.pack(veh))[0], t + 0.01 * k)
+        rec.record_setpoint(t + 0.01 * k, 0.01 * k, np.arange(14, dtype=float), seq=k, lateness=0.0)
+        rec.record_odometry(t + 0.01 * k + 0.005, 0.01 * k, np.zeros(3), np.zeros(3), 0.1)
+    rec.record_event("info", "fed", source="test")
+
+
+@pytest.mark.parametrize("mcap,rerun", [(False, True), (True, False), (False, False)])
+def test_logging_switches_of_the_mission_reach_the_recorder(tmp_path, mcap, rerun):
+    path = _mission_file(tmp_path, "switches", logging={"mcap": mcap, "rerun": rerun})
+    mission = load_mission(path)
+    assert (mission.logging.mcap, mission.logging.rerun) == (mcap, rerun)
+    rec = cli._recorder_for(mission, str(tmp_path / "logs"))
+    assert (rec.config.mcap, rec.config.rerun) == (mcap, rerun)
+    folder = rec.start().path
+    _feed(rec)
+    summary = rec.close()
+    assert (folder / "flight.mcap").exists() == mcap
+    assert (folder / "flight.rrd").exists() == rerun
+    assert summary["records"]["setpoint"] == 20 and summary["records"]["odometry"] == 20
+    assert summary["writer_errors"] == 0, summary["first_writer_error"]
+    if mcap:
+        counts, _ = mcaplog.read_summary(folder / "flight.mcap")
+        assert counts[mcaplog.TOPIC_SETPOINT] == 20
+    else:
+        assert summary["mcap_counts"] is None and summary["files_bytes"]["flight.mcap"] is None
+    if rerun:
+        assert rrdlog.rrd_timeline_rows(folder / "flight.rrd")[rrdlog.ENT_SERIES_REF["x"]] == 20
+    else:
+        assert summary["rrd_rows"] is None and summary["files_bytes"]["flight.rrd"] is None
+    assert json.loads((folder / "summary.json").read_text())["records"] == summary["records"]
+
+
+# ---------------------------------------------------------------------------------------------
+# checkpoint.json names the penalty checkpoint
+# ---------------------------------------------------------------------------------------------
+def test_checkpoint_json_holds_the_shipped_checkpoints_metadata_and_path(tmp_path):
+    from groundstation import analysis
+
+    path = _mission_file(tmp_path, "with_penalty", penalty={"checkpoint": "shipped"})
+    mission = load_mission(path)
+    stem = penalty_io.shipped_path("quadrotor", mission.vehicle.policy, mission.vehicle.preset)
+    jp, mp = penalty_io.checkpoint_paths(stem)
+    assert jp.is_file() and mp.is_file(), "the shipped checkpoint for px4_cascade / px4_sih"
+    rec = cli._recorder_for(mission, str(tmp_path / "logs"))
+    folder = rec.start().path
+    _feed(rec)
+    rec.close()
+    ck = json.loads((folder / "checkpoint.json").read_text())
+    meta = json.loads(jp.read_text())
+    assert {k: ck[k] for k in meta} == meta
+    assert Path(ck["path"]) == jp.resolve() and Path(ck["weights_path"]) == mp.resolve()
+    assert ck["source"] == "shipped" and ck["penalty"] == stem.name
+    import hashlib
+    assert ck["weights_sha256"] == hashlib.sha256(mp.read_bytes()).hexdigest()
+    # The analysis loads it from the folder (its own loader, its own compatibility check).
+    log = logdata.load_flight(folder)
+    assert log.checkpoint == ck
+    system, policy, qp = analysis.system_and_policy(mission, {"MPC_THR_HOVER": 0.5})
+    pen, info = analysis.load_checkpoint(log, system, policy, qp, mission.penalty.rho,
+                                         mission.trajectory.window_steps, mission.trajectory.dt_s)
+    assert info["available"] is True, info
+    assert pen.meta.policy == "px4_cascade" and pen.meta.vehicle == "px4_sih"
+
+
+def test_a_missing_checkpoint_is_written_as_no_penalty_with_the_reason(tmp_path):
+    from groundstation import analysis
+
+    path = _mission_file(tmp_path, "missing_penalty", penalty={"checkpoint": str(tmp_path / "nowhere" / "ck")})
+    mission = load_mission(path)
+    rec = cli._recorder_for(mission, str(tmp_path / "logs"))
+    folder = rec.start().path
+    _feed(rec)
+    rec.close()
+    ck = json.loads((folder / "checkpoint.json").read_text())
+    assert ck["penalty"] is None and "path" not in ck
+    assert "not found" in ck["reason"] and "nowhere" in ck["reason"]
+    log = logdata.load_flight(folder)
+    system, policy, qp = analysis.system_and_policy(mission, {})
+    pen, info = analysis.load_checkpoint(log, system, policy, qp, 10.0, 300, 0.01)
+    assert pen is None and info["available"] is False
+    # A mission without a learned penalty writes no checkpoint.json at all.
+    assert cli.penalty_checkpoint_record(load_mission(DEFAULT)) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# A failure inside one of the flight's tasks ends in the safe state
+# ---------------------------------------------------------------------------------------------
+def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(tmp_path):
+    """The safety monitor raises mid-mission (a bug): the flight's TaskGroup cancels everything
+    and the safe-state path runs at once: AUTO.LAND commanded (no hold, no offboard-loss
+    failsafe), streamer stopped, recorder closed; the bug itself is not swallowed."""
+    from groundstation.mission import Phase
+    from groundstation.rehearsal import rehearse
+
+    path = _mission_file(tmp_path, "monitor_fault", logging={"rerun": False},
+                         safety={"odometry_max_age_s": 1.0})
+    mission = load_mission(path)
+    stats_file = tmp_path / "vehicle_stats.json"
+    box = {}
+
+    async def on_started(runner):
+        box["runner"] = runner
+        real = runner._to_mission
+
+        def to_mission(p):                # called by the monitor's fence check, 20 times a second
+            if runner.phase == Phase.MISSION:
+                raise RuntimeError("injected fault in the safety monitor")
+            return real(p)
+        runner._to_mission = to_mission
+
+    switch = sys.getswitchinterval()
+    try:
+        with pytest.raises(BaseExceptionGroup) as info:
+            rehearse(mission, log_root=str(tmp_path / "logs"), stats_file=str(stats_file), quiet=True,
+                     fly=cli._fly, on_started=on_started)
+    finally:
+        sys.setswitchinterval(switch)
+        gc.unfreeze()
+    assert info.value.subgroup(RuntimeError) is not None
+    runner = box["runner"]
+    assert runner.phase == Phase.MISSION
+    assert not runner.streamer.running and runner.streamer.stats.stop_reason == "mission ended"
+    assert all(t.done() for t in runner._children) and runner._children == []
+    folder = next((tmp_path / "logs").iterdir())
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["exit_status"] == 1 and summary["writer_errors"] == 0
+    assert not (folder / "flight.rrd").exists()
+    counts, _ = mcaplog.read_summary(folder / "flight.mcap")      # finished: has its summary
+    assert counts[mcaplog.TOPIC_SETPOINT] == summary["streamer"]["sent"]
+    stats = json.loads(stats_file.read_text())
+    modes = [m["to_mode"] for m in stats["mode_transitions"]]
+    assert modes[:2] == ["OFFBOARD", "AUTO.LAND"], modes
+    assert stats["mode_transitions"][1]["reason"] == "command"
+    assert stats["failsafes"] == []
+    assert any(c["command"] == wire.CMD_NAV_LAND for c in stats["commands"])
