@@ -1,0 +1,247 @@
+"""Setpoint timing measured at the RECEIVER, during a rehearsal flight with logging on.
+
+    .venv/bin/python bench/stream.py            # 60 s flight
+    .venv/bin/python bench/stream.py --quick    # 15 s flight
+
+Set-up (all on 127.0.0.1, ephemeral ports):
+
+    groundstation fly (own process)  <->  tap (this process)  <->  sim_link (own process)
+    bare sender (thread, this process) ->  tap
+
+The tap forwards every datagram both ways and timestamps each SET_POSITION_TARGET_LOCAL_NED (84)
+with the KERNEL's receive time (SO_TIMESTAMPNS), so that the receiver's own scheduling does not
+enter the figures. In the same run, a bare sender (a minimal loop sending message 84 on absolute
+deadlines with time.sleep, nothing else) streams to a second tap socket, for the baseline.
+
+Figures (ms; the period's deviation from nominal 1/rate): p50_ms, p99_ms, max_ms, max_gap_ms (the
+longest interval), skipped (deadlines the streamer itself counted as skipped), bursts (intervals
+shorter than a quarter period: a burst after a stall), and bare_p50_ms, bare_p99_ms, bare_max_ms,
+bare_max_gap_ms, p99_ratio = p99_ms / bare_p99_ms. Targets: p99 within 1.25 x bare, no gap over
+250 ms, no burst. The LAST line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from groundstation import wire  # noqa: E402
+from groundstation.rehearsal import SimLinkProcess  # noqa: E402
+
+MSG_84 = 84
+# Linux: SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35; Python does not export the name.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
+def _timestamped_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _recv(sock: socket.socket):
+    data, anc, _flags, addr = sock.recvmsg(65535, 64)
+    t = None
+    for level, kind, raw in anc:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+            sec, nsec = struct.unpack("qq", raw[:16])
+            t = sec + nsec * 1e-9
+    return data, t if t is not None else time.time(), addr
+
+
+def _msgid(data: bytes) -> int | None:
+    if len(data) >= 10 and data[0] == 0xFD:
+        return data[7] | data[8] << 8 | data[9] << 16
+    if len(data) >= 6 and data[0] == 0xFE:
+        return data[5]
+    return None
+
+
+class Tap(threading.Thread):
+    """GS <-> tap <-> vehicle, plus a sink for the bare sender; kernel timestamps of message 84."""
+
+    def __init__(self):
+        super().__init__(daemon=True, name="tap")
+        self.gs_side = _timestamped_socket()        # the ground station sends here (udpout)
+        self.vehicle_side = _timestamped_socket()   # sim_link sends here (--remote)
+        self.bare_side = _timestamped_socket()      # the bare sender sends here
+        self.gs_addr = None
+        self.vehicle_addr = None
+        self.t84: list[float] = []
+        self.t_bare: list[float] = []
+        self.stop = threading.Event()
+
+    def run(self):
+        socks = [self.gs_side, self.vehicle_side, self.bare_side]
+        while not self.stop.is_set():
+            ready, _, _ = select.select(socks, [], [], 0.1)
+            for s in ready:
+                data, t, addr = _recv(s)
+                if s is self.gs_side:
+                    self.gs_addr = addr
+                    if _msgid(data) == MSG_84:
+                        self.t84.append(t)
+                    if self.vehicle_addr is not None:
+                        self.vehicle_side.sendto(data, self.vehicle_addr)
+                elif s is self.vehicle_side:
+                    self.vehicle_addr = addr
+                    if self.gs_addr is not None:
+                        self.gs_side.sendto(data, self.gs_addr)
+                else:
+                    if _msgid(data) == MSG_84:
+                        self.t_bare.append(t)
+
+
+def bare_sender(port: int, rate: float, stop: threading.Event) -> None:
+    """The baseline: message 84 on absolute deadlines, time.sleep, nothing else."""
+    codec = wire.make_codec(250, 1)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    period = 1.0 / rate
+    t0 = time.monotonic()
+    k = 0
+    while not stop.is_set():
+        deadline = t0 + k * period
+        now = time.monotonic()
+        if now < deadline:
+            time.sleep(deadline - now)
+            now = time.monotonic()
+        due = int((now - t0) * rate)
+        k = max(k, due)
+        msg = codec.set_position_target_local_ned_encode(int(now * 1000) & 0xFFFFFFFF, 1, 1, 1, 0,
+                                                         *([0.0] * 11))
+        s.sendto(msg.pack(codec), ("127.0.0.1", port))
+        k += 1
+    s.close()
+
+
+def figures(t: list[float], rate: float) -> dict:
+    t = np.asarray(t)
+    if len(t) < 10:
+        raise SystemExit(f"bench: only {len(t)} setpoints received")
+    d = np.diff(t)
+    dev = np.abs(d - 1.0 / rate) * 1e3
+    return {"n": int(len(t)), "p50_ms": float(np.percentile(dev, 50)), "p99_ms": float(np.percentile(dev, 99)),
+            "max_ms": float(dev.max()), "max_gap_ms": float(d.max() * 1e3),
+            "bursts": int(np.sum(d < 0.25 / rate)),
+            "receiver_missing": int(np.sum(np.maximum(np.round(d * rate) - 1, 0)))}
+
+
+def mission_yaml(windows: int, log_root: Path) -> str:
+    text = (REPO / "flight_configs" / "default.yaml").read_text()
+    text = text.replace("name: default", "name: bench_stream")
+    text = text.replace("windows: 2", f"windows: {windows}")
+    text = text.replace("sim_link_dialect: auto", "sim_link_dialect: on")
+    text = text.replace("root: logs", f"root: {log_root}")
+    # A looser odometry watchdog (1 s): on a loaded 2-core machine sim_link's own control loop
+    # was seen to stall 0.3-0.6 s, which aborts the flight (rightly) and cuts the measurement short.
+    text = text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 1.0")
+    assert "rerun: true" in text and "mcap: true" in text     # logging on
+    return text
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="15 s flight instead of 60 s")
+    a = ap.parse_args(argv)
+    # SIGTERM: unwind (the finally below stops the vehicle and the ground station).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    # Flight length = take-off 5.75 s + windows x 3 s + landing 7.6 s (+ AUTO.LAND).
+    windows = 1 if a.quick else 16
+    rate = 100.0
+    work = Path(tempfile.mkdtemp(prefix="bench_stream_"))
+    mission = work / "bench_stream.yaml"
+    mission.write_text(mission_yaml(windows, work / "logs"))
+    tap = Tap()
+    tap.start()
+    # sim_link sends to the tap's vehicle side instead of a ground-station socket.
+    sim = SimLinkProcess(work / "sim", remote_port=tap.vehicle_side.getsockname()[1])
+    sim.start()
+    gs_url = f"udpout://127.0.0.1:{tap.gs_side.getsockname()[1]}"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    gs = subprocess.Popen([sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes",
+                           "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    stop_bare = threading.Event()
+    bare = None
+    out_lines: list[str] = []
+    reader = threading.Thread(target=lambda: out_lines.extend(gs.stdout), daemon=True)
+    reader.start()
+    try:
+        t_limit = time.monotonic() + 300
+        while not tap.t84 and gs.poll() is None and time.monotonic() < t_limit:
+            time.sleep(0.05)
+        bare = threading.Thread(target=bare_sender, args=(tap.bare_side.getsockname()[1], rate, stop_bare),
+                                daemon=True)
+        bare.start()
+        rc = gs.wait(timeout=300)
+    finally:
+        stop_bare.set()
+        if gs.poll() is None:
+            gs.send_signal(signal.SIGINT)
+            gs.wait(60)
+        sim.stop()
+        tap.stop.set()
+        reader.join(5)
+    out = "".join(out_lines)
+    m = re.search(r"setpoints: (\d+) sent at ([\d.]+) Hz, (\d+) deadlines skipped", out)
+    if m is None:
+        print(out)
+        raise SystemExit(f"bench: the ground station printed no streaming summary (exit {rc})")
+    if rc != 0:
+        # The figures of the streaming that happened still stand; say why the flight ended.
+        why = re.search(r"^mission \S+: exit .*$", out, re.M)
+        print(f"bench: the flight ended early (exit {rc}): {why.group(0) if why else '?'}")
+    try:
+        vstats = json.loads(sim.stats_file.read_text())
+        vehicle_late = {"vehicle_max_tick_lateness_ms": round(vstats["max_lateness_s"] * 1e3, 1),
+                        "vehicle_late_ticks": vstats["late_ticks"]}
+    except (OSError, ValueError, KeyError):
+        vehicle_late = {}
+    # The bare sender ran while the ground station streamed; compare over the same span.
+    t84 = tap.t84
+    tb = [t for t in tap.t_bare if t84[0] <= t <= t84[-1]]
+    f = figures(t84, rate)
+    b = figures(tb, rate)
+    result = {
+        "flight_s": round(t84[-1] - t84[0], 2), "rate_hz": rate, "n": f["n"],
+        "p50_ms": round(f["p50_ms"], 4), "p99_ms": round(f["p99_ms"], 4), "max_ms": round(f["max_ms"], 3),
+        "max_gap_ms": round(f["max_gap_ms"], 3), "skipped": int(m.group(3)), "bursts": f["bursts"],
+        "receiver_missing": f["receiver_missing"],
+        "bare_p50_ms": round(b["p50_ms"], 4), "bare_p99_ms": round(b["p99_ms"], 4),
+        "bare_max_ms": round(b["max_ms"], 3), "bare_max_gap_ms": round(b["max_gap_ms"], 3),
+        "p99_ratio": round(f["p99_ms"] / b["p99_ms"], 3) if b["p99_ms"] > 0 else None,
+        "exit_code": rc, "load_avg_1min": round(os.getloadavg()[0], 2), **vehicle_late,
+    }
+    g = re.search(r"longest GC pause ([\d.]+) ms \((\d+) collections\)", out)
+    if g:
+        result["gs_gc_max_pause_ms"] = float(g.group(1))
+    result["targets_met"] = bool(result["p99_ratio"] is not None and result["p99_ratio"] <= 1.25
+                                 and result["max_gap_ms"] <= 250 and result["bursts"] == 0)
+    print(f"streamer (receiver, kernel timestamps): n={f['n']} p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms, "
+          f"max {f['max_ms']:.2f} ms, max gap {f['max_gap_ms']:.2f} ms, skipped {result['skipped']}, bursts {f['bursts']}")
+    print(f"bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, p99 {b['p99_ms']:.3f} ms, "
+          f"max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

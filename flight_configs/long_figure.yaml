@@ -1,0 +1,52 @@
+# A long figure that needs replanning: four 3 s windows of the Lissajous figure (12 s of mission),
+# PX4-class vehicle and policy, planned dynamics-aware with the shipped PX4-cascade / PX4_SIH
+# penalty. Every window is solved offline before take-off (x_0 of window k+1 predicted along
+# window k); in flight each window is re-solved from the measured odometry shortly before it is
+# flown and spliced if it is in time, feasible and continuous (groundstation.replanning).
+# The windows meet without stopping (planner.replan, end: anchored), so the vehicle enters
+# window k+1 still turning; the amplitudes are kept small enough that those entry states stay
+# inside the penalty's training domain (|body rates| <= 0.5 rad/s, tilt <= 8 deg at a splice):
+# with the former 0.5 x 0.45 x 0.3 m, 45 deg figure the plan is refused (exit 4, rate_offset).
+name: long_figure
+vehicle:
+  preset: px4_sih
+  policy: px4_cascade
+limits:
+  max_speed_xy_m_s: 3.0
+  max_speed_up_m_s: 1.5
+  max_speed_down_m_s: 1.0
+  max_accel_m_s2: 6.0
+  max_tilt_deg: 35.0
+  max_body_rate_deg_s: 180.0
+  max_yaw_rate_deg_s: 150.0     # PX4's MC_YAWRATE_MAX is 200
+link:
+  url: udp://127.0.0.1:14642
+penalty:
+  checkpoint: shipped          # planner/checkpoints/quadrotor_px4_cascade_px4_sih.*
+  rho: 10.0
+trajectory:
+  planner: dynamics_aware
+  lissajous:
+    amplitudes: {x_m: 0.35, y_m: 0.3, z_m: 0.2, yaw_deg: 10.0}
+    draw: uniform
+    seed: 7
+    period_s: 3.0
+    waypoints_per_period: 5
+    windows: 4
+frame:
+  origin: takeoff_point
+  takeoff_height_m: 1.5
+  heading: keep
+geofence:
+  shape: cylinder
+  max_radius_m: 3.5
+  min_altitude_m: 0.5
+  max_altitude_m: 3.0
+failsafe:
+  offboard_loss_timeout_s: 1.0
+  offboard_loss_action: land
+  rc_loss_action: land
+timing:
+  prestream_s: 1.5
+  hover_before_s: 2.0
+  hover_after_s: 2.0

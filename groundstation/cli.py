@@ -1,0 +1,482 @@
+"""``groundstation``: the one entry point (argparse subcommands; ``groundstation SUBCOMMAND --help``).
+
+Flight:
+  plan MISSION            plan and check only, no vehicle: the plan summary and its feasibility
+  rehearse MISSION        start sim_link as a separate process on ephemeral ports and fly the
+                          mission against it, logging to logs/<UTC>_<mission>/ (``make run``)
+  fly MISSION --url URL   fly a real vehicle over an explicit connection (typed confirmation
+                          before arming unless --yes; --yes never skips a check)
+  check URL               connect and run the preflight checks (read-only), natively or with
+                          MAVSDK (--backend mavsdk)
+  kill URL                forced disarm (motors stop, the vehicle falls): typed confirmation
+Penalty, evaluation and logs:
+  train                   train the learned tracking penalty (groundstation.train_cmd)
+  evaluate                the paper's evaluation with closed-loop rollouts (groundstation.evaluate_cmd)
+  analyze FOLDER          post-flight tracking cost from a flight folder (groundstation.analysis)
+  review FOLDER           open a flight in the Rerun viewer (groundstation.review)
+  dataset FOLDERS --out   flight folders -> penalty training samples (groundstation.logdata)
+
+Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible / penalty out of domain, 5 vehicle
+check failed, 6 aborted by safety, 7 ended by pilot / other GCS, 8 bad or missing file, 130 Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import asyncio
+import importlib
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from groundstation.mission import Console, ExitCode, FlightOptions, MissionFailure
+
+# Subcommands provided by other modules: name -> (help, module, add-arguments fn, run fn).
+SUBCOMMANDS = {
+    "train": ("train the learned tracking penalty g_hat on closed-loop rollouts",
+              "groundstation.train_cmd", "add_train_arguments", "run_train"),
+    "evaluate": ("the paper's evaluation: planners compared by their true closed-loop cost",
+                 "groundstation.evaluate_cmd", "add_evaluate_arguments", "run_evaluate"),
+    "analyze": ("post-flight analysis of a flight folder (tracking cost from the log)",
+                "groundstation.analysis", "add_analyze_arguments", "run_analyze"),
+    "review": ("open a flight folder in the Rerun viewer (or say what to run without a display)",
+               "groundstation.review", "add_review_arguments", "run_review"),
+    "dataset": ("turn flight folders into training samples for the penalty",
+                "groundstation.logdata", "add_dataset_arguments", "run_dataset"),
+}
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error and exit code 2 (never a traceback)."""
+
+    def error(self, message):
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="groundstation", description=__doc__.split("\n\n")[0],
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog="Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible, 5 vehicle check "
+                       "failed, 6 aborted by safety, 7 ended by pilot/other GCS, 8 bad/missing file, 130 Ctrl-C.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    sp = sub.add_parser("plan", help="plan and check a mission, no vehicle",
+                        description="Load MISSION, plan the whole flight (take-off, mission windows, "
+                                    "landing) offline and check it against the mission's limits and "
+                                    "PX4's v1.16 defaults. Prints the plan summary and feasibility; "
+                                    "exit 3 for an invalid file, 4 for an infeasible plan.")
+    sp.add_argument("mission", help="mission YAML (flight_configs/*.yaml)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+    sp = sub.add_parser("rehearse", help="fly a mission against sim_link (the README's main job)",
+                        description="Start sim_link (a PX4-like vehicle) as a separate process on "
+                                    "ephemeral UDP ports on 127.0.0.1, fly MISSION against it exactly "
+                                    "as `fly` would fly a real PX4, write the log folder and print a "
+                                    "summary with its path. The vehicle process is stopped at the end.")
+    sp.add_argument("mission", help="mission YAML")
+    sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
+    sp.add_argument("--vehicle-config", help="sim_link vehicle YAML (faults, noise, parameters)")
+    sp.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
+                    help="extra argument passed to `python -m sim_link` (repeatable)")
+    sp.add_argument("--stats-file", help="where sim_link writes its JSON counters (default: in the log folder)")
+    sp.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    sp.add_argument("--no-report", action="store_true",
+                    help="skip the post-flight analysis (report.md, analysis.json, plots) of the log")
+
+    sp = sub.add_parser("fly", help="fly a mission on a real vehicle",
+                        description="Connect to the vehicle at --url, run the read-only checks, plan "
+                                    "completely, then ask for a typed confirmation (unless --yes) before "
+                                    "anything changes on the vehicle. First Ctrl-C: hold then land; "
+                                    "second: land at once.")
+    sp.add_argument("mission", help="mission YAML")
+    sp.add_argument("--url", required=True,
+                    help="udp://HOST:PORT (bind; PX4 SITL offboard link: udp://127.0.0.1:14540), "
+                         "udpout://HOST:PORT, serial:///dev/ttyUSB0:57600")
+    sp.add_argument("--yes", action="store_true",
+                    help="do not ask for the typed confirmation (never skips a check)")
+    sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
+    sp.add_argument("--quiet", action="store_true")
+
+    sp = sub.add_parser("check", help="preflight checks of a vehicle (read-only)",
+                        description="Connect to URL, wait for the vehicle and report heartbeat, mode, "
+                                    "system status, odometry, battery, landed state, home and the "
+                                    "failsafe parameters. Sends nothing that changes the vehicle. "
+                                    "--backend mavsdk does the same through MAVSDK (an independent "
+                                    "implementation). Exit 0 ready, 5 not ready.")
+    sp.add_argument("url", help="udp://HOST:PORT | udpout://HOST:PORT | serial:///dev/DEVICE:BAUD")
+    sp.add_argument("--backend", choices=("native", "mavsdk"), default="native")
+    sp.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for readiness (default 20)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+
+    sp = sub.add_parser("kill", help="forced disarm (motors stop at once)",
+                        description="Send MAV_CMD_COMPONENT_ARM_DISARM with the force magic 21196: the "
+                                    "motors stop even in the air. Asks for the typed word KILL.")
+    sp.add_argument("url")
+    sp.add_argument("--confirm", metavar="WORD", help="give the confirmation word (KILL) non-interactively")
+
+    for name, (text, module, add_fn, _) in SUBCOMMANDS.items():
+        hp = sub.add_parser(name, help=text, description=text)
+        getattr(importlib.import_module(module), add_fn)(hp)
+    return p
+
+
+# --------------------------------------------------------------------------------------------
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except UsageError as exc:
+            print(str(exc), file=sys.stderr)
+            return ExitCode.USAGE
+        except SystemExit as exc:          # --help
+            return int(exc.code or 0)
+        handler = _COMMANDS.get(args.command)
+        if handler is None:
+            _, module, _, run_fn = SUBCOMMANDS[args.command]
+            return int(getattr(importlib.import_module(module), run_fn)(args))
+        return int(handler(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return ExitCode.SIGINT
+    except BrokenPipeError:
+        return ExitCode.OK
+
+
+def _enable_compile_cache() -> None:
+    """JAX's persistent compilation cache (planner.compile_cache): plans compile once per shape."""
+    from planner import compile_cache
+
+    compile_cache.enable()
+
+
+def _load(path: str):
+    from groundstation.config import ConfigError, load_mission
+
+    try:
+        return load_mission(path)
+    except ConfigError as exc:
+        print(f"config invalid: {exc}", file=sys.stderr)
+        raise SystemExitCode(ExitCode.CONFIG) from None
+
+
+class SystemExitCode(Exception):
+    def __init__(self, code: int):
+        super().__init__(code)
+        self.code = int(code)
+
+
+def _guard(fn):
+    def wrapper(args):
+        try:
+            return fn(args)
+        except SystemExitCode as exc:
+            return exc.code
+        except MissionFailure as exc:
+            print(f"{exc}", file=sys.stderr)
+            return exc.exit_code
+    return wrapper
+
+
+# --------------------------------------------------------------------------------------------
+@_guard
+def cmd_plan(args) -> int:
+    from groundstation import missionplan
+    from groundstation.mission import plan_for_vehicle
+
+    mission = _load(args.mission)
+    _enable_compile_cache()
+    try:
+        plan, report = plan_for_vehicle(mission, {})
+    except MissionFailure as exc:
+        if args.json:
+            print(json.dumps({"mission": mission.name, "feasible": False, "reason": str(exc)}))
+        else:
+            print(f"{mission.source}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    d = plan.diagnostics
+    if args.json:
+        print(json.dumps({"mission": mission.name, "feasible": True, "duration_s": plan.duration,
+                          "segments": [{"name": s.name, "t0": s.t0, "t1": s.t1, "method": s.method}
+                                       for s in plan.segments],
+                          "method": d.method, "solve_time_s": d.solve_time_s, "converged": d.converged,
+                          "waypoint_error": d.objective.waypoint_error,
+                          "jerk_integral": d.objective.jerk_integral,
+                          "windows": [dataclasses.asdict(s.diagnostics) for s in plan.mission_segments
+                                      if s.diagnostics is not None]}, default=str))
+        return ExitCode.OK
+    print(f"mission {mission.name} ({mission.source}): {mission.trajectory.planner}, "
+          f"{len(mission.trajectory.windows)} window(s) of {mission.trajectory.window_duration_s:g} s")
+    print(f"plan: {plan.duration:.2f} s, method {d.method}, solve {d.solve_time_s:.2f} s, "
+          f"converged {d.converged}, waypoint error {d.objective.waypoint_error:.3g}, "
+          f"jerk integral {d.objective.jerk_integral:.3g}")
+    for s in plan.segments:
+        print(f"  {s.name:<12} [{s.t0:6.2f}, {s.t1:6.2f}] s  {s.method}")
+    for line in missionplan.plan_diagnostics_lines(plan):
+        print("  " + line)
+    print("feasibility (mission limits and PX4 v1.16 defaults): OK")
+    print(report.summary())
+    return ExitCode.OK
+
+
+# --------------------------------------------------------------------------------------------
+def recorder_config(mission):
+    """The recorder's configuration from the mission's ``logging`` section (both switches)."""
+    from groundstation.recorder import RecorderConfig
+
+    return RecorderConfig(mcap=mission.logging.mcap, rerun=mission.logging.rerun)
+
+
+def penalty_checkpoint_record(mission) -> dict | None:
+    """The flight folder's checkpoint.json for the mission's learned penalty g_hat.
+
+    None when the mission names no checkpoint (``penalty.checkpoint: null``: no checkpoint.json).
+    For ``penalty.checkpoint: PATH`` or ``shipped``: the checkpoint's metadata (its STEM.json,
+    planner.penalty.PenaltyMeta, validated with ``meta_from_json`` and stored as the file has it)
+    plus ``path`` (the STEM.json that ``groundstation.penalty_io.load_penalty`` and
+    ``groundstation.analysis`` load), ``weights_path``, ``weights_sha256`` and ``source``. A
+    checkpoint that is missing or unreadable gives ``{"penalty": null, "reason": ...}`` (and no
+    ``path``): the log says why there is no penalty rather than pretending there is one."""
+    pc = mission.penalty
+    if pc.checkpoint is None and not pc.shipped:
+        return None
+    import hashlib
+
+    from groundstation import penalty_io
+    from groundstation.missionplan import mission_penalty_path
+
+    source = "shipped" if pc.shipped else "mission.penalty.checkpoint"
+    stem = mission_penalty_path(mission)       # the stem the planner itself loads
+    jp, mp = penalty_io.checkpoint_paths(stem)
+    missing = [str(f) for f in (jp, mp) if not f.is_file()]
+    if missing:
+        return {"penalty": None, "source": source, "expected_path": str(jp),
+                "reason": f"{source} checkpoint not found: {', '.join(missing)}"}
+    try:
+        from planner.penalty import PenaltyFormatError, meta_from_json
+
+        text = jp.read_text()
+        meta_from_json(text)                       # refuse a malformed file, as load_penalty does
+        meta = json.loads(text)
+        digest = hashlib.sha256(mp.read_bytes()).hexdigest()
+    except (OSError, UnicodeDecodeError, PenaltyFormatError, json.JSONDecodeError) as exc:
+        return {"penalty": None, "source": source, "expected_path": str(jp),
+                "reason": f"{source} checkpoint {jp} unreadable: {exc}"}
+    return {**meta, "penalty": penalty_io.checkpoint_stem(meta.get("system", "quadrotor"),
+                                                         str(meta.get("policy")), str(meta.get("vehicle"))),
+            "path": str(jp.resolve()), "weights_path": str(mp.resolve()), "weights_sha256": digest,
+            "source": source}
+
+
+def _recorder_for(mission, log_root: str | None):
+    from groundstation.recorder import Recorder
+
+    root = Path(log_root) if log_root else Path(mission.logging.root)
+    return Recorder(root, mission.name, mission_yaml=mission.to_yaml(), config=recorder_config(mission),
+                    checkpoint=penalty_checkpoint_record(mission))
+
+
+def _fly(mission, options: FlightOptions, *, log_root: str | None, quiet: bool,
+         extra_summary: dict | None = None, on_started=None) -> tuple[int, dict]:
+    """Fly with a recorder and signal handling; returns (exit code, summary dict)."""
+    from groundstation.logfolder import FlightFolderError
+    from groundstation.mission import MissionRunner
+
+    console = Console(quiet=quiet)
+    _enable_compile_cache()
+    # The streamer thread must get the GIL promptly when its deadline comes.
+    sys.setswitchinterval(0.0005)
+    try:
+        rec = _recorder_for(mission, log_root)
+        folder = rec.start()
+    except (FlightFolderError, OSError) as exc:
+        print(f"cannot create the flight folder: {exc}", file=sys.stderr)
+        return ExitCode.BAD_FILE, {}
+    runner = MissionRunner(mission, options, recorder=rec, console=console)
+    result = None
+
+    async def go():
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGINT, runner.on_sigint)
+        loop.add_signal_handler(signal.SIGTERM, runner.on_sigint)
+        try:
+            if on_started is not None:
+                await on_started(runner)
+            return await runner.run()
+        finally:
+            loop.remove_signal_handler(signal.SIGINT)
+            loop.remove_signal_handler(signal.SIGTERM)
+
+    try:
+        result = asyncio.run(go())
+    finally:
+        code = int(result.exit_code) if result is not None else 1
+        reason = result.reason if result is not None else "internal error"
+        tracking = result.tracking if result is not None else None
+        # The link's and the streamer's counters (received / sent per message type) go into
+        # summary.json beside the recorder's own counts: the log says what it should contain.
+        link_stats = result.link if result is not None else (runner._link_summary() if runner.link else None)
+        streamer_stats = result.streamer if result is not None else \
+            (runner._streamer_summary() if runner.streamer is not None else None)
+        rec_summary = rec.close(exit_status=code, reason=reason, tracking=tracking, link=link_stats,
+                                streamer=streamer_stats)
+    summary = {
+        "mission": mission.name, "exit_code": code, "phase": result.phase.value, "reason": result.reason,
+        "log_folder": str(folder.path), "streamer": result.streamer, "link": result.link,
+        "tracking": result.tracking, "failsafe_params": result.failsafe_params,
+        "recorder": {k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors")
+                     if k in rec_summary},
+    }
+    if extra_summary:
+        summary.update(extra_summary)
+    return code, summary
+
+
+def _print_summary(summary: dict) -> None:
+    s = summary.get("streamer") or {}
+    t = summary.get("tracking") or {}
+    lk = summary.get("link") or {}
+    print("-" * 72)
+    print(f"mission {summary['mission']}: exit {summary['exit_code']} ({ExitCode(summary['exit_code']).name}), "
+          f"final phase {summary['phase']}" + (f": {summary['reason']}" if summary.get("reason") else ""))
+    if s:
+        print(f"setpoints: {s.get('sent')} sent at {s.get('rate_hz')} Hz, {s.get('skipped')} deadlines skipped, "
+              f"worst lateness {s.get('max_late_ms')} ms, longest GC pause {s.get('gc_max_pause_ms')} ms "
+              f"({s.get('gc_collections')} collections), stopped: {s.get('stop_reason')}")
+    if t:
+        print(f"tracking (setpoint vs odometry, 2 Hz samples): RMS {t['rms_m']:.3f} m, max {t['max_m']:.3f} m")
+    if lk:
+        rtt = lk.get("timesync_rtt_ms")
+        print(f"link: {lk.get('rx_messages')} in, {lk.get('tx_messages')} out, quality "
+              f"{lk.get('link_quality', 0) * 100:.1f} %, rtt {'-' if rtt is None else f'{rtt:.2f} ms'}")
+    if "vehicle_stats" in summary and summary["vehicle_stats"]:
+        print(f"vehicle: {summary['vehicle_stats']}")
+    print(f"log folder: {summary['log_folder']}")
+
+
+@_guard
+def cmd_rehearse(args) -> int:
+    from groundstation.rehearsal import rehearse
+
+    mission = _load(args.mission)
+    code, summary = rehearse(mission, log_root=args.log_root, vehicle_config=args.vehicle_config,
+                             sim_args=args.sim_arg, stats_file=args.stats_file, quiet=args.quiet,
+                             fly=_fly)
+    if summary:
+        _print_summary(summary)
+        if not args.no_report and summary.get("log_folder"):
+            _report(Path(summary["log_folder"]))
+    return code
+
+
+def _report(folder: Path) -> None:
+    """The post-flight analysis of a rehearsal: the same as ``groundstation analyze FOLDER``.
+    A failure here never changes the flight's exit code; it is said, with the command to retry."""
+    from groundstation import analysis, logdata
+
+    try:
+        a = analysis.analyze(logdata.load_flight(folder))
+        paths = analysis.write_outputs(a, folder)
+    except Exception as exc:  # noqa: BLE001 - the flight is over and logged; report what failed
+        print(f"report: failed ({type(exc).__name__}: {exc}); retry: groundstation analyze {folder}",
+              file=sys.stderr)
+        return
+    print(f"report: {paths['report']}")
+
+
+@_guard
+def cmd_fly(args) -> int:
+    from groundstation.link import GCSIdentity, LinkError, parse_url
+
+    mission = _load(args.mission)
+    try:
+        parse_url(args.url)
+    except LinkError as exc:
+        print(f"groundstation fly: error: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    confirm = None if args.yes else _typed_confirmation
+    options = FlightOptions(url=args.url, identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
+                            target_sysid=mission.link.target_sysid, confirm=confirm,
+                            private_dialect=mission.link.sim_link_dialect)
+    code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet)
+    if summary:
+        _print_summary(summary)
+    return code
+
+
+def _typed_confirmation(question: str) -> bool:
+    """The operator types the word 'fly' to arm a real vehicle."""
+    if not sys.stdin.isatty():
+        print(f"{question} needs a typed confirmation on a terminal (or --yes)", file=sys.stderr)
+        return False
+    answer = input(f"{question} Type 'fly' to arm: ").strip()
+    return answer == "fly"
+
+
+@_guard
+def cmd_check(args) -> int:
+    from groundstation.link import LinkError, parse_url
+
+    try:
+        parse_url(args.url)
+    except LinkError as exc:
+        print(f"groundstation check: error: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    if args.timeout <= 0:
+        print("groundstation check: error: --timeout must be > 0", file=sys.stderr)
+        return ExitCode.USAGE
+    if args.backend == "mavsdk":
+        from groundstation.mavsdk_check import mavsdk_check as check_fn
+    else:
+        from groundstation.mission import native_check as check_fn
+    report = asyncio.run(check_fn(args.url, timeout_s=args.timeout))
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(report.text())
+    return ExitCode.OK if report.ok else ExitCode.VEHICLE_CHECK
+
+
+@_guard
+def cmd_kill(args) -> int:
+    from groundstation.commands import Commands
+    from groundstation.link import Link, LinkError, parse_url
+
+    try:
+        parse_url(args.url)
+    except LinkError as exc:
+        print(f"groundstation kill: error: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    word = args.confirm
+    if word is None:
+        if not sys.stdin.isatty():
+            print("kill needs the typed word KILL (or --confirm KILL)", file=sys.stderr)
+            return ExitCode.USAGE
+        word = input("FORCED DISARM: the motors stop at once, in the air too. Type KILL: ").strip()
+    if word != "KILL":
+        print("not confirmed: nothing sent", file=sys.stderr)
+        return ExitCode.USAGE
+
+    async def go() -> int:
+        async with Link(args.url) as link:
+            if not await link.wait_heartbeat(10.0):
+                print("no heartbeat: nothing sent", file=sys.stderr)
+                return ExitCode.VEHICLE_CHECK
+            out = await Commands(link).disarm(force=True)
+            print(f"forced disarm: {out.result.name if out.result is not None else 'no ACK'}")
+            return ExitCode.OK if out.accepted else ExitCode.VEHICLE_CHECK
+    return asyncio.run(go())
+
+
+_COMMANDS = {"plan": cmd_plan, "rehearse": cmd_rehearse, "fly": cmd_fly, "check": cmd_check,
+             "kill": cmd_kill}

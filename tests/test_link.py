@@ -1,0 +1,217 @@
+"""The link: URLs, identity, a real PX4 capture replayed over UDP, a serial line over a pty, and
+commands/parameters against sim_link run as a separate process."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import time
+
+import pytest
+
+from groundstation import wire
+from groundstation.commands import Commands, ParamError
+from groundstation.link import GCSIdentity, Link, LinkError, LinkURL, parse_url
+
+from px4capture import tlog_packets
+from groundstation.rehearsal import SimLinkProcess
+
+
+# ---------------------------------------------------------------------------------------------
+# URLs and identity
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("url, want", [
+    ("udp://127.0.0.1:14540", LinkURL("udpin", "127.0.0.1", 14540)),
+    ("udpin://:14541", LinkURL("udpin", "0.0.0.0", 14541)),
+    ("udpout://10.0.0.2:14550", LinkURL("udpout", "10.0.0.2", 14550)),
+    ("serial:///dev/ttyUSB0:921600", LinkURL("serial", device="/dev/ttyUSB0", baud=921600)),
+    ("serial:///dev/ttyACM0?baud=115200", LinkURL("serial", device="/dev/ttyACM0", baud=115200)),
+    ("serial:///dev/ttyS1", LinkURL("serial", device="/dev/ttyS1", baud=57600)),
+])
+def test_parse_url(url, want):
+    assert parse_url(url) == want
+
+
+@pytest.mark.parametrize("url, words", [
+    ("", "empty"),
+    ("tcp://1.2.3.4:5760", "expected"),
+    ("udp://127.0.0.1", "expected"),
+    ("udp://127.0.0.1:70000", "out of range"),
+    ("udpout://:14550", "needs a host"),
+    ("serial:///dev/ttyUSB0:12345", "unsupported baud"),
+])
+def test_bad_urls_get_one_line_errors(url, words):
+    with pytest.raises(LinkError) as e:
+        parse_url(url)
+    assert words in str(e.value) and "\n" not in str(e.value)
+
+
+def test_identity_refuses_qgc_and_mavsdk():
+    for sysid, compid in ((255, 190), (245, 190)):
+        with pytest.raises(ValueError):
+            GCSIdentity(sysid, compid)
+    assert GCSIdentity().sysid not in (255, 245)
+
+
+async def test_port_in_use_is_a_link_error():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    try:
+        with pytest.raises(LinkError, match="cannot open"):
+            async with Link(f"udp://127.0.0.1:{s.getsockname()[1]}"):
+                pass
+    finally:
+        s.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Real PX4 traffic (the v1.16 SITL capture), replayed datagram by datagram over UDP
+# ---------------------------------------------------------------------------------------------
+async def test_real_px4_traffic_updates_state_and_is_filtered():
+    seen = {"COMMAND_LONG": 0, "acks": 0, "types": set()}
+    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:   # the capture's GCS identity
+        def sub(msg, t):
+            seen["types"].add(msg.get_type())
+            if msg.get_type() == "COMMAND_LONG":
+                seen["COMMAND_LONG"] += 1
+        link.subscribe(sub)
+        modes = set()
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        dest = ("127.0.0.1", link.local_port)
+        n_sent = 0
+        for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
+            tx.sendto(pkt, dest)
+            n_sent += 1
+            if i % 8 == 0:
+                # Flow control: the replay runs ~100x faster than PX4 sends; wait for the link to
+                # catch up so that a loaded machine does not drop datagrams in the kernel.
+                for _ in range(2000):
+                    await asyncio.sleep(0.0002)
+                    if link.stats.rx_datagrams >= n_sent - 64:
+                        break
+                if link.state.heartbeat is not None:
+                    modes.add(link.state.heartbeat.mode_label)
+        for _ in range(100):
+            if link.stats.rx_datagrams >= n_sent:
+                break
+            await asyncio.sleep(0.02)
+        tx.close()
+        st = link.state
+        assert link.target_system == 8 and link.target_component == 1
+        # Unknown development-dialect ids (410, 411, 8, 380) were skipped without a trace.
+        assert not any(t.startswith("UNKNOWN") for t in seen["types"])
+        # PX4's own gimbal commands (to 8/0) never reach the application.
+        assert seen["COMMAND_LONG"] == 0
+        assert {"AUTO.LOITER", "OFFBOARD", "POSCTL", "AUTO.LAND"} <= modes
+        texts = [s.text for s in st.statustexts]
+        # Chunks joined, PX4's TAB removed.
+        assert "SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported" in texts
+        assert "Disarmed by landing" in texts
+        assert [a.command for a in st.acks].count(wire.CMD_DO_SET_MODE) == 4   # two ACKs per mode command
+        assert st.odometry is not None and st.home is not None
+        assert st.landed_state == wire.LandedState.ON_GROUND
+        # Every datagram arrived; what came before PX4's first HEARTBEAT (streams start ~1 s
+        # earlier) is not attributed to the vehicle yet.
+        assert link.stats.rx_datagrams == n_sent == 16201
+        assert 0 < link.stats.rx_other_source < 400 and link.stats.seq_lost < 10
+
+
+# ---------------------------------------------------------------------------------------------
+# Serial: a real tty (pseudo-terminal pair)
+# ---------------------------------------------------------------------------------------------
+async def test_serial_link_over_a_pty():
+    master, slave = os.openpty()
+    os.set_blocking(master, False)
+    vehicle = wire.make_codec(3, 1)
+    try:
+        async with Link(f"serial://{os.ttyname(slave)}:115200", GCSIdentity(217, 190)) as link:
+            hb = vehicle.heartbeat_encode(wire.MAV_TYPE_QUADROTOR, wire.MAV_AUTOPILOT_PX4, 29,
+                                          wire.PX4Mode.AUTO_LOITER.custom_mode, 3)
+            buf = hb.pack(vehicle)
+            # A byte stream: split the packet across two writes.
+            os.write(master, buf[:7])
+            await asyncio.sleep(0.05)
+            os.write(master, buf[7:])
+            assert await link.wait_heartbeat(2.0)
+            assert link.target_system == 3 and link.state.mode == wire.PX4Mode.AUTO_LOITER
+            link.send(link.codec.command_long_encode(3, 1, wire.CMD_NAV_LAND, 0, *([float("nan")] * 7)))
+            data = b""
+            t_end = time.monotonic() + 2.0
+            got = []
+            while time.monotonic() < t_end and not any(m.get_type() == "COMMAND_LONG" for m in got):
+                await asyncio.sleep(0.05)
+                try:
+                    data = os.read(master, 4096)
+                except BlockingIOError:
+                    continue
+                got += wire.parse_datagram(vehicle, data)
+            kinds = {m.get_type() for m in got}
+            assert "COMMAND_LONG" in kinds
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+# ---------------------------------------------------------------------------------------------
+# Against sim_link (one separate process for these tests, in this order: the first one needs a
+# vehicle fresh from boot). Each test binds the port sim_link sends to, as `fly --url` would.
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    # Health checks pass 8 s after boot: the first test certainly arms "too early".
+    with SimLinkProcess(tmp_path_factory.mktemp("sim"), extra_args=["--ready-time", "8"]) as s:
+        s.url_released = s.release_gcs_port()
+        yield s
+
+
+async def test_arming_retries_temporarily_rejected_then_disarms(sim):
+    if True:
+        async with Link(sim.url_released, GCSIdentity(217, 190)) as link:
+            assert await link.wait_heartbeat(10.0)
+            cmd = Commands(link)
+            # sim_link, like PX4, refuses arming until its health checks pass (~4 s after boot).
+            out = await cmd.arm(deadline_s=15.0)
+            assert out.accepted
+            results = [r for _, r in out.acks]
+            assert results[0] == wire.Result.TEMPORARILY_REJECTED and out.attempts >= 2
+            t_end = time.monotonic() + 3
+            while not link.state.armed and time.monotonic() < t_end:
+                await asyncio.sleep(0.05)
+            assert link.state.armed
+            assert (await cmd.disarm()).accepted
+
+
+async def test_set_mode_waits_for_the_real_second_ack(sim):
+    if True:
+        async with Link(sim.url_released, GCSIdentity(217, 190)) as link:
+            assert await link.wait_heartbeat(10.0)
+            cmd = Commands(link)
+            # OFFBOARD without a setpoint stream: ACCEPTED (receiver) then TEMPORARILY_REJECTED.
+            out = await cmd.set_mode(wire.PX4Mode.OFFBOARD)
+            assert [r for _, r in out.acks] == [wire.Result.ACCEPTED, wire.Result.TEMPORARILY_REJECTED]
+            assert out.result == wire.Result.TEMPORARILY_REJECTED
+
+
+async def test_param_bytewise_round_trip(sim):
+    raw_values = []
+    if True:
+        async with Link(sim.url_released, GCSIdentity(217, 190)) as link:
+            assert await link.wait_heartbeat(10.0)
+            link.subscribe(lambda m, t: raw_values.append((wire.param_id_str(m.param_id), m.param_value,
+                                                           m.param_type))
+                           if m.get_type() == "PARAM_VALUE" else None)
+            cmd = Commands(link)
+            p = await cmd.read_param("NAV_RCL_ACT")
+            assert p.param_type == wire.MAV_PARAM_TYPE_INT32 and isinstance(p.value, int)
+            new = 3 if p.value != 3 else 1
+            q = await cmd.set_param("NAV_RCL_ACT", new)
+            assert q.value == new and (await cmd.read_param("NAV_RCL_ACT")).value == new
+            f = await cmd.set_param("COM_OF_LOSS_T", 0.7)
+            assert f.param_type == wire.MAV_PARAM_TYPE_REAL32 and abs(f.value - 0.7) < 1e-6
+            with pytest.raises(ParamError, match="no answer"):
+                await cmd.read_param("NO_SUCH_PARAM", timeout=0.3, retries=1)
+    # On the wire the integer travels bytewise: 3 is the float with bit pattern 03 00 00 00.
+    ints = [v for n, v, t in raw_values if n == "NAV_RCL_ACT" and t == wire.MAV_PARAM_TYPE_INT32]
+    assert wire.encode_param_value(new, wire.MAV_PARAM_TYPE_INT32) in ints
+    assert all(v < 1e-30 for v in ints)      # denormal floats, never 3.0

@@ -1,0 +1,304 @@
+"""End to end: the ground station as a separate process (``python -m groundstation``) flying sim_link
+(another process) over loopback UDP on ephemeral ports. The vehicle's own counters (its JSON stats
+file) are the witness of what reached it."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.rehearsal import SimLinkProcess
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT = REPO / "flight_configs" / "default.yaml"
+pytestmark = pytest.mark.slow
+
+
+class GS:
+    """A ground-station process whose output lines are collected as they come."""
+
+    def __init__(self, *args: str, cwd: Path):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=cwd,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        self.lines: list[str] = []
+        self._cv = threading.Condition()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            with self._cv:
+                self.lines.append(line.rstrip("\n"))
+                self._cv.notify_all()
+
+    def wait_line(self, pattern: str, timeout: float) -> str:
+        rx = re.compile(pattern)
+        t_end = time.monotonic() + timeout
+        with self._cv:
+            i = 0
+            while True:
+                while i < len(self.lines):
+                    if rx.search(self.lines[i]):
+                        return self.lines[i]
+                    i += 1
+                left = t_end - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None and i >= len(self.lines):
+                    raise AssertionError(f"no line matching {pattern!r}; output:\n" + "\n".join(self.lines[-40:]))
+                self._cv.wait(min(left, 0.2))
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+
+    def output(self) -> str:
+        time.sleep(0.1)
+        return "\n".join(self.lines)
+
+    def log_folder(self) -> Path:
+        line = self.wait_line(r"^log folder: ", 5)
+        return Path(line.split(": ", 1)[1])
+
+
+def _mission(tmp_path: Path, **replace: str) -> Path:
+    """The default mission logging into tmp_path, with a looser odometry bound (1 s instead of
+    0.3 s): sim_link shares two cores with everything else on a test machine and was seen to
+    stall 0.3-0.46 s under a load of 10, which the 0.3 s watchdog rightly calls stale odometry
+    (abort, exit 6). These tests are about the state machine's other paths; the default mission
+    itself is flown unchanged by ``test_rehearse_default_mission_from_ground_to_ground``."""
+    text = DEFAULT.read_text().replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 1.0")
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    text = text.replace("root: logs", f"root: {tmp_path / 'logs'}")
+    p = tmp_path / "mission.yaml"
+    p.write_text(text)
+    return p
+
+
+def _disarmed_on_ground(stats: dict) -> bool:
+    """The vehicle's last arming event is a disarm by landing (PX4's auto-disarm on the ground)."""
+    ev = stats["arm_events"]
+    return bool(ev) and ev[0][1] is True and ev[-1][1] is False and ev[-1][2] == "landing"
+
+
+# ---------------------------------------------------------------------------------------------
+def test_rehearse_default_mission_from_ground_to_ground(tmp_path):
+    gs = GS("rehearse", str(DEFAULT), "--log-root", str(tmp_path / "logs"), cwd=REPO)
+    rc = gs.wait(180)
+    out = gs.output()
+    assert rc == 0, out
+    for phase in ("connect", "check", "plan", "pin_params", "prestream", "arm", "offboard", "takeoff",
+                  "mission", "land", "landing", "done"):
+        assert re.search(rf"^\[\s*{phase}\]", out, re.M), f"phase {phase} not shown:\n{out}"
+    folder = gs.log_folder()
+    for name in ("flight.mcap", "flight.rrd", "mission.yaml", "summary.json", "vehicle_stats.json"):
+        assert (folder / name).is_file(), name
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["exit_status"] == 0
+    stats = json.loads((folder / "vehicle_stats.json").read_text())
+    assert _disarmed_on_ground(stats)
+    assert stats["failsafes"] == []
+    modes = [m["to_mode"] for m in stats["mode_transitions"]]
+    assert modes[:2] == ["OFFBOARD", "AUTO.LAND"]
+    # The failsafe the mission pins reached the vehicle (COM_OBL_RC_ACT = 4 Land).
+    pinned = {n: v for _, n, v in stats["params_set"]}
+    assert pinned.get("COM_OBL_RC_ACT") == 4 and pinned.get("NAV_RCL_ACT") == 3
+
+
+def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(DEFAULT.read_text().replace("rate_hz: 100", "rate_hz: fast"))
+    # PX4's own horizontal speed limit below the plan's peak (1.23 m/s): refused before flight.
+    with SimLinkProcess(tmp_path / "sim", extra_args=["--param", "MPC_XY_VEL_MAX=0.5"]) as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(bad), "--url", url, "--yes", cwd=REPO)
+        assert gs.wait(60) == 3, gs.output()
+        assert "rate_hz" in gs.output()
+        feasible = _mission(tmp_path)
+        gs = GS("fly", str(feasible), "--url", url, "--yes", cwd=REPO)
+        rc = gs.wait(90)
+        out = gs.output()
+        assert rc == 4, out
+        assert "MPC_XY_VEL_MAX" in out or "speed" in out
+        time.sleep(1.2)                     # one more stats period
+        stats = sim.stats()
+    assert stats["state_changing_total"] == 0, stats["state_changing"]
+    # It did talk to the vehicle: heartbeats, parameter reads, information requests.
+    assert stats["read_only"].get("PARAM_REQUEST_READ", 0) >= 10
+    assert stats["arm_events"] == [] and stats["params_set"] == []
+
+
+def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
+    gs = GS("rehearse", str(_mission(tmp_path)), "--log-root", str(tmp_path / "logs"), cwd=REPO)
+    gs.wait_line(r"^\[\s*takeoff\]", 120)
+    gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)       # climbing
+    gs.proc.send_signal(signal.SIGINT)
+    rc = gs.wait(90)
+    out = gs.output()
+    assert rc == 130, out
+    assert re.search(r"^\[\s*abort_hold\]", out, re.M) and re.search(r"^\[\s*abort_land\]", out, re.M)
+    assert re.search(r"^\[\s*done\] landed and disarmed", out, re.M), out
+    stats = json.loads((gs.log_folder() / "vehicle_stats.json").read_text())
+    assert _disarmed_on_ground(stats)
+    modes = [m["to_mode"] for m in stats["mode_transitions"]]
+    assert modes[:3] == ["OFFBOARD", "AUTO.LOITER", "AUTO.LAND"]
+    assert stats["failsafes"] == []
+
+
+def test_pilot_mode_switch_ends_the_mission(tmp_path):
+    mission = _mission(tmp_path)
+    with SimLinkProcess(tmp_path / "sim") as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
+        gs.wait_line(r"^\[\s*takeoff\]", 120)
+        gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)
+        assert sim.rc_mode("POSCTL") == "ok"
+        rc = gs.wait(30)
+        out = gs.output()
+        time.sleep(2.5)                       # the vehicle keeps flying; let the stats catch up
+        stats = sim.stats()
+    assert rc == 7, out
+    assert re.search(r"^\[\s*ended_by_pilot\]", out, re.M), out
+    rc_switch = [m for m in stats["mode_transitions"] if m["reason"] == "rc"]
+    assert rc_switch and rc_switch[0]["to_mode"] == "POSCTL"
+    t_rc = rc_switch[0]["t"]
+    # Never asked for OFFBOARD (or any mode) again, and stopped streaming.
+    assert [c for c in stats["commands"] if c["command"] == 176 and c["t"] > t_rc] == []
+    per_s = stats["setpoints_per_second"]
+    assert sum(per_s[int(t_rc) + 2:]) == 0, per_s
+    assert [m["to_mode"] for m in stats["mode_transitions"]][-1] == "POSCTL"
+
+
+def test_killed_ground_station_makes_the_vehicle_failsafe(tmp_path):
+    mission = _mission(tmp_path)
+    with SimLinkProcess(tmp_path / "sim") as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
+        gs.wait_line(r"^\[\s*takeoff\]", 120)
+        gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)
+        gs.proc.send_signal(signal.SIGKILL)
+        gs.wait(10)
+        time.sleep(3.0)
+        stats = sim.stats()
+    fs = stats["failsafes"]
+    assert fs and fs[0]["kind"] == "offboard_loss", stats["failsafes"]
+    # COM_OF_LOSS_T pinned to 1.0 s by the mission: the failsafe fired within 1.0 + 0.3 s of the
+    # last setpoint, on the vehicle's clock, and took the pinned action (Land).
+    assert 1.0 <= fs[0]["delay_s"] <= 1.3
+    assert fs[0]["mode"] == "AUTO.LAND"
+
+
+def test_estimator_reset_aborts_holds_and_lands(tmp_path):
+    mission = _mission(tmp_path)
+    # The vehicle's estimate jumps 1 m east at sim time 18 s, mid-flight (the flight spans about
+    # 10-33 s of sim time): ODOMETRY's reset_counter increments.
+    with SimLinkProcess(tmp_path / "sim", extra_args=["--position-reset", "18:1.0,0,0"]) as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
+        rc = gs.wait(150)
+        out = gs.output()
+        time.sleep(1.2)
+        stats = sim.stats()
+    assert rc == 6, out
+    assert re.search(r"^\[\s*abort_hold\] estimator reset", out, re.M), out
+    assert re.search(r"^\[\s*done\] landed and disarmed", out, re.M), out
+    assert stats["position_resets"] == 1
+    assert _disarmed_on_ground(stats)
+    modes = [m["to_mode"] for m in stats["mode_transitions"]]
+    assert modes[:3] == ["OFFBOARD", "AUTO.LOITER", "AUTO.LAND"]
+
+
+# ---------------------------------------------------------------------------------------------
+# The watchdogs on real MAVLink messages (VehicleState fed by the vehicle's own encodings)
+# ---------------------------------------------------------------------------------------------
+def _state_with(msgs_at):
+    from groundstation import wire
+    from groundstation.vehicle import VehicleState
+
+    st = VehicleState()
+    codec = wire.make_codec(1, 1)
+    rx = wire.make_codec(217, 190)
+    for t, m in msgs_at:
+        for back in wire.parse_datagram(rx, m.pack(codec)):
+            st.apply(back, t)
+    return st, codec
+
+
+def _odometry(codec, p_ned=(0.0, 0.0, -1.5), reset=0):
+    return codec.odometry_encode(1000, 1, 1, *p_ned, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                 [float("nan")] * 21, [float("nan")] * 21, reset, 0, 100)
+
+
+def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
+    from groundstation import wire
+    from groundstation.config import load_mission
+    from groundstation.missionplan import mission_frame
+    from groundstation.safety import SafetyLimits, SafetyMonitor
+
+    codec = wire.make_codec(1, 1)
+    hb = codec.heartbeat_encode(2, 12, 0x91, wire.PX4Mode.OFFBOARD.custom_mode, 4)
+    st, _ = _state_with([(100.0, hb), (100.0, _odometry(codec, reset=3))])
+    m = load_mission(DEFAULT)
+    frame = mission_frame(m, [0.0, 0.0, 0.0], 0.0)
+    trips = []
+
+    def to_mission(p):
+        q = frame.position_to_mission(p)
+        return q, float(q[2]) + m.frame.takeoff_height_m
+
+    mon = SafetyMonitor(st, SafetyLimits(3.0, 0.3), fence=m.geofence, to_mission=to_mission,
+                        on_trip=trips.append)
+    mon.watch_link = mon.watch_fence = True
+    mon.reset_at_check = 3
+    mon.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})
+    assert mon.evaluate(100.1) is None
+    # PX4's heartbeat comes every 1.02-1.35 s: one late beat is no loss...
+    st.odometry = None
+    st2, _ = _state_with([(100.0, hb), (101.2, _odometry(codec, reset=3))])
+    mon.state = st2
+    assert mon.evaluate(101.35) is None
+    # ...3 s without one is.
+    assert mon.evaluate(103.1).kind == "heartbeat_lost"
+    # Stale odometry (older than 0.3 s) while the heartbeat is fresh.
+    st3, _ = _state_with([(104.0, hb), (103.5, _odometry(codec, reset=3))])
+    mon.state = st3
+    assert mon.evaluate(104.0).kind == "odometry_stale"
+    # An estimator reset.
+    st4, _ = _state_with([(105.0, hb), (105.0, _odometry(codec, reset=4))])
+    mon.state = st4
+    assert mon.evaluate(105.0).kind == "estimator_reset"
+    # The vehicle 3.5 m north of the origin: outside the 3 m cylinder.
+    st5, _ = _state_with([(106.0, hb), (106.0, _odometry(codec, p_ned=(3.5, 0.0, -1.5), reset=3))])
+    mon.state = st5
+    assert mon.evaluate(106.0).kind == "fence_vehicle"
+    # A setpoint below the fence's minimum height inside a mission window (not during take-off).
+    st6, _ = _state_with([(107.0, hb), (107.0, _odometry(codec, reset=3))])
+    mon.state = st6
+    mon.setpoint_probe = lambda: (np.array([0.0, 0.0, 0.3]), True)
+    assert mon.evaluate(107.0).kind == "fence_setpoint"
+    mon.setpoint_probe = lambda: (np.array([0.0, 0.0, 0.3]), False)
+    assert mon.evaluate(107.0) is None
+    # Someone else switches the armed vehicle to POSCTL; a disarmed vehicle's fallback mode is not that.
+    pos = codec.heartbeat_encode(2, 12, 0xD1, wire.PX4Mode.POSCTL.custom_mode, 4)
+    st7, _ = _state_with([(108.0, pos), (108.0, _odometry(codec, reset=3))])
+    mon.state = st7
+    assert mon.evaluate(108.0).kind == "mode_taken"
+    off = codec.heartbeat_encode(2, 12, 0x11, wire.PX4Mode.POSCTL.custom_mode, 3)
+    st8, _ = _state_with([(109.0, off), (109.0, _odometry(codec, reset=3))])
+    mon.state = st8
+    assert mon.evaluate(109.0) is None
