@@ -396,13 +396,10 @@ def _report(folder: Path) -> None:
 
 @_guard
 def cmd_fly(args) -> int:
-    from groundstation.link import GCSIdentity, LinkError, parse_url
+    from groundstation.link import GCSIdentity
 
     mission = _load(args.mission)
-    try:
-        parse_url(args.url)
-    except LinkError as exc:
-        print(f"groundstation fly: error: {exc}", file=sys.stderr)
+    if not _url_ok("fly", args.url):
         return ExitCode.USAGE
     confirm = None if args.yes else _typed_confirmation
     options = FlightOptions(url=args.url, identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
@@ -423,14 +420,21 @@ def _typed_confirmation(question: str) -> bool:
     return answer == "fly"
 
 
-@_guard
-def cmd_check(args) -> int:
+def _url_ok(command: str, url: str) -> bool:
+    """A connection URL checked before anything else happens; a bad one is a one-line usage error."""
     from groundstation.link import LinkError, parse_url
 
     try:
-        parse_url(args.url)
+        parse_url(url)
     except LinkError as exc:
-        print(f"groundstation check: error: {exc}", file=sys.stderr)
+        print(f"groundstation {command}: error: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
+@_guard
+def cmd_check(args) -> int:
+    if not _url_ok("check", args.url):
         return ExitCode.USAGE
     if args.timeout <= 0:
         print("groundstation check: error: --timeout must be > 0", file=sys.stderr)
@@ -450,12 +454,9 @@ def cmd_check(args) -> int:
 @_guard
 def cmd_kill(args) -> int:
     from groundstation.commands import Commands
-    from groundstation.link import Link, LinkError, parse_url
+    from groundstation.link import Link
 
-    try:
-        parse_url(args.url)
-    except LinkError as exc:
-        print(f"groundstation kill: error: {exc}", file=sys.stderr)
+    if not _url_ok("kill", args.url):
         return ExitCode.USAGE
     word = args.confirm
     if word is None:
