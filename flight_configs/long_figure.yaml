@@ -4,9 +4,11 @@
 # window k); in flight each window is re-solved from the measured odometry shortly before it is
 # flown and spliced if it is in time, feasible and continuous (groundstation.replanning).
 # The windows meet without stopping (planner.replan, end: anchored), so the vehicle enters
-# window k+1 still turning; the amplitudes are kept small enough that those entry states stay
-# inside the penalty's training domain (|body rates| <= 0.5 rad/s, tilt <= 8 deg at a splice):
-# with the former 0.5 x 0.45 x 0.3 m, 45 deg figure the plan is refused (exit 4, rate_offset).
+# window k+1 still moving; those entry states must stay inside the penalty's training domain
+# (shipped PX4 penalty: |v0| <= 3.1 m/s, tilt <= 27 deg, |w0| <= 1.5 rad/s at a splice): with a
+# 100 deg yaw swing the plan is refused (exit 4, rate_offset), and the planned references must
+# pass the limits below (the trust radius stored with the checkpoint is the largest that keeps
+# validation plans as flyable as minimum jerk: groundstation trust).
 name: long_figure
 vehicle:
   preset: px4_sih

@@ -39,6 +39,8 @@ from groundstation.mission import Console, ExitCode, FlightOptions, MissionFailu
 SUBCOMMANDS = {
     "train": ("train the learned tracking penalty g_hat on closed-loop rollouts",
               "groundstation.train_cmd", "add_train_arguments", "run_train"),
+    "trust": ("select a learned penalty's trust radius on validation sets by the true closed-loop cost",
+              "groundstation.trust_cmd", "add_trust_arguments", "run_trust"),
     "evaluate": ("the paper's evaluation: planners compared by their true closed-loop cost",
                  "groundstation.evaluate_cmd", "add_evaluate_arguments", "run_evaluate"),
     "analyze": ("post-flight analysis of a flight folder (tracking cost from the log)",

@@ -144,6 +144,8 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
     penalty, stem = _load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, log)
     if penalty is not None and seed in (penalty.meta.dataset_seed, penalty.meta.test_seed):
         raise ValueError(f"evaluation seed {seed} is the checkpoint's training/test seed: choose another")
+    if penalty is not None and seed + (0 if name == "se3" else 1) == dict(penalty.meta.trust_selection).get("seed"):
+        raise ValueError(f"evaluation seed {seed} selected the checkpoint's trust radius: choose another")
     key = jax.random.PRNGKey(seed + (0 if name == "se3" else 1))
     waypoints = liss.sample_waypoints(key, sets)
     wlist = [liss.lissajous_waypoints(a) for a in np.asarray(liss.sample_amplitudes(key, sets))]
@@ -162,6 +164,10 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
            "penalty_meta": None if penalty is None else {
                "mode": penalty.meta.mode, "dataset_seed": penalty.meta.dataset_seed,
                "dataset_size": penalty.meta.dataset_size, "test_seed": penalty.meta.test_seed},
+           "trust_radius": None if penalty is None else {
+               obj: da.trust_radius_for(dataclasses.replace(base_cfg, objective=obj), penalty.meta)
+               for obj in ("tracking", "flown_path")},
+           "trust_selection": None if penalty is None else dict(penalty.meta.trust_selection),
            "amplitudes": np.asarray(liss.sample_amplitudes(key, sets)).tolist(),
            "example": {"min_jerk": mj[0, :, :3].tolist(), "polynomial": pl[0, :, :3].tolist()}}
     flown_idx = da.learned_flown_indices(penalty) if penalty is not None else None
@@ -372,41 +378,48 @@ def unicycle_experiment(*, problems: int, seed: int, out_dir: Path, log, checkpo
         if not allow_missing:
             raise
         log(f"  no learned unicycle penalty ({e}); PGD uses the exact closed-loop cost")
-    kind = "learned" if penalty is not None else "exact"
+    # The exact closed-loop cost always (the attainable result of the method); the learned penalty
+    # beside it when a checkpoint is there (what the paper times against iLQR).
+    kinds = ["exact"] + (["learned"] if penalty is not None else [])
     n_box = min(problems, 50)
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     tasks = [uni.sample_tasks(k, (n_box + 1) // 2 if i == 0 else n_box // 2, n_waypoints=i + 1)
              for i, k in enumerate((k1, k2))]
-    table, ratios = [], {}
-    for rho in rhos:
-        rs = []
-        for tk in tasks:
-            if tk.x0.shape[0] == 0:
-                continue
-            solve = jax.jit(jax.vmap(lambda t: unicycle_problem(t, rho=rho, penalty=penalty, system=system,
-                                                                 policy=policy, maxiter=maxiter)[0]))
-            refs = solve(tk)
-            polys = jax.vmap(lambda t: uni.polynomial_reference(t, policy.dt))(tk)
-            gt = lambda refs_: np.asarray([float(rho * ro.E + ro.U) for ro in
-                                           [rollout_jit(system, policy, tk.x0[i], refs_[i], system.cost_weights)
-                                            for i in range(refs_.shape[0])]])
-            rs.append(gt(refs) / gt(polys))
-        r = np.concatenate(rs)
-        ratios[rho] = r
-        table.append({"rho": float(rho), "mean": float(np.mean(r)), "median": float(np.median(r)), "n": int(r.size)})
-        log(f"  unicycle rho={rho:g}: mean ratio {np.mean(r):.3f}")
+    table, ratios = [], {kind: {} for kind in kinds}
+    for kind in kinds:
+        pen_k = penalty if kind == "learned" else None
+        for rho in rhos:
+            rs = []
+            for tk in tasks:
+                if tk.x0.shape[0] == 0:
+                    continue
+                solve = jax.jit(jax.vmap(lambda t: unicycle_problem(t, rho=rho, penalty=pen_k, system=system,
+                                                                     policy=policy, maxiter=maxiter)[0]))
+                refs = solve(tk)
+                polys = jax.vmap(lambda t: uni.polynomial_reference(t, policy.dt))(tk)
+                gt = lambda refs_: np.asarray([float(rho * ro.E + ro.U) for ro in
+                                               [rollout_jit(system, policy, tk.x0[i], refs_[i], system.cost_weights)
+                                                for i in range(refs_.shape[0])]])
+                rs.append(gt(refs) / gt(polys))
+            r = np.concatenate(rs)
+            ratios[kind][rho] = r
+            table.append({"penalty": kind, "rho": float(rho), "mean": float(np.mean(r)),
+                          "median": float(np.median(r)), "n": int(r.size)})
+            log(f"  unicycle {kind} rho={rho:g}: mean ratio {np.mean(r):.3f}")
     fdir = out_dir / "figures"
     fdir.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    data = [ratios[r] for r in rhos]
-    ax.boxplot(data, whis=(0, 100))
-    ax.plot(range(1, len(rhos) + 1), [np.mean(d) for d in data], "k*", label="mean")
-    ax.set_xticks(range(1, len(rhos) + 1), [f"{r:g}" for r in rhos])
-    ax.axhline(1.0, color="grey", lw=0.8, ls="--")
-    ax.set_xlabel("rho")
-    ax.set_ylabel("g_true dynamics-aware / polynomial")
-    ax.set_title(f"unicycle ({kind} penalty, PGD <= {maxiter} iterations)", fontsize=9)
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(5 * len(kinds), 3.6), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        data = [ratios[kind][r] for r in rhos]
+        ax.boxplot(data, whis=(0, 100))
+        ax.plot(range(1, len(rhos) + 1), [np.mean(d) for d in data], "k*", label="mean")
+        ax.set_xticks(range(1, len(rhos) + 1), [f"{r:g}" for r in rhos])
+        ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+        ax.set_yscale("log")
+        ax.set_xlabel("rho")
+        ax.set_ylabel("g_true dynamics-aware / polynomial")
+        ax.set_title(f"unicycle, {kind} penalty (PGD <= {maxiter} iterations)", fontsize=9)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(fdir / "unicycle_ratios.png", dpi=110)
     plt.close(fig)
@@ -414,31 +427,38 @@ def unicycle_experiment(*, problems: int, seed: int, out_dir: Path, log, checkpo
     rho_t = 1.0 if 1.0 in rhos else rhos[0]
     tt = uni.sample_tasks(jax.random.PRNGKey(seed + 1), problems, n_waypoints=1)
     one = lambda i: jax.tree_util.tree_map(lambda a: a[i], tt)
-    pgd = jax.jit(lambda t: unicycle_problem(t, rho=rho_t, penalty=penalty, system=system, policy=policy,
-                                              maxiter=maxiter)[0])
     ilqr = jax.jit(lambda t: uni.easy_reference(t, policy).ref)
-    jax.block_until_ready(pgd(one(0)))
-    jax.block_until_ready(ilqr(one(0)))
-    t_pgd, t_ilqr = [], []
+    pgd = {kind: jax.jit(lambda t, p_=(penalty if kind == "learned" else None):
+                         unicycle_problem(t, rho=rho_t, penalty=p_, system=system, policy=policy,
+                                          maxiter=maxiter)[0]) for kind in kinds}
+    for f in list(pgd.values()) + [ilqr]:
+        jax.block_until_ready(f(one(0)))
+    times = {k: [] for k in kinds + ["ilqr"]}
     for i in range(problems):
-        t0 = time.perf_counter()
-        jax.block_until_ready(pgd(one(i)))
-        t_pgd.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        jax.block_until_ready(ilqr(one(i)))
-        t_ilqr.append(time.perf_counter() - t0)
-    timing = {"n": problems, "rho": rho_t, "pgd_mean_s": float(np.mean(t_pgd)), "pgd_std_s": float(np.std(t_pgd)),
-              "ilqr_mean_s": float(np.mean(t_ilqr)), "ilqr_std_s": float(np.std(t_ilqr))}
-    log(f"  unicycle timing: PGD {timing['pgd_mean_s']:.3f} s, iLQR {timing['ilqr_mean_s']:.3f} s")
+        for k in kinds + ["ilqr"]:
+            f = ilqr if k == "ilqr" else pgd[k]
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(one(i)))
+            times[k].append(time.perf_counter() - t0)
+    timing = {"n": problems, "rho": rho_t,
+              "ilqr_mean_s": float(np.mean(times["ilqr"])), "ilqr_std_s": float(np.std(times["ilqr"]))}
+    for k in kinds:
+        timing[f"pgd_{k}_mean_s"] = float(np.mean(times[k]))
+        timing[f"pgd_{k}_std_s"] = float(np.std(times[k]))
+    log("  unicycle timing: " + ", ".join(f"{k} PGD {timing[f'pgd_{k}_mean_s']:.3f} s" for k in kinds) +
+        f", iLQR {timing['ilqr_mean_s']:.3f} s")
     desc = (f"{n_box} held-out tasks (half with one waypoint, half with two; planner.unicycle.sample_tasks, "
             f"seed {seed}); dynamics-aware = projected gradient (jaxopt, <= {maxiter} iterations) over the "
-            f"reference states with the start and goal held, {kind} penalty; polynomial = the minimum-jerk "
-            "polynomial reference through start, waypoints and goal. Ratios of the true closed-loop cost. "
-            f"Timing: {problems} one-waypoint tasks (seed {seed + 1}), each solved alone after one "
-            f"compilation, {kind}-penalty PGD vs iLQR on the constrained problem eq. uni-ocp "
+            f"reference states with the start and goal held, with the exact closed-loop cost"
+            + (" and with the learned penalty" if penalty is not None else " (no learned unicycle checkpoint)")
+            + "; polynomial = the minimum-jerk polynomial reference through start, waypoints and goal. Ratios "
+            f"of the true closed-loop cost. Timing: {problems} one-waypoint tasks (seed {seed + 1}), each "
+            "solved alone after one compilation, PGD vs iLQR on the constrained problem eq. uni-ocp "
             "(planner.unicycle.easy_reference).")
-    return {"penalty": kind, "seed": seed, "table": table, "timing": timing, "figure": "unicycle_ratios.png",
-            "description": desc, "ratios": {f"{r:g}": v.tolist() for r, v in ratios.items()}}
+    return {"penalties": kinds, "penalty_checkpoint": str(stem) if penalty is not None else None,
+            "seed": seed, "table": table, "timing": timing, "figure": "unicycle_ratios.png",
+            "description": desc,
+            "ratios": {kind: {f"{r:g}": v.tolist() for r, v in ratios[kind].items()} for kind in kinds}}
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,8 +605,9 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
          "`polynomial` (the paper's non-smooth baseline: piecewise linear with its own derivatives "
          "as feed-forward; not flyable); `dynamics_aware` (learned penalty g_hat, waypoints held "
          "as hard constraints by the null-space parametrisation, C^2, rest ends, optax L-BFGS "
-         f"from minimum jerk, at most {doc['maxiter']} iterations, trust region |xi_j| <= "
-         f"{doc['trust_radius']:g} around minimum jerk); `exact_bound` (the same problem with the exact "
+         f"from minimum jerk, at most {doc['maxiter']} iterations, trust region |xi_j| <= R "
+         "around minimum jerk, R selected per checkpoint on validation sets by `groundstation trust` "
+         "and listed per policy below); `exact_bound` (the same problem with the exact "
          "rollout cost differentiated through the rollout and no trust region: the upper bound); "
          "`flown_path` / `flown_path_exact` (beyond the paper: the flown path scored against the "
          "minimum-jerk path through the waypoints at the steps 0, 15, ..., 300, reference waypoints "
@@ -603,6 +624,13 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
             m = q["penalty_meta"]
             L.append(f"Learned penalty `{q['penalty_checkpoint']}`: {m['mode']}, trained on "
                      f"{m['dataset_size']} rollouts (dataset seed {m['dataset_seed']}, test seed {m['test_seed']}).")
+            tr_ = q.get("trust_radius") or {}
+            sel = q.get("trust_selection") or {}
+            how = (f"selected by `groundstation trust` on {sel.get('sets')} validation sets, seed "
+                   f"{sel.get('seed')}, rho {sel.get('rho')}" if sel else
+                   "none selected for this checkpoint: planner.dynamics_aware.DEFAULT_TRUST_RADIUS")
+            L.append(f"Trust radius R: tracking {tr_.get('tracking', float('nan')):g}, flown path "
+                     f"{tr_.get('flown_path', float('nan')):g} ({how}).")
         else:
             L.append("No learned penalty checkpoint was available: the learned planners are missing "
                      "from this run and the targets are checked on the exact bound.")
@@ -650,14 +678,18 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
         u = doc["unicycle"]
         L += ["", "## Unicycle", "", u.get("description", ""), ""]
         if "table" in u:
-            L += ["| rho | mean g_true ratio (dynamics-aware / polynomial) | median | n |", "|---|---|---|---|"]
+            L += ["| penalty | rho | mean g_true ratio (dynamics-aware / polynomial) | median | n |",
+                  "|---|---|---|---|---|"]
             for row in u["table"]:
-                L.append(f"| {row['rho']:g} | {row['mean']:.3f} | {row['median']:.3f} | {row['n']} |")
+                L.append(f"| {row.get('penalty', 'exact')} | {row['rho']:g} | {row['mean']:.3f} | "
+                         f"{row['median']:.3f} | {row['n']} |")
         if "timing" in u:
             t = u["timing"]
-            L += ["", f"Solve times on the same {t['n']} problems: {u.get('penalty', 'learned')}-penalty PGD "
-                  f"{t['pgd_mean_s']:.3f} +/- {t['pgd_std_s']:.3f} s, iLQR {t['ilqr_mean_s']:.3f} +/- "
-                  f"{t['ilqr_std_s']:.3f} s (paper: 6.9 +/- 0.7 s vs 11.4 +/- 0.5 s)."]
+            parts = [f"{k}-penalty PGD {t[f'pgd_{k}_mean_s']:.3f} +/- {t[f'pgd_{k}_std_s']:.3f} s"
+                     for k in u.get("penalties", ()) if f"pgd_{k}_mean_s" in t]
+            L += ["", f"Solve times on the same {t['n']} problems (rho {t['rho']:g}): " + ", ".join(parts) +
+                  f", iLQR {t['ilqr_mean_s']:.3f} +/- {t['ilqr_std_s']:.3f} s (paper: 6.9 +/- 0.7 s vs "
+                  "11.4 +/- 0.5 s)."]
         if "figure" in u:
             L += ["", f"![unicycle](figures/{u['figure']})"]
     L += ["", "## Reproduce", "", "```", args_line, "```", ""]
@@ -755,7 +787,6 @@ def run_evaluate(args) -> int:
     doc = {"generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": f"{platform.machine()}, {platform.python_version()}", "default_rho": default_rho,
            "seeds": seeds, "replan_seeds": replan_seeds, "maxiter": args.maxiter, "quadrotor": quad,
-           "trust_radius": __import__("planner.dynamics_aware", fromlist=["x"]).DynamicsAwareConfig().trust_radius,
            "replan": replans, "unicycle": uni, "wall_time_s": time.time() - t_start}
     figs = _figures(quad, replans, out_dir, default_rho)
     qjson = {name: {f"{float(r):g}": {p: {k: v[p][k] for k in ("J", "g_true", "E", "U", "waypoint_rms_m",

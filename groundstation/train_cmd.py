@@ -72,7 +72,23 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                              "jerk to the exact-bound optimum (one exact solve each; default 0)")
     parser.add_argument("--test-exact-sets", type=int, default=None,
                         help="the same for the held-out set (default: exact-sets scaled to its size)")
-    parser.add_argument("--exact-rho", type=float, default=10.0, help="rho of the exact-bound solves")
+    parser.add_argument("--exact-rho", type=float, default=10.0,
+                        help="rho of the exact-bound and planned solves")
+    parser.add_argument("--planned-from", type=Path, default=None,
+                        help="checkpoint stem of a learned penalty whose dynamics-aware plans label the "
+                             "'planned line' family (data aggregation, planner.dataset)")
+    parser.add_argument("--planned-sets", type=int, default=0,
+                        help="training waypoint sets (after the exact ones) planned with --planned-from")
+    parser.add_argument("--test-planned-sets", type=int, default=None,
+                        help="the same for the held-out set (default: planned-sets scaled to its size)")
+    parser.add_argument("--planned-trust", type=float, default=float("inf"),
+                        help="trust radius of the planned solves (default: none)")
+    parser.add_argument("--offset-vel", type=float, default=None,
+                        help="std of the initial-velocity offsets, m/s (planner.dataset; default 0.15)")
+    parser.add_argument("--offset-tilt", type=float, default=None,
+                        help="std of the initial roll/pitch offsets, rad (default 0.03)")
+    parser.add_argument("--offset-rate", type=float, default=None,
+                        help="std of the initial body-rate offsets, rad/s (default 0.1)")
     parser.add_argument("--quick", action="store_true", help="tiny data and networks (smoke test)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
@@ -116,12 +132,18 @@ def _dataset_name(stem: str, seed: int, cfg) -> str:
     """The dataset file name; the wide / exact-line families get their own suffix, so that such a
     dataset never replaces a default one of the same size."""
     tag = ""
-    if cfg.p_wide > 0 or cfg.exact_sets > 0:
+    if cfg.p_wide > 0 or cfg.exact_sets > 0 or cfg.planned_sets > 0:
         tag = f"_wide{cfg.p_wide:g}_exact{cfg.exact_sets}"
+    if cfg.planned_sets > 0:
+        tag += f"_planned{cfg.planned_sets}_{cfg.planned_penalty[:8]}"
+    from planner import dataset as dsm
+    base = dsm.DatasetConfig()
+    if (cfg.offset_vel, cfg.offset_tilt, cfg.offset_rate) != (base.offset_vel, base.offset_tilt, base.offset_rate):
+        tag += f"_off{cfg.offset_vel:g}_{cfg.offset_tilt:g}_{cfg.offset_rate:g}"
     return f"{stem}_seed{seed}_n{cfg.size}{tag}.npz"
 
 
-def _dataset(cfg, seed, path: Path, show: bool):
+def _dataset(cfg, seed, path: Path, show: bool, penalty=None):
     """Generate (or reuse an identical saved) dataset and save it."""
     from groundstation import penalty_io as pio
     from planner import dataset as dsm
@@ -141,8 +163,10 @@ def _dataset(cfg, seed, path: Path, show: bool):
         bar.update(n - last[0])
         last[0] = n
 
-    ebar = _progress(show and cfg.exact_sets > 0, cfg.exact_sets, f"exact solves seed {seed}")
-    ds = dsm.generate(cfg, seed, progress=tick, exact_progress=ebar.update)
+    n_solves = cfg.exact_sets + cfg.planned_sets
+    ebar = _progress(show and n_solves > 0, n_solves, f"exact/planned solves seed {seed}")
+    ds = dsm.generate(cfg, seed, progress=tick, exact_progress=ebar.update,
+                      penalty=penalty if cfg.planned_sets else None)
     dt = time.perf_counter() - t
     bar.close()
     ebar.close()
@@ -192,12 +216,23 @@ def run_train(args) -> int:
             kw.update(N=u.N, dt=u.DT, flown_stride=5, refs_per_set=1, chunk=64)
         else:
             kw.update(refs_per_set=args.refs_per_set)
-        if args.p_wide or args.exact_sets:
+        if args.p_wide or args.exact_sets or args.planned_sets:
             kw.update(p_wide=args.p_wide, exact_rho=args.exact_rho)
+        for name in ("offset_vel", "offset_tilt", "offset_rate"):
+            if getattr(args, name) is not None:
+                kw[name] = float(getattr(args, name))
         test_exact = (args.test_exact_sets if args.test_exact_sets is not None
                       else int(round(args.exact_sets * test_sets / n_sets)))
-        cfg = dsm.DatasetConfig(n_sets=n_sets, exact_sets=args.exact_sets, **kw)
-        tcfg_ = dsm.DatasetConfig(n_sets=test_sets, exact_sets=test_exact, **kw)
+        test_planned = (args.test_planned_sets if args.test_planned_sets is not None
+                        else int(round(args.planned_sets * test_sets / n_sets)))
+        planner_pen = None
+        if args.planned_sets or args.test_planned_sets:
+            if args.planned_from is None:
+                raise ValueError("--planned-sets needs --planned-from (the penalty that plans them)")
+            planner_pen = pio.load_penalty(args.planned_from, system=system, policy=policy, vehicle=vehicle)
+            kw.update(planned_penalty=pen.fingerprint(planner_pen), planned_trust=args.planned_trust)
+        cfg = dsm.DatasetConfig(n_sets=n_sets, exact_sets=args.exact_sets, planned_sets=args.planned_sets, **kw)
+        tcfg_ = dsm.DatasetConfig(n_sets=test_sets, exact_sets=test_exact, planned_sets=test_planned, **kw)
         test_seed = args.seed + 1000 if args.test_seed is None else args.test_seed
         spec = tr.PenaltySpec(mode=args.mode, rhos=rhos, hidden=hidden, flown_hidden=flown_hidden,
                               layout_kind=args.layout, stride=args.stride)
@@ -206,6 +241,9 @@ def run_train(args) -> int:
         tcfg = tr.TrainConfig(lr=args.lr, batch=args.batch, max_steps=max_steps, patience=args.patience,
                               eval_every=min(500, max_steps), seed=args.train_seed,
                               warmup=min(200, max_steps // 10))
+    except pio.CheckpointError as e:
+        print(f"groundstation train: {e}", file=sys.stderr)
+        return EXIT_FILE
     except (ValueError, TypeError) as e:
         print(f"groundstation train: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -215,8 +253,10 @@ def run_train(args) -> int:
     name = Path(out).name
     show = not args.no_progress
     try:
-        train, t_data = _dataset(cfg, args.seed, args.dataset_dir / _dataset_name(stem, args.seed, cfg), show)
-        test, t_test = _dataset(tcfg_, test_seed, args.dataset_dir / _dataset_name(stem, test_seed, tcfg_), show)
+        train, t_data = _dataset(cfg, args.seed, args.dataset_dir / _dataset_name(stem, args.seed, cfg), show,
+                                 planner_pen)
+        test, t_test = _dataset(tcfg_, test_seed, args.dataset_dir / _dataset_name(stem, test_seed, tcfg_), show,
+                                planner_pen)
         version = code_version()
         fit, t_fit = _fit(train, test, spec, tcfg, show, version)
         extra = dict(dataset_s=round(t_data, 2), test_dataset_s=round(t_test, 2), train_s=round(t_fit, 2),

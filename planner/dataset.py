@@ -39,6 +39,15 @@ every draw above, so switching them on leaves the other samples' parameters as t
     region, ``exact_maxiter`` L-BFGS iterations, solved in batches of ``exact_batch`` from hover
     at r_0; a free variant not drawn "wide" is "exact line" with prob p_exact) and points on the line xi = beta xi*, beta ~ U(exact_beta), plus the small coefficient
     noise above where that was drawn; offsets as above.
+  * "planned line" (the free variants of the ``planned_sets`` waypoint sets after the exact ones,
+    prob p_exact): the same line, xi = beta xi_hat, through the optimum xi_hat that the
+    dynamics-aware planner reaches with a given LEARNED penalty (rho = exact_rho, trust radius
+    ``planned_trust``, same solver, tracking objective), labelled, like every sample, by the true closed loop. This is
+    data aggregation (DAgger-style) for the planner: the previous network's optimum is exactly where
+    it is most wrong (the optimiser seeks out its under-predictions), so a retrain on these labels
+    corrects the network where the planner goes. The penalty is an argument of ``generate``;
+    ``planned_penalty`` holds its fingerprint (planner.penalty.fingerprint), checked there, so
+    (seed, DatasetConfig) still determines the data.
 
 Unicycle (paper's recipe, planner.unicycle): start/goal positions from [0, 2]^2 / [1, 3]^2, one
 waypoint on the segment between them, start heading from [0, pi], goal heading 0. Half the
@@ -71,7 +80,7 @@ from planner import rollout as ro
 
 POLICIES = {"quadrotor": ("se3", "px4_cascade"), "unicycle": ("unicycle",)}
 _TUPLE_FIELDS = ("coef_noise", "time_scale", "D", "wide_noise", "wide_noise_yaw", "exact_beta")
-FAMILIES = ("base", "wide", "exact_line")  # family["family"] codes 0, 1, 2
+FAMILIES = ("base", "wide", "exact_line", "planned_line")  # family["family"] codes 0, 1, 2, 3
 
 
 class DatasetError(ValueError):
@@ -118,6 +127,9 @@ class DatasetConfig:
     exact_maxiter: int = 50
     exact_beta: tuple[float, float] = (0.0, 1.25)
     exact_batch: int = 32
+    planned_sets: int = 0
+    planned_penalty: str = ""
+    planned_trust: float = math.inf
 
     def __post_init__(self):
         if self.system not in POLICIES:
@@ -143,6 +155,15 @@ class DatasetConfig:
             raise DatasetError(f"exact_sets must lie in 0..n_sets={self.n_sets}, got {self.exact_sets}")
         if self.exact_sets and self.system != "quadrotor":
             raise DatasetError("exact_sets (exact-bound references) exist for the quadrotor only")
+        if not 0 <= self.planned_sets <= self.n_sets - self.exact_sets:
+            raise DatasetError(f"planned_sets must lie in 0..n_sets - exact_sets = "
+                               f"{self.n_sets - self.exact_sets}, got {self.planned_sets}")
+        if self.planned_sets and (self.system != "quadrotor" or not self.planned_penalty):
+            raise DatasetError("planned_sets needs the quadrotor and planned_penalty (the fingerprint "
+                               "of the learned penalty that plans them, planner.penalty.fingerprint)")
+        object.__setattr__(self, "planned_trust", float(self.planned_trust))
+        if not self.planned_trust > 0:
+            raise DatasetError(f"planned_trust must be > 0, got {self.planned_trust}")
         if not (self.exact_rho > 0 and self.exact_maxiter >= 1 and self.exact_batch >= 1):
             raise DatasetError("need exact_rho > 0, exact_maxiter >= 1 and exact_batch >= 1")
 
@@ -237,24 +258,33 @@ def _draws(cfg: DatasetConfig, rng: np.random.Generator, n_null: int) -> dict:
         dw=rng.standard_normal((n, 3)) * cfg.offset_rate * m)
 
 
-def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star) -> dict:
-    """Overwrite the draws of the "wide" and "exact line" samples (module docstring); every
-    random number here is drawn after those of ``_draws``. xi_star (exact_sets, 4, n_null): the
-    exact-bound optima in the dataset's basis Z (zeros when exact_sets = 0)."""
+def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star, xi_hat=None) -> dict:
+    """Overwrite the draws of the "wide", "exact line" and "planned line" samples (module
+    docstring); every random number here is drawn after those of ``_draws``. xi_star
+    (exact_sets, 4, n_null): the exact-bound optima in the dataset's basis Z (None when
+    exact_sets = 0); xi_hat (planned_sets, 4, n_null): the learned planner's optima (or None)."""
     n = cfg.size
     n_null = d["xi"].shape[-1]
     free = d["variant"] >= 2
     u = rng.uniform(size=n)
     set_idx = np.repeat(np.arange(cfg.n_sets), cfg.refs_per_set)
     wide = free & (u < cfg.p_wide)
-    exact = free & ~wide & (set_idx < cfg.exact_sets) & (u < cfg.p_wide + cfg.p_exact)
+    on_line = free & ~wide & (u < cfg.p_wide + cfg.p_exact)
+    exact = on_line & (set_idx < cfg.exact_sets)
+    planned = on_line & (set_idx >= cfg.exact_sets) & (set_idx < cfg.exact_sets + cfg.planned_sets)
     lo = np.log(np.array([cfg.wide_noise[0]] * 3 + [cfg.wide_noise_yaw[0]]))
     hi = np.log(np.array([cfg.wide_noise[1]] * 3 + [cfg.wide_noise_yaw[1]]))
     s = np.exp(lo + (hi - lo) * rng.uniform(size=(n, 4)))
     xi_wide = rng.standard_normal((n, 4, n_null)) * s[:, :, None]
     beta = rng.uniform(*cfg.exact_beta, size=n)
     out = dict(d)
-    xs = xi_star[np.minimum(set_idx, max(cfg.exact_sets - 1, 0))] if cfg.exact_sets else np.zeros_like(d["xi"])
+    xs = np.zeros_like(d["xi"])
+    if cfg.exact_sets:
+        xs = np.where(exact[:, None, None], xi_star[np.clip(set_idx, 0, cfg.exact_sets - 1)], xs)
+    if cfg.planned_sets:
+        xs = np.where(planned[:, None, None],
+                      xi_hat[np.clip(set_idx - cfg.exact_sets, 0, cfg.planned_sets - 1)], xs)
+    exact = exact | planned  # one line recipe for both; "family" tells them apart
     both = wide | exact
     out["xi"] = np.where(wide[:, None, None], xi_wide,
                          np.where(exact[:, None, None], beta[:, None, None] * xs + d["xi"], d["xi"]))
@@ -264,7 +294,7 @@ def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star
         out[k] = np.where(both.reshape((-1,) + (1,) * (d[k].ndim - 1)), 0.0, d[k])
     out["jitter_on"] = np.where(both, 0.0, d["jitter_on"])
     out["sigma"] = np.where(wide, np.sqrt(np.mean(s[:, :3] ** 2, axis=1)), d["sigma"])
-    out["family"] = np.where(wide, 1, np.where(exact, 2, 0)).astype(np.int64)
+    out["family"] = np.where(wide, 1, np.where(planned, 3, np.where(exact, 2, 0))).astype(np.int64)
     out["beta"] = np.where(exact, beta, np.nan)
     out["wide_scale"] = np.where(wide[:, None], s, 0.0)
     return out
@@ -273,30 +303,58 @@ def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star
 def exact_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, progress=None) -> np.ndarray:
     """xi* (exact_sets, 4, n_null) in the dataset's basis Z: the exact-bound optimum of the
     dynamics-aware planner (penalty="exact", hard waypoints, rho = cfg.exact_rho, no trust region)
-    for the first cfg.exact_sets waypoint sets, from hover at the first waypoint, solved in
-    batches of cfg.exact_batch (planner.dynamics_aware.solve_batch). The planner's basis differs
-    from Z by a rotation of the same null space: the coefficient change c* - c_p is projected
-    on Z (checked: the residual must vanish)."""
+    for the first cfg.exact_sets waypoint sets (``line_optima``)."""
+    return line_optima(cfg, wps, Z, range(cfg.exact_sets), progress=progress)
+
+
+def planned_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, penalty, progress=None) -> np.ndarray:
+    """xi_hat (planned_sets, 4, n_null): the learned planner's optima (penalty="learned",
+    ``penalty``, rho = cfg.exact_rho, trust radius cfg.planned_trust) for the planned_sets waypoint
+    sets after the exact ones (``line_optima``)."""
+    from planner import penalty as pen_mod
+    got = pen_mod.fingerprint(penalty)
+    if got != cfg.planned_penalty:
+        raise DatasetError(f"planned_penalty is {cfg.planned_penalty[:12]}..., but the penalty given has "
+                           f"fingerprint {got[:12]}...")
+    sets = range(cfg.exact_sets, cfg.exact_sets + cfg.planned_sets)
+    return line_optima(cfg, wps, Z, sets, penalty=penalty, progress=progress)
+
+
+def line_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *, penalty=None,
+                progress=None) -> np.ndarray:
+    """The dynamics-aware planner's optimum xi (len(sets), 4, n_null) in the dataset's basis Z for
+    the waypoint sets ``sets``: hard waypoints, rho = cfg.exact_rho, cfg.exact_maxiter L-BFGS
+    iterations, from hover at the first waypoint, solved in batches of cfg.exact_batch
+    (planner.dynamics_aware.solve_batch); exact rollout penalty without a trust region when
+    ``penalty`` is None, else that learned penalty with trust radius cfg.planned_trust. Tracking
+    objective only: the flown-path objective frees the reference's waypoints, so its optima leave
+    the null space Z that the dataset's references are drawn in. The
+    planner's basis differs from Z by a rotation of the same null space: the coefficient change
+    c - c_p is projected on Z (checked: the residual must vanish)."""
     from planner import dynamics_aware as da
     from planner.solvers import SolverConfig
 
     system, policy, params = make_system_policy("quadrotor", cfg.policy, cfg.vehicle)
-    dcfg = da.DynamicsAwareConfig(penalty="exact", rho=float(cfg.exact_rho), trust_radius=math.inf,
+    kind = "exact" if penalty is None else "learned"
+    dcfg = da.DynamicsAwareConfig(penalty=kind, rho=float(cfg.exact_rho),
+                                  trust_radius=math.inf if penalty is None else cfg.planned_trust,
                                   dt=cfg.dt, solver=SolverConfig(maxiter=int(cfg.exact_maxiter)))
-    n, B = cfg.exact_sets, cfg.exact_batch
+    sets = list(sets)
+    n, B = len(sets), cfg.exact_batch
     Z64 = np.asarray(Z, np.float64)
     out = np.zeros((n, 4, Z64.shape[1]))
     for s in range(0, n, B):
         idx = list(range(s, min(n, s + B)))
         idx_p = idx + [idx[-1]] * (B - len(idx))  # one compiled batch shape
+        rows = [sets[i] for i in idx_p]
         wins = [da.build_window(poly.Waypoints(t=np.asarray(wps.t[i], np.float64),
                                                p=np.asarray(wps.p[i], np.float64),
                                                yaw=np.asarray(wps.yaw[i], np.float64)), dcfg, n_steps=cfg.N)
-                for i in idx_p]
+                for i in rows]
         win = da.stack_windows(wins)
         x0s = jax.vmap(lambda p, y: quad.hover_state(params, p, y))(
-            jnp.asarray(np.asarray(wps.p)[idx_p, 0], jnp.float32), jnp.asarray(np.asarray(wps.yaw)[idx_p, 0], jnp.float32))
-        sol = da.solve_batch(win, x0s, dcfg, system=system, policy=policy)
+            jnp.asarray(np.asarray(wps.p)[rows, 0], jnp.float32), jnp.asarray(np.asarray(wps.yaw)[rows, 0], jnp.float32))
+        sol = da.solve_batch(win, x0s, dcfg, penalty=penalty, system=system, policy=policy)
         for k, i in enumerate(idx):
             c = da.host_coefficients(win._replace(c_p64=win.c_p64[k]), (np.asarray(sol.xi[0][k]), np.asarray(sol.xi[1][k])))
             dc = c - win.c_p64[k]  # (4, S K)
@@ -362,9 +420,11 @@ def _quad_chunk_fn(policy_name: str, vehicle: str, D: tuple, dt: float, N: int, 
 
 
 def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], None]] = None,
-             exact_progress: Optional[Callable[[int], None]] = None) -> Dataset:
+             exact_progress: Optional[Callable[[int], None]] = None, *, penalty=None) -> Dataset:
     """Draw and label a dataset (deterministic in (cfg, seed)). ``progress(n_done)`` is called after
-    each chunk of rollouts, ``exact_progress(n_solved)`` after each batch of exact-bound solves."""
+    each chunk of rollouts, ``exact_progress(n_solved)`` after each batch of exact-bound or
+    planned solves. ``penalty``: the learned penalty of the "planned line" family (needed iff
+    cfg.planned_sets > 0; its fingerprint must equal cfg.planned_penalty)."""
     if cfg.system == "unicycle":
         return _generate_unicycle(cfg, seed, progress)
     rng = np.random.default_rng(seed)
@@ -374,10 +434,14 @@ def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], N
     _, Z = poly.affine_parametrisation(nominal, continuity=2, rest_ends=True)
     Z = jnp.asarray(Z, jnp.float32)
     d = _draws(cfg, rng, Z.shape[1])
-    extended = cfg.p_wide > 0 or cfg.exact_sets > 0
+    if cfg.planned_sets and penalty is None:
+        raise DatasetError("planned_sets > 0 needs the learned penalty that plans them (penalty=...)")
+    extended = cfg.p_wide > 0 or cfg.exact_sets > 0 or cfg.planned_sets > 0
     if extended:
         xi_star = exact_optima(cfg, wps, np.asarray(Z), exact_progress) if cfg.exact_sets else None
-        d = _extend_draws(cfg, rng, d, xi_star)
+        xi_hat = (planned_optima(cfg, wps, np.asarray(Z), penalty, exact_progress)
+                  if cfg.planned_sets else None)
+        d = _extend_draws(cfg, rng, d, xi_star, xi_hat)
     rep = lambda a: np.repeat(np.asarray(a), cfg.refs_per_set, axis=0)
     w_all = (rep(wps.t), rep(wps.p), rep(wps.yaw))
     chunk_fn = _quad_chunk_fn(cfg.policy, cfg.vehicle, cfg.D, cfg.dt, cfg.N, cfg.flown_indices)

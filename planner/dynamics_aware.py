@@ -97,6 +97,9 @@ class Boundary:
 REST = Boundary()
 
 
+DEFAULT_TRUST_RADIUS = 0.5  # for a checkpoint without a selected radius (the original data's reach)
+
+
 @dataclasses.dataclass(frozen=True)
 class DynamicsAwareConfig:
     """Everything that fixes the problem's form (hashable; the defaults are the project's).
@@ -116,11 +119,13 @@ class DynamicsAwareConfig:
     trust_radius: R, the largest deviation |Z xi_j| = |xi_j| (coefficient units, m for x, y, z and
         rad for yaw) of each dimension from minimum jerk: the solver's variable z maps to
         xi = R tanh(|z| / R) z / |z| (an open ball, smooth). A learned penalty is only trusted near
-        its training data (the data set perturbs minimum jerk in this same null space with
-        |xi_j| up to ~0.6); without a bound the optimiser finds where the network is wrong
-        (measured, SE(3), rho = 10, 8 held-out sets: predicted g fell to 0.37 of minimum jerk's
-        while the true g rose to 1.24 of it; with R = 0.5 the true g fell to 0.94). Default 0.5;
-        inf switches it off.
+        its training data; without a bound the optimiser finds where the network is wrong
+        (measured, SE(3), rho = 10, 8 held-out sets, a penalty trained on |xi_j| up to ~0.6: predicted
+        g fell to 0.37 of minimum jerk's while the true g rose to 1.24 of it; with R = 0.5 the true
+        g fell to 0.94). None (default): the radius selected for the checkpoint on validation sets
+        (``PenaltyMeta.trust_radius`` / ``flown_trust_radius``, groundstation.trust_cmd), else
+        DEFAULT_TRUST_RADIUS for a learned penalty and none (inf) for the exact one; a number
+        overrides; inf switches it off.
     dt: sample period of r_{0:N}, s.
     solver: planner.solvers.SolverConfig.
     """
@@ -136,7 +141,7 @@ class DynamicsAwareConfig:
     flown_samples: str = "path"
     flown_stride: int = 15
     hold_end: bool = True
-    trust_radius: float = 0.5
+    trust_radius: Optional[float] = None
     dt: float = DT
     solver: SolverConfig = SolverConfig()
 
@@ -160,7 +165,7 @@ class DynamicsAwareConfig:
         if self.order < self.continuity + 1 or self.order < 5:
             raise DynamicsAwareError(
                 f"order {self.order} is too low for rest ends and C^{self.continuity} (need >= 5)")
-        if not self.trust_radius > 0:
+        if self.trust_radius is not None and not self.trust_radius > 0:
             raise DynamicsAwareError(f"trust_radius must be > 0 (inf: none), got {self.trust_radius}")
         if self.flown_stride < 1:
             raise DynamicsAwareError(f"flown_stride must be >= 1, got {self.flown_stride}")
@@ -543,11 +548,25 @@ def learned_flown_indices(penalty) -> Optional[tuple]:
     return None if idx is None else tuple(int(i) for i in idx)
 
 
+def trust_radius_for(config: DynamicsAwareConfig, meta=None) -> float:
+    """The trust radius R a solve uses (see DynamicsAwareConfig.trust_radius): the config's number
+    if given; else, for a learned penalty, the one selected for its checkpoint and objective
+    (``meta.trust_radius`` or ``meta.flown_trust_radius``, 0 when none was selected) or
+    DEFAULT_TRUST_RADIUS; inf for the exact penalty."""
+    if config.trust_radius is not None:
+        return float(config.trust_radius)
+    if config.penalty == "exact":
+        return math.inf
+    field = "trust_radius" if config.objective == "tracking" else "flown_trust_radius"
+    r = float(getattr(meta, field, 0.0)) if meta is not None else 0.0
+    return r if r > 0 else DEFAULT_TRUST_RADIUS
+
+
 def static_for(config: DynamicsAwareConfig, term, n_steps: int) -> _Static:
     soft = config.waypoint_weight if (config.objective == "tracking" and config.waypoints == "soft") else 0.0
     return _Static(term=term, solver=config.solver, smoothness=float(config.smoothness),
                    soft_weight=float(soft), n_steps=int(n_steps),
-                   trust_radius=float(config.trust_radius))
+                   trust_radius=trust_radius_for(config, getattr(term, "meta", None)))
 
 
 class Solution(NamedTuple):

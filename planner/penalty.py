@@ -155,6 +155,9 @@ class PenaltyMeta:
     flown_rmse: float = float("nan")
     storage_dtype: str = "float16"
     code_version: str = "unknown"
+    trust_radius: float = 0.0  # selected on validation sets (groundstation.trust_cmd); 0: none
+    flown_trust_radius: float = 0.0
+    trust_selection: tuple[tuple[str, Any], ...] = ()
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self):
@@ -186,7 +189,7 @@ def meta_to_dict(meta: PenaltyMeta) -> dict:
     d = {}
     for f in dataclasses.fields(meta):
         v = getattr(meta, f.name)
-        if f.name in ("policy_gains", "vehicle_params", "dataset_config", "train_config"):
+        if f.name in ("policy_gains", "vehicle_params", "dataset_config", "train_config", "trust_selection"):
             v = {k: (list(x) if isinstance(x, tuple) else x) for k, x in v}
         elif f.name == "metrics":
             v = [dataclasses.asdict(m) for m in v]
@@ -230,7 +233,7 @@ def meta_from_json(text: str) -> PenaltyMeta:
             raise PenaltyFormatError(f"checkpoint format_version {d.get('format_version')!r} is not "
                                      f"{FORMAT_VERSION}")
         kw = dict(d)
-        for k in ("policy_gains", "vehicle_params", "dataset_config", "train_config"):
+        for k in ("policy_gains", "vehicle_params", "dataset_config", "train_config", "trust_selection"):
             kw[k] = _pairs(d.get(k, {}))
         kw["layout"] = ft.FeatureLayout(**d["layout"])
         kw["normalisation"] = Normalisation(**{k: tuple(v) for k, v in d["normalisation"].items()})
@@ -592,6 +595,14 @@ def _unfreeze(tree):
     if hasattr(tree, "items"):
         return {k: _unfreeze(v) for k, v in tree.items()}
     return tree
+
+
+def fingerprint(pen: LearnedPenalty) -> str:
+    """sha256 (hex) of the penalty's metadata JSON and weights: names one checkpoint exactly (a
+    dataset planned with it records this, planner.dataset "planned line")."""
+    import hashlib
+    text, weights = penalty_to_bytes(pen)
+    return hashlib.sha256(text.encode() + b"\0" + weights).hexdigest()
 
 
 def penalty_to_bytes(pen: LearnedPenalty) -> tuple[str, bytes]:

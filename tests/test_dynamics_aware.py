@@ -113,7 +113,7 @@ def test_learned_penalty_plan_holds_waypoints_and_reports_its_domain(tiny_penalt
     np.testing.assert_allclose(r[:, :3], np.asarray(w.p), atol=1e-6)
     # the trust region: no dimension strays further than R from minimum jerk (|Z xi_j| = |xi_j|)
     dev = np.asarray(plan.segments[0].poly.coefficients).reshape(4, -1) - window.c_p64
-    assert np.all(np.linalg.norm(dev, axis=1) <= cfg.trust_radius * (1 + 1e-6))
+    assert np.all(np.linalg.norm(dev, axis=1) <= da.trust_radius_for(cfg, tiny_penalty.meta) * (1 + 1e-6))
     # the flown-path objective with the learned head: reference waypoints free, start held
     fcfg = da.DynamicsAwareConfig(objective="flown_path", penalty="learned", rho=RHO,
                                   solver=SolverConfig(maxiter=10))

@@ -113,14 +113,15 @@ def test_a_checkpoint_for_another_policy_is_refused_in_one_line(tmp_path, capsys
 
 
 def test_a_plan_outside_the_penalty_training_domain_is_refused_with_the_reason(tmp_path):
-    # the former long figure: the vehicle enters window 1 turning faster than any training start
+    # a figure with a 100 deg yaw swing: the vehicle enters window 2 yawing faster than any
+    # training start (the shipped PX4 penalty's starts reach |w0| ~ 1.5 rad/s)
     path = _mission_file(tmp_path, "brisk", **{"trajectory.lissajous.amplitudes":
-                                                {"x_m": 0.5, "y_m": 0.45, "z_m": 0.3, "yaw_deg": 45.0}})
+                                                {"x_m": 0.35, "y_m": 0.3, "z_m": 0.2, "yaw_deg": 100.0}})
     with pytest.raises(mp.PenaltyOutOfDomain) as ei:
         mp.plan_mission(load_mission(path))
     msg = str(ei.value)
     assert ei.value.exit_code == 4 and "\n" not in msg
-    assert "mission[1]" in msg and "outside the training domain" in msg and "rate_offset" in msg
+    assert "mission[2]" in msg and "outside the training domain" in msg and "rate_offset" in msg
     assert "mission[0]" not in msg            # window 0 starts from hover: inside
 
 

@@ -1,0 +1,83 @@
+"""`groundstation evaluate` end to end on a tiny problem: the real planners, the shipped penalty,
+true closed-loop scoring, and the files the issue names (results JSON, README with the targets,
+figures)."""
+from __future__ import annotations
+
+import json
+
+from groundstation import cli
+from groundstation import evaluate_cmd as ev
+
+KEYS = {"J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m"}
+
+
+def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
+    out = tmp_path / "res"
+    rc = cli.main(["evaluate", "--out", str(out), "--sets", "2", "--rhos", "10", "--policies", "se3",
+                   "--skip-replan", "--skip-unicycle", "--maxiter", "10"])
+    assert rc == ev.EXIT_OK
+    q = json.loads((out / "quadrotor.json").read_text())
+    assert q["default_rho"] == 10.0
+    row = q["se3"]["10"]
+    assert set(row) >= set(ev.PLANNERS)
+    for planner in ev.PLANNERS:
+        assert set(row[planner]) >= KEYS
+        assert row[planner]["J"] >= row[planner]["g_true"] - 1e-9  # J = waypoint error + g_true
+    # g_true = rho E + U, from rollouts; the exact bound improves on its own warm start
+    for planner in ev.PLANNERS:
+        r = row[planner]
+        assert abs(r["g_true"] - (10.0 * r["E"] + r["U"])) <= 1e-6 * max(1.0, r["g_true"])
+    assert row["exact_bound"]["g_true"] < row["min_jerk"]["g_true"]
+    # hard waypoints: the dynamics-aware reference passes through them
+    assert row["dynamics_aware"]["waypoint_rms_m"] < 1e-4
+    text = (out / "README.md").read_text()
+    assert "Targets (issue 4)" in text and "Trust radius R" in text and "## Reproduce" in text
+    assert any(p.suffix == ".png" for p in (out / "figures").iterdir())
+
+
+def test_evaluate_refuses_the_checkpoints_own_seed(tmp_path, capsys):
+    from groundstation import penalty_io as pio
+    meta = pio.load_shipped("quadrotor", "se3", "hummingbird").meta
+    rc = cli.main(["evaluate", "--out", str(tmp_path), "--sets", "2", "--rhos", "10", "--policies", "se3",
+                   "--skip-replan", "--skip-unicycle", "--seed", str(meta.dataset_seed)])
+    assert rc == ev.EXIT_USAGE
+    assert "seed" in capsys.readouterr().err
+
+
+def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path):
+    """`groundstation trust` on a copy of the shipped SE(3) checkpoint: the chosen radius is the
+    measured best among the flyable ones, and it is what the planner then uses."""
+    import math
+    from groundstation import penalty_io as pio
+    from groundstation import trust_cmd as tc
+    from planner import dynamics_aware as da
+
+    stem = tmp_path / "ck"
+    pio.save_penalty(pio.load_shipped("quadrotor", "se3", "hummingbird"), stem)
+    report = tmp_path / "trust.json"
+    rc = cli.main(["trust", "--policy", "se3", "--checkpoint", str(stem), "--sets", "2", "--radii", "0.25", "1",
+                   "--maxiter", "8", "--report", str(report)])
+    res = json.loads(report.read_text())
+    if rc == tc.EXIT_NO_GAIN:  # a legitimate outcome, and then nothing is written
+        assert pio.load_penalty(stem).meta.trust_radius == 0.0
+        return
+    assert rc == tc.EXIT_OK
+    for objective in ("tracking", "flown_path"):
+        f, feas = res["figures"][objective], res["feasible_fraction"][objective]
+        eligible = [k for k in ("0.25", "1") if feas[k] >= min(res["min_feasible"], feas["min_jerk"])]
+        best = min(eligible, key=lambda k: f[k])
+        assert res["chosen"][objective] == float(best) and f[best] < f["min_jerk"]
+    meta = pio.load_penalty(stem).meta
+    assert meta.trust_radius == res["chosen"]["tracking"]
+    assert meta.flown_trust_radius == res["chosen"]["flown_path"]
+    assert dict(meta.trust_selection)["seed"] == tc.DEFAULT_SEED
+    assert da.trust_radius_for(da.DynamicsAwareConfig(), meta) == meta.trust_radius
+    assert not math.isnan(meta.trust_radius)
+
+
+def test_trust_refuses_bad_arguments(capsys):
+    from groundstation import trust_cmd as tc
+    assert cli.main(["trust", "--policy", "se3", "--sets", "1"]) == tc.EXIT_USAGE
+    assert cli.main(["trust", "--policy", "se3", "--checkpoint", "/nonexistent/ck"]) == tc.EXIT_FILE
+    err = capsys.readouterr().err
+    assert "groundstation trust:" in err
