@@ -263,11 +263,13 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     out = {"seed": seed + 100 + (0 if name == "se3" else 1), "windows": windows, "penalty": kind,
            "amplitudes": np.asarray(amps).tolist()}
     with rp.Replanner(wins, cfg, penalty=penalty, system=system, policy=policy) as planner:
-        xk, times = x0, []
+        xk, times, in_domain = x0, [], []
         for k in range(planner.n_windows):
             planner.submit(k, xk)
             sol = planner.result(k)
             times.append(sol.solve_time_s)
+            if penalty is not None:  # a mission would refuse a window whose x_0 / reference is outside
+                in_domain.append(bool(penalty.domain_report(xk, jnp.asarray(sol.ref, jnp.float32)).in_domain))
             if k + 1 < planner.n_windows:
                 xk = rp.predict_state(system, policy, xk, sol.ref)
         plan_da = planner.plan()
@@ -289,6 +291,7 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
                       "ref": ref[:, :3].tolist()}
     out["planners"] = res
     out["solve_time_s"] = times
+    out["in_domain"] = in_domain
     out["window_starts"] = [float(s.t0) for s in plan_da.segments]
     waypoints = liss.concatenate_windows(wins)
     out["waypoints"] = np.asarray(waypoints.p).tolist()
@@ -665,11 +668,13 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
               "the minimum-jerk spline through all waypoints; the predicted vehicle state (a rollout "
               "of the planner's model along the previous window) enters only as the penalty's x_0. "
               "The closed loop then flies the whole spliced reference with one continuous controller.", "",
-              "| policy | windows | penalty | g_true min_jerk | g_true dynamics_aware | ratio | solve time per window [s] |",
-              "|---|---|---|---|---|---|---|"]
+              "| policy | windows | penalty | windows in the penalty's domain | g_true min_jerk | g_true dynamics_aware | ratio | solve time per window [s] |",
+              "|---|---|---|---|---|---|---|---|"]
         for name, r in doc["replan"].items():
             a, b = r["planners"]["min_jerk"]["g_true"], r["planners"]["dynamics_aware"]["g_true"]
-            L.append(f"| {name} | {r['windows']} | {r['penalty']} | {a:.4g} | {b:.4g} | {b / a:.3f} | "
+            dom = r.get("in_domain") or []
+            dom_s = f"{sum(dom)} of {len(dom)}" if dom else "-"
+            L.append(f"| {name} | {r['windows']} | {r['penalty']} | {dom_s} | {a:.4g} | {b:.4g} | {b / a:.3f} | "
                      f"{np.median(r['solve_time_s']):.3f} (first, with compilation, {r['solve_time_s'][0]:.2f}) |")
         for name in doc["replan"]:
             if f"replan_{name}" in figs:

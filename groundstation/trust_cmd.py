@@ -69,17 +69,8 @@ def vehicle_limits(policy_name: str, params):
 def feasible(refs, limits) -> "np.ndarray":
     """(B,) bool: every sample of each reference (B, N+1, 14) inside ``limits`` (no geofence)."""
     import numpy as np
-    from planner import feasibility as fz
-    ok = []
-    for r in np.asarray(refs, np.float64):
-        q = fz.flatness_quantities(r)
-        vxy = np.hypot(r[:, 3], r[:, 4])
-        checks = (vxy <= limits.max_speed_xy, r[:, 5] <= limits.max_speed_up, -r[:, 5] <= limits.max_speed_down,
-                  np.linalg.norm(r[:, 6:9], axis=1) <= limits.max_accel, q.thrust <= limits.thrust_max,
-                  q.thrust >= limits.thrust_min, q.tilt <= limits.max_tilt, q.body_rate <= limits.max_body_rate,
-                  q.yaw_rate <= limits.max_yaw_rate)
-        ok.append(all(bool(np.all(c)) for c in checks))
-    return np.asarray(ok)
+    from planner.feasibility import within_limits
+    return np.asarray([within_limits(r, limits) for r in np.asarray(refs, np.float64)])
 
 
 def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, maxiter: int,

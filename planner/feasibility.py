@@ -345,6 +345,33 @@ def _table_eval(table_rows: np.ndarray, u: float) -> np.ndarray:
     return table_rows @ (u ** np.arange(table_rows.shape[-1]))
 
 
+def _limit_rows(r: np.ndarray, limits: VehicleLimits):
+    """(quantity, per-sample values, limit, unit, display scale, is-a-lower-limit) for every
+    vehicle limit except the geofence, of sampled references r (n, 14): the one list that both
+    ``check`` and ``within_limits`` read."""
+    q = flatness_quantities(r)
+    deg = 180.0 / math.pi
+    return (
+        ("horizontal speed", np.hypot(r[:, 3], r[:, 4]), limits.max_speed_xy, "m/s", 1.0, False),
+        ("climb speed", np.maximum(r[:, 5], 0.0), limits.max_speed_up, "m/s", 1.0, False),
+        ("descent speed", np.maximum(-r[:, 5], 0.0), limits.max_speed_down, "m/s", 1.0, False),
+        ("acceleration", np.linalg.norm(r[:, 6:9], axis=1), limits.max_accel, "m/s^2", 1.0, False),
+        ("thrust", q.thrust, limits.thrust_max, "m/s^2", 1.0, False),
+        ("thrust min", q.thrust, limits.thrust_min, "m/s^2", 1.0, True),
+        ("tilt", q.tilt, limits.max_tilt, "deg", deg, False),
+        ("body rate", q.body_rate, limits.max_body_rate, "deg/s", deg, False),
+        ("yaw rate", q.yaw_rate, limits.max_yaw_rate, "deg/s", deg, False),
+    )
+
+
+def within_limits(r: np.ndarray, limits: VehicleLimits) -> bool:
+    """Whether every sample of the reference r (n, 14) respects every limit but the geofence
+    (the same quantities as ``check``, without its report)."""
+    r = np.asarray(r, np.float64)
+    return all(bool(np.all(values >= limit if below else values <= limit))
+               for _, values, limit, _, _, below in _limit_rows(r, limits))
+
+
 def check(plan, limits: VehicleLimits, dt: float = 0.01,
           tolerance: ContinuityTolerance = ContinuityTolerance()) -> FeasibilityReport:
     """Check every segment of ``plan`` (a ``planner.plan.Plan``) against ``limits``, sampling
@@ -370,16 +397,8 @@ def check(plan, limits: VehicleLimits, dt: float = 0.01,
         name = seg.name
         deg = 180.0 / math.pi
         v: list[Violation] = []
-        v += _over(name, times, vxy, limits.max_speed_xy, "horizontal speed", "m/s")
-        v += _over(name, times, up, limits.max_speed_up, "climb speed", "m/s")
-        v += _over(name, times, down, limits.max_speed_down, "descent speed", "m/s")
-        v += _over(name, times, acc, limits.max_accel, "acceleration", "m/s^2")
-        v += _over(name, times, q.thrust, limits.thrust_max, "thrust", "m/s^2")
-        v += _over(name, times, q.thrust, limits.thrust_min, "thrust min", "m/s^2", below=True)
-        v += _over(name, times, q.tilt, limits.max_tilt, "tilt", "deg", scale=deg)
-        v += _over(name, times, q.body_rate, limits.max_body_rate, "body rate", "deg/s",
-                   scale=deg)
-        v += _over(name, times, q.yaw_rate, limits.max_yaw_rate, "yaw rate", "deg/s", scale=deg)
+        for quantity, values, limit, unit, scale, below in _limit_rows(r, limits):
+            v += _over(name, times, values, limit, quantity, unit, scale=scale, below=below)
         if fence is not None:
             p = r[:, 0:3]
             v += _over(name, times, fence.horizontal_excess(p), 0.0,

@@ -26,6 +26,7 @@ from planner.feasibility import (
     VehicleLimits,
     check,
     flatness_quantities,
+    within_limits,
 )
 from planner.lissajous import lissajous_windows
 from planner.params import PX4_SIH
@@ -136,6 +137,10 @@ def test_a_plan_over_a_limit_is_refused_and_the_limit_named(gentle, field, value
     line = v.reason()
     assert "\n" not in line and line.startswith("mission[0] at t=") and quantity in line
     assert f"{shown:.3g}" in line
+    # the sampled-reference test (groundstation trust) reads the same limits
+    seg = gentle.segments[0]
+    r = gentle.evaluate(np.arange(seg.t0, seg.t1, 0.01))
+    assert within_limits(r, ROOMY) and not within_limits(r, lim)
 
 
 def test_thrust_below_minimum_is_refused(gentle):
