@@ -342,18 +342,17 @@ def line_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *,
     sets = list(sets)
     n, B = len(sets), cfg.exact_batch
     Z64 = np.asarray(Z, np.float64)
+    wt, wp, wy = (np.asarray(a, np.float64) for a in (wps.t, wps.p, wps.yaw))  # to the host once
     out = np.zeros((n, 4, Z64.shape[1]))
     for s in range(0, n, B):
         idx = list(range(s, min(n, s + B)))
-        idx_p = idx + [idx[-1]] * (B - len(idx))  # one compiled batch shape
-        rows = [sets[i] for i in idx_p]
-        wins = [da.build_window(poly.Waypoints(t=np.asarray(wps.t[i], np.float64),
-                                               p=np.asarray(wps.p[i], np.float64),
-                                               yaw=np.asarray(wps.yaw[i], np.float64)), dcfg, n_steps=cfg.N)
-                for i in rows]
-        win = da.stack_windows(wins)
+        pad = B - len(idx)  # one compiled batch shape: repeat the last set
+        rows = [sets[i] for i in idx] + [sets[idx[-1]]] * pad
+        wins = [da.build_window(poly.Waypoints(t=wt[i], p=wp[i], yaw=wy[i]), dcfg, n_steps=cfg.N)
+                for i in rows[:len(idx)]]
+        win = da.stack_windows(wins + wins[-1:] * pad)
         x0s = jax.vmap(lambda p, y: quad.hover_state(params, p, y))(
-            jnp.asarray(np.asarray(wps.p)[rows, 0], jnp.float32), jnp.asarray(np.asarray(wps.yaw)[rows, 0], jnp.float32))
+            jnp.asarray(wp[rows, 0], jnp.float32), jnp.asarray(wy[rows, 0], jnp.float32))
         sol = da.solve_batch(win, x0s, dcfg, penalty=penalty, system=system, policy=policy)
         for k, i in enumerate(idx):
             c = da.host_coefficients(win._replace(c_p64=win.c_p64[k]), (np.asarray(sol.xi[0][k]), np.asarray(sol.xi[1][k])))

@@ -389,16 +389,13 @@ def check(plan, limits: VehicleLimits, dt: float = 0.01,
         own = Plan.from_segments([seg], diag)
         times = _segment_times(seg.t0, seg.t1, dt)
         r = own.evaluate(times)
-        q = flatness_quantities(r)
-        vxy = np.hypot(r[:, 3], r[:, 4])
-        up = np.maximum(r[:, 5], 0.0)
-        down = np.maximum(-r[:, 5], 0.0)
-        acc = np.linalg.norm(r[:, 6:9], axis=1)
         name = seg.name
         deg = 180.0 / math.pi
+        rows = _limit_rows(r, limits)
         v: list[Violation] = []
-        for quantity, values, limit, unit, scale, below in _limit_rows(r, limits):
+        for quantity, values, limit, unit, scale, below in rows:
             v += _over(name, times, values, limit, quantity, unit, scale=scale, below=below)
+        q = {quantity: values for quantity, values, *_ in rows}  # the peaks' per-sample values
         if fence is not None:
             p = r[:, 0:3]
             v += _over(name, times, fence.horizontal_excess(p), 0.0,
@@ -416,12 +413,12 @@ def check(plan, limits: VehicleLimits, dt: float = 0.01,
                         _table_eval(tab[k], 0.0), tolerance)
         ends.append((_table_eval(tab[0], 0.0), _table_eval(tab[-1], 1.0)))
         reports.append(SegmentReport(
-            name=name, t0=seg.t0, t1=seg.t1, peak_speed_xy=float(vxy.max()),
-            peak_speed_up=float(up.max()), peak_speed_down=float(down.max()),
-            peak_accel=float(acc.max()), peak_tilt_deg=float(q.tilt.max() * deg),
-            peak_body_rate_deg_s=float(q.body_rate.max() * deg),
-            peak_yaw_rate_deg_s=float(q.yaw_rate.max() * deg),
-            thrust_min=float(q.thrust.min()), thrust_max=float(q.thrust.max()),
+            name=name, t0=seg.t0, t1=seg.t1, peak_speed_xy=float(q["horizontal speed"].max()),
+            peak_speed_up=float(q["climb speed"].max()), peak_speed_down=float(q["descent speed"].max()),
+            peak_accel=float(q["acceleration"].max()), peak_tilt_deg=float(q["tilt"].max() * deg),
+            peak_body_rate_deg_s=float(q["body rate"].max() * deg),
+            peak_yaw_rate_deg_s=float(q["yaw rate"].max() * deg),
+            thrust_min=float(q["thrust"].min()), thrust_max=float(q["thrust"].max()),
             violations=tuple(sorted(v, key=lambda x: x.t))))
     joins: list[Violation] = []
     for i in range(1, len(plan.segments)):

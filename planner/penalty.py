@@ -310,6 +310,13 @@ def _compare_pairs(prefix: str, have, want) -> None:
             raise PenaltyMismatch(f"{prefix}.{k}", have_d.get(k, "<absent>"), want_d.get(k, "<absent>"))
 
 
+def _compare_vehicle(meta: PenaltyMeta, vehicle, suffix: str = "") -> None:
+    vname, vpars = describe_vehicle(vehicle)
+    if vname != meta.vehicle:
+        raise PenaltyMismatch("vehicle" + suffix, meta.vehicle, vname)
+    _compare_pairs("vehicle_params" + suffix, meta.vehicle_params, vpars)
+
+
 def check_compatible(meta: PenaltyMeta, system: str | None = None, policy=None, vehicle=None,
                      rho: float | None = None, N: int | None = None, dt: float | None = None,
                      D: Sequence[float] | None = None) -> None:
@@ -332,19 +339,13 @@ def check_compatible(meta: PenaltyMeta, system: str | None = None, policy=None, 
                 raise PenaltyMismatch("policy", meta.policy, name)
             _compare_pairs("policy_gains", meta.policy_gains, gains)
             if hasattr(policy, "params"):
-                vname, vpars = describe_vehicle(policy.params)
-                if vname != meta.vehicle:
-                    raise PenaltyMismatch("vehicle (of the policy)", meta.vehicle, vname)
-                _compare_pairs("vehicle_params (of the policy)", meta.vehicle_params, vpars)
+                _compare_vehicle(meta, policy.params, " (of the policy)")
     if vehicle is not None:
         if isinstance(vehicle, str):
             if vehicle != meta.vehicle:
                 raise PenaltyMismatch("vehicle", meta.vehicle, vehicle)
         else:
-            vname, vpars = describe_vehicle(vehicle)
-            if vname != meta.vehicle:
-                raise PenaltyMismatch("vehicle", meta.vehicle, vname)
-            _compare_pairs("vehicle_params", meta.vehicle_params, vpars)
+            _compare_vehicle(meta, vehicle)
     if rho is not None:
         check_rho(meta, rho)
     if N is not None and int(N) != meta.N:
