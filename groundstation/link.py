@@ -565,9 +565,12 @@ class Link:
         if not self._serial_out:
             self._loop.remove_writer(self._serial_fd)
 
-    def time_boot_ms(self) -> int:
-        """Our own boot clock for outgoing time_boot_ms fields (ms since the link opened)."""
-        return int((time.monotonic() - self.t_open) * 1000) & 0xFFFFFFFF
+    def time_boot_ms(self, t: float | None = None) -> int:
+        """Our own boot clock for outgoing time_boot_ms fields (ms since the link opened) at
+        monotonic time ``t`` (default: now)."""
+        if t is None:
+            t = time.monotonic()
+        return int((t - self.t_open) * 1000) & 0xFFFFFFFF
 
     @property
     def target(self) -> tuple[int, int]:

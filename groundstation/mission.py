@@ -657,9 +657,7 @@ class MissionRunner:
             self._event("param_pinned", {"name": name, "from": cur.value, "to": p.value})
 
     def _start_streamer(self, start_local: np.ndarray) -> None:
-        hold = np.array(start_local, dtype=float)
-        hold[3:12] = 0.0
-        hold[13] = 0.0
+        hold = _hold_setpoint(start_local)
         t_start = self.plan.t_start
 
         def on_stop(reason: str) -> None:
@@ -791,9 +789,7 @@ class MissionRunner:
             self.safety.expected_modes = None
         if self.streamer is not None and self.streamer.running and self.streamer.last_setpoint is not None:
             _, t_plan, r = self.streamer.last_setpoint
-            hold = np.array(r)
-            hold[3:12] = 0.0
-            hold[13] = 0.0
+            hold = _hold_setpoint(r)
             self.streamer.set_program(lambda now: (t_plan, hold))
         try:
             out = await self.cmd.set_mode(wire.PX4Mode.AUTO_LOITER)
@@ -1014,6 +1010,15 @@ async def native_check(url: str, *, timeout_s: float = 20.0, identity: GCSIdenti
             return CheckReport("native", url, not reasons, tuple(reasons), tuple(facts))
     except LinkError as exc:
         return CheckReport("native", url, False, (str(exc),), ())
+
+
+def _hold_setpoint(r) -> np.ndarray:
+    """A copy of the 14-value reference r holding its position and yaw (velocity, acceleration,
+    jerk and yaw rate zero)."""
+    hold = np.array(r, dtype=float)
+    hold[3:12] = 0.0
+    hold[13] = 0.0
+    return hold
 
 
 def _landed_name(v: int) -> str:

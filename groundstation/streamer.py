@@ -113,7 +113,7 @@ class Streamer:
     """One streaming session (start once; once stopped it never restarts).
 
     ``link`` needs ``pack(msg)``, ``send_threadsafe(bytes)``, ``codec``, ``target`` and
-    ``time_boot_ms()`` (``groundstation.link.Link``). ``stall_hook(k)`` is called every tick before
+    ``time_boot_ms(t)`` (``groundstation.link.Link``). ``stall_hook(k)`` is called every tick before
     the deadline check (tests inject a blocking sleep there).
     """
 
@@ -221,7 +221,7 @@ class Streamer:
             deadline = t0 + k * period
             # The setpoint for the deadline is evaluated BEFORE sleeping, so that the send right
             # after waking is all that stands between the deadline and the wire.
-            prepared = self._evaluate(deadline, seq, int((deadline - link.t_open) * 1000) & 0xFFFFFFFF)
+            prepared = self._evaluate(deadline, seq, link.time_boot_ms(deadline))
             if isinstance(prepared, str):
                 return prepared
             now = time.monotonic()
@@ -247,13 +247,14 @@ class Streamer:
                     return f"unhealthy: {why}"
             if now - deadline > PREPARED_MAX_AGE_S:
                 # Woke late: the prepared setpoint is for a time already past; send NOW's.
-                prepared = self._evaluate(now, seq, link.time_boot_ms())
+                prepared = self._evaluate(now, seq, link.time_boot_ms(now))
                 if isinstance(prepared, str):
                     return prepared
             t_plan, r, msgs, ned = prepared
             for msg in msgs:
                 if link.send_threadsafe(link.pack(msg)):
-                    by_type[msg.get_type()] = by_type.get(msg.get_type(), 0) + 1
+                    kind = msg.get_type()
+                    by_type[kind] = by_type.get(kind, 0) + 1
                 else:
                     st.send_failed += 1
             self.last_setpoint = (now, t_plan, r)
