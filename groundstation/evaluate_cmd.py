@@ -117,6 +117,31 @@ def _scores(system, policy, x0s, refs, waypoints, widx):
     }
 
 
+def _draw_sets(system, seed: int, sets: int, cfg):
+    """The Lissajous waypoint sets of ``PRNGKey(seed)``: (amplitudes, batched waypoints, one
+    waypoint set per window, the hover x_0 broadcast to the batch, the waypoint steps under ``cfg``)."""
+    import jax
+    import jax.numpy as jnp
+    from planner import dynamics_aware as da
+    from planner import lissajous as liss
+
+    key = jax.random.PRNGKey(seed)
+    amps = np.asarray(liss.sample_amplitudes(key, sets))
+    waypoints = liss.sample_waypoints(key, sets)
+    wlist = [liss.lissajous_waypoints(a) for a in amps]
+    x0s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (sets,) + a.shape), system.hover_state())
+    return amps, waypoints, wlist, x0s, da.build_window(wlist[0], cfg).waypoint_idx
+
+
+def _plan_and_score(wlist, cfg, flown_idx, x0s, penalty, system, policy, waypoints, widx):
+    """Solve every window under ``cfg`` as one batch and score the references by closed-loop
+    rollouts: (references, solver output, wall time, _scores)."""
+    from planner import dynamics_aware as da
+    wins = da.stack_windows([da.build_window(w, cfg, flown_idx=flown_idx) for w in wlist])
+    refs, sol, wall = _solve_batch(wins, x0s, cfg, penalty, system, policy)
+    return refs, sol, wall, _scores(system, policy, x0s, refs, waypoints, widx)
+
+
 def _solve_batch(windows, x0s, cfg, penalty, system, policy):
     from planner import dynamics_aware as da
     t0 = time.perf_counter()
@@ -136,30 +161,24 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
     import jax.numpy as jnp
     from planner import dataset as dsm
     from planner import dynamics_aware as da
-    from planner import lissajous as liss
     from planner.solvers import SolverConfig
 
     pname, vname = POLICIES[name]
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     penalty, stem = _load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, log)
+    set_seed = seed + (0 if name == "se3" else 1)
     if penalty is not None and seed in (penalty.meta.dataset_seed, penalty.meta.test_seed):
         raise ValueError(f"evaluation seed {seed} is the checkpoint's training/test seed: choose another")
-    if penalty is not None and seed + (0 if name == "se3" else 1) == dict(penalty.meta.trust_selection).get("seed"):
+    if penalty is not None and set_seed == dict(penalty.meta.trust_selection).get("seed"):
         raise ValueError(f"evaluation seed {seed} selected the checkpoint's trust radius: choose another")
-    key = jax.random.PRNGKey(seed + (0 if name == "se3" else 1))
-    waypoints = liss.sample_waypoints(key, sets)
-    wlist = [liss.lissajous_waypoints(a) for a in np.asarray(liss.sample_amplitudes(key, sets))]
-    dt, N = 0.01, 300
-    x0 = system.hover_state()
-    x0s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (sets,) + a.shape), x0)
     base_cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter))
-    win0 = da.build_window(wlist[0], base_cfg)
-    widx = win0.waypoint_idx
+    amps, waypoints, wlist, x0s, widx = _draw_sets(system, set_seed, sets, base_cfg)
+    dt, N = 0.01, 300
     mj, pl = _baseline_refs(waypoints, dt, N)
     per = {"min_jerk": _scores(system, policy, x0s, mj, waypoints, widx),
            "polynomial": _scores(system, policy, x0s, pl, waypoints, widx)}
     out = {"penalty_checkpoint": stem if penalty is not None else None, "sets": sets,
-           "seed": seed + (0 if name == "se3" else 1), "rho": {},
+           "seed": set_seed, "rho": {},
            "learned": penalty is not None,
            "penalty_meta": None if penalty is None else {
                "mode": penalty.meta.mode, "dataset_seed": penalty.meta.dataset_seed,
@@ -168,7 +187,7 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
                obj: da.trust_radius_for(dataclasses.replace(base_cfg, objective=obj), penalty.meta)
                for obj in ("tracking", "flown_path")},
            "trust_selection": None if penalty is None else dict(penalty.meta.trust_selection),
-           "amplitudes": np.asarray(liss.sample_amplitudes(key, sets)).tolist(),
+           "amplitudes": amps.tolist(),
            "example": {"min_jerk": mj[0, :, :3].tolist(), "polynomial": pl[0, :, :3].tolist()}}
     flown_idx = da.learned_flown_indices(penalty) if penalty is not None else None
     for rho in rhos:
@@ -183,11 +202,8 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
             # guard against the network's errors, not part of the problem): the upper bound.
             cfg = dataclasses.replace(base_cfg, objective=objective, penalty=kind, rho=float(rho),
                                       trust_radius=base_cfg.trust_radius if kind == "learned" else math.inf)
-            fi = flown_idx if (objective == "flown_path" and kind == "learned") else \
-                (flown_idx if objective == "flown_path" and flown_idx is not None else None)
-            wins = da.stack_windows([da.build_window(w, cfg, flown_idx=fi) for w in wlist])
-            refs, sol, wall = _solve_batch(wins, x0s, cfg, penalty, system, policy)
-            sc = _scores(system, policy, x0s, refs, waypoints, widx)
+            fi = flown_idx if objective == "flown_path" else None
+            refs, sol, wall, sc = _plan_and_score(wlist, cfg, fi, x0s, penalty, system, policy, waypoints, widx)
             sc["iterations"] = np.asarray(sol.iterations, float)
             sc["converged"] = np.asarray(sol.converged, float)
             if kind == "learned":

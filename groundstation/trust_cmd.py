@@ -76,20 +76,13 @@ def feasible(refs, limits) -> "np.ndarray":
 def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, maxiter: int,
            limits=None, min_feasible: float = 1.0, log=print) -> dict:
     """Measure every radius for both objectives; returns the figures and the selection."""
-    import jax
-    import jax.numpy as jnp
     import numpy as np
     from groundstation import evaluate_cmd as ev
     from planner import dynamics_aware as da
-    from planner import lissajous as liss
     from planner.solvers import SolverConfig
 
-    key = jax.random.PRNGKey(seed)
-    waypoints = liss.sample_waypoints(key, sets)
-    wlist = [liss.lissajous_waypoints(a) for a in np.asarray(liss.sample_amplitudes(key, sets))]
-    x0s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (sets,) + a.shape), system.hover_state())
     base = da.DynamicsAwareConfig(rho=float(rho), solver=SolverConfig(maxiter=int(maxiter)))
-    widx = da.build_window(wlist[0], base).waypoint_idx
+    _, waypoints, wlist, x0s, widx = ev._draw_sets(system, seed, sets, base)
     mj, _ = ev._baseline_refs(waypoints, base.dt, 300)
     sc = ev._scores(system, policy, x0s, mj, waypoints, widx)
     rms = lambda a: float(np.sqrt(np.mean(np.square(a))))
@@ -101,11 +94,9 @@ def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, 
     for objective in ("tracking", "flown_path"):
         for r in radii:
             cfg = dataclasses.replace(base, objective=objective, trust_radius=float(r))
-            wins = da.stack_windows([da.build_window(w, cfg, flown_idx=fi if objective == "flown_path" else None)
-                                     for w in wlist])
             t0 = time.perf_counter()
-            refs, _, _ = ev._solve_batch(wins, x0s, cfg, penalty, system, policy)
-            s = ev._scores(system, policy, x0s, refs, waypoints, widx)
+            refs, _, _, s = ev._plan_and_score(wlist, cfg, fi if objective == "flown_path" else None,
+                                               x0s, penalty, system, policy, waypoints, widx)
             v = float(np.mean(rho * s["E"] + s["U"])) if objective == "tracking" else rms(s["flown_waypoint_rms_m"])
             figures[objective][f"{float(r):g}"] = v
             fr = float(np.mean(feasible(refs, limits))) if limits is not None else 1.0
