@@ -423,7 +423,7 @@ class SimVehicle:
         c = self.rx_codec
         c.buf = bytearray()
         c.buf_index = 0
-        c.expected_length = wire.dialect().HEADER_LEN_V1 + 2
+        c.expected_length = self.d.HEADER_LEN_V1 + 2
         c.have_prefix_error = False
         try:
             msgs = c.parse_buffer(data) or []

@@ -36,6 +36,12 @@ _EST_OK = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
 _STANDARD_MODE = {"POSCTL": 1, "ALTCTL": 4, "AUTO.RTL": 5, "AUTO.MISSION": 6, "AUTO.LAND": 7,
                   "AUTO.TAKEOFF": 8}
 
+# ODOMETRY covariances (upper triangles, 21 values; never mutated) and the magnetic field.
+_POSE_VAR = {0: 1e-4, 6: 1e-4, 11: 1e-4, 15: 1e-5, 18: 1e-5, 20: 1e-5}
+_ODOM_POSE_COV = [_POSE_VAR.get(i, 0.0) for i in range(21)]
+_ODOM_VEL_COV = [4e-4 if i in (0, 6, 11) else 0.0 for i in range(21)]
+_MAG_NED = np.array([0.21, 0.015, 0.43])  # Zurich-like field, gauss
+
 
 def _rodrigues(phi: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(phi))
@@ -167,6 +173,7 @@ class TelemetryBuilder:
         self.reset_counter = 0
         self.ping_seq = 0
         self.home_geo = (cfg.home_lat, cfg.home_lon, cfg.home_alt)
+        self._builders: dict = {}   # message name -> bound m_* method (or None), looked up once
 
     def _boot_ms(self, t: float) -> int:
         return int(t * 1000.0) & 0xFFFFFFFF
@@ -177,7 +184,10 @@ class TelemetryBuilder:
         return float(self.veh.u[0]) * float(self.veh.params["MPC_THR_HOVER"]) / G
 
     def build(self, name: str, t: float):
-        fn = getattr(self, "m_" + name.lower(), None)
+        try:
+            fn = self._builders[name]
+        except KeyError:
+            fn = self._builders[name] = getattr(self, "m_" + name.lower(), None)
         return fn(t) if fn is not None else None
 
     # --- identity / status ---------------------------------------------------------------
@@ -242,9 +252,8 @@ class TelemetryBuilder:
         return self.codec.protocol_version_encode(200, 100, 200, [0] * 8, [0] * 8)
 
     def m_home_position(self, t):
-        h = self.veh.home
-        lat, lon, alt = wire.ned_to_geodetic(wire.enu_to_ned(h), *self.home_geo)
-        hn = wire.enu_to_ned(h)
+        hn = wire.enu_to_ned(self.veh.home)
+        lat, lon, alt = wire.ned_to_geodetic(hn, *self.home_geo)
         return self.codec.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                int(round(alt * 1000)), float(hn[0]), float(hn[1]),
                                                float(hn[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
@@ -271,16 +280,10 @@ class TelemetryBuilder:
         e = self.est
         if not e.valid:
             return None
-        cov = [0.0] * 21
-        for i, var in zip((0, 6, 11, 15, 18, 20), (1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5)):
-            cov[i] = var
-        vcov = [0.0] * 21
-        for i in (0, 6, 11):
-            vcov[i] = 4e-4
         return self.codec.odometry_encode(int(t * 1e6), wire.MAV_FRAME_LOCAL_NED,
                                           wire.MAV_FRAME_LOCAL_NED, *map(float, e.p),
                                           [float(x) for x in e.q], *map(float, e.v),
-                                          *map(float, e.rates), cov, vcov,
+                                          *map(float, e.rates), _ODOM_POSE_COV, _ODOM_VEL_COV,
                                           self.reset_counter & 0xFF, 0, 100)
 
     def _geo(self):
@@ -322,7 +325,7 @@ class TelemetryBuilder:
 
     def m_highres_imu(self, t):
         e = self.est
-        mag = e.R.T @ np.array([0.21, 0.015, 0.43])  # Zurich-like field, gauss, NED -> FRD
+        mag = e.R.T @ _MAG_NED  # NED -> FRD
         alt = float(self.home_geo[2] - e.p[2])
         press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
         return self.codec.highres_imu_encode(int(t * 1e6), *map(float, e.acc_frd), *map(float, e.rates),

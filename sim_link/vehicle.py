@@ -173,6 +173,15 @@ class Vehicle:
     def _text(self, sev: int, text: str) -> None:
         self.texts.append((sev, text))
 
+    def _select_mode(self, t: float, mode: PX4Mode, reason: str) -> bool:
+        """A user's mode selection (GCS or RC): clears a failsafe; False if the mode cannot run."""
+        if not self.mode_can_run(mode, t):
+            return False
+        self.failsafe = None
+        self.user_mode = mode
+        self._set_mode(t, mode, reason)
+        return True
+
     def _set_mode(self, t: float, mode: PX4Mode, reason: str) -> None:
         if mode != self.mode:
             self.transitions.append((t, self.mode.label, mode.label, reason))
@@ -262,11 +271,8 @@ class Vehicle:
         if mode == self.mode and self.failsafe is None:
             self.user_mode = mode
             return Result.ACCEPTED
-        if not self.mode_can_run(mode, t):
+        if not self._select_mode(t, mode, reason):
             return Result.TEMPORARILY_REJECTED
-        self.failsafe = None
-        self.user_mode = mode
-        self._set_mode(t, mode, reason)
         if mode == PX4Mode.AUTO_TAKEOFF:
             self._setup_takeoff(float("nan"))
         return Result.ACCEPTED
@@ -298,12 +304,7 @@ class Vehicle:
     def rc_mode_switch(self, t: float, mode: PX4Mode) -> bool:
         """A pilot's mode switch on the RC (the pilot has a transmitter: RC becomes present)."""
         self.rc_present = True
-        if not self.mode_can_run(mode, t):
-            return False
-        self.failsafe = None
-        self.user_mode = mode
-        self._set_mode(t, mode, "rc")
-        return True
+        return self._select_mode(t, mode, "rc")
 
     def rc_lost(self, t: float) -> None:
         """RC signal lost (only meaningful with RC present): NAV_RCL_ACT."""
