@@ -64,6 +64,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="windows of the long-horizon experiment (default 4; quick 2)")
     parser.add_argument("--unicycle-problems", type=int, default=None,
                         help="unicycle problems for the timing (default 200; quick 8)")
+    parser.add_argument("--limit-weight", type=float, default=None,
+                        help="weight of the vehicle-limit term in the dynamics-aware objective "
+                             "(default the planner's; 0: the paper's objective without limits)")
     parser.add_argument("--skip-unicycle", action="store_true")
     parser.add_argument("--skip-replan", action="store_true")
 
@@ -154,8 +157,21 @@ def _solve_batch(windows, x0s, cfg, penalty, system, policy):
     return refs, out, wall
 
 
+def _config(pname: str, params, solver: str, maxiter: int, limit_weight: Optional[float], **kw):
+    """The evaluation's DynamicsAwareConfig: the vehicle's limits in the objective, as a mission
+    plans (groundstation.trust_cmd.vehicle_limits; ``limit_weight`` 0 drops them)."""
+    from groundstation.trust_cmd import vehicle_limits
+    from planner import dynamics_aware as da
+    from planner.solvers import SolverConfig
+
+    cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter),
+                                 limits=vehicle_limits(pname, params), **kw)
+    return cfg if limit_weight is None else dataclasses.replace(cfg, limit_weight=float(limit_weight))
+
+
 def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float, maxiter: int,
-                    solver: str, checkpoints: Optional[str], allow_missing: bool, log) -> dict:
+                    solver: str, checkpoints: Optional[str], allow_missing: bool, log,
+                    limit_weight: Optional[float] = None) -> dict:
     """Every planner at every rho on the held-out sets for one policy; per-trajectory arrays."""
     import jax
     import jax.numpy as jnp
@@ -171,12 +187,15 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
         raise ValueError(f"evaluation seed {seed} is the checkpoint's training/test seed: choose another")
     if penalty is not None and set_seed == dict(penalty.meta.trust_selection).get("seed"):
         raise ValueError(f"evaluation seed {seed} selected the checkpoint's trust radius: choose another")
-    base_cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter))
+    base_cfg = _config(pname, params, solver, maxiter, limit_weight)
     amps, waypoints, wlist, x0s, widx = _draw_sets(system, set_seed, sets, base_cfg)
     dt, N = 0.01, 300
     mj, pl = _baseline_refs(waypoints, dt, N)
     per = {"min_jerk": _scores(system, policy, x0s, mj, waypoints, widx),
            "polynomial": _scores(system, policy, x0s, pl, waypoints, widx)}
+    within = lambda refs: np.asarray(feasible(refs, base_cfg.limits), float)
+    per["min_jerk"]["within_limits"] = within(mj)
+    per["polynomial"]["within_limits"] = within(pl)
     out = {"penalty_checkpoint": stem if penalty is not None else None, "sets": sets,
            "seed": set_seed, "rho": {},
            "learned": penalty is not None,
@@ -187,6 +206,8 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
                obj: da.trust_radius_for(dataclasses.replace(base_cfg, objective=obj), penalty.meta)
                for obj in ("tracking", "flown_path")},
            "trust_selection": None if penalty is None else dict(penalty.meta.trust_selection),
+           "limit_term": {"weight": float(base_cfg.limit_weight), "margin": float(base_cfg.limit_margin),
+                          "limits": _limits_doc(base_cfg.limits)},
            "amplitudes": amps.tolist(),
            "example": {"min_jerk": mj[0, :, :3].tolist(), "polynomial": pl[0, :, :3].tolist()}}
     flown_idx = da.learned_flown_indices(penalty) if penalty is not None else None
@@ -204,6 +225,7 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
                                       trust_radius=base_cfg.trust_radius if kind == "learned" else math.inf)
             fi = flown_idx if objective == "flown_path" else None
             refs, sol, wall, sc = _plan_and_score(wlist, cfg, fi, x0s, penalty, system, policy, waypoints, widx)
+            sc["within_limits"] = within(refs)
             sc["iterations"] = np.asarray(sol.iterations, float)
             sc["converged"] = np.asarray(sol.converged, float)
             if kind == "learned":
@@ -232,6 +254,29 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
     return out
 
 
+def feasible(refs, limits) -> np.ndarray:
+    """(B,) bool: every sample of each reference (B, N+1, 14) within ``limits`` (no geofence;
+    all True without limits)."""
+    from planner.feasibility import within_limits
+    refs = np.asarray(refs, np.float64)
+    if limits is None:
+        return np.ones(refs.shape[0], bool)
+    return np.asarray([within_limits(r, limits) for r in refs])
+
+
+def _limits_doc(limits) -> dict:
+    """The limits for reading (deg for angles), finite ones only."""
+    if limits is None:
+        return {}
+    deg = {"max_tilt", "max_body_rate", "max_yaw_rate"}
+    out = {}
+    for f in dataclasses.fields(limits):
+        v = getattr(limits, f.name)
+        if isinstance(v, float) and math.isfinite(v) and not (f.name == "thrust_min" and v <= 0):
+            out[f.name + ("_deg" if f.name in deg else "")] = round(math.degrees(v) if f.name in deg else v, 4)
+    return out
+
+
 def _summary(per_traj: dict) -> dict:
     """Means over the sets (RMS figures: root of the mean square)."""
     s = {}
@@ -241,6 +286,8 @@ def _summary(per_traj: dict) -> dict:
             row[m] = float(np.sqrt(np.mean(np.square(d[m]))))
         if "in_domain" in d:
             row["in_domain_fraction"] = float(np.mean(d["in_domain"]))
+        if "within_limits" in d:
+            row["within_limits_fraction"] = float(np.mean(d["within_limits"]))
         if "iterations" in d:
             row["iterations_mean"] = float(np.mean(d["iterations"]))
             row["converged_fraction"] = float(np.mean(d["converged"]))
@@ -253,7 +300,8 @@ def _summary(per_traj: dict) -> dict:
 # --------------------------------------------------------------------------------------------
 
 def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter: int, solver: str,
-                      checkpoints: Optional[str], allow_missing: bool, log) -> dict:
+                      checkpoints: Optional[str], allow_missing: bool, log,
+                      limit_weight: Optional[float] = None) -> dict:
     """A mission of ``windows`` Lissajous windows: minimum jerk (anchored windows, which chain into
     the minimum-jerk spline through every waypoint) vs dynamics-aware replanning (learned penalty
     if available, else the exact bound); the closed loop flies the whole spliced reference with
@@ -274,7 +322,7 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     amps = liss.sample_amplitudes(key, windows)
     wins = liss.lissajous_windows(amps)
     kind = "learned" if penalty is not None else "exact"
-    cfg = da.DynamicsAwareConfig(penalty=kind, rho=rho, solver=SolverConfig(name=solver, maxiter=maxiter))
+    cfg = _config(pname, params, solver, maxiter, limit_weight, penalty=kind, rho=rho)
     x0 = system.hover_state()
     out = {"seed": seed + 100 + (0 if name == "se3" else 1), "windows": windows, "penalty": kind,
            "amplitudes": np.asarray(amps).tolist()}
@@ -653,8 +701,14 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
         else:
             L.append("No learned penalty checkpoint was available: the learned planners are missing "
                      "from this run and the targets are checked on the exact bound.")
-        L += ["", "| rho | planner | J | g_true | E | U | ref. waypoint RMS [cm] | flown waypoint RMS [cm] | iters | in domain |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+        lt = q.get("limit_term") or {}
+        if lt:
+            L.append(f"Vehicle limits in the objective (dynamics-aware, exact bound and flown-path planners "
+                     f"alike): weight {lt['weight']:g}, margin {lt['margin']:g}, limits {lt['limits']}. "
+                     "'within limits' is the share of plans whose every sample respects every limit "
+                     "(planner.feasibility.within_limits, the full limits, no margin).")
+        L += ["", "| rho | planner | J | g_true | E | U | ref. waypoint RMS [cm] | flown waypoint RMS [cm] | within limits | iters | in domain |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for rho, s in sorted(q["summary"].items(), key=lambda kv: float(kv[0])):
             for planner in PLANNERS + EXTRA_PLANNERS:
                 if planner not in s:
@@ -662,8 +716,9 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
                 r = s[planner]
                 it = f"{r['iterations_mean']:.0f}" if "iterations_mean" in r else "-"
                 dom = f"{100 * r['in_domain_fraction']:.0f} %" if "in_domain_fraction" in r else "-"
+                wl = f"{100 * r['within_limits_fraction']:.0f} %" if "within_limits_fraction" in r else "-"
                 L.append(f"| {float(rho):g} | {planner} | {r['J']:.4g} | {r['g_true']:.4g} | {r['E']:.4g} | "
-                         f"{r['U']:.4g} | {100 * r['waypoint_rms_m']:.2f} | {100 * r['flown_waypoint_rms_m']:.2f} | {it} | {dom} |")
+                         f"{r['U']:.4g} | {100 * r['waypoint_rms_m']:.2f} | {100 * r['flown_waypoint_rms_m']:.2f} | {wl} | {it} | {dom} |")
         L += ["", "Median per-trajectory ratio of g_true (dynamics-aware or exact bound / baseline):", "",
               "| rho | " + " | ".join(q["ratio_columns"]) + " |", "|---" * (len(q["ratio_columns"]) + 1) + "|"]
         for rho, row in sorted(q["ratios"].items(), key=lambda kv: float(kv[0])):
@@ -748,6 +803,8 @@ def run_evaluate(args) -> int:
             raise ValueError(f"--policies: unknown {bad}; choose from {', '.join(POLICIES)}")
         if sets < 1 or args.maxiter < 1:
             raise ValueError("--sets and --maxiter must be >= 1")
+        if args.limit_weight is not None and not args.limit_weight >= 0:
+            raise ValueError(f"--limit-weight must be >= 0, got {args.limit_weight}")
         default_rho = float(args.default_rho)
         if default_rho not in rhos:
             rhos = tuple(sorted(rhos + (default_rho,)))
@@ -766,7 +823,8 @@ def run_evaluate(args) -> int:
             log(f"quadrotor {name}: {sets} sets, rhos {', '.join(f'{r:g}' for r in rhos)}")
             q = evaluate_policy(name, sets=sets, seed=args.seed, rhos=rhos, default_rho=default_rho,
                                 maxiter=args.maxiter, solver=args.solver, checkpoints=args.checkpoints,
-                                allow_missing=args.allow_missing_penalty, log=log)
+                                allow_missing=args.allow_missing_penalty, log=log,
+                                limit_weight=args.limit_weight)
             q["summary"] = {r: _summary(v["per_trajectory"]) for r, v in q["rho"].items()}
             cols, ratios = [], {}
             for r, v in q["rho"].items():
@@ -791,7 +849,8 @@ def run_evaluate(args) -> int:
                 replans[name] = replan_experiment(name, windows=n_replan, seed=args.seed, rho=default_rho,
                                                   maxiter=args.maxiter, solver=args.solver,
                                                   checkpoints=args.checkpoints,
-                                                  allow_missing=args.allow_missing_penalty, log=log)
+                                                  allow_missing=args.allow_missing_penalty, log=log,
+                                                  limit_weight=args.limit_weight)
                 replan_seeds[name] = replans[name]["seed"]
         uni = None
         if not args.skip_unicycle:
@@ -819,6 +878,7 @@ def run_evaluate(args) -> int:
     (out_dir / "quadrotor.json").write_text(json.dumps(qjson, indent=1) + "\n")
     (out_dir / "evaluation_full.json").write_text(json.dumps(_strip(doc)) + "\n")
     argv = " ".join(getattr(args, "argv", None) or sys.argv[1:])
+    argv = argv[len("evaluate"):].strip() if argv.split(" ")[0] == "evaluate" else argv  # via the CLI
     line = f"groundstation evaluate {argv}".strip() if argv else "groundstation evaluate"
     (out_dir / "README.md").write_text(_readme(doc, figs, line))
     (out_dir / "evaluation_partial.json").unlink(missing_ok=True)  # superseded by the final files

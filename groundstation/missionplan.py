@@ -311,7 +311,10 @@ def _make_setup(mission: Mission) -> DynamicsAwareSetup:
 
     system, policy, q = mission_system_policy(mission)
     penalty = load_mission_penalty(mission, policy, q)
-    config = DynamicsAwareConfig(rho=float(mission.penalty.rho), dt=float(mission.trajectory.dt_s))
+    # the mission's limits enter the objective (a smooth term) so that the shaped windows stay
+    # flyable; the feasibility check of the whole plan still decides before flight
+    config = DynamicsAwareConfig(rho=float(mission.penalty.rho), dt=float(mission.trajectory.dt_s),
+                                 limits=mission_limits(mission))
     return DynamicsAwareSetup(config=config, penalty=penalty, system=system, policy=policy,
                               vehicle=q, checkpoint=mission_penalty_path(mission))
 
@@ -327,7 +330,8 @@ def dynamics_aware_setup(mission: Mission) -> DynamicsAwareSetup:
     except OSError:
         return _make_setup(mission)     # missing: load_mission_penalty says which file
     key = (str(path.resolve()), stamp, mission.vehicle, float(mission.penalty.rho),
-           int(mission.trajectory.window_steps), float(mission.trajectory.dt_s))
+           int(mission.trajectory.window_steps), float(mission.trajectory.dt_s), mission.limits,
+           mission.geofence, float(mission.frame.takeoff_height_m))
     with _SETUPS_LOCK:
         if key not in _SETUPS:
             _SETUPS[key] = _make_setup(mission)

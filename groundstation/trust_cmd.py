@@ -33,6 +33,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 EXIT_OK, EXIT_USAGE, EXIT_NO_GAIN, EXIT_FILE = 0, 2, 4, 8
 DEFAULT_SEED = 20261113  # differs from the evaluation's (20261213) and the datasets' seeds
@@ -52,6 +53,8 @@ def add_trust_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="fraction of validation plans that must pass the vehicle's limits (default all)")
     parser.add_argument("--report", type=Path, default=None,
                         help="JSON report (default results/penalty/trust_{checkpoint name}.json)")
+    parser.add_argument("--limit-weight", type=float, default=None,
+                        help="weight of the vehicle-limit term in the objective (default the planner's; 0: none)")
     parser.add_argument("--dry-run", action="store_true", help="measure and report, do not write")
     return parser
 
@@ -66,29 +69,26 @@ def vehicle_limits(policy_name: str, params):
     return lim
 
 
-def feasible(refs, limits) -> "np.ndarray":
-    """(B,) bool: every sample of each reference (B, N+1, 14) inside ``limits`` (no geofence)."""
-    import numpy as np
-    from planner.feasibility import within_limits
-    return np.asarray([within_limits(r, limits) for r in np.asarray(refs, np.float64)])
-
-
 def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, maxiter: int,
-           limits=None, min_feasible: float = 1.0, log=print) -> dict:
+           limits=None, min_feasible: float = 1.0, limit_weight: Optional[float] = None,
+           log=print) -> dict:
     """Measure every radius for both objectives; returns the figures and the selection."""
     import numpy as np
     from groundstation import evaluate_cmd as ev
     from planner import dynamics_aware as da
     from planner.solvers import SolverConfig
 
-    base = da.DynamicsAwareConfig(rho=float(rho), solver=SolverConfig(maxiter=int(maxiter)))
+    # the plans are solved with the vehicle's limits in the objective, as a mission solves them
+    base = da.DynamicsAwareConfig(rho=float(rho), solver=SolverConfig(maxiter=int(maxiter)), limits=limits)
+    if limit_weight is not None:
+        base = dataclasses.replace(base, limit_weight=float(limit_weight))
     _, waypoints, wlist, x0s, widx = ev._draw_sets(system, seed, sets, base)
     mj, _ = ev._baseline_refs(waypoints, base.dt, 300)
     sc = ev._scores(system, policy, x0s, mj, waypoints, widx)
     rms = lambda a: float(np.sqrt(np.mean(np.square(a))))
     figures = {"tracking": {"min_jerk": float(np.mean(rho * sc["E"] + sc["U"]))},
                "flown_path": {"min_jerk": rms(sc["flown_waypoint_rms_m"])}}
-    ok_mj = float(np.mean(feasible(mj, limits))) if limits is not None else 1.0
+    ok_mj = float(np.mean(ev.feasible(mj, limits)))
     feas = {"tracking": {"min_jerk": ok_mj}, "flown_path": {"min_jerk": ok_mj}}
     fi = da.learned_flown_indices(penalty)
     for objective in ("tracking", "flown_path"):
@@ -99,7 +99,7 @@ def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, 
                                                x0s, penalty, system, policy, waypoints, widx)
             v = float(np.mean(rho * s["E"] + s["U"])) if objective == "tracking" else rms(s["flown_waypoint_rms_m"])
             figures[objective][f"{float(r):g}"] = v
-            fr = float(np.mean(feasible(refs, limits))) if limits is not None else 1.0
+            fr = float(np.mean(ev.feasible(refs, limits)))
             feas[objective][f"{float(r):g}"] = fr
             log(f"  {objective:10s} R={float(r):<5g} {v:.5g} ({v / figures[objective]['min_jerk']:.3f} x minimum "
                 f"jerk), {100 * fr:.0f} % of plans within the limits ({time.perf_counter() - t0:.1f} s)")
@@ -111,7 +111,8 @@ def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, 
         chosen[objective] = float(best) if best is not None and f[best] < f["min_jerk"] else None
     return {"figures": figures, "feasible_fraction": feas, "chosen": chosen, "sets": int(sets), "seed": int(seed),
             "rho": float(rho), "maxiter": int(maxiter), "radii": [float(r) for r in radii],
-            "min_feasible": float(min_feasible)}
+            "min_feasible": float(min_feasible), "limit_weight": float(base.limit_weight) if limits else 0.0,
+            "limit_margin": float(base.limit_margin)}
 
 
 def run_trust(args) -> int:
@@ -119,8 +120,10 @@ def run_trust(args) -> int:
     from groundstation import penalty_io as pio
     from planner import dataset as dsm
     if (args.sets < 2 or not args.radii or any(not r > 0 for r in args.radii) or not args.rho > 0
-            or not 0.0 <= args.min_feasible <= 1.0):
-        print("groundstation trust: need --sets >= 2, radii > 0, rho > 0 and min-feasible in [0, 1]",
+            or not 0.0 <= args.min_feasible <= 1.0
+            or (args.limit_weight is not None and not args.limit_weight >= 0)):
+        print("groundstation trust: need --sets >= 2, radii > 0, rho > 0, min-feasible in [0, 1] "
+              "and limit-weight >= 0",
               file=sys.stderr)
         return EXIT_USAGE
     pname, vname = ev.POLICIES[args.policy]
@@ -139,7 +142,8 @@ def run_trust(args) -> int:
         return EXIT_USAGE
     print(f"trust radius of {stem} ({args.sets} sets, seed {args.seed}, rho {args.rho:g})")
     res = select(penalty, system, policy, sets=args.sets, seed=args.seed, rho=args.rho, radii=args.radii,
-                 maxiter=args.maxiter, limits=vehicle_limits(pname, params), min_feasible=args.min_feasible)
+                 maxiter=args.maxiter, limits=vehicle_limits(pname, params), min_feasible=args.min_feasible,
+                 limit_weight=args.limit_weight)
     report = args.report or pio.CHECKPOINT_DIR.parent.parent / "results" / "penalty" / f"trust_{Path(stem).name}.json"
     try:
         report.parent.mkdir(parents=True, exist_ok=True)
@@ -157,6 +161,7 @@ def run_trust(args) -> int:
     sel = tuple((f"{o}_{k}", v) for o, f in res["figures"].items() for k, v in f.items())
     sel += tuple((f"{o}_feasible_{k}", v) for o, f in res["feasible_fraction"].items() for k, v in f.items())
     sel += (("maxiter", res["maxiter"]), ("min_feasible", res["min_feasible"]), ("rho", res["rho"]),
+            ("limit_weight", res["limit_weight"]), ("limit_margin", res["limit_margin"]),
             ("seed", res["seed"]), ("sets", res["sets"]))
     meta = dataclasses.replace(penalty.meta, trust_radius=res["chosen"]["tracking"],
                                flown_trust_radius=res["chosen"]["flown_path"],

@@ -126,6 +126,13 @@ class DynamicsAwareConfig:
         (``PenaltyMeta.trust_radius`` / ``flown_trust_radius``, groundstation.trust_cmd), else
         DEFAULT_TRUST_RADIUS for a learned penalty and none (inf) for the exact one; a number
         overrides; inf switches it off.
+    limits: a planner.feasibility.VehicleLimits, or None (the paper: no limits in the objective).
+        Given, the objective gains ``limit_weight`` * L(r) (planner.objectives.limit_excess: the
+        squared relative excess of every checked quantity over ``limit_margin`` times its limit,
+        and of the geofence), so that the shaped reference stays flyable; the feasibility check
+        still decides. Measured on the PX4 checkpoint without it: at R = 5 the true g fell to 0.43
+        of minimum jerk's on validation sets, but only 12 % of the plans kept PX4's 220 deg/s body
+        rate (minimum jerk: 54 %).
     dt: sample period of r_{0:N}, s.
     solver: planner.solvers.SolverConfig.
     """
@@ -142,6 +149,9 @@ class DynamicsAwareConfig:
     flown_stride: int = 15
     hold_end: bool = True
     trust_radius: Optional[float] = None
+    limits: Optional[Any] = None
+    limit_weight: float = 10.0
+    limit_margin: float = 0.95
     dt: float = DT
     solver: SolverConfig = SolverConfig()
 
@@ -167,6 +177,10 @@ class DynamicsAwareConfig:
                 f"order {self.order} is too low for rest ends and C^{self.continuity} (need >= 5)")
         if self.trust_radius is not None and not self.trust_radius > 0:
             raise DynamicsAwareError(f"trust_radius must be > 0 (inf: none), got {self.trust_radius}")
+        if not self.limit_weight >= 0:
+            raise DynamicsAwareError(f"limit_weight must be >= 0, got {self.limit_weight}")
+        if not 0 < self.limit_margin <= 1:
+            raise DynamicsAwareError(f"limit_margin must be in (0, 1], got {self.limit_margin}")
         if self.flown_stride < 1:
             raise DynamicsAwareError(f"flown_stride must be >= 1, got {self.flown_stride}")
         if not self.dt > 0:
@@ -438,12 +452,14 @@ class ObjectiveTerms(NamedTuple):
     """The objective's parts at one point: waypoint = sum |r_tau - w_tau|^2 (m^2 + rad^2);
     penalty = g (tracking) or J_flown (flown path), learned or exact as configured;
     jerk = S(c); total = the minimised objective in its own units (waypoint term only when soft,
-    weighted) + penalty, without the smoothness term."""
+    weighted) + penalty, without the smoothness and limit terms; limits = L(r), the limit term
+    before its weight (0 when the configuration has no limits)."""
 
     waypoint: jax.Array
     penalty: jax.Array
     jerk: jax.Array
     total: jax.Array
+    limits: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,6 +472,8 @@ class _Static:
     soft_weight: float  # 0: waypoints not in the objective (hard, or flown path)
     n_steps: int
     trust_radius: float = math.inf
+    limits: Optional[obj.LimitBounds] = None
+    limit_weight: float = 0.0
 
 
 def _terms(st: _Static, params, z, data: WindowData, x0) -> ObjectiveTerms:
@@ -467,7 +485,9 @@ def _terms(st: _Static, params, z, data: WindowData, x0) -> ObjectiveTerms:
     else:
         pen = obj.flown_objective(st.term, params, x0, r, data.p_int, st.n_steps)
     total = st.soft_weight * wp + pen
-    return ObjectiveTerms(waypoint=wp, penalty=pen, jerk=obj.jerk_energy(data.Q, c), total=total)
+    lim = obj.limit_excess(r, st.limits) if st.limits is not None else jnp.zeros((), r.dtype)
+    return ObjectiveTerms(waypoint=wp, penalty=pen, jerk=obj.jerk_energy(data.Q, c), total=total,
+                          limits=lim)
 
 
 class SolveOutput(NamedTuple):
@@ -489,7 +509,8 @@ def _solve_one(st: _Static, params, data: WindowData, x0) -> SolveOutput:
 
     def fun(xi):
         t = _terms(st, params, xi, data, x0)
-        return t.total / f0 + st.smoothness * t.jerk / j0
+        # the limit term is relative already (excess / limit): it is not divided by f0
+        return t.total / f0 + st.smoothness * t.jerk / j0 + st.limit_weight * t.limits
 
     res = minimise(fun, xi0, st.solver)
     after = _terms(st, params, res.x, data, x0)
@@ -564,9 +585,13 @@ def trust_radius_for(config: DynamicsAwareConfig, meta=None) -> float:
 
 def static_for(config: DynamicsAwareConfig, term, n_steps: int) -> _Static:
     soft = config.waypoint_weight if (config.objective == "tracking" and config.waypoints == "soft") else 0.0
+    bounds = None
+    if config.limits is not None and config.limit_weight > 0:
+        bounds = obj.LimitBounds.from_limits(config.limits, config.limit_margin)
     return _Static(term=term, solver=config.solver, smoothness=float(config.smoothness),
                    soft_weight=float(soft), n_steps=int(n_steps),
-                   trust_radius=trust_radius_for(config, getattr(term, "meta", None)))
+                   trust_radius=trust_radius_for(config, getattr(term, "meta", None)),
+                   limits=bounds, limit_weight=float(config.limit_weight) if bounds else 0.0)
 
 
 class Solution(NamedTuple):

@@ -187,3 +187,107 @@ def true_costs(system, policy, x0, ref, rho, weights: CostWeights = CostWeights(
 def reference_positions(ref):
     """p_ref (N+1, 3) of a reference window (planner.reference layout)."""
     return refmod.pos(ref)
+
+
+# --------------------------------------------------------------------------------------------
+# The vehicle's limits as a smooth term (beyond the paper)
+# --------------------------------------------------------------------------------------------
+
+#: Geofence excess (m) that costs as much as exceeding a rate limit by 100 %.
+FENCE_SCALE_M = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class LimitBounds:
+    """The bounds the limit term keeps a reference under (hashable: static in the compiled
+    solve), from a planner.feasibility.VehicleLimits shrunk by ``margin`` (< 1 aims under the
+    limit, so that a plan the check samples more finely, or float32 rounding, does not land on
+    it). inf (or thrust_min <= 0) switches a bound off. Units as VehicleLimits; ``cos_tilt`` is
+    cos(margin * max_tilt); ``fence`` is () or ("cylinder", R, z_min, z_max) or
+    ("box", x_min, x_max, y_min, y_max, z_min, z_max) in plan coordinates, moved inwards by
+    ``fence_inset_m``."""
+
+    speed_xy: float
+    speed_up: float
+    speed_down: float
+    accel: float
+    thrust_max: float
+    thrust_min: float
+    cos_tilt: float
+    body_rate: float
+    yaw_rate: float
+    fence: tuple = ()
+
+    @classmethod
+    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: float = 0.05) -> "LimitBounds":
+        import math
+        from planner.feasibility import GRAVITY
+
+        if not 0 < margin <= 1:
+            raise ValueError(f"limit margin must be in (0, 1], got {margin}")
+        m = lambda v: float(v) * margin
+        fence = ()
+        gf = limits.geofence
+        if gf is not None:
+            z = (gf.z_min + fence_inset_m, gf.z_max - fence_inset_m)
+            if gf.shape == "cylinder":
+                fence = ("cylinder", float(gf.max_radius) - fence_inset_m) + z
+            else:
+                fence = ("box", gf.x_min + fence_inset_m, gf.x_max - fence_inset_m,
+                         gf.y_min + fence_inset_m, gf.y_max - fence_inset_m) + z
+        t_min = float(limits.thrust_min)
+        return cls(speed_xy=m(limits.max_speed_xy), speed_up=m(limits.max_speed_up),
+                   speed_down=m(limits.max_speed_down), accel=m(limits.max_accel),
+                   thrust_max=GRAVITY + margin * (float(limits.thrust_max) - GRAVITY),
+                   thrust_min=t_min + (1 - margin) * (GRAVITY - t_min) if t_min > 0 else 0.0,
+                   cos_tilt=math.cos(margin * float(limits.max_tilt)),
+                   body_rate=m(limits.max_body_rate), yaw_rate=m(limits.max_yaw_rate), fence=fence)
+
+
+def _safe_norm(x, axis=-1):
+    return jnp.sqrt(jnp.sum(x * x, axis=axis) + 1e-9)
+
+
+def limit_excess(ref: jax.Array, b: LimitBounds) -> jax.Array:
+    """L(r) = sum over the samples and the limits of relu(q / q_max - 1)^2: the relative excess of
+    every quantity planner.feasibility checks (speeds, |a|, thrust c = |a + g e3| both ways, tilt,
+    roll/pitch body rate |j_perp| / c, yaw rate) by differential flatness, plus the geofence excess
+    in units of FENCE_SCALE_M. Zero inside the bounds, smooth (C^1) across them."""
+    import math
+    from planner.feasibility import GRAVITY
+
+    v, a, j, yaw_rate = ref[:, 3:6], ref[:, 6:9], ref[:, 9:12], ref[:, 13]
+    f = a + jnp.array([0.0, 0.0, GRAVITY], ref.dtype)
+    c = _safe_norm(f)
+    n = f / c[:, None]
+    j_perp = j - jnp.sum(j * n, axis=-1, keepdims=True) * n
+    rel = []
+
+    def over(q, bound):
+        if math.isfinite(bound):
+            rel.append(jax.nn.relu(q / bound - 1.0))
+
+    over(_safe_norm(v[:, :2]), b.speed_xy)
+    over(jax.nn.relu(v[:, 2]), b.speed_up)
+    over(jax.nn.relu(-v[:, 2]), b.speed_down)
+    over(_safe_norm(a), b.accel)
+    over(c, b.thrust_max)
+    if b.thrust_min > 0:
+        rel.append(jax.nn.relu(1.0 - c / b.thrust_min))
+    if b.cos_tilt > 0:  # 1 - cos(tilt) is monotone in the tilt and smooth at zero tilt
+        rel.append(jax.nn.relu((1.0 - n[:, 2]) / (1.0 - b.cos_tilt) - 1.0))
+    over(_safe_norm(j_perp) / c, b.body_rate)
+    over(jnp.abs(yaw_rate), b.yaw_rate)
+    p = ref[:, 0:3]
+    if b.fence:
+        if b.fence[0] == "cylinder":
+            _, radius, z_min, z_max = b.fence
+            out = [_safe_norm(p[:, :2]) - radius]
+        else:
+            _, x0, x1, y0, y1, z_min, z_max = b.fence
+            out = [x0 - p[:, 0], p[:, 0] - x1, y0 - p[:, 1], p[:, 1] - y1]
+        out += [z_min - p[:, 2], p[:, 2] - z_max]
+        rel += [jax.nn.relu(e) / FENCE_SCALE_M for e in out]
+    if not rel:
+        return jnp.zeros((), ref.dtype)
+    return sum(jnp.sum(e * e) for e in rel)

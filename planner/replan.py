@@ -245,7 +245,7 @@ class Replanner:
         window = self._build(req)
         c64 = window.c_p64
         p = da._to_poly(window, c64, self.config.order)
-        zero = da.ObjectiveTerms(*(float("nan"),) * 4)
+        zero = da.ObjectiveTerms(*(float("nan"),) * len(da.ObjectiveTerms._fields))
         return da.Solution(poly=p, ref=da.host_reference(window, c64), before=zero, after=zero,
                            iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
                            waypoint_rms_m=da._waypoint_rms64(window, c64), window=window)
