@@ -4,16 +4,17 @@ the hummingbird, rho = 10), warm and cold, and the other solvers in the same run
     .venv/bin/python bench/plan.py [--quick]
 
 Measures (the last line of output is one JSON object with these keys):
-- warm_median_ms, warm_p95_ms: the default solver (optax L-BFGS, hard waypoints, <= 50
-  iterations) on held-out Lissajous windows, compiled once beforehand;
+- warm_median_ms, warm_p95_ms: the default solver (optax L-BFGS, hard waypoints, the default
+  iteration cap, the vehicle's limits in the objective: a window as a mission solves it) on
+  held-out Lissajous windows, compiled once beforehand;
 - cold_s: the first solve in a fresh process with an empty persistent compilation cache
   (compilation included; imports_s reported separately); cached_cold_s: the same in a second
   fresh process that finds the program in the persistent cache (planner.compile_cache);
 - min_jerk_median_ms: planner.plan.plan_min_jerk of one window (host float64, warm);
 - ilqr_median_ms: the unicycle iLQR of planner.unicycle.easy_reference (warm);
-- lbfgsb_median_ms / lbfgsb_objective vs default_objective: the paper's jaxopt L-BFGS-B on the
-  same windows (same iteration cap), and the objective each reaches (normalised to 1 at the
-  minimum-jerk warm start);
+- lbfgs_* and lbfgsb_* (median_ms, p95_ms, objective): optax L-BFGS and the paper's jaxopt
+  L-BFGS-B on the same windows (same iteration cap), and the mean objective each reaches
+  (normalised to 1 at the minimum-jerk warm start); default_solver names the default;
 - exact_warm_median_ms: the exact-bound solve (rollout gradient) for comparison.
 The penalty is the shipped checkpoint if present; otherwise a network of the shipped
 architecture fitted for a few steps in this run (timing only: "penalty" says which).
@@ -50,6 +51,18 @@ def _penalty(log):
     return out.penalty, "fitted-in-bench (untrained quality, shipped architecture)"
 
 
+def _config(solver=None):
+    """The window's configuration as a mission plans it (groundstation.missionplan): default
+    solver and iteration cap, the vehicle's limits in the objective."""
+    from planner import dynamics_aware as da
+    from planner.feasibility import VehicleLimits
+    from planner.params import HUMMINGBIRD
+    from planner.solvers import SolverConfig
+    cfg = da.DynamicsAwareConfig(limits=VehicleLimits.from_quad_params(HUMMINGBIRD))
+    return cfg if solver is None else da.dataclasses.replace(
+        cfg, solver=SolverConfig(name=solver, maxiter=cfg.solver.maxiter))
+
+
 def _windows(n, seed=123):
     import jax
     from planner import lissajous as liss
@@ -71,7 +84,7 @@ def child(mode: str, penalty_stem: str) -> None:
     compile_cache.enable()
     penalty = pio.load_penalty(penalty_stem)
     w = _windows(1)[0]
-    cfg = da.DynamicsAwareConfig()
+    cfg = _config()
     t1 = time.perf_counter()
     win = da.build_window(w, cfg)
     sol = da.solve_window(win, hover_state(HUMMINGBIRD), cfg, penalty=penalty)
@@ -105,7 +118,8 @@ def main(argv=None) -> int:
 
     reps = 8 if args.quick else 30
     penalty, source = _penalty(log)
-    result = {"penalty": source, "N": 300, "waypoints": 5, "rho": 10.0, "maxiter": 50}
+    result = {"penalty": source, "N": 300, "waypoints": 5, "rho": 10.0, "maxiter": _config().solver.maxiter,
+              "default_solver": _config().solver.name}
     # cold and cached-cold in fresh processes sharing a fresh cache folder
     with tempfile.TemporaryDirectory() as tmp:
         stem = Path(tmp) / "penalty"
@@ -122,7 +136,7 @@ def main(argv=None) -> int:
     compile_cache.enable()
     x0 = hover_state(HUMMINGBIRD)
     windows = _windows(reps)
-    wins = [da.build_window(w, da.DynamicsAwareConfig()) for w in windows]
+    wins = [da.build_window(w, _config()) for w in windows]
 
     def timed(cfg, **kw):
         da.solve_window(wins[0], x0, cfg, **kw)  # compile
@@ -133,14 +147,17 @@ def main(argv=None) -> int:
             objs.append(s.after.total / max(s.before.total, 1e-12))
         return np.asarray(ts), float(np.mean(objs))
 
-    ts, obj_default = timed(da.DynamicsAwareConfig(), penalty=penalty)
+    by_solver = {}
+    for name in ("lbfgs", "lbfgsb"):  # optax L-BFGS and the paper's jaxopt L-BFGS-B, same windows
+        ts_s, obj_s = timed(_config(name), penalty=penalty)
+        by_solver[name] = ts_s
+        result[f"{name}_median_ms"] = float(np.median(ts_s))
+        result[f"{name}_p95_ms"] = float(np.percentile(ts_s, 95))
+        result[f"{name}_objective"] = obj_s
+    ts = by_solver[_config().solver.name]
     result["warm_median_ms"] = float(np.median(ts))
     result["warm_p95_ms"] = float(np.percentile(ts, 95))
-    result["default_objective"] = obj_default
-    ts_b, obj_b = timed(da.DynamicsAwareConfig(solver=SolverConfig(name="lbfgsb", maxiter=50)), penalty=penalty)
-    result["lbfgsb_median_ms"] = float(np.median(ts_b))
-    result["lbfgsb_p95_ms"] = float(np.percentile(ts_b, 95))
-    result["lbfgsb_objective"] = obj_b
+    result["default_objective"] = result[f"{_config().solver.name}_objective"]
     # minimum jerk (host float64 plan of one window)
     planmod.plan_min_jerk(windows[0])
     tm = []
@@ -169,7 +186,7 @@ def main(argv=None) -> int:
     targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
     result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
     for k in ("warm_median_ms", "warm_p95_ms", "cold_s", "cached_cold_s", "imports_s", "min_jerk_median_ms",
-              "ilqr_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms"):
+              "ilqr_median_ms", "lbfgs_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms"):
         log(f"{k:>22}: {result[k]:.4g}")
     print(json.dumps(result))
     return 0

@@ -42,6 +42,9 @@ POLICIES = {  # name -> (policy, vehicle) as in groundstation.penalty_io's check
 PLANNERS = ("min_jerk", "polynomial", "dynamics_aware", "exact_bound")
 EXTRA_PLANNERS = ("flown_path", "flown_path_exact")
 EXIT_OK, EXIT_USAGE, EXIT_FILE = 0, 2, 8
+#: planner.solvers.SolverConfig().maxiter, what a mission's windows are solved with (a test checks
+#: they agree; the CLI's parsers do not import JAX)
+MISSION_MAXITER = 100
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,7 +61,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of the penalty checkpoints (default planner/checkpoints)")
     parser.add_argument("--allow-missing-penalty", action="store_true",
                         help="evaluate without the learned planners when a checkpoint is missing")
-    parser.add_argument("--maxiter", type=int, default=50, help="optimiser iterations per window")
+    # the iteration cap a mission plans with, so that the figures are those of the windows that fly
+    parser.add_argument("--maxiter", type=int, default=MISSION_MAXITER,
+                        help=f"optimiser iterations per window (default {MISSION_MAXITER}, as missions)")
     parser.add_argument("--solver", default="lbfgs", choices=("lbfgs", "lbfgsb"))
     parser.add_argument("--replan-windows", type=int, default=None,
                         help="windows of the long-horizon experiment (default 4; quick 2)")
@@ -326,17 +331,25 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     x0 = system.hover_state()
     out = {"seed": seed + 100 + (0 if name == "se3" else 1), "windows": windows, "penalty": kind,
            "amplitudes": np.asarray(amps).tolist()}
-    with rp.Replanner(wins, cfg, penalty=penalty, system=system, policy=policy) as planner:
-        xk, times, in_domain = x0, [], []
-        for k in range(planner.n_windows):
-            planner.submit(k, xk)
-            sol = planner.result(k)
-            times.append(sol.solve_time_s)
-            if penalty is not None:  # a mission would refuse a window whose x_0 / reference is outside
-                in_domain.append(bool(penalty.domain_report(xk, jnp.asarray(sol.ref, jnp.float32)).in_domain))
-            if k + 1 < planner.n_windows:
-                xk = rp.predict_state(system, policy, xk, sol.ref)
-        plan_da = planner.plan()
+    # the paper's method (every learned window flown), then the product's (planner.replan's
+    # model check: minimum jerk wherever the model finds the learned window worse)
+    def replanned(screen):
+        with rp.Replanner(wins, cfg, penalty=penalty, system=system, policy=policy, screen=screen) as planner:
+            xk, times, in_domain, kept = x0, [], [], []
+            for k in range(planner.n_windows):
+                planner.submit(k, xk)
+                sol = planner.result(k)
+                times.append(sol.solve_time_s)
+                if penalty is not None:  # a mission would refuse a window whose x_0 / reference is outside
+                    in_domain.append(bool(penalty.domain_report(xk, jnp.asarray(sol.ref, jnp.float32)).in_domain))
+                if sol.screen is not None:
+                    kept.append(bool(sol.screen.accepted))
+                if k + 1 < planner.n_windows:
+                    xk = rp.predict_state(system, policy, xk, sol.ref)
+            return planner.plan(), times, in_domain, kept
+
+    plan_da, times, in_domain, _ = replanned(False)
+    plan_sc, _, _, kept = replanned(True) if penalty is not None else (None, None, None, [])
     # the minimum-jerk chain: anchored windows, each starting where the previous ends
     with rp.Replanner(wins, cfg, penalty=penalty, system=system, policy=policy) as mjp:
         sols = []
@@ -348,7 +361,10 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     ref_da = plan_da.evaluate(t)
     ref_mj = np.concatenate([sols[0].ref] + [s.ref[1:] for s in sols[1:]])
     res = {}
-    for label, ref in (("min_jerk", ref_mj), ("dynamics_aware", ref_da)):
+    runs = [("min_jerk", ref_mj), ("dynamics_aware", ref_da)]
+    if plan_sc is not None:
+        runs.append(("dynamics_aware_checked", plan_sc.evaluate(t)))
+    for label, ref in runs:
         ro = rollout_jit(system, policy, x0, jnp.asarray(ref, jnp.float32))
         E, U = float(ro.E), float(ro.U)
         res[label] = {"E": E, "U": U, "g_true": rho * E + U, "flown": np.asarray(ro.xs.p).tolist(),
@@ -356,6 +372,7 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     out["planners"] = res
     out["solve_time_s"] = times
     out["in_domain"] = in_domain
+    out["model_check_kept"] = kept
     out["window_starts"] = [float(s.t0) for s in plan_da.segments]
     waypoints = liss.concatenate_windows(wins)
     out["waypoints"] = np.asarray(waypoints.p).tolist()
@@ -739,14 +756,22 @@ def _readme(doc: dict, figs: dict, args_line: str) -> str:
               "the minimum-jerk spline through all waypoints; the predicted vehicle state (a rollout "
               "of the planner's model along the previous window) enters only as the penalty's x_0. "
               "The closed loop then flies the whole spliced reference with one continuous controller.", "",
-              "| policy | windows | penalty | windows in the penalty's domain | g_true min_jerk | g_true dynamics_aware | ratio | solve time per window [s] |",
-              "|---|---|---|---|---|---|---|---|"]
+              "`dynamics_aware` flies every learned window (the paper's method); `checked` is what a "
+              "mission flies: planner.replan's model check replaces a learned window by minimum jerk "
+              "(same boundary conditions) when the planner's own closed loop from the predicted x_0 "
+              "finds it worse (objective or limit excess).", "",
+              "| policy | windows | penalty | windows in the penalty's domain | g_true min_jerk | g_true dynamics_aware | ratio | learned windows kept by the check | g_true checked | ratio | solve time per window [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, r in doc["replan"].items():
             a, b = r["planners"]["min_jerk"]["g_true"], r["planners"]["dynamics_aware"]["g_true"]
             dom = r.get("in_domain") or []
             dom_s = f"{sum(dom)} of {len(dom)}" if dom else "-"
+            kept = r.get("model_check_kept") or []
+            chk = r["planners"].get("dynamics_aware_checked")
+            chk_s = (f"{sum(kept)} of {len(kept)} | {chk['g_true']:.4g} | {chk['g_true'] / a:.3f}" if chk
+                     else "- | - | -")
             L.append(f"| {name} | {r['windows']} | {r['penalty']} | {dom_s} | {a:.4g} | {b:.4g} | {b / a:.3f} | "
-                     f"{np.median(r['solve_time_s']):.3f} (first, with compilation, {r['solve_time_s'][0]:.2f}) |")
+                     f"{chk_s} | {np.median(r['solve_time_s']):.3f} (first, with compilation, {r['solve_time_s'][0]:.2f}) |")
         for name in doc["replan"]:
             if f"replan_{name}" in figs:
                 L += ["", f"![replan_{name}](figures/{figs[f'replan_{name}']})"]

@@ -397,7 +397,8 @@ def plan_diagnostics_lines(plan: Plan) -> list[str]:
         pen = "" if o.penalty is None else f", penalty {o.penalty:.4g}"
         out.append(f"{s.name}: {d.method}, {d.iterations} iterations, solve {d.solve_time_s:.3f} s, "
                    f"converged {d.converged}, penalty in domain {dom}, waypoint error "
-                   f"{o.waypoint_error:.3g}{pen}, jerk integral {o.jerk_integral:.3g}")
+                   f"{o.waypoint_error:.3g}{pen}, jerk integral {o.jerk_integral:.3g}"
+                   + (f"; {d.note}" if d.note else ""))
     return out
 
 

@@ -35,9 +35,11 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from groundstation.evaluate_cmd import MISSION_MAXITER
+
 EXIT_OK, EXIT_USAGE, EXIT_NO_GAIN, EXIT_FILE = 0, 2, 4, 8
 DEFAULT_SEED = 20261113  # differs from the evaluation's (20261213) and the datasets' seeds
-DEFAULT_RADII = (0.5, 1.0, 2.0, 5.0)
+DEFAULT_RADII = (0.5, 1.0, 2.0, 5.0, 10.0)
 
 
 def add_trust_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -48,7 +50,9 @@ def add_trust_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the validation draws")
     parser.add_argument("--rho", type=float, default=10.0, help="rho of the tracking objective")
     parser.add_argument("--radii", type=float, nargs="+", default=list(DEFAULT_RADII))
-    parser.add_argument("--maxiter", type=int, default=50)
+    # the iteration cap a mission plans with, so that the figures are those of the windows that fly
+    parser.add_argument("--maxiter", type=int, default=MISSION_MAXITER,
+                        help=f"optimiser iterations per window (default {MISSION_MAXITER}, as missions)")
     parser.add_argument("--min-feasible", type=float, default=1.0,
                         help="fraction of validation plans that must pass the vehicle's limits (default all)")
     parser.add_argument("--report", type=Path, default=None,

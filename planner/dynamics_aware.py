@@ -607,6 +607,26 @@ class Solution(NamedTuple):
     solve_time_s: float
     waypoint_rms_m: float       # reference vs waypoints at the waypoint times
     window: Window
+    screen: Optional["Screen"] = None  # planner.replan's model check, when it ran
+
+
+class Screen(NamedTuple):
+    """A learned window checked against minimum jerk under the same boundary conditions by the
+    planner's own model (``model_objective``: the configured objective's exact value from a
+    closed-loop rollout from x_0) and the limit term: ``accepted`` iff the learned window is no
+    worse on both; otherwise minimum jerk is flown in its place."""
+
+    learned: float
+    min_jerk: float
+    limits_learned: float
+    limits_min_jerk: float
+    accepted: bool
+
+    def describe(self) -> str:
+        verdict = "kept" if self.accepted else "replaced by minimum jerk"
+        return (f"model check: objective {self.learned:.4g} (learned) vs {self.min_jerk:.4g} "
+                f"(minimum jerk), limit excess {self.limits_learned:.3g} vs {self.limits_min_jerk:.3g}: "
+                f"{verdict}")
 
 
 def _to_poly(window: Window, coeffs64: np.ndarray, order: int) -> poly.PiecewisePoly:
@@ -650,6 +670,40 @@ def solve_batch(windows: Window, x0s, config: DynamicsAwareConfig, *, penalty=No
     return jax.block_until_ready(_solve_batch_jit(st, params, windows.data, x0s))
 
 
+@partial(jax.jit, static_argnums=(0, 1))
+def _model_value_jit(term, n_steps: int, params, x0, ref, p_int):
+    if term.kind == "tracking":
+        return term(params, x0, ref)
+    return obj.flown_objective(term, params, x0, ref, p_int, n_steps)
+
+
+def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, system, policy) -> float:
+    """The configured objective's penalty part, exact (closed-loop rollout of the planner's model
+    from x0 along ``ref`` (N+1, 14)): rho E + U for tracking, J_flown for the flown path; plus the
+    soft waypoint term when the waypoints are soft."""
+    exact = dataclasses.replace(config, penalty="exact")
+    term, params = make_term(exact, window, system=system, policy=policy)
+    r = jnp.asarray(ref, jnp.float32)
+    v = float(_model_value_jit(term, int(window.n_steps), params, x0, r, window.data.p_int))
+    if config.objective == "tracking" and config.waypoints == "soft":
+        vals = np.asarray(ref, float)[window.waypoint_idx][:, [0, 1, 2, 12]]
+        v += config.waypoint_weight * float(np.sum((vals - np.asarray(window.data.w_vals, float)) ** 2))
+    return v
+
+
+def limit_value(config: DynamicsAwareConfig, ref) -> float:
+    """L(r) of the configured limits (0 without limits)."""
+    if config.limits is None:
+        return 0.0
+    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin)
+    return float(_limit_jit(b, jnp.asarray(ref, jnp.float32)))
+
+
+@partial(jax.jit, static_argnums=0)
+def _limit_jit(bounds, ref):
+    return obj.limit_excess(ref, bounds)
+
+
 # --------------------------------------------------------------------------------------------
 # Plans: one interface for every method
 # --------------------------------------------------------------------------------------------
@@ -670,17 +724,20 @@ def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: D
     in_domain = None
     if config.penalty == "learned" and penalty is not None and x0 is not None:
         in_domain = bool(penalty.domain_report(x0, jnp.asarray(sol.ref)).in_domain)
+    replaced = sol.screen is not None and not sol.screen.accepted
+    method = "min_jerk" if replaced else "dynamics_aware"
     host = sol.poly
     coef = np.asarray(host.coefficients, np.float64)
     terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
                       penalty=sol.after.penalty)
-    diag = PlanDiagnostics(method="dynamics_aware", iterations=sol.iterations, objective=terms,
+    diag = PlanDiagnostics(method=method, iterations=sol.iterations, objective=terms,
                            solve_time_s=sol.solve_time_s, converged=sol.converged,
-                           penalty_in_domain=in_domain)
+                           penalty_in_domain=in_domain,
+                           note=None if sol.screen is None else sol.screen.describe())
     w_host = poly.Waypoints(t=np.asarray(waypoints.t, float), p=np.asarray(waypoints.p, float),
                             yaw=np.asarray(waypoints.yaw, float))
     return PlanSegment(name=f"mission[{k}]", t0=float(host.breaks[0]), t1=float(host.breaks[-1]),
-                       poly=host, method="dynamics_aware", waypoints=w_host, diagnostics=diag)
+                       poly=host, method=method, waypoints=w_host, diagnostics=diag)
 
 
 def plan_dynamics_aware(windows, x0, config: DynamicsAwareConfig = DynamicsAwareConfig(), *,

@@ -91,6 +91,8 @@ class PlanDiagnostics:
     converged: whether the optimiser met its tolerance (True for closed forms).
     penalty_in_domain: whether the penalty's input stayed inside its training domain (None when
         no penalty was used).
+    note: one line on anything else that decided the segment (planner.replan's model check of a
+        learned window), or None.
     """
 
     method: str
@@ -99,6 +101,7 @@ class PlanDiagnostics:
     solve_time_s: float
     converged: bool
     penalty_in_domain: bool | None = None
+    note: str | None = None
 
     @staticmethod
     def combine(parts: Sequence["PlanDiagnostics"]) -> "PlanDiagnostics":

@@ -22,6 +22,15 @@ waits at most ``timeout`` s. The mission submits window k+1 as soon as window k 
 predicted at the splice time t_{k+1}, e.g. by ``predict_state``), and the 100 Hz setpoint stream
 never waits for a solve: if the result is late, ``fallback(k)`` (minimum jerk under the same
 boundary conditions) splices just as exactly.
+
+Model check (``screen``, on by default for a learned penalty with the model at hand): a solved
+learned window is compared with minimum jerk under the same boundary conditions by the planner's
+own closed loop from the same x_0 (``planner.dynamics_aware.model_objective``: two rollouts, a few
+ms) and by the limit term, and minimum jerk takes its place unless the learned window is no worse
+on both (``Solution.screen`` says which, and the segment's diagnostics carry the line). The
+learned penalty proposes; the model it was learned from decides. Measured before this existed
+(``groundstation evaluate``, SE(3), 4 windows, every window inside the penalty's domain): the
+learned replanned mission's true g was 1.25x minimum jerk's.
 """
 from __future__ import annotations
 
@@ -139,11 +148,14 @@ class Replanner:
     windows: a list of single-window Waypoints (consecutive), or one long Waypoints (cut with
     ``split_windows``). config, penalty, system, policy: as planner.dynamics_aware.solve_window.
     executor: where solves run (default: a private one-thread pool, shut down by ``close``).
+    screen: the model check of each learned window (module docstring); None (default): on for a
+    learned penalty when system and policy are given.
     """
 
     def __init__(self, windows, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
                  penalty=None, system=None, policy=None, end: str = "anchored",
-                 window_steps: int = 300, executor: Optional[cf.Executor] = None):
+                 window_steps: int = 300, executor: Optional[cf.Executor] = None,
+                 screen: Optional[bool] = None):
         if end not in END_MODES:
             raise ReplanError(f"end must be one of {', '.join(END_MODES)}, got {end!r}")
         if isinstance(windows, poly.Waypoints) and np.asarray(windows.t).ndim == 1 and \
@@ -159,6 +171,12 @@ class Replanner:
         self.windows = ws
         self.config = config
         self.penalty, self.system, self.policy = penalty, system, policy
+        has_model = system is not None and policy is not None
+        if screen is None:
+            screen = config.penalty == "learned" and has_model
+        if screen and not has_model:
+            raise ReplanError("the model check of learned windows needs the system and policy")
+        self.screen = bool(screen)
         self.end_mode = end
         self._anchors = anchor_boundaries(ws, config) if end == "anchored" else \
             [None] * (len(ws) - 1) + [da.REST]
@@ -199,9 +217,34 @@ class Replanner:
         window = self._build(req)
         sol = da.solve_window(window, x0, self.config, penalty=self.penalty, system=self.system,
                               policy=self.policy)
+        if self.screen:
+            sol = self._screened(sol, window, x0)
         with self._lock:
             self._requests[k] = req
         return sol
+
+    def _screened(self, sol: da.Solution, window: da.Window, x0) -> da.Solution:
+        """The learned solution, or minimum jerk under the same boundary conditions if the model
+        finds the learned one worse (objective or limit excess); either way with its Screen."""
+        mj = self._min_jerk(window)
+        value = lambda ref: da.model_objective(self.config, window, x0, ref, system=self.system,
+                                               policy=self.policy)
+        j_l, j_m = value(sol.ref), value(mj.ref)
+        l_l, l_m = da.limit_value(self.config, sol.ref), da.limit_value(self.config, mj.ref)
+        ok = bool(j_l <= j_m and l_l <= l_m + 1e-6)
+        scr = da.Screen(learned=j_l, min_jerk=j_m, limits_learned=l_l, limits_min_jerk=l_m, accepted=ok)
+        if ok:
+            return sol._replace(screen=scr)
+        return mj._replace(iterations=sol.iterations, converged=sol.converged, grad_norm=sol.grad_norm,
+                           solve_time_s=sol.solve_time_s, screen=scr)
+
+    def _min_jerk(self, window: da.Window) -> da.Solution:
+        c64 = window.c_p64
+        p = da._to_poly(window, c64, self.config.order)
+        zero = da.ObjectiveTerms(*(float("nan"),) * len(da.ObjectiveTerms._fields))
+        return da.Solution(poly=p, ref=da.host_reference(window, c64), before=zero, after=zero,
+                           iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
+                           waypoint_rms_m=da._waypoint_rms64(window, c64), window=window)
 
     # -- the API the mission uses ------------------------------------------------------------
     def warmup(self, x0) -> float:
@@ -241,14 +284,7 @@ class Replanner:
         """Minimum jerk for window k under the same boundary conditions as its dynamics-aware
         problem (the previous window's result is needed): a substitute that splices exactly."""
         prev = self.result(k - 1) if k > 0 else None
-        req = self._request(k, prev)
-        window = self._build(req)
-        c64 = window.c_p64
-        p = da._to_poly(window, c64, self.config.order)
-        zero = da.ObjectiveTerms(*(float("nan"),) * len(da.ObjectiveTerms._fields))
-        return da.Solution(poly=p, ref=da.host_reference(window, c64), before=zero, after=zero,
-                           iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
-                           waypoint_rms_m=da._waypoint_rms64(window, c64), window=window)
+        return self._min_jerk(self._build(self._request(k, prev)))
 
     def segment(self, k: int):
         """planner.plan.PlanSegment ``mission[k]`` of window k's solution."""
@@ -277,10 +313,13 @@ class Replanner:
 
 
 def plan_mission(windows, x0, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
-                 penalty=None, system=None, policy=None, end: str = "anchored"):
+                 penalty=None, system=None, policy=None, end: str = "anchored",
+                 screen: Optional[bool] = None):
     """All windows solved in order (offline planning): window k's penalty x0 is the state the
-    planner's closed loop (system, policy) reaches at the end of window k-1 from x0."""
-    with Replanner(windows, config, penalty=penalty, system=system, policy=policy, end=end) as rp:
+    planner's closed loop (system, policy) reaches at the end of window k-1 from x0. ``screen``:
+    the model check of learned windows (Replanner)."""
+    with Replanner(windows, config, penalty=penalty, system=system, policy=policy, end=end,
+                   screen=screen) as rp:
         if rp.n_windows > 1 and (system is None or policy is None):
             raise ReplanError("planning several windows needs the system and policy to predict "
                               "each window's initial state")

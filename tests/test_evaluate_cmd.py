@@ -14,7 +14,7 @@ KEYS = {"J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m"}
 def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
     out = tmp_path / "res"
     rc = cli.main(["evaluate", "--out", str(out), "--sets", "2", "--rhos", "10", "--policies", "se3",
-                   "--skip-replan", "--skip-unicycle", "--maxiter", "10"])
+                   "--replan-windows", "2", "--skip-unicycle", "--maxiter", "10"])
     assert rc == ev.EXIT_OK
     q = json.loads((out / "quadrotor.json").read_text())
     assert q["default_rho"] == 10.0
@@ -33,6 +33,16 @@ def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
     text = (out / "README.md").read_text()
     assert "Targets (issue 4)" in text and "Trust radius R" in text and "## Reproduce" in text
     assert any(p.suffix == ".png" for p in (out / "figures").iterdir())
+    # every plan's limits are reported; the replanning experiment flies the learned windows as
+    # they are and as the model check lets them through
+    assert "within limits" in text and "learned windows kept by the check" in text
+    full = json.loads((out / "evaluation_full.json").read_text())
+    rp = full["replan"]["se3"]
+    assert len(rp["model_check_kept"]) == 2 and len(rp["in_domain"]) == 2
+    assert set(rp["g_true"]) == {"min_jerk", "dynamics_aware", "dynamics_aware_checked"}
+    summary = full["quadrotor"]["se3"]["summary"]["10.0"]
+    assert all(0.0 <= summary[p]["within_limits_fraction"] <= 1.0 for p in ev.PLANNERS)
+    assert "replan_se3.png" in {p.name for p in (out / "figures").iterdir()}
 
 
 def test_evaluate_refuses_the_checkpoints_own_seed(tmp_path, capsys):
@@ -81,3 +91,14 @@ def test_trust_refuses_bad_arguments(capsys):
     assert cli.main(["trust", "--policy", "se3", "--checkpoint", "/nonexistent/ck"]) == tc.EXIT_FILE
     err = capsys.readouterr().err
     assert "groundstation trust:" in err
+
+
+def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
+    from groundstation import trust_cmd as tc
+    from planner import dynamics_aware as da
+    import argparse
+    assert ev.MISSION_MAXITER == da.DynamicsAwareConfig().solver.maxiter
+    p = argparse.ArgumentParser()
+    ev.add_evaluate_arguments(p)
+    assert p.parse_args([]).maxiter == ev.MISSION_MAXITER
+    assert tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter == ev.MISSION_MAXITER

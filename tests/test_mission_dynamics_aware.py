@@ -59,6 +59,8 @@ def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_pa
     assert m.trajectory.planner == "dynamics_aware" and m.penalty.shipped
     plan, report = mp.plan_mission(m)
     assert plan.names == ("takeoff", "mission[0]", "mission[1]", "land")
+    # the windows were shaped with the mission's limits in the objective (the check still decides)
+    assert mp.dynamics_aware_setup(m).config.limits == mp.mission_limits(m)
     # each window was optimised with the learned penalty, inside its training domain
     for seg in plan.mission_segments:
         d = seg.diagnostics

@@ -103,3 +103,48 @@ def test_split_windows_requires_waypoints_on_the_window_boundaries():
     assert len(ws) == 3 and [float(w.t[0]) for w in ws] == pytest.approx([0.0, 3.0, 6.0])
     with pytest.raises(rp.ReplanError, match="window"):
         rp.split_windows(long, 250, 0.01)
+
+
+@pytest.mark.parametrize("end", ["anchored", "free"])
+def test_the_model_check_flies_minimum_jerk_where_the_learned_window_is_worse(tiny_penalty, end):
+    """A barely trained penalty (20 steps on 16 rollouts) proposes windows; the planner's own
+    closed loop decides. Every kept window is no worse than minimum jerk by an independent
+    rollout cost, every replaced one IS minimum jerk under the same boundary conditions, and the
+    spliced plan stays continuous."""
+    from planner import objectives as obj
+
+    cfg = da.DynamicsAwareConfig(penalty="learned", rho=10.0, solver=SolverConfig(maxiter=10),
+                                 trust_radius=2.0)
+    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, system=SYSTEM, policy=POLICY, end=end) as planner:
+        assert planner.screen
+        x, sols, x0s = X0, [], []
+        for k in range(planner.n_windows):
+            planner.submit(k, x)
+            sols.append(planner.result(k, timeout=300))
+            x0s.append(x)
+            if k + 1 < planner.n_windows:
+                x = rp.predict_state(SYSTEM, POLICY, x, sols[-1].ref)
+        plan = planner.plan()
+    g = lambda x0, ref: float(obj.true_costs(SYSTEM, POLICY, x0, jnp.asarray(ref, jnp.float32), 10.0)["g_true"])
+    for k, (sol, x0) in enumerate(zip(sols, x0s)):
+        scr = sol.screen
+        assert scr is not None
+        mj_ref = da.host_reference(sol.window, sol.window.c_p64)
+        assert scr.min_jerk == pytest.approx(g(x0, mj_ref), rel=1e-4)
+        seg = plan.segment(f"mission[{k}]")
+        assert "model check" in seg.diagnostics.note
+        if scr.accepted:
+            assert g(x0, sol.ref) <= g(x0, mj_ref) * (1 + 1e-5)
+            assert seg.method == "dynamics_aware"
+        else:
+            np.testing.assert_allclose(sol.ref, mj_ref, atol=1e-12)
+            assert seg.method == "min_jerk" and "replaced by minimum jerk" in seg.diagnostics.note
+    for t in (3.0, 6.0):
+        assert np.max(_jumps(plan, t)) < 1e-9
+    # without the check the learned proposal is flown as it is
+    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, system=SYSTEM, policy=POLICY,
+                      screen=False) as planner:
+        planner.submit(0, X0)
+        assert planner.result(0, timeout=300).screen is None
+    with pytest.raises(rp.ReplanError):
+        rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, screen=True)
