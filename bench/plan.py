@@ -15,7 +15,13 @@ Measures (the last line of output is one JSON object with these keys):
 - lbfgs_* and lbfgsb_* (median_ms, p95_ms, objective): optax L-BFGS and the paper's jaxopt
   L-BFGS-B on the same windows (same iteration cap), and the mean objective each reaches
   (normalised to 1 at the minimum-jerk warm start); default_solver names the default;
-- exact_warm_median_ms: the exact-bound solve (rollout gradient) for comparison.
+- exact_warm_median_ms: the exact-bound solve (rollout gradient) for comparison;
+- px4_warm_median_ms, px4_warm_p95_ms, px4_iterations_mean: the same window with the shipped
+  PX4-cascade checkpoint (per-rho network, its trust radius, PX4's limits in the objective), if
+  shipped: what a PX4 mission's window costs; px4_lbfgs_* / px4_lbfgsb_* (median_ms, objective)
+  for both solvers. (Measured: L-BFGS-B is ~15 % faster on the SE(3) window at the same
+  objective, but on the PX4 window it stops at a higher one (0.334 vs 0.328 of the warm start),
+  at the same time: optax L-BFGS stays the default.)
 The penalty is the shipped checkpoint if present; otherwise a network of the shipped
 architecture fitted for a few steps in this run (timing only: "penalty" says which).
 """
@@ -183,11 +189,34 @@ def main(argv=None) -> int:
     da.solve_window(wins[0], x0, cfg_e, system=sysm, policy=pol)
     te = [da.solve_window(w, x0, cfg_e, system=sysm, policy=pol).solve_time_s * 1e3 for w in wins[:3]]
     result["exact_warm_median_ms"] = float(np.median(te))
+    try:
+        from groundstation.trust_cmd import vehicle_limits
+        from planner import dataset as dsm
+        _, pol_px4, PX4_SIH = dsm.make_system_policy("quadrotor", "px4_cascade", "px4_sih")
+        pen_px4 = pio.load_shipped("quadrotor", pol_px4, PX4_SIH)
+    except pio.CheckpointError as e:
+        log(f"no shipped PX4 checkpoint ({e}): px4_* not measured")
+    else:
+        x0_px4 = hover_state(PX4_SIH)
+        for name in ("lbfgs", "lbfgsb"):
+            cfg_px4 = da.dataclasses.replace(_config(name), limits=vehicle_limits("px4_cascade", PX4_SIH))
+            da.solve_window(wins[0], x0_px4, cfg_px4, penalty=pen_px4)
+            sols = [da.solve_window(w, x0_px4, cfg_px4, penalty=pen_px4) for w in wins]
+            tp = np.asarray([s.solve_time_s * 1e3 for s in sols])
+            result[f"px4_{name}_median_ms"] = float(np.median(tp))
+            result[f"px4_{name}_objective"] = float(np.mean([s.after.total / max(s.before.total, 1e-12)
+                                                              for s in sols]))
+            if name == _config().solver.name:
+                result["px4_warm_median_ms"] = float(np.median(tp))
+                result["px4_warm_p95_ms"] = float(np.percentile(tp, 95))
+                result["px4_iterations_mean"] = float(np.mean([s.iterations for s in sols]))
     targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
     result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
     for k in ("warm_median_ms", "warm_p95_ms", "cold_s", "cached_cold_s", "imports_s", "min_jerk_median_ms",
-              "ilqr_median_ms", "lbfgs_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms"):
-        log(f"{k:>22}: {result[k]:.4g}")
+              "ilqr_median_ms", "lbfgs_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms",
+              "px4_warm_median_ms", "px4_warm_p95_ms", "px4_lbfgsb_median_ms"):
+        if k in result:
+            log(f"{k:>22}: {result[k]:.4g}")
     print(json.dumps(result))
     return 0
 

@@ -16,7 +16,9 @@ actually does:
    (:func:`predict_at`: ``planner.replan.predict_state`` over the remaining reference, as one
    fixed-length program so that flight never compiles). That prediction is window k's x_0.
 3. ``planner.replan.Replanner.submit(k, x_0)`` solves window k in its own worker thread
-   (boundary conditions: the previous window's end, ``end="anchored"``, exactly as offline).
+   (boundary conditions: the previous window's end, ``end="anchored"``, exactly as offline),
+   and its model check flies minimum jerk under the same boundary conditions instead when the
+   planner's closed loop from x_0 finds the learned window worse (the outcome says so).
 4. The result is spliced into the Plan the streamer reads (:class:`LivePlan`, one atomic
    reference swap under a lock) only if ALL hold: it is ready ``guard_s`` before t_k, the
    penalty's input stayed in its training domain, the whole new plan passes
@@ -241,10 +243,14 @@ class WindowOutcome:
     converged: bool | None = None
     in_domain: bool | None = None
     jumps: dict | None = None
+    method: str | None = None    # of the spliced window: dynamics_aware, or min_jerk when the
+                                 # model check (planner.replan) turned the learned one down
 
     def message(self) -> str:
         if self.spliced:
-            return (f"replan mission[{self.k}]: spliced (solve {self.solve_time_s:.3f} s, "
+            what = " minimum jerk (the model check found the learned window worse)" \
+                if self.method == "min_jerk" else ""
+            return (f"replan mission[{self.k}]: spliced{what} (solve {self.solve_time_s:.3f} s, "
                     f"{self.iterations} iterations, x_0 from odometry at t={self.t_measured:.2f} s "
                     f"+ {self.prediction_steps} predicted steps)")
         return f"replan mission[{self.k}] {self.reason}: kept the pre-planned window"
@@ -373,7 +379,8 @@ class FlightReplanner:
             return
         seg = self.replanner.segment(k).shifted(self.shift)
         d = seg.diagnostics
-        base.update(solve_time_s=sol.solve_time_s, iterations=sol.iterations, converged=sol.converged)
+        base.update(solve_time_s=sol.solve_time_s, iterations=sol.iterations, converged=sol.converged,
+                    method=seg.method)
         report = s.penalty.domain_report(x0, _window_ref_from(sol.ref))
         base["in_domain"] = bool(report.in_domain)
         reason = None

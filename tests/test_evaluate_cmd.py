@@ -88,9 +88,12 @@ def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path)
 def test_trust_refuses_bad_arguments(capsys):
     from groundstation import trust_cmd as tc
     assert cli.main(["trust", "--policy", "se3", "--sets", "1"]) == tc.EXIT_USAGE
+    assert cli.main(["trust", "--policy", "se3", "--limit-weight", "-1"]) == tc.EXIT_USAGE
     assert cli.main(["trust", "--policy", "se3", "--checkpoint", "/nonexistent/ck"]) == tc.EXIT_FILE
     err = capsys.readouterr().err
     assert "groundstation trust:" in err
+    assert cli.main(["evaluate", "--limit-weight", "-1", "--skip-unicycle", "--skip-replan"]) == ev.EXIT_USAGE
+    assert "--limit-weight" in capsys.readouterr().err
 
 
 def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
