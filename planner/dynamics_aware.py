@@ -4,12 +4,13 @@ The reference is a piecewise polynomial in (x, y, z, psi) (planner.polynomials c
 segment i of dimension j is sum_k c^j_{i,k} s^k, s = (t - t_i) / h_i in [0, 1]), sampled into
 r_{0:N} = M c (linear), and the planner solves
 
-    minimise_c   sum_{tau in T_w} |r_tau - w_tau|^2  +  g(x_0, r_{0:N}(c))  +  lambda S(c)
+    minimise_c   sum_{tau in T_w} |r_tau - w_tau|^2  +  g(x_0, r_{0:N}(c))  +  lambda S(c)  +  w_L L(r)
 
 warm-started from minimum jerk, where g is the learned penalty g_hat (``penalty="learned"``) or the
 true closed-loop cost rho E + U of the planner's own model differentiated through the rollout
-(``penalty="exact"``: the upper bound), and S is the integrated squared jerk relative to minimum
-jerk's (a small smoothness term: it keeps the optimum unique where g is flat).
+(``penalty="exact"``: the upper bound), S is the integrated squared jerk relative to minimum
+jerk's (a small smoothness term: it keeps the optimum unique where g is flat), and L the vehicle's
+limits as a smooth term (``limits``; planner.objectives.limit_excess; beyond the paper).
 
 Constraints (the affine set c in C, exact by construction)
 ----------------------------------------------------------
@@ -613,8 +614,9 @@ class Solution(NamedTuple):
 class Screen(NamedTuple):
     """A learned window checked against minimum jerk under the same boundary conditions by the
     planner's own model (``model_objective``: the configured objective's exact value from a
-    closed-loop rollout from x_0) and the limit term: ``accepted`` iff the learned window is no
-    worse on both; otherwise minimum jerk is flown in its place."""
+    closed-loop rollout from x_0) and by the vehicle's limits themselves (``limit_value`` at
+    margin 1, zero inside them): ``accepted`` iff the learned window is no worse on both;
+    otherwise minimum jerk is flown in its place."""
 
     learned: float
     min_jerk: float
@@ -691,11 +693,13 @@ def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, sys
     return v
 
 
-def limit_value(config: DynamicsAwareConfig, ref) -> float:
-    """L(r) of the configured limits (0 without limits)."""
+def limit_value(config: DynamicsAwareConfig, ref, margin: Optional[float] = None) -> float:
+    """L(r) of the configured limits (0 without limits), aimed at ``margin`` of each (default the
+    configuration's; 1: the limits themselves, 0 exactly when the feasibility check passes)."""
     if config.limits is None:
         return 0.0
-    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin)
+    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin if margin is None else margin,
+                                    fence_inset_m=0.0 if margin == 1.0 else 0.05)
     return float(_limit_jit(b, jnp.asarray(ref, jnp.float32)))
 
 
@@ -728,8 +732,14 @@ def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: D
     method = "min_jerk" if replaced else "dynamics_aware"
     host = sol.poly
     coef = np.asarray(host.coefficients, np.float64)
-    terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
-                      penalty=sol.after.penalty)
+    if replaced:  # minimum jerk: its own waypoint error, no penalty term (the check's line says why)
+        Bw = np.asarray(sol.window.data.Bw, np.float64)
+        vals = Bw @ coef.reshape(4, -1).T
+        wp_err = float(np.sum((vals - np.asarray(sol.window.data.w_vals, np.float64)) ** 2))
+        terms = PlanTerms(waypoint_error=wp_err, jerk_integral=jerk_integral(sol.window, coef), penalty=None)
+    else:
+        terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
+                          penalty=sol.after.penalty)
     diag = PlanDiagnostics(method=method, iterations=sol.iterations, objective=terms,
                            solve_time_s=sol.solve_time_s, converged=sol.converged,
                            penalty_in_domain=in_domain,

@@ -26,8 +26,8 @@ boundary conditions) splices just as exactly.
 Model check (``screen``, on by default for a learned penalty with the model at hand): a solved
 learned window is compared with minimum jerk under the same boundary conditions by the planner's
 own closed loop from the same x_0 (``planner.dynamics_aware.model_objective``: two rollouts, a few
-ms) and by the limit term, and minimum jerk takes its place unless the learned window is no worse
-on both (``Solution.screen`` says which, and the segment's diagnostics carry the line). The
+ms) and by the vehicle's limits (the limit term at the limits themselves), and minimum jerk takes
+its place unless the learned window is no worse on both (``Solution.screen`` says which, and the segment's diagnostics carry the line). The
 learned penalty proposes; the model it was learned from decides. Measured before this existed
 (``groundstation evaluate``, SE(3), 4 windows, every window inside the penalty's domain): the
 learned replanned mission's true g was 1.25x minimum jerk's.
@@ -230,8 +230,10 @@ class Replanner:
         value = lambda ref: da.model_objective(self.config, window, x0, ref, system=self.system,
                                                policy=self.policy)
         j_l, j_m = value(sol.ref), value(mj.ref)
-        l_l, l_m = da.limit_value(self.config, sol.ref), da.limit_value(self.config, mj.ref)
-        ok = bool(j_l <= j_m and l_l <= l_m + 1e-6)
+        # the limits themselves (margin 1), not the 95 % the objective aims at: a learned window
+        # inside the vehicle's limits is never turned down for grazing the aim
+        l_l, l_m = (da.limit_value(self.config, r, margin=1.0) for r in (sol.ref, mj.ref))
+        ok = bool(j_l <= j_m and l_l <= l_m)
         scr = da.Screen(learned=j_l, min_jerk=j_m, limits_learned=l_l, limits_min_jerk=l_m, accepted=ok)
         if ok:
             return sol._replace(screen=scr)

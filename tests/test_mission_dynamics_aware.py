@@ -61,14 +61,26 @@ def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_pa
     assert plan.names == ("takeoff", "mission[0]", "mission[1]", "land")
     # the windows were shaped with the mission's limits in the objective (the check still decides)
     assert mp.dynamics_aware_setup(m).config.limits == mp.mission_limits(m)
-    # each window was optimised with the learned penalty, inside its training domain
+    # each window was optimised with the learned penalty, inside its training domain, and then
+    # checked by the planner's model: the learned window flies only if it is no worse than
+    # minimum jerk (objective and limits), as the diagnostics line says
+    kept = []
     for seg in plan.mission_segments:
         d = seg.diagnostics
-        assert seg.method == "dynamics_aware" and d.method == "dynamics_aware"
-        assert d.iterations > 0 and d.penalty_in_domain is True
-        assert math.isfinite(d.objective.penalty) and d.solve_time_s > 0
+        assert d.iterations > 0 and d.penalty_in_domain is True and d.solve_time_s > 0
+        assert seg.method == d.method and "model check" in d.note
+        learned, mj = (float(x) for x in re.search(r"objective (\S+) \(learned\) vs (\S+) \(minimum jerk\)",
+                                                   d.note).groups())
+        if seg.method == "dynamics_aware":
+            assert d.note.endswith(": kept") and learned <= mj
+            assert math.isfinite(d.objective.penalty)
+            kept.append(seg.name)
+        else:
+            assert seg.method == "min_jerk" and d.note.endswith("replaced by minimum jerk")
+            assert d.objective.penalty is None
     lines = mp.plan_diagnostics_lines(plan)
-    assert len(lines) == 2 and all("iterations" in s and "in domain yes" in s for s in lines)
+    assert len(lines) == 2 and all("iterations" in s and "in domain yes" in s and "model check" in s
+                                   for s in lines)
     # feasible, and continuous in p, v, a at every join (the feasibility report's joins) ...
     assert report.ok, report.first_violation()
     assert report.joins == ()
@@ -86,8 +98,9 @@ def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_pa
     for k, w in enumerate(windows):
         r = plan.evaluate(np.asarray(w.t) + shift)
         np.testing.assert_allclose(r[:, 0:3], np.asarray(w.p), atol=1e-6)
-        t = np.linspace(w.t[0], w.t[-1], 61)
-        assert np.max(np.abs(plan.evaluate(t + shift)[:, 0:3] - mj.evaluate(t)[:, 0:3])) > 1e-3
+        if f"mission[{k}]" in kept:
+            t = np.linspace(w.t[0], w.t[-1], 61)
+            assert np.max(np.abs(plan.evaluate(t + shift)[:, 0:3] - mj.evaluate(t)[:, 0:3])) > 1e-3
 
 
 def test_a_checkpoint_for_another_policy_is_refused_in_one_line(tmp_path, capsys):
@@ -196,7 +209,9 @@ def check_replanning_log(folder: Path, stdout: str) -> None:
             continue
         rec = replanned[f"mission[{k}]"]
         d = rec["diagnostics"]
-        assert d["spliced"] is True and d["method"] == "dynamics_aware" and d["iterations"] > 0
+        # the learned window, or minimum jerk where the model check turned it down (and said so)
+        assert d["spliced"] is True and d["iterations"] > 0
+        assert d["method"] == "dynamics_aware" or (d["method"] == "min_jerk" and "minimum jerk" in e.message)
         poly = PiecewisePoly(breaks=np.asarray(d["poly"]["breaks"]),
                              coefficients=np.asarray(d["poly"]["coefficients"]))
         seg = PlanSegment(f"mission[{k}]", float(poly.breaks[0]), float(poly.breaks[-1]), poly, "dynamics_aware")
