@@ -28,6 +28,7 @@ architecture fitted for a few steps in this run (timing only: "penalty" says whi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -57,15 +58,16 @@ def _penalty(log):
     return out.penalty, "fitted-in-bench (untrained quality, shipped architecture)"
 
 
-def _config(solver=None):
+def _config(solver=None, policy="se3", vehicle=None):
     """The window's configuration as a mission plans it (groundstation.missionplan): default
-    solver and iteration cap, the vehicle's limits in the objective."""
+    solver and iteration cap, the vehicle's limits in the objective (the hummingbird's unless
+    ``vehicle`` is given)."""
+    from groundstation.missionplan import vehicle_limits
     from planner import dynamics_aware as da
-    from planner.feasibility import VehicleLimits
     from planner.params import HUMMINGBIRD
     from planner.solvers import SolverConfig
-    cfg = da.DynamicsAwareConfig(limits=VehicleLimits.from_quad_params(HUMMINGBIRD))
-    return cfg if solver is None else da.dataclasses.replace(
+    cfg = da.DynamicsAwareConfig(limits=vehicle_limits(policy, vehicle or HUMMINGBIRD))
+    return cfg if solver is None else dataclasses.replace(
         cfg, solver=SolverConfig(name=solver, maxiter=cfg.solver.maxiter))
 
 
@@ -120,7 +122,6 @@ def main(argv=None) -> int:
     from planner.params import HUMMINGBIRD
     from planner.quadrotor import Quadrotor, hover_state
     from planner.se3 import SE3Policy
-    from planner.solvers import SolverConfig
 
     reps = 8 if args.quick else 30
     penalty, source = _penalty(log)
@@ -144,18 +145,17 @@ def main(argv=None) -> int:
     windows = _windows(reps)
     wins = [da.build_window(w, _config()) for w in windows]
 
-    def timed(cfg, **kw):
+    def timed(cfg, x0=x0, **kw):
+        """(solve times ms, mean objective relative to the warm start, mean iterations)."""
         da.solve_window(wins[0], x0, cfg, **kw)  # compile
-        ts, objs = [], []
-        for win in wins:
-            s = da.solve_window(win, x0, cfg, **kw)
-            ts.append(s.solve_time_s * 1e3)
-            objs.append(s.after.total / max(s.before.total, 1e-12))
-        return np.asarray(ts), float(np.mean(objs))
+        sols = [da.solve_window(win, x0, cfg, **kw) for win in wins]
+        return (np.asarray([s.solve_time_s * 1e3 for s in sols]),
+                float(np.mean([s.after.total / max(s.before.total, 1e-12) for s in sols])),
+                float(np.mean([s.iterations for s in sols])))
 
     by_solver = {}
     for name in ("lbfgs", "lbfgsb"):  # optax L-BFGS and the paper's jaxopt L-BFGS-B, same windows
-        ts_s, obj_s = timed(_config(name), penalty=penalty)
+        ts_s, obj_s, _ = timed(_config(name), penalty=penalty)
         by_solver[name] = ts_s
         result[f"{name}_median_ms"] = float(np.median(ts_s))
         result[f"{name}_p95_ms"] = float(np.percentile(ts_s, 95))
@@ -190,26 +190,21 @@ def main(argv=None) -> int:
     te = [da.solve_window(w, x0, cfg_e, system=sysm, policy=pol).solve_time_s * 1e3 for w in wins[:3]]
     result["exact_warm_median_ms"] = float(np.median(te))
     try:
-        from groundstation.trust_cmd import vehicle_limits
         from planner import dataset as dsm
         _, pol_px4, PX4_SIH = dsm.make_system_policy("quadrotor", "px4_cascade", "px4_sih")
         pen_px4 = pio.load_shipped("quadrotor", pol_px4, PX4_SIH)
     except pio.CheckpointError as e:
         log(f"no shipped PX4 checkpoint ({e}): px4_* not measured")
     else:
-        x0_px4 = hover_state(PX4_SIH)
         for name in ("lbfgs", "lbfgsb"):
-            cfg_px4 = da.dataclasses.replace(_config(name), limits=vehicle_limits("px4_cascade", PX4_SIH))
-            da.solve_window(wins[0], x0_px4, cfg_px4, penalty=pen_px4)
-            sols = [da.solve_window(w, x0_px4, cfg_px4, penalty=pen_px4) for w in wins]
-            tp = np.asarray([s.solve_time_s * 1e3 for s in sols])
+            tp, obj_p, it_p = timed(_config(name, "px4_cascade", PX4_SIH), x0=hover_state(PX4_SIH),
+                                    penalty=pen_px4)
             result[f"px4_{name}_median_ms"] = float(np.median(tp))
-            result[f"px4_{name}_objective"] = float(np.mean([s.after.total / max(s.before.total, 1e-12)
-                                                              for s in sols]))
+            result[f"px4_{name}_objective"] = obj_p
             if name == _config().solver.name:
                 result["px4_warm_median_ms"] = float(np.median(tp))
                 result["px4_warm_p95_ms"] = float(np.percentile(tp, 95))
-                result["px4_iterations_mean"] = float(np.mean([s.iterations for s in sols]))
+                result["px4_iterations_mean"] = it_p
     targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
     result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
     for k in ("warm_median_ms", "warm_p95_ms", "cold_s", "cached_cold_s", "imports_s", "min_jerk_median_ms",

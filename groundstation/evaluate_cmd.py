@@ -162,16 +162,22 @@ def _solve_batch(windows, x0s, cfg, penalty, system, policy):
     return refs, out, wall
 
 
-def _config(pname: str, params, solver: str, maxiter: int, limit_weight: Optional[float], **kw):
-    """The evaluation's DynamicsAwareConfig: the vehicle's limits in the objective, as a mission
-    plans (groundstation.trust_cmd.vehicle_limits; ``limit_weight`` 0 drops them)."""
-    from groundstation.trust_cmd import vehicle_limits
+def planning_config(limits, *, solver: str = "lbfgs", maxiter: int = MISSION_MAXITER,
+                    limit_weight: Optional[float] = None, **kw):
+    """The DynamicsAwareConfig of the evaluation and of ``trust``: ``limits`` in the objective, as a
+    mission plans (``limit_weight`` None: the planner's default weight; 0 drops the term)."""
     from planner import dynamics_aware as da
     from planner.solvers import SolverConfig
 
-    cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter),
-                                 limits=vehicle_limits(pname, params), **kw)
+    cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter), limits=limits, **kw)
     return cfg if limit_weight is None else dataclasses.replace(cfg, limit_weight=float(limit_weight))
+
+
+def _config(pname: str, params, solver: str, maxiter: int, limit_weight: Optional[float], **kw):
+    """planning_config with the vehicle's limits (groundstation.missionplan.vehicle_limits)."""
+    from groundstation.missionplan import vehicle_limits
+    return planning_config(vehicle_limits(pname, params), solver=solver, maxiter=maxiter,
+                           limit_weight=limit_weight, **kw)
 
 
 def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float, maxiter: int,
@@ -182,7 +188,6 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
     import jax.numpy as jnp
     from planner import dataset as dsm
     from planner import dynamics_aware as da
-    from planner.solvers import SolverConfig
 
     pname, vname = POLICIES[name]
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
@@ -314,11 +319,9 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     import jax
     import jax.numpy as jnp
     from planner import dataset as dsm
-    from planner import dynamics_aware as da
     from planner import lissajous as liss
     from planner import replan as rp
     from planner.rollout import rollout_jit
-    from planner.solvers import SolverConfig
 
     pname, vname = POLICIES[name]
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
@@ -440,7 +443,6 @@ def unicycle_experiment(*, problems: int, seed: int, out_dir: Path, log, checkpo
     held-out tasks with one or two waypoints, and solve times of the learned-penalty PGD vs iLQR
     (planner.unicycle.easy_reference) on the same problems."""
     import jax
-    import jax.numpy as jnp
     from groundstation import penalty_io as pio
     from planner import unicycle as uni
     from planner.rollout import rollout_jit
@@ -469,22 +471,25 @@ def unicycle_experiment(*, problems: int, seed: int, out_dir: Path, log, checkpo
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     tasks = [uni.sample_tasks(k, (n_box + 1) // 2 if i == 0 else n_box // 2, n_waypoints=i + 1)
              for i, k in enumerate((k1, k2))]
+    tasks = [tk for tk in tasks if tk.x0.shape[0] > 0]
+
+    def costs(tk, refs):
+        """(E, U) per task of the closed loop along refs (E and U do not depend on rho)."""
+        ros = [rollout_jit(system, policy, tk.x0[i], refs[i], system.cost_weights) for i in range(refs.shape[0])]
+        return np.asarray([float(ro.E) for ro in ros]), np.asarray([float(ro.U) for ro in ros])
+
+    # the polynomial baseline: one reference and one rollout per task, for every kind and rho
+    base = [costs(tk, jax.vmap(lambda t: uni.polynomial_reference(t, policy.dt))(tk)) for tk in tasks]
     table, ratios = [], {kind: {} for kind in kinds}
     for kind in kinds:
         pen_k = penalty if kind == "learned" else None
         for rho in rhos:
             rs = []
-            for tk in tasks:
-                if tk.x0.shape[0] == 0:
-                    continue
+            for tk, (E0, U0) in zip(tasks, base):
                 solve = jax.jit(jax.vmap(lambda t: unicycle_problem(t, rho=rho, penalty=pen_k, system=system,
                                                                      policy=policy, maxiter=maxiter)[0]))
-                refs = solve(tk)
-                polys = jax.vmap(lambda t: uni.polynomial_reference(t, policy.dt))(tk)
-                gt = lambda refs_: np.asarray([float(rho * ro.E + ro.U) for ro in
-                                               [rollout_jit(system, policy, tk.x0[i], refs_[i], system.cost_weights)
-                                                for i in range(refs_.shape[0])]])
-                rs.append(gt(refs) / gt(polys))
+                E, U = costs(tk, solve(tk))
+                rs.append((rho * E + U) / (rho * E0 + U0))
             r = np.concatenate(rs)
             ratios[kind][rho] = r
             table.append({"penalty": kind, "rho": float(rho), "mean": float(np.mean(r)),

@@ -175,10 +175,19 @@ def mission_geofence(mission: Mission) -> Geofence:
                     y_min=g.y_min_m, y_max=g.y_max_m)
 
 
+def vehicle_limits(policy: str, params) -> VehicleLimits:
+    """The limits of the vehicle itself, without a mission's own: the model's
+    (``from_quad_params``) and, for the PX4 cascade, PX4's v1.16 defaults (``from_px4_params({})``:
+    the ground station pins no other values)."""
+    out = VehicleLimits.from_quad_params(params)
+    if policy == "px4_cascade":
+        out = out.intersect(VehicleLimits.from_px4_params({}))
+    return out
+
+
 def mission_limits(mission: Mission) -> VehicleLimits:
-    """The limits a plan of this mission must respect: the mission's own, intersected with the
-    vehicle model's (``from_quad_params``) and, for the PX4 cascade, PX4's v1.16 defaults
-    (``from_px4_params({})``: the ground station pins no other values), with the geofence."""
+    """The limits a plan of this mission must respect: the mission's own, intersected with
+    :func:`vehicle_limits`, with the geofence."""
     lim = mission.limits
     q = vehicle_params(mission)
     own = VehicleLimits(
@@ -189,10 +198,7 @@ def mission_limits(mission: Mission) -> VehicleLimits:
         thrust_min=lim.thrust_min_m_s2 if lim.thrust_min_m_s2 is not None else 0.0,
         thrust_max=lim.thrust_max_m_s2 if lim.thrust_max_m_s2 is not None else math.inf,
         geofence=mission_geofence(mission))
-    out = own.intersect(VehicleLimits.from_quad_params(q))
-    if mission.vehicle.policy == "px4_cascade":
-        out = out.intersect(VehicleLimits.from_px4_params({}))
-    return out
+    return own.intersect(vehicle_limits(mission.vehicle.policy, q))
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,10 +12,11 @@ is scored by closed-loop rollouts of the planner's model:
   * tracking: mean true g = rho E + U (rho ``--rho``);
   * flown path: RMS over sets of the flown path's waypoint error.
 Only radii whose plans are flyable count: a radius is eligible when at least ``--min-feasible``
-of its validation plans pass the limits of the vehicle (planner.feasibility: the model's own
-limits and, for the PX4 cascade, PX4's v1.16 defaults: speeds, acceleration, thrust, tilt, body
-and yaw rates, sampled every 10 ms), because the objective itself knows no limits and a larger
-radius buys cost with aggressive references. Among the eligible radii the one with the lowest
+of its validation plans pass the limits of the vehicle (groundstation.missionplan.vehicle_limits:
+the model's own limits and, for the PX4 cascade, PX4's v1.16 defaults: speeds, acceleration,
+thrust, tilt, body and yaw rates, sampled every 10 ms). The plans are solved as a mission solves
+them, with those limits as a smooth term of the objective (``--limit-weight``), but that term
+only aims under the limits; a larger radius can still buy cost with references that break them. Among the eligible radii the one with the lowest
 figure is written to the checkpoint's metadata (``trust_radius``,
 ``flown_trust_radius``, ``trust_selection`` with the seed, sets, rho and every figure measured;
 the weights are not touched) unless ``--dry-run``; the table goes to ``--report`` (JSON) and
@@ -29,7 +30,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -63,16 +63,6 @@ def add_trust_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     return parser
 
 
-def vehicle_limits(policy_name: str, params):
-    """The limits a plan for this vehicle must respect (as groundstation.missionplan, without a
-    mission's own): the model's, and PX4's v1.16 defaults for the PX4 cascade."""
-    from planner.feasibility import VehicleLimits
-    lim = VehicleLimits.from_quad_params(params)
-    if policy_name == "px4_cascade":
-        lim = lim.intersect(VehicleLimits.from_px4_params({}))
-    return lim
-
-
 def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, maxiter: int,
            limits=None, min_feasible: float = 1.0, limit_weight: Optional[float] = None,
            log=print) -> dict:
@@ -80,12 +70,9 @@ def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, 
     import numpy as np
     from groundstation import evaluate_cmd as ev
     from planner import dynamics_aware as da
-    from planner.solvers import SolverConfig
 
     # the plans are solved with the vehicle's limits in the objective, as a mission solves them
-    base = da.DynamicsAwareConfig(rho=float(rho), solver=SolverConfig(maxiter=int(maxiter)), limits=limits)
-    if limit_weight is not None:
-        base = dataclasses.replace(base, limit_weight=float(limit_weight))
+    base = ev.planning_config(limits, maxiter=int(maxiter), limit_weight=limit_weight, rho=float(rho))
     _, waypoints, wlist, x0s, widx = ev._draw_sets(system, seed, sets, base)
     mj, _ = ev._baseline_refs(waypoints, base.dt, 300)
     sc = ev._scores(system, policy, x0s, mj, waypoints, widx)
@@ -122,6 +109,7 @@ def select(penalty, system, policy, *, sets: int, seed: int, rho: float, radii, 
 def run_trust(args) -> int:
     from groundstation import evaluate_cmd as ev
     from groundstation import penalty_io as pio
+    from groundstation.missionplan import vehicle_limits
     from planner import dataset as dsm
     if (args.sets < 2 or not args.radii or any(not r > 0 for r in args.radii) or not args.rho > 0
             or not 0.0 <= args.min_feasible <= 1.0

@@ -638,11 +638,29 @@ def _to_poly(window: Window, coeffs64: np.ndarray, order: int) -> poly.Piecewise
                               coefficients=np.asarray(coeffs64, np.float64).reshape(4, n_seg, order + 1))
 
 
+def _waypoint_residual64(window: Window, coeffs64: np.ndarray) -> np.ndarray:
+    """(W+1, 4) reference minus waypoint (x, y, z, yaw) at the waypoint times, host float64."""
+    return (np.asarray(window.data.Bw, np.float64) @ coeffs64.T
+            - np.asarray(window.data.w_vals, np.float64))
+
+
 def _waypoint_rms64(window: Window, coeffs64: np.ndarray) -> float:
-    Bw = np.asarray(window.data.Bw, np.float64)
-    w = np.asarray(window.data.w_vals, np.float64)
-    vals = Bw @ coeffs64.T
-    return float(np.sqrt(np.mean(np.sum((vals[:, :3] - w[:, :3]) ** 2, axis=-1))))
+    d = _waypoint_residual64(window, coeffs64)[:, :3]
+    return float(np.sqrt(np.mean(np.sum(d ** 2, axis=-1))))
+
+
+def min_jerk_solution(window: Window, order: int) -> Solution:
+    """The window's warm start, minimum jerk under its boundary conditions, as a Solution: no
+    solve (0 iterations, converged), its own waypoint error and jerk, no penalty (nan). What
+    planner.replan flies when a solve is late or its model check turns a learned window down."""
+    c64 = window.c_p64
+    wp = float(np.sum(_waypoint_residual64(window, c64) ** 2))
+    jerk = float(np.einsum("js,st,jt->", c64, np.asarray(window.data.Q, np.float64), c64))
+    nan = float("nan")
+    terms = ObjectiveTerms(waypoint=wp, penalty=nan, jerk=jerk, total=nan, limits=nan)
+    return Solution(poly=_to_poly(window, c64, order), ref=host_reference(window, c64), before=terms,
+                    after=terms, iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
+                    waypoint_rms_m=_waypoint_rms64(window, c64), window=window)
 
 
 def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=None, system=None,
@@ -698,8 +716,7 @@ def limit_value(config: DynamicsAwareConfig, ref, margin: Optional[float] = None
     configuration's; 1: the limits themselves, 0 exactly when the feasibility check passes)."""
     if config.limits is None:
         return 0.0
-    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin if margin is None else margin,
-                                    fence_inset_m=0.0 if margin == 1.0 else 0.05)
+    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin if margin is None else margin)
     return float(_limit_jit(b, jnp.asarray(ref, jnp.float32)))
 
 
@@ -728,18 +745,12 @@ def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: D
     in_domain = None
     if config.penalty == "learned" and penalty is not None and x0 is not None:
         in_domain = bool(penalty.domain_report(x0, jnp.asarray(sol.ref)).in_domain)
-    replaced = sol.screen is not None and not sol.screen.accepted
-    method = "min_jerk" if replaced else "dynamics_aware"
+    method = "min_jerk" if sol.screen is not None and not sol.screen.accepted else "dynamics_aware"
     host = sol.poly
     coef = np.asarray(host.coefficients, np.float64)
-    if replaced:  # minimum jerk: its own waypoint error, no penalty term (the check's line says why)
-        Bw = np.asarray(sol.window.data.Bw, np.float64)
-        vals = Bw @ coef.reshape(4, -1).T
-        wp_err = float(np.sum((vals - np.asarray(sol.window.data.w_vals, np.float64)) ** 2))
-        terms = PlanTerms(waypoint_error=wp_err, jerk_integral=jerk_integral(sol.window, coef), penalty=None)
-    else:
-        terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
-                          penalty=sol.after.penalty)
+    pen = None if math.isnan(sol.after.penalty) else sol.after.penalty  # nan: minimum jerk, no solve
+    terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
+                      penalty=pen)
     diag = PlanDiagnostics(method=method, iterations=sol.iterations, objective=terms,
                            solve_time_s=sol.solve_time_s, converged=sol.converged,
                            penalty_in_domain=in_domain,

@@ -25,6 +25,7 @@ compiled program serves every checkpoint of the same shape.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Optional
 
 import jax
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 
 from planner import reference as refmod
 from planner.cost import CostWeights, RHO_DEFAULT
+from planner.feasibility import GRAVITY
 from planner.rollout import rollout
 
 
@@ -195,6 +197,8 @@ def reference_positions(ref):
 
 #: Geofence excess (m) that costs as much as exceeding a rate limit by 100 %.
 FENCE_SCALE_M = 0.1
+#: How far inside the geofence the limit term aims when it aims under the limits (margin < 1).
+FENCE_INSET_M = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,7 +209,7 @@ class LimitBounds:
     it). inf (or thrust_min <= 0) switches a bound off. Units as VehicleLimits; ``cos_tilt`` is
     cos(margin * max_tilt); ``fence`` is () or ("cylinder", R, z_min, z_max) or
     ("box", x_min, x_max, y_min, y_max, z_min, z_max) in plan coordinates, moved inwards by
-    ``fence_inset_m``."""
+    ``fence_inset_m`` (default FENCE_INSET_M when margin < 1, none at the limits themselves)."""
 
     speed_xy: float
     speed_up: float
@@ -219,12 +223,11 @@ class LimitBounds:
     fence: tuple = ()
 
     @classmethod
-    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: float = 0.05) -> "LimitBounds":
-        import math
-        from planner.feasibility import GRAVITY
-
+    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: Optional[float] = None) -> "LimitBounds":
         if not 0 < margin <= 1:
             raise ValueError(f"limit margin must be in (0, 1], got {margin}")
+        if fence_inset_m is None:
+            fence_inset_m = FENCE_INSET_M if margin < 1 else 0.0
         m = lambda v: float(v) * margin
         fence = ()
         gf = limits.geofence
@@ -253,9 +256,6 @@ def limit_excess(ref: jax.Array, b: LimitBounds) -> jax.Array:
     every quantity planner.feasibility checks (speeds, |a|, thrust c = |a + g e3| both ways, tilt,
     roll/pitch body rate |j_perp| / c, yaw rate) by differential flatness, plus the geofence excess
     in units of FENCE_SCALE_M. Zero inside the bounds, smooth (C^1) across them."""
-    import math
-    from planner.feasibility import GRAVITY
-
     v, a, j, yaw_rate = ref[:, 3:6], ref[:, 6:9], ref[:, 9:12], ref[:, 13]
     f = a + jnp.array([0.0, 0.0, GRAVITY], ref.dtype)
     c = _safe_norm(f)

@@ -27,8 +27,9 @@ Model check (``screen``, on by default for a learned penalty with the model at h
 learned window is compared with minimum jerk under the same boundary conditions by the planner's
 own closed loop from the same x_0 (``planner.dynamics_aware.model_objective``: two rollouts, a few
 ms) and by the vehicle's limits (the limit term at the limits themselves), and minimum jerk takes
-its place unless the learned window is no worse on both (``Solution.screen`` says which, and the segment's diagnostics carry the line). The
-learned penalty proposes; the model it was learned from decides. Measured before this existed
+its place unless the learned window is no worse on both (``Solution.screen`` says which, and the
+segment's diagnostics carry the line). The learned penalty proposes; the model it was learned
+from decides. Measured before this existed
 (``groundstation evaluate``, SE(3), 4 windows, every window inside the penalty's domain): the
 learned replanned mission's true g was 1.25x minimum jerk's.
 """
@@ -226,7 +227,7 @@ class Replanner:
     def _screened(self, sol: da.Solution, window: da.Window, x0) -> da.Solution:
         """The learned solution, or minimum jerk under the same boundary conditions if the model
         finds the learned one worse (objective or limit excess); either way with its Screen."""
-        mj = self._min_jerk(window)
+        mj = da.min_jerk_solution(window, self.config.order)
         value = lambda ref: da.model_objective(self.config, window, x0, ref, system=self.system,
                                                policy=self.policy)
         j_l, j_m = value(sol.ref), value(mj.ref)
@@ -239,14 +240,6 @@ class Replanner:
             return sol._replace(screen=scr)
         return mj._replace(iterations=sol.iterations, converged=sol.converged, grad_norm=sol.grad_norm,
                            solve_time_s=sol.solve_time_s, screen=scr)
-
-    def _min_jerk(self, window: da.Window) -> da.Solution:
-        c64 = window.c_p64
-        p = da._to_poly(window, c64, self.config.order)
-        zero = da.ObjectiveTerms(*(float("nan"),) * len(da.ObjectiveTerms._fields))
-        return da.Solution(poly=p, ref=da.host_reference(window, c64), before=zero, after=zero,
-                           iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
-                           waypoint_rms_m=da._waypoint_rms64(window, c64), window=window)
 
     # -- the API the mission uses ------------------------------------------------------------
     def warmup(self, x0) -> float:
@@ -286,7 +279,7 @@ class Replanner:
         """Minimum jerk for window k under the same boundary conditions as its dynamics-aware
         problem (the previous window's result is needed): a substitute that splices exactly."""
         prev = self.result(k - 1) if k > 0 else None
-        return self._min_jerk(self._build(self._request(k, prev)))
+        return da.min_jerk_solution(self._build(self._request(k, prev)), self.config.order)
 
     def segment(self, k: int):
         """planner.plan.PlanSegment ``mission[k]`` of window k's solution."""
