@@ -1,12 +1,19 @@
 # Two commands do everything on a fresh machine with Python 3.11:
 #   make run    rehearse the default mission against a sim_link vehicle (logs + report)
 #   make test   run the test suite
+# and, for developers:
+#   make test-fast   the suite without the `slow` marker (no long rehearsal flights)
+#   make lint        ruff (format check + lint) and the architecture contracts (import-linter)
+#   make format      apply ruff's formatter and safe fixes
+#   make bench       every benchmark in bench/ with --quick (one JSON line each, last line)
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 MISSION ?= flight_configs/default.yaml
+BENCHES := $(wildcard bench/*.py)
+LINT_PATHS := groundstation planner sim_link tests bench
 
-.PHONY: run test install install-test bench clean
+.PHONY: run test test-fast lint format bench install install-test clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +36,21 @@ run: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
+
+test-fast: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(PYTEST_ARGS)
+
+lint: $(VENV)/.installed-test
+	$(BIN)/ruff format --check $(LINT_PATHS)
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/lint-imports
+
+format: $(VENV)/.installed-test
+	$(BIN)/ruff format $(LINT_PATHS)
+	$(BIN)/ruff check --fix $(LINT_PATHS)
+
+bench: $(VENV)/.installed-test
+	@for b in $(BENCHES); do echo "== $$b --quick"; $(BIN)/python $$b --quick || exit $$?; done
 
 clean:
 	rm -rf $(VENV)

@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def _penalty(log):
-    from groundstation import penalty_io as pio
+    from groundstation.storage import penalty_io as pio
     from planner.params import HUMMINGBIRD
     from planner.se3 import SE3Policy
     try:
@@ -59,10 +59,10 @@ def _penalty(log):
 
 
 def _config(solver=None, policy="se3", vehicle=None):
-    """The window's configuration as a mission plans it (groundstation.missionplan): default
+    """The window's configuration as a mission plans it (groundstation.flight.planning): default
     solver and iteration cap, the vehicle's limits in the objective (the hummingbird's unless
     ``vehicle`` is given)."""
-    from groundstation.missionplan import vehicle_limits
+    from groundstation.flight.planning import vehicle_limits
     from planner import dynamics_aware as da
     from planner.params import HUMMINGBIRD
     from planner.solvers import SolverConfig
@@ -83,7 +83,7 @@ def child(mode: str, penalty_stem: str) -> None:
     """One fresh process: imports, cache, first solve. Prints one JSON line."""
     t0 = time.perf_counter()
     import jax  # noqa: F401
-    from groundstation import penalty_io as pio
+    from groundstation.storage import penalty_io as pio
     from planner import compile_cache
     from planner import dynamics_aware as da
     from planner.params import HUMMINGBIRD
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from groundstation import penalty_io as pio
+    from groundstation.storage import penalty_io as pio
     from planner import compile_cache
     from planner import dynamics_aware as da
     from planner import plan as planmod

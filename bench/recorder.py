@@ -3,7 +3,7 @@
 Flies the default mission (Lissajous windows, stretched to about ``--seconds`` of flight: 60 s,
 ``--quick`` 15 s) against sim_link at its default telemetry rates (PX4 v1.16's onboard-link
 streams as measured on SITL: ~340 messages/s), twice in this one run: once with the flight recorder
-(groundstation.recorder: flight.mcap + flight.rrd, as ``rehearse`` does) and once without it
+(groundstation.recording.recorder: flight.mcap + flight.rrd, as ``rehearse`` does) and once without it
 (``MissionRunner(recorder=None)``); ``--order`` says which first. Between the ground station and
 sim_link sits a UDP relay in its own process that stamps every SET_POSITION_TARGET_LOCAL_NED datagram
 on arrival: the setpoint period as the RECEIVER sees it, network and both event loops included.
@@ -21,7 +21,7 @@ The LAST line is one JSON object with those keys (and a few more).
 
 ``--analysis-check`` instead flies the analysis test's mission twice with ``groundstation rehearse``
 (sim_link noise and latency off, then noise on and 20 +- 5 ms one-way latency) and prints, as its
-last line, the measured-vs-rollout discrepancy of groundstation.analysis for each.
+last line, the measured-vs-rollout discrepancy of groundstation.postflight.analysis for each.
 """
 
 from __future__ import annotations
@@ -121,7 +121,7 @@ def bench_mission(seconds: float, root: Path):
     """The default mission with as many 3 s Lissajous windows as make ~``seconds`` of flight."""
     import yaml
 
-    from groundstation.config import parse_mission
+    from groundstation.flight.mission_config import parse_mission
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_recorder"
@@ -145,10 +145,11 @@ def receiver_jitter(stamps_ns: list[int], rate_hz: float) -> dict:
 
 def fly_once(mission, workdir: Path, recording: bool) -> dict:
     """One flight against sim_link through the relay; the figures of this flight."""
-    from groundstation.link import GCSIdentity
-    from groundstation.mission import Console, FlightOptions, MissionRunner
-    from groundstation.recorder import Recorder, RecorderConfig
-    from groundstation.rehearsal import SimLinkProcess
+    from groundstation.vehicle.link import GCSIdentity
+    from groundstation.flight.console import Console
+    from groundstation.flight.runner import FlightOptions, MissionRunner
+    from groundstation.recording.recorder import Recorder, RecorderConfig
+    from groundstation.flight.rehearsal import SimLinkProcess
 
     workdir.mkdir(parents=True, exist_ok=True)
     gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -204,7 +205,8 @@ def analysis_check(tmp: Path) -> dict:
 
     import yaml
 
-    from groundstation import analysis, logdata
+    from groundstation.postflight import analysis
+    from groundstation.postflight import flight_log
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_analysis"
@@ -223,7 +225,7 @@ def analysis_check(tmp: Path) -> dict:
         if res.returncode != 0 or not m:
             out[label] = {"error": f"rehearse exit {res.returncode}", "tail": res.stdout[-500:]}
             continue
-        a = analysis.analyze(logdata.load_flight(m.group(1)))
+        a = analysis.analyze(flight_log.load_flight(m.group(1)))
         ws = [w for w in a.windows if w.usable]
         out[label] = {"windows": [{"name": w.name, "g": w.g, "rollout_g": w.rollout_g,
                                    "discrepancy": (w.g - w.rollout_g) / w.rollout_g, "lag_s": w.lag_s,
@@ -255,8 +257,8 @@ def main(argv=None) -> int:
     mission = bench_mission(seconds, tmp / "logs")
     # Warm up what the first flight would otherwise pay for alone: the planner's JAX compilation
     # and the recorder's imports (foxglove, rerun).
-    from groundstation.mission import plan_for_vehicle
-    from groundstation.recorder import preload
+    from groundstation.flight.planning import plan_for_vehicle
+    from groundstation.recording.recorder import preload
 
     plan_for_vehicle(mission, {})
     preload(rerun=mission.logging.rerun)

@@ -29,8 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_recorder import feed, px4_flight  # noqa: E402  (the synthetic PX4 flight of the tests)
 
-from groundstation import rrdlog  # noqa: E402
-from groundstation.recorder import Recorder, RecorderConfig, preload  # noqa: E402
+from groundstation.recording import rrd_file  # noqa: E402
+from groundstation.recording.recorder import Recorder, RecorderConfig, preload  # noqa: E402
 
 
 class TimedRecorder:
@@ -124,19 +124,19 @@ def rerun_row_vs_columns(flight, tmp: Path) -> dict:
     j = 0
     for i, ti in enumerate(t_sp):
         t = time.perf_counter()
-        rec.set_time(rrdlog.FLIGHT_TIME, duration=ti)
-        for k, a in enumerate(rrdlog.AXES):
-            rec.log(rrdlog.ENT_SERIES_REF[a], rr.Scalars(r[i, (0, 1, 2, 12)[k]]))
-        rec.log(rrdlog.ENT_TIMING, rr.Scalars([10.0, 0.1]))
+        rec.set_time(rrd_file.FLIGHT_TIME, duration=ti)
+        for k, a in enumerate(rrd_file.AXES):
+            rec.log(rrd_file.ENT_SERIES_REF[a], rr.Scalars(r[i, (0, 1, 2, 12)[k]]))
+        rec.log(rrd_file.ENT_TIMING, rr.Scalars([10.0, 0.1]))
         per_sp.append(time.perf_counter() - t)
         while j < len(t_od) and t_od[j] <= ti:
             t = time.perf_counter()
-            rec.set_time(rrdlog.FLIGHT_TIME, duration=t_od[j])
-            for k, a in enumerate(rrdlog.AXES):
-                rec.log(rrdlog.ENT_SERIES_ODOM[a], rr.Scalars(p_od[j, k % 3]))
-            rec.log(rrdlog.ENT_VEHICLE, rr.Transform3D(translation=p_od[j], quaternion=rr.Quaternion(xyzw=q_od[j])))
-            rec.log(rrdlog.ENT_TRACK_POS, rr.Scalars([0.1, 0.1, 0.0, 0.14]))
-            rec.log(rrdlog.ENT_TRACK_YAW, rr.Scalars(0.01))
+            rec.set_time(rrd_file.FLIGHT_TIME, duration=t_od[j])
+            for k, a in enumerate(rrd_file.AXES):
+                rec.log(rrd_file.ENT_SERIES_ODOM[a], rr.Scalars(p_od[j, k % 3]))
+            rec.log(rrd_file.ENT_VEHICLE, rr.Transform3D(translation=p_od[j], quaternion=rr.Quaternion(xyzw=q_od[j])))
+            rec.log(rrd_file.ENT_TRACK_POS, rr.Scalars([0.1, 0.1, 0.0, 0.14]))
+            rec.log(rrd_file.ENT_TRACK_YAW, rr.Scalars(0.01))
             per_od.append(time.perf_counter() - t)
             j += 1
     rec.flush()
@@ -153,22 +153,22 @@ def rerun_row_vs_columns(flight, tmp: Path) -> dict:
         s = (t_sp >= lo) & (t_sp < hi)
         o = (t_od >= lo) & (t_od < hi)
         if s.any():
-            idx = [rr.TimeColumn(rrdlog.FLIGHT_TIME, duration=t_sp[s])]
-            for k, a in enumerate(rrdlog.AXES):
-                rec.send_columns(rrdlog.ENT_SERIES_REF[a], indexes=idx,
+            idx = [rr.TimeColumn(rrd_file.FLIGHT_TIME, duration=t_sp[s])]
+            for k, a in enumerate(rrd_file.AXES):
+                rec.send_columns(rrd_file.ENT_SERIES_REF[a], indexes=idx,
                                  columns=rr.Scalars.columns(scalars=r[s, (0, 1, 2, 12)[k]]))
-            rec.send_columns(rrdlog.ENT_TIMING, indexes=idx,
+            rec.send_columns(rrd_file.ENT_TIMING, indexes=idx,
                              columns=rr.Scalars.columns(scalars=np.tile([10.0, 0.1], (s.sum(), 1))))
         if o.any():
-            idx = [rr.TimeColumn(rrdlog.FLIGHT_TIME, duration=t_od[o])]
-            for k, a in enumerate(rrdlog.AXES):
-                rec.send_columns(rrdlog.ENT_SERIES_ODOM[a], indexes=idx,
+            idx = [rr.TimeColumn(rrd_file.FLIGHT_TIME, duration=t_od[o])]
+            for k, a in enumerate(rrd_file.AXES):
+                rec.send_columns(rrd_file.ENT_SERIES_ODOM[a], indexes=idx,
                                  columns=rr.Scalars.columns(scalars=p_od[o, k % 3]))
-            rec.send_columns(rrdlog.ENT_VEHICLE, indexes=idx,
+            rec.send_columns(rrd_file.ENT_VEHICLE, indexes=idx,
                              columns=rr.Transform3D.columns(translation=p_od[o], quaternion=q_od[o]))
-            rec.send_columns(rrdlog.ENT_TRACK_POS, indexes=idx,
+            rec.send_columns(rrd_file.ENT_TRACK_POS, indexes=idx,
                              columns=rr.Scalars.columns(scalars=np.tile([0.1, 0.1, 0.0, 0.14], (o.sum(), 1))))
-            rec.send_columns(rrdlog.ENT_TRACK_YAW, indexes=idx,
+            rec.send_columns(rrd_file.ENT_TRACK_YAW, indexes=idx,
                              columns=rr.Scalars.columns(scalars=np.full(o.sum(), 0.01)))
         batch_s.append(time.perf_counter() - t)
     rec.flush()
@@ -197,7 +197,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--flush-period", type=float, default=RecorderConfig().flush_period_s,
                     help="RecorderConfig.flush_period_s [s]")
     ap.add_argument("--skip-rerun-compare", action="store_true", help="skip rr.log vs send_columns")
+    ap.add_argument("--quick", action="store_true", help="a 15 s flight and a 5 s baseline")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.seconds, args.baseline_seconds = 15.0, 5.0
 
     print(f"building a {args.seconds:.0f} s PX4-rate flight ...", flush=True)
     flight = px4_flight(args.seconds)

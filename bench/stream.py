@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from groundstation import wire  # noqa: E402
-from groundstation.rehearsal import SimLinkProcess  # noqa: E402
+from groundstation.flight.rehearsal import SimLinkProcess  # noqa: E402
 
 MSG_84 = 84
 # Linux: SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35; Python does not export the name.

@@ -1,7 +1,7 @@
 """Benchmark of the learned penalty's pipeline on this machine.
 
 Times (wall clock, compilation included) the generation of the default quadrotor dataset
-(SE(3) on the hummingbird, ``groundstation.train_cmd.DEFAULT_SETS`` Lissajous sets x 8
+(SE(3) on the hummingbird, ``groundstation.research.train.DEFAULT_SETS`` Lissajous sets x 8
 references) and the training of one cost network (the paper's 500-400-200 MLP at rho = 10, the
 command's default step budget with early stopping), then measures it on a held-out set.
 ``--quick``: a small dataset and step budget (under a minute).
@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from groundstation.train_cmd import DEFAULT_SETS, DEFAULT_TEST_SETS
+    from groundstation.research.train import DEFAULT_SETS, DEFAULT_TEST_SETS
     from planner import dataset as dsm
     from planner import features as ft
     from planner import penalty as pen

@@ -2,7 +2,7 @@
 # PX4-class vehicle and policy, planned dynamics-aware with the shipped PX4-cascade / PX4_SIH
 # penalty. Every window is solved offline before take-off (x_0 of window k+1 predicted along
 # window k); in flight each window is re-solved from the measured odometry shortly before it is
-# flown and spliced if it is in time, feasible and continuous (groundstation.replanning).
+# flown and spliced if it is in time, feasible and continuous (groundstation.flight.live_plan).
 # The windows meet without stopping (planner.replan, end: anchored), so the vehicle enters
 # window k+1 still moving; those entry states must stay inside the penalty's training domain
 # (shipped PX4 penalty: |v0| <= 3.1 m/s, tilt <= 27 deg, |w0| <= 1.5 rad/s at a splice): with a

@@ -10,11 +10,11 @@ Flight:
                           MAVSDK (--backend mavsdk)
   kill URL                forced disarm (motors stop, the vehicle falls): typed confirmation
 Penalty, evaluation and logs:
-  train                   train the learned tracking penalty (groundstation.train_cmd)
-  evaluate                the paper's evaluation with closed-loop rollouts (groundstation.evaluate_cmd)
-  analyze FOLDER          post-flight tracking cost from a flight folder (groundstation.analysis)
-  review FOLDER           open a flight in the Rerun viewer (groundstation.review)
-  dataset FOLDERS --out   flight folders -> penalty training samples (groundstation.logdata)
+  train                   train the learned tracking penalty (groundstation.research.train)
+  evaluate                the paper's evaluation with closed-loop rollouts (groundstation.research.evaluate)
+  analyze FOLDER          post-flight tracking cost from a flight folder (groundstation.postflight.report)
+  review FOLDER           open a flight in the Rerun viewer (groundstation.postflight.review)
+  dataset FOLDERS --out   flight folders -> penalty training samples (groundstation.research.flight_data)
 
 Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible / penalty out of domain, 5 vehicle
 check failed, 6 aborted by safety, 7 ended by pilot / other GCS, 8 bad or missing file, 130 Ctrl-C.
@@ -27,28 +27,29 @@ import dataclasses
 import asyncio
 import importlib
 import json
-import os
 import signal
 import sys
-import time
 from pathlib import Path
 
-from groundstation.mission import Console, ExitCode, FlightOptions, MissionFailure
+from groundstation.exit_codes import ExitCode
+from groundstation.flight.console import Console
+from groundstation.flight.phases import MissionFailure
+from groundstation.flight.runner import FlightOptions
 
 # Subcommands provided by other modules: name -> (help, module, add-arguments fn, run fn).
 SUBCOMMANDS = {
     "train": ("train the learned tracking penalty g_hat on closed-loop rollouts",
-              "groundstation.train_cmd", "add_train_arguments", "run_train"),
+              "groundstation.research.train", "add_train_arguments", "run_train"),
     "trust": ("select a learned penalty's trust radius on validation sets by the true closed-loop cost",
-              "groundstation.trust_cmd", "add_trust_arguments", "run_trust"),
+              "groundstation.research.trust", "add_trust_arguments", "run_trust"),
     "evaluate": ("the paper's evaluation: planners compared by their true closed-loop cost",
-                 "groundstation.evaluate_cmd", "add_evaluate_arguments", "run_evaluate"),
+                 "groundstation.research.evaluate.command", "add_evaluate_arguments", "run_evaluate"),
     "analyze": ("post-flight analysis of a flight folder (tracking cost from the log)",
-                "groundstation.analysis", "add_analyze_arguments", "run_analyze"),
+                "groundstation.postflight.report", "add_analyze_arguments", "run_analyze"),
     "review": ("open a flight folder in the Rerun viewer (or say what to run without a display)",
-               "groundstation.review", "add_review_arguments", "run_review"),
+               "groundstation.postflight.review", "add_review_arguments", "run_review"),
     "dataset": ("turn flight folders into training samples for the penalty",
-                "groundstation.logdata", "add_dataset_arguments", "run_dataset"),
+                "groundstation.research.flight_data", "add_dataset_arguments", "run_dataset"),
 }
 
 
@@ -163,7 +164,7 @@ def _enable_compile_cache() -> None:
 
 
 def _load(path: str):
-    from groundstation.config import ConfigError, load_mission
+    from groundstation.flight.mission_config import ConfigError, load_mission
 
     try:
         return load_mission(path)
@@ -193,8 +194,8 @@ def _guard(fn):
 # --------------------------------------------------------------------------------------------
 @_guard
 def cmd_plan(args) -> int:
-    from groundstation import missionplan
-    from groundstation.mission import plan_for_vehicle
+    from groundstation.flight import planning
+    from groundstation.flight.planning import plan_for_vehicle
 
     mission = _load(args.mission)
     _enable_compile_cache()
@@ -224,7 +225,7 @@ def cmd_plan(args) -> int:
           f"jerk integral {d.objective.jerk_integral:.3g}")
     for s in plan.segments:
         print(f"  {s.name:<12} [{s.t0:6.2f}, {s.t1:6.2f}] s  {s.method}")
-    for line in missionplan.plan_diagnostics_lines(plan):
+    for line in planning.plan_diagnostics_lines(plan):
         print("  " + line)
     print("feasibility (mission limits and PX4 v1.16 defaults): OK")
     print(report.summary())
@@ -234,7 +235,7 @@ def cmd_plan(args) -> int:
 # --------------------------------------------------------------------------------------------
 def recorder_config(mission):
     """The recorder's configuration from the mission's ``logging`` section (both switches)."""
-    from groundstation.recorder import RecorderConfig
+    from groundstation.recording.recorder import RecorderConfig
 
     return RecorderConfig(mcap=mission.logging.mcap, rerun=mission.logging.rerun)
 
@@ -245,8 +246,8 @@ def penalty_checkpoint_record(mission) -> dict | None:
     None when the mission names no checkpoint (``penalty.checkpoint: null``: no checkpoint.json).
     For ``penalty.checkpoint: PATH`` or ``shipped``: the checkpoint's metadata (its STEM.json,
     planner.penalty.PenaltyMeta, validated with ``meta_from_json`` and stored as the file has it)
-    plus ``path`` (the STEM.json that ``groundstation.penalty_io.load_penalty`` and
-    ``groundstation.analysis`` load), ``weights_path``, ``weights_sha256`` and ``source``. A
+    plus ``path`` (the STEM.json that ``groundstation.storage.penalty_io.load_penalty`` and
+    ``groundstation.postflight.analysis`` load), ``weights_path``, ``weights_sha256`` and ``source``. A
     checkpoint that is missing or unreadable gives ``{"penalty": null, "reason": ...}`` (and no
     ``path``): the log says why there is no penalty rather than pretending there is one."""
     pc = mission.penalty
@@ -254,8 +255,8 @@ def penalty_checkpoint_record(mission) -> dict | None:
         return None
     import hashlib
 
-    from groundstation import penalty_io
-    from groundstation.missionplan import mission_penalty_path
+    from groundstation.storage import penalty_io
+    from groundstation.flight.planning import mission_penalty_path
 
     source = "shipped" if pc.shipped else "mission.penalty.checkpoint"
     stem = mission_penalty_path(mission)       # the stem the planner itself loads
@@ -281,7 +282,7 @@ def penalty_checkpoint_record(mission) -> dict | None:
 
 
 def _recorder_for(mission, log_root: str | None):
-    from groundstation.recorder import Recorder
+    from groundstation.recording.recorder import Recorder
 
     root = Path(log_root) if log_root else Path(mission.logging.root)
     return Recorder(root, mission.name, mission_yaml=mission.to_yaml(), config=recorder_config(mission),
@@ -291,8 +292,8 @@ def _recorder_for(mission, log_root: str | None):
 def _fly(mission, options: FlightOptions, *, log_root: str | None, quiet: bool,
          extra_summary: dict | None = None, on_started=None) -> tuple[int, dict]:
     """Fly with a recorder and signal handling; returns (exit code, summary dict)."""
-    from groundstation.logfolder import FlightFolderError
-    from groundstation.mission import MissionRunner
+    from groundstation.recording.log_folder import FlightFolderError
+    from groundstation.flight.runner import MissionRunner
 
     console = Console(quiet=quiet)
     _enable_compile_cache()
@@ -368,7 +369,7 @@ def _print_summary(summary: dict) -> None:
 
 @_guard
 def cmd_rehearse(args) -> int:
-    from groundstation.rehearsal import rehearse
+    from groundstation.flight.rehearsal import rehearse
 
     mission = _load(args.mission)
     code, summary = rehearse(mission, log_root=args.log_root, vehicle_config=args.vehicle_config,
@@ -384,11 +385,13 @@ def cmd_rehearse(args) -> int:
 def _report(folder: Path) -> None:
     """The post-flight analysis of a rehearsal: the same as ``groundstation analyze FOLDER``.
     A failure here never changes the flight's exit code; it is said, with the command to retry."""
-    from groundstation import analysis, logdata
+    from groundstation.postflight import analysis
+    from groundstation.postflight import flight_log
+    from groundstation.postflight import report
 
     try:
-        a = analysis.analyze(logdata.load_flight(folder))
-        paths = analysis.write_outputs(a, folder)
+        a = analysis.analyze(flight_log.load_flight(folder))
+        paths = report.write_outputs(a, folder)
     except Exception as exc:  # noqa: BLE001 - the flight is over and logged; report what failed
         print(f"report: failed ({type(exc).__name__}: {exc}); retry: groundstation analyze {folder}",
               file=sys.stderr)
@@ -398,7 +401,7 @@ def _report(folder: Path) -> None:
 
 @_guard
 def cmd_fly(args) -> int:
-    from groundstation.link import GCSIdentity
+    from groundstation.vehicle.link import GCSIdentity
 
     mission = _load(args.mission)
     if not _url_ok("fly", args.url):
@@ -424,7 +427,7 @@ def _typed_confirmation(question: str) -> bool:
 
 def _url_ok(command: str, url: str) -> bool:
     """A connection URL checked before anything else happens; a bad one is a one-line usage error."""
-    from groundstation.link import LinkError, parse_url
+    from groundstation.vehicle.link import LinkError, parse_url
 
     try:
         parse_url(url)
@@ -442,9 +445,9 @@ def cmd_check(args) -> int:
         print("groundstation check: error: --timeout must be > 0", file=sys.stderr)
         return ExitCode.USAGE
     if args.backend == "mavsdk":
-        from groundstation.mavsdk_check import mavsdk_check as check_fn
+        from groundstation.vehicle.mavsdk_check import mavsdk_check as check_fn
     else:
-        from groundstation.mission import native_check as check_fn
+        from groundstation.vehicle.preflight import native_check as check_fn
     report = asyncio.run(check_fn(args.url, timeout_s=args.timeout))
     if args.json:
         print(json.dumps(report.to_dict()))
@@ -455,8 +458,8 @@ def cmd_check(args) -> int:
 
 @_guard
 def cmd_kill(args) -> int:
-    from groundstation.commands import Commands
-    from groundstation.link import Link
+    from groundstation.vehicle.commands import Commands
+    from groundstation.vehicle.link import Link
 
     if not _url_ok("kill", args.url):
         return ExitCode.USAGE

@@ -55,7 +55,7 @@ references are the easy ones of the constrained iLQR solve (planner.unicycle.eas
 half the hard plain polynomials (planner.unicycle.polynomial_reference), from x_0 = r_0.
 
 Every draw comes from ``seed`` (numpy Generator and jax PRNGKey of the same seed), so
-(seed, DatasetConfig) determines the data; groundstation.penalty_io saves both with it.
+(seed, DatasetConfig) determines the data; groundstation.storage.penalty_io saves both with it.
 """
 from __future__ import annotations
 
@@ -77,6 +77,7 @@ from planner import params as prm
 from planner import polynomials as poly
 from planner import quadrotor as quad
 from planner import rollout as ro
+from planner.policies import QUADROTOR_POLICIES, make_policy
 
 POLICIES = {"quadrotor": ("se3", "px4_cascade"), "unicycle": ("unicycle",)}
 _TUPLE_FIELDS = ("coef_noise", "time_scale", "D", "wide_noise", "wide_noise_yaw", "exact_beta")
@@ -209,15 +210,9 @@ def make_system_policy(system: str, policy: str, vehicle: str):
     """(system object for planner.rollout, policy object, vehicle parameters) by name."""
     if system == "quadrotor":
         params = prm.PRESETS[vehicle]
-        if policy == "se3":
-            from planner.se3 import SE3Policy
-            pol = SE3Policy(params=params)
-        elif policy == "px4_cascade":
-            from planner.px4_cascade import PX4CascadePolicy
-            pol = PX4CascadePolicy(params=params)
-        else:
+        if policy not in QUADROTOR_POLICIES:
             raise DatasetError(f"unknown quadrotor policy {policy!r}")
-        return quad.Quadrotor(params), pol, params
+        return quad.Quadrotor(params), make_policy(policy, params), params
     from planner import unicycle as uni
     return uni.Unicycle(), uni.UnicyclePolicy(), uni.Unicycle()
 

@@ -49,7 +49,7 @@ import dataclasses
 import math
 import time
 from functools import partial
-from typing import Any, NamedTuple, Optional
+from typing import TYPE_CHECKING, Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +59,9 @@ from planner import objectives as obj
 from planner import polynomials as poly
 from planner.cost import RHO_DEFAULT
 from planner.solvers import SolverConfig, minimise
+
+if TYPE_CHECKING:
+    from planner.protocols import System, TrackingPolicy
 
 OBJECTIVES = ("tracking", "flown_path")
 PENALTIES = ("learned", "exact")
@@ -85,14 +88,6 @@ class Boundary:
             if len(val) != 4 or not all(math.isfinite(x) for x in val):
                 raise DynamicsAwareError(f"Boundary.{name} must be 4 finite numbers, got {val}")
             object.__setattr__(self, name, val)
-
-    @classmethod
-    def from_reference(cls, r) -> "Boundary":
-        """The boundary a 14-value reference row r prescribes: its velocity and acceleration
-        (yaw: rate; the yaw acceleration is not in r_t, so it is taken as 0 -- pass it explicitly
-        with ``from_poly_end`` for an exact splice)."""
-        r = np.asarray(r, float)
-        return cls(v=tuple(r[3:6]) + (r[13],), a=tuple(r[6:9]) + (0.0,))
 
 
 REST = Boundary()
@@ -124,7 +119,7 @@ class DynamicsAwareConfig:
         (measured, SE(3), rho = 10, 8 held-out sets, a penalty trained on |xi_j| up to ~0.6: predicted
         g fell to 0.37 of minimum jerk's while the true g rose to 1.24 of it; with R = 0.5 the true
         g fell to 0.94). None (default): the radius selected for the checkpoint on validation sets
-        (``PenaltyMeta.trust_radius`` / ``flown_trust_radius``, groundstation.trust_cmd), else
+        (``PenaltyMeta.trust_radius`` / ``flown_trust_radius``, groundstation.research.trust), else
         DEFAULT_TRUST_RADIUS for a learned penalty and none (inf) for the exact one; a number
         overrides; inf switches it off.
     limits: a planner.feasibility.VehicleLimits, or None (the paper: no limits in the objective).
@@ -536,8 +531,8 @@ def _solve_batch_jit(st: _Static, params, data: WindowData, x0) -> SolveOutput:
 # Penalty terms from the configuration
 # --------------------------------------------------------------------------------------------
 
-def make_term(config: DynamicsAwareConfig, window: Window, *, penalty=None, system=None,
-              policy=None):
+def make_term(config: DynamicsAwareConfig, window: Window, *, penalty=None, system: Optional[System] = None,
+              policy: Optional[TrackingPolicy] = None):
     """The objective's penalty term (planner.objectives) and its run-time params."""
     if config.penalty == "exact":
         if system is None or policy is None:
@@ -663,8 +658,8 @@ def min_jerk_solution(window: Window, order: int) -> Solution:
                     waypoint_rms_m=_waypoint_rms64(window, c64), window=window)
 
 
-def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=None, system=None,
-                 policy=None) -> Solution:
+def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=None,
+                 system: Optional[System] = None, policy: Optional[TrackingPolicy] = None) -> Solution:
     """Solve one window (compiled once per shape; later calls reuse the program). The returned
     polynomial and reference are assembled in float64 (``host_coefficients``)."""
     term, params = make_term(config, window, penalty=penalty, system=system, policy=policy)
@@ -681,8 +676,8 @@ def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=Non
                     waypoint_rms_m=_waypoint_rms64(window, c64), window=window)
 
 
-def solve_batch(windows: Window, x0s, config: DynamicsAwareConfig, *, penalty=None, system=None,
-                policy=None) -> SolveOutput:
+def solve_batch(windows: Window, x0s, config: DynamicsAwareConfig, *, penalty=None,
+                system: Optional[System] = None, policy: Optional[TrackingPolicy] = None) -> SolveOutput:
     """vmapped solve of a stacked batch of windows (``stack_windows``) from a batch of x0 (leading
     axis); returns the device SolveOutput with a leading batch axis (for the evaluation)."""
     term, params = make_term(config, windows, penalty=penalty, system=system, policy=policy)
@@ -697,7 +692,8 @@ def _model_value_jit(term, n_steps: int, params, x0, ref, p_int):
     return obj.flown_objective(term, params, x0, ref, p_int, n_steps)
 
 
-def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, system, policy) -> float:
+def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, system: System,
+                    policy: TrackingPolicy) -> float:
     """The configured objective's penalty part, exact (closed-loop rollout of the planner's model
     from x0 along ``ref`` (N+1, 14)): rho E + U for tracking, J_flown for the flown path; plus the
     soft waypoint term when the waypoints are soft."""
@@ -726,7 +722,7 @@ def _limit_jit(bounds, ref):
 
 
 # --------------------------------------------------------------------------------------------
-# Plans: one interface for every method
+# A solved window as a segment of the Plan
 # --------------------------------------------------------------------------------------------
 
 def jerk_integral(window: Window, coeffs) -> float:
@@ -759,38 +755,3 @@ def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: D
                             yaw=np.asarray(waypoints.yaw, float))
     return PlanSegment(name=f"mission[{k}]", t0=float(host.breaks[0]), t1=float(host.breaks[-1]),
                        poly=host, method=method, waypoints=w_host, diagnostics=diag)
-
-
-def plan_dynamics_aware(windows, x0, config: DynamicsAwareConfig = DynamicsAwareConfig(), *,
-                        penalty=None, system=None, policy=None):
-    """The dynamics-aware Plan of one or more consecutive windows (planner.plan.window_list forms).
-
-    One window: solved from the vehicle state x0, at rest at both ends. Several: solved in order
-    by planner.replan (each window starts exactly where the previous reference ends, its end
-    velocity and acceleration anchored to the minimum-jerk spline through all the waypoints), the
-    penalty's x0 of window k > 0 predicted by a rollout of the planner's model (system, policy)
-    along the previous window. Returns planner.plan.Plan with segments ``mission[k]``."""
-    from planner import replan
-
-    return replan.plan_mission(windows, x0, config, penalty=penalty, system=system, policy=policy)
-
-
-METHODS = ("min_jerk", "polynomial", "dynamics_aware")
-
-
-def plan_with(method: str, windows, *, x0=None, config: DynamicsAwareConfig = DynamicsAwareConfig(),
-              penalty=None, system=None, policy=None):
-    """One entry point for every planning method, each returning a planner.plan.Plan:
-    ``min_jerk``, ``polynomial`` (the non-smooth baseline, evaluation only) and ``dynamics_aware``
-    (``config.objective`` tracking | flown_path, ``config.penalty`` learned | exact)."""
-    from planner import plan as planmod
-
-    if method == "min_jerk":
-        return planmod.plan_min_jerk(windows)
-    if method == "polynomial":
-        return planmod.plan_polynomial(windows)
-    if method == "dynamics_aware":
-        if x0 is None:
-            raise DynamicsAwareError("dynamics_aware planning needs the vehicle state x0")
-        return plan_dynamics_aware(windows, x0, config, penalty=penalty, system=system, policy=policy)
-    raise DynamicsAwareError(f"unknown planning method {method!r}; choose one of {', '.join(METHODS)}")

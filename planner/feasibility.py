@@ -25,6 +25,8 @@ from typing import Mapping, NamedTuple
 
 import numpy as np
 
+from planner.params import GRAVITY
+
 __all__ = [
     "Geofence",
     "VehicleLimits",
@@ -37,9 +39,6 @@ __all__ = [
     "Flatness",
     "GRAVITY",
 ]
-
-GRAVITY = 9.81  # m/s^2, as planner.params
-
 
 @dataclass(frozen=True)
 class Geofence:

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from planner.angles import wrap_angle  # noqa: F401 - part of the geometry API
+
 _TINY = 1e-12
 
 
@@ -115,11 +117,6 @@ def rot_z(psi):
 def yaw_of(R):
     """ENU heading psi of the body x axis: atan2(R[1,0], R[0,0])."""
     return jnp.arctan2(R[1, 0], R[0, 0])
-
-
-def wrap_angle(a):
-    """Wrap an angle to (-pi, pi]; smooth (atan2 of sin, cos), so gradients are 1 everywhere."""
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
 def orthonormalize(R):

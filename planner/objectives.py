@@ -31,9 +31,8 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 
-from planner import reference as refmod
-from planner.cost import CostWeights, RHO_DEFAULT
-from planner.feasibility import GRAVITY
+from planner.cost import CostWeights
+from planner.params import GRAVITY
 from planner.rollout import rollout
 
 
@@ -54,12 +53,6 @@ def waypoint_error(Bw: jax.Array, coeffs: jax.Array, w_vals: jax.Array) -> jax.A
     waypoint times, w_vals (W+1, 4) = (x, y, z, yaw)."""
     vals = Bw @ coeffs.T  # (W+1, 4)
     return jnp.sum((vals - w_vals) ** 2)
-
-
-def waypoint_rms(Bw: jax.Array, coeffs: jax.Array, w_vals: jax.Array) -> jax.Array:
-    """RMS position distance (m) of the reference from the waypoints at the waypoint times."""
-    vals = Bw @ coeffs.T
-    return jnp.sqrt(jnp.mean(jnp.sum((vals[:, :3] - w_vals[:, :3]) ** 2, axis=-1)))
 
 
 def jerk_energy(Q: jax.Array, coeffs: jax.Array) -> jax.Array:
@@ -184,11 +177,6 @@ def true_costs(system, policy, x0, ref, rho, weights: CostWeights = CostWeights(
         p = jax.vmap(system.position)(ro.xs)[waypoint_idx]
         out["flown_waypoint_rms_m"] = jnp.sqrt(jnp.mean(jnp.sum((p - w_pos) ** 2, axis=-1)))
     return out
-
-
-def reference_positions(ref):
-    """p_ref (N+1, 3) of a reference window (planner.reference layout)."""
-    return refmod.pos(ref)
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping
 
 GRAVITY = 9.81  # m/s^2, as RotorPy and the paper (g = (0, 0, -9.81) in ENU)

@@ -4,7 +4,7 @@ The paper parameterises g_hat = exp(phi(mu; theta)), phi an MLP with ELU activat
 log g, one network per rho. For a fixed policy pi the true cost is g_rho = rho E + U exactly
 (planner.cost), so one network that predicts (log E, log U) serves every rho:
 g_hat_rho = rho exp(phi_E(mu)) + exp(phi_U(mu)) (``mode = "rho_free"``); ``mode = "per_rho"`` is
-the paper's one network per rho. Both are trained and measured by groundstation.train_cmd; the
+the paper's one network per rho. Both are trained and measured by groundstation.research.train; the
 checkpoint says which it holds.
 
 A second MLP, the flown-path head, predicts the flown positions at the steps
@@ -13,7 +13,7 @@ the reference position plus a learned deviation expressed in the invariant frame
 planner.features: ``flown_hat(x0, ref) -> (K, 3)``, world ENU.
 
 This module is pure (no file I/O): ``penalty_to_bytes`` / ``penalty_from_bytes`` turn a
-``LearnedPenalty`` into (JSON metadata, flax msgpack weights) and back; groundstation.penalty_io
+``LearnedPenalty`` into (JSON metadata, flax msgpack weights) and back; groundstation.storage.penalty_io
 writes and reads the files. Everything a flight must agree with (system, policy and its gains,
 vehicle parameters, rho, D, N, dt) is in ``PenaltyMeta`` and checked by ``check_compatible``.
 """
@@ -155,7 +155,7 @@ class PenaltyMeta:
     flown_rmse: float = float("nan")
     storage_dtype: str = "float16"
     code_version: str = "unknown"
-    trust_radius: float = 0.0  # selected on validation sets (groundstation.trust_cmd); 0: none
+    trust_radius: float = 0.0  # selected on validation sets (groundstation.research.trust); 0: none
     flown_trust_radius: float = 0.0
     trust_selection: tuple[tuple[str, Any], ...] = ()
     format_version: int = FORMAT_VERSION
@@ -545,11 +545,6 @@ class LearnedPenalty:
         return jnp.concatenate([ref[idx, :2], jnp.zeros((k, 1), ref.dtype)], axis=1) + d
 
     # -- the domain --------------------------------------------------------------------------
-    def domain_values(self, x0, ref):
-        """(n_domain + 1,) summary features and the input z-score (jnp, vmap-able)."""
-        mu = self.mu(x0, ref)
-        return jnp.concatenate([domain_features(self.meta.system, x0, ref), zscore_max(self.meta, mu)[None]])
-
     def domain_report(self, x0, ref) -> DomainReport:
         """Is (x_0, r) inside the training distribution? Host-side (concrete inputs)."""
         ft.check_ref(self.meta.layout, ref)

@@ -35,6 +35,8 @@ from typing import Sequence
 
 import numpy as np
 
+from planner.angles import wrap_angle
+
 __all__ = [
     "ObjectiveTerms",
     "PlanDiagnostics",
@@ -354,10 +356,6 @@ def _check_windows_contiguous(ws: list) -> None:
                             f"{k - 1} ends at {np.asarray(a.p)[-1].tolist()}: windows must meet")
 
 
-def _wrap(a):
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def _objective(poly_np, w) -> ObjectiveTerms:
     """Waypoint error and jerk integral of one window's polynomial (host numpy, float64)."""
     plan = Plan.from_segments(
@@ -366,7 +364,7 @@ def _objective(poly_np, w) -> ObjectiveTerms:
     r = plan.evaluate(np.asarray(w.t))
     # the polynomial's own value at each waypoint: the last waypoint is the end of the last piece
     err = float(np.sum((r[:, :3] - np.asarray(w.p)) ** 2) +
-                np.sum(_wrap(r[:, 12] - np.asarray(w.yaw)) ** 2))
+                np.sum(wrap_angle(r[:, 12] - np.asarray(w.yaw)) ** 2))
     # integral of |jerk|^2 over x, y, z: jerk of a quintic piece in u is quadratic, integrate
     # exactly with 4-point Gauss-Legendre per piece (exact to degree 7)
     br, cf = np.asarray(poly_np.breaks), np.asarray(poly_np.coefficients)
@@ -462,7 +460,7 @@ def rest_to_rest_duration(p0, p1, yaw0: float, yaw1: float, *, max_speed_xy: flo
     d = np.asarray(p1, float) - np.asarray(p0, float)
     dxy, dz = float(np.hypot(d[0], d[1])), float(d[2])
     dist = float(np.linalg.norm(d))
-    dyaw = abs(float(_wrap(yaw1 - yaw0)))
+    dyaw = abs(float(wrap_angle(yaw1 - yaw0)))
     vz = max_speed_up if dz > 0 else max_speed_down
     cands = [min_duration,
              _PEAK_V * dxy / (margin * max_speed_xy),
@@ -489,7 +487,7 @@ def rest_to_rest_segment(name: str, t0: float, p0, yaw0: float, p1, yaw1: float,
     # The end yaw is kept exactly (the next segment starts there); the start is moved by a whole
     # turn if need be so that the yaw takes the shorter way round (same heading physically).
     end = np.append(np.asarray(p1, float), float(yaw1))
-    start = np.append(np.asarray(p0, float), float(yaw1) - float(_wrap(float(yaw1) - float(yaw0))))
+    start = np.append(np.asarray(p0, float), float(yaw1) - float(wrap_angle(float(yaw1) - float(yaw0))))
     pieces, breaks = [], [float(t0)]
 
     def const(v):

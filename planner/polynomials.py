@@ -216,15 +216,6 @@ def evaluate(poly: PiecewisePoly, t) -> jax.Array:
     return jnp.concatenate([xyz, yaw], axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("segment", "d"))
-def segment_derivative(poly: PiecewisePoly, segment: int, s, d: int) -> jax.Array:
-    """d-th time derivative (4,) of segment ``segment``'s polynomials at normalised time s, with no
-    clamping and no knot rule (used to check continuity from both sides of a knot)."""
-    h = poly.breaks[segment + 1] - poly.breaks[segment]
-    row = _basis(jnp.asarray(s, poly.coefficients.dtype), h, d, poly.coefficients.shape[-1])
-    return poly.coefficients[:, segment, :] @ row
-
-
 # --------------------------------------------------------------------------------------------
 # Linear maps: coefficients -> sampled reference, constraints on the coefficients
 # --------------------------------------------------------------------------------------------

@@ -29,16 +29,15 @@ own closed loop from the same x_0 (``planner.dynamics_aware.model_objective``: t
 ms) and by the vehicle's limits (the limit term at the limits themselves), and minimum jerk takes
 its place unless the learned window is no worse on both (``Solution.screen`` says which, and the
 segment's diagnostics carry the line). The learned penalty proposes; the model it was learned
-from decides. Measured before this existed
-(``groundstation evaluate``, SE(3), 4 windows, every window inside the penalty's domain): the
-learned replanned mission's true g was 1.25x minimum jerk's.
+from decides. Without the check (``groundstation evaluate``, SE(3), 4 windows, every window
+inside the penalty's domain) the learned replanned mission's true g was 1.25x minimum jerk's.
 """
 from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
 import threading
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
@@ -48,10 +47,13 @@ from planner import dynamics_aware as da
 from planner import polynomials as poly
 from planner.rollout import rollout
 
+if TYPE_CHECKING:
+    from planner.protocols import System, TrackingPolicy
+
 END_MODES = ("anchored", "free")
 
 
-class ReplanError(ValueError):
+class WindowPlanError(ValueError):
     """A replanning request that cannot be served (one-line reason)."""
 
 
@@ -68,14 +70,14 @@ def split_windows(waypoints: poly.Waypoints, window_steps: int = 300, dt: float 
     T = window_steps * dt
     n_win = int(round((t[-1] - t[0]) / T))
     if n_win < 1 or abs(t[0] + n_win * T - t[-1]) > 1e-6:
-        raise ReplanError(f"the mission lasts {t[-1] - t[0]:g} s, not a whole number of "
-                          f"{T:g} s windows")
+        raise WindowPlanError(f"the mission lasts {t[-1] - t[0]:g} s, not a whole number of "
+                              f"{T:g} s windows")
     out = []
     for k in range(n_win):
         a, b = t[0] + k * T, t[0] + (k + 1) * T
         ia, ib = np.argmin(np.abs(t - a)), np.argmin(np.abs(t - b))
         if abs(t[ia] - a) > 1e-6 or abs(t[ib] - b) > 1e-6:
-            raise ReplanError(f"window {k} boundary at {a:g} s or {b:g} s is not a waypoint time")
+            raise WindowPlanError(f"window {k} boundary at {a:g} s or {b:g} s is not a waypoint time")
         out.append(poly.Waypoints(t=t[ia:ib + 1], p=w.p[ia:ib + 1], yaw=w.yaw[ia:ib + 1]))
     return out
 
@@ -126,7 +128,7 @@ def end_values(p: poly.PiecewisePoly):
     return val, da.Boundary(v=tuple(v), a=tuple(a))
 
 
-def predict_state(system, policy, x0, ref):
+def predict_state(system: System, policy: TrackingPolicy, x0, ref):
     """x_N of the planner's closed loop along ref from x0: the predicted vehicle state at the end
     of a window (the next window's penalty x_0)."""
     ro = rollout(system, policy, x0, jnp.asarray(ref))
@@ -154,11 +156,11 @@ class Replanner:
     """
 
     def __init__(self, windows, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
-                 penalty=None, system=None, policy=None, end: str = "anchored",
-                 window_steps: int = 300, executor: Optional[cf.Executor] = None,
+                 penalty=None, system: Optional[System] = None, policy: Optional[TrackingPolicy] = None,
+                 end: str = "anchored", window_steps: int = 300, executor: Optional[cf.Executor] = None,
                  screen: Optional[bool] = None):
         if end not in END_MODES:
-            raise ReplanError(f"end must be one of {', '.join(END_MODES)}, got {end!r}")
+            raise WindowPlanError(f"end must be one of {', '.join(END_MODES)}, got {end!r}")
         if isinstance(windows, poly.Waypoints) and np.asarray(windows.t).ndim == 1 and \
                 np.asarray(windows.t)[-1] - np.asarray(windows.t)[0] > window_steps * config.dt + 1e-6:
             ws = split_windows(windows, window_steps, config.dt)
@@ -167,8 +169,8 @@ class Replanner:
             ws = [_host_window(w) for w in window_list(windows)]
         for k in range(1, len(ws)):
             if abs(ws[k].t[0] - ws[k - 1].t[-1]) > 1e-9:
-                raise ReplanError(f"window {k} starts at {ws[k].t[0]:g} s, window {k - 1} ends at "
-                                  f"{ws[k - 1].t[-1]:g} s")
+                raise WindowPlanError(f"window {k} starts at {ws[k].t[0]:g} s, window {k - 1} ends at "
+                                      f"{ws[k - 1].t[-1]:g} s")
         self.windows = ws
         self.config = config
         self.penalty, self.system, self.policy = penalty, system, policy
@@ -176,7 +178,7 @@ class Replanner:
         if screen is None:
             screen = config.penalty == "learned" and has_model
         if screen and not has_model:
-            raise ReplanError("the model check of learned windows needs the system and policy")
+            raise WindowPlanError("the model check of learned windows needs the system and policy")
         self.screen = bool(screen)
         self.end_mode = end
         self._anchors = anchor_boundaries(ws, config) if end == "anchored" else \
@@ -255,12 +257,12 @@ class Replanner:
         """Queue window k (x0_predicted: the vehicle state expected at its start time) and return
         at once. Window k-1 must have been submitted before (its end is window k's start)."""
         if not 0 <= k < self.n_windows:
-            raise ReplanError(f"window index {k} outside 0..{self.n_windows - 1}")
+            raise WindowPlanError(f"window index {k} outside 0..{self.n_windows - 1}")
         with self._lock:
             if k in self._futures:
-                raise ReplanError(f"window {k} was already submitted")
+                raise WindowPlanError(f"window {k} was already submitted")
             if k > 0 and (k - 1) not in self._futures:
-                raise ReplanError(f"window {k} needs window {k - 1} first (its start is that end)")
+                raise WindowPlanError(f"window {k} needs window {k - 1} first (its start is that end)")
             self._x0[k] = x0_predicted
             fut = self._executor.submit(self._solve, k, x0_predicted)
             self._futures[k] = fut
@@ -269,7 +271,7 @@ class Replanner:
     def result(self, k: int, timeout: Optional[float] = None) -> da.Solution:
         """Window k's solution, waiting at most ``timeout`` s (concurrent.futures.TimeoutError)."""
         if k not in self._futures:
-            raise ReplanError(f"window {k} was not submitted")
+            raise WindowPlanError(f"window {k} was not submitted")
         return self._futures[k].result(timeout=timeout)
 
     def done(self, k: int) -> bool:
@@ -292,7 +294,7 @@ class Replanner:
         from planner.plan import Plan, PlanDiagnostics
 
         if len(self._futures) != self.n_windows:
-            raise ReplanError(f"{len(self._futures)} of {self.n_windows} windows submitted")
+            raise WindowPlanError(f"{len(self._futures)} of {self.n_windows} windows submitted")
         segs = [self.segment(k) for k in range(self.n_windows)]
         return Plan.from_segments(segs, PlanDiagnostics.combine([s.diagnostics for s in segs]))
 
@@ -308,16 +310,16 @@ class Replanner:
 
 
 def plan_mission(windows, x0, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
-                 penalty=None, system=None, policy=None, end: str = "anchored",
-                 screen: Optional[bool] = None):
+                 penalty=None, system: Optional[System] = None, policy: Optional[TrackingPolicy] = None,
+                 end: str = "anchored", screen: Optional[bool] = None):
     """All windows solved in order (offline planning): window k's penalty x0 is the state the
     planner's closed loop (system, policy) reaches at the end of window k-1 from x0. ``screen``:
     the model check of learned windows (Replanner)."""
     with Replanner(windows, config, penalty=penalty, system=system, policy=policy, end=end,
                    screen=screen) as rp:
         if rp.n_windows > 1 and (system is None or policy is None):
-            raise ReplanError("planning several windows needs the system and policy to predict "
-                              "each window's initial state")
+            raise WindowPlanError("planning several windows needs the system and policy to predict "
+                                  "each window's initial state")
         xk = x0
         for k in range(rp.n_windows):
             rp.submit(k, xk)

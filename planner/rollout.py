@@ -30,13 +30,16 @@ either way. ``chunk`` runs the batch as sequential chunks (lax.map), see ``_batc
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from planner.cost import CostWeights, input_cost, tracking_cost, tracking_error, RHO_DEFAULT
 from planner.geometry import dot, wrap_angle
+
+if TYPE_CHECKING:
+    from planner.protocols import System, TrackingPolicy
 
 
 class Rollout(NamedTuple):
@@ -53,7 +56,7 @@ class Rollout(NamedTuple):
         return tracking_cost(self.E, self.U, rho)
 
 
-def _check(system, policy, ref, ndim: int):
+def _check(system: System, policy: TrackingPolicy, ref, ndim: int):
     for name in ("step", "position", "yaw", "ref_position", "ref_yaw", "u_hover"):
         if not callable(getattr(system, name, None)):
             raise TypeError(f"system {type(system).__name__} has no method {name}()")
@@ -69,7 +72,7 @@ def _check(system, policy, ref, ndim: int):
         raise ValueError(f"ref must have shape {want} with N >= 1, got {shape}")
 
 
-def _scan(system, policy, x0, ref, weights: CostWeights) -> Rollout:
+def _scan(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights) -> Rollout:
     """The closed loop on ref (N+1, d, *batch) (time first; any trailing axes are a batch)."""
     dt = float(policy.dt)
 
@@ -94,7 +97,7 @@ def _scan(system, policy, x0, ref, weights: CostWeights) -> Rollout:
     return Rollout(xs=xs, us=us, E=E, U=U)
 
 
-def rollout(system, policy, x0, ref, weights: CostWeights = CostWeights()) -> Rollout:
+def rollout(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights = CostWeights()) -> Rollout:
     """Closed loop from x0 along ref (N+1, d): see the module docstring."""
     _check(system, policy, ref, 2)
     return _scan(system, policy, x0, ref, weights)
@@ -145,7 +148,7 @@ def _batched(fn, system, policy, x0s, refs, chunk: int | None):
     return jax.tree_util.tree_map(lambda a: a.reshape((n * chunk,) + a.shape[2:])[:B], out)
 
 
-def rollout_batch(system, policy, x0s, refs, weights: CostWeights = CostWeights(),
+def rollout_batch(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
                   chunk: int | None = 64) -> Rollout:
     """A batch of rollouts: x0s pytree with leading B, refs (B, N+1, d) -> Rollout with leading B.
     ``chunk``: run the batch in sequential chunks of this size (see ``_batched``; None: at once).
@@ -155,7 +158,7 @@ def rollout_batch(system, policy, x0s, refs, weights: CostWeights = CostWeights(
                     refs, chunk)
 
 
-def _scan_cost(system, policy, x0, ref, weights: CostWeights):
+def _scan_cost(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights):
     """(E, U) of the closed loop, accumulated in the scan carry (no trajectory is stored)."""
     dt = float(policy.dt)
     uh = system.u_hover(ref.dtype)
@@ -180,13 +183,13 @@ def _scan_cost(system, policy, x0, ref, weights: CostWeights):
     return E + stage_E(x_N, ref[-1]), U
 
 
-def rollout_cost(system, policy, x0, ref, weights: CostWeights = CostWeights()):
+def rollout_cost(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights = CostWeights()):
     """(E, U) of one closed loop without storing the trajectory (cheaper; differentiable)."""
     _check(system, policy, ref, 2)
     return _scan_cost(system, policy, x0, ref, weights)
 
 
-def rollout_cost_batch(system, policy, x0s, refs, weights: CostWeights = CostWeights(),
+def rollout_cost_batch(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
                        chunk: int | None = 64):
     """(E (B,), U (B,)) for a batch, in chunks (default 64, the fastest size measured on CPU)."""
     _check(system, policy, refs, 3)
@@ -195,26 +198,26 @@ def rollout_cost_batch(system, policy, x0s, refs, weights: CostWeights = CostWei
 
 
 @partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def rollout_cost_batch_jit(system, policy, x0s, refs, weights: CostWeights = CostWeights(),
+def rollout_cost_batch_jit(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
                            chunk: int | None = 64):
     """jit-compiled rollout_cost_batch (system, policy, weights, chunk static)."""
     return rollout_cost_batch(system, policy, x0s, refs, weights, chunk)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 4))
-def rollout_jit(system, policy, x0, ref, weights: CostWeights = CostWeights()) -> Rollout:
+def rollout_jit(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights = CostWeights()) -> Rollout:
     """jit-compiled rollout (system, policy, weights static)."""
     return rollout(system, policy, x0, ref, weights)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def rollout_batch_jit(system, policy, x0s, refs, weights: CostWeights = CostWeights(),
+def rollout_batch_jit(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
                       chunk: int | None = 64) -> Rollout:
     """jit-compiled rollout_batch."""
     return rollout_batch(system, policy, x0s, refs, weights, chunk)
 
 
-def cost(system, policy, x0, ref, rho=RHO_DEFAULT, weights: CostWeights = CostWeights()):
+def cost(system: System, policy: TrackingPolicy, x0, ref, rho=RHO_DEFAULT, weights: CostWeights = CostWeights()):
     """g_{rho,pi}(x0, ref) = rho E + U from one rollout (differentiable w.r.t. ref)."""
     ro = rollout(system, policy, x0, ref, weights)
     return tracking_cost(ro.E, ro.U, rho)

@@ -64,10 +64,6 @@ def fit_normalisation(x: np.ndarray, floor: float = 1e-6):
     return m.astype(np.float32), s.astype(np.float32)
 
 
-def mse(params, hidden, out, x, y):
-    return jnp.mean((pen.apply_mlp(params, hidden, out, x) - y) ** 2)
-
-
 @dataclass(frozen=True)
 class GridLoss:
     """Loss of the rho-free network on the quantity the planner uses: the network outputs
@@ -88,7 +84,7 @@ class GridLoss:
         lu = pred[:, 1] * self.y_std[1] + self.y_mean[1]
         lr = jnp.log(jnp.asarray(self.rhos, jnp.float32))
         lg = jnp.logaddexp(lr[None, :] + le[:, None], lu[:, None])
-        gm, gs = jnp.asarray(self.g_mean, jnp.float32), jnp.asarray(self.g_std, jnp.float32)
+        gs = jnp.asarray(self.g_std, jnp.float32)  # the mean cancels in lg - y
         grid = jnp.mean(((lg - y[:, 2:]) / gs) ** 2)
         return grid + self.direct * jnp.mean((pred - y[:, :2]) ** 2)
 
@@ -289,16 +285,6 @@ def _targets(ds, spec: PenaltySpec) -> np.ndarray:
     if spec.mode == "rho_free":
         return np.stack([np.log(ds.E), np.log(ds.U)], axis=1)
     return np.stack([np.log(ds.g(r)) for r in spec.rhos], axis=1)
-
-
-def predict_log_g(p: pen.LearnedPenalty, ds, rhos: Sequence[float]) -> dict:
-    """rho -> (n,) log g_hat over every sample of ds."""
-    from planner import dataset as dsm
-    if p.meta.mode == "rho_free":
-        le_lu = dsm.map_inputs(ds, lambda x0, r: jnp.stack(p.log_terms(x0, r)))
-        return {float(r): np.logaddexp(np.log(r) + le_lu[:, 0], le_lu[:, 1]) for r in rhos}
-    allg = dsm.map_inputs(ds, lambda x0, r: p.log_terms(x0, r))
-    return {float(r): allg[:, pen.check_rho(p.meta, r)] for r in rhos}
 
 
 def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig(),

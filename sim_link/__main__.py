@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 
-from sim_link.config import (ConfigError, PositionReset, SimConfig, ThrustLoss, load_yaml,
+from sim_link.config import (SimConfigError, PositionReset, SimConfig, ThrustLoss, load_yaml,
                              parse_hostport)
 
 
@@ -148,12 +148,12 @@ def main(argv=None) -> int:
     a = parser.parse_args(argv)
     try:
         cfg = config_from_args(a)
-    except (ConfigError, ValueError) as e:
+    except (SimConfigError, ValueError) as e:
         print(f"sim_link: {e}", file=sys.stderr)
         return 2
     try:
         return asyncio.run(_serve(cfg))
-    except (ConfigError, ValueError) as e:
+    except (SimConfigError, ValueError) as e:
         print(f"sim_link: {e}", file=sys.stderr)
         return 2
     except OSError as e:

@@ -23,7 +23,7 @@ A vehicle YAML file looks like (every key optional; unknown keys are an error na
       position_reset: [{t: 25, offset: [1.0, 0.0, 0.0]}]   # ENU jump of the estimate
       thrust_loss: [{t: 40, scale: 0.6}]                  # thrust authority from t on
 
-(sim_link may not import ``groundstation.config``; this module is its own YAML reader.)
+(sim_link may not import ``groundstation.flight.mission_config``; this module is its own YAML reader.)
 """
 from __future__ import annotations
 
@@ -33,8 +33,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from planner.policies import QUADROTOR_POLICIES
 
-class ConfigError(ValueError):
+
+class SimConfigError(ValueError):
     """A bad vehicle configuration (file, key and reason in the message)."""
 
 
@@ -78,19 +80,19 @@ class FaultConfig:
         for n in ("loss_rx", "loss_tx"):
             v = getattr(self, n)
             if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"faults.{n}: probability must be in [0, 1], got {v}")
+                raise SimConfigError(f"faults.{n}: probability must be in [0, 1], got {v}")
         for n in ("latency", "jitter"):
             if not (getattr(self, n) >= 0.0 and math.isfinite(getattr(self, n))):
-                raise ConfigError(f"faults.{n}: must be a finite time >= 0 s, got {getattr(self, n)}")
+                raise SimConfigError(f"faults.{n}: must be a finite time >= 0 s, got {getattr(self, n)}")
         if self.jitter > self.latency:
-            raise ConfigError(f"faults.jitter ({self.jitter}) must not exceed faults.latency ({self.latency})")
+            raise SimConfigError(f"faults.jitter ({self.jitter}) must not exceed faults.latency ({self.latency})")
         for n in ("link_cut", "estimator_loss"):
             for a, b in getattr(self, n):
                 if not (0 <= a < b):
-                    raise ConfigError(f"faults.{n}: interval [{a}, {b}] must have 0 <= start < end")
+                    raise SimConfigError(f"faults.{n}: interval [{a}, {b}] must have 0 <= start < end")
         for t in self.thrust_loss:
             if not 0.0 <= t.scale <= 1.5:
-                raise ConfigError(f"faults.thrust_loss: scale must be in [0, 1.5], got {t.scale}")
+                raise SimConfigError(f"faults.thrust_loss: scale must be in [0, 1.5], got {t.scale}")
 
     @property
     def any_link_fault(self) -> bool:
@@ -167,23 +169,23 @@ class SimConfig:
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
-            raise ConfigError(f"port must be in 0..65535, got {self.port}")
+            raise SimConfigError(f"port must be in 0..65535, got {self.port}")
         if not 1 <= self.sysid <= 255 or not 0 <= self.compid <= 255:
-            raise ConfigError(f"sysid must be 1..255 and compid 0..255, got {self.sysid}/{self.compid}")
+            raise SimConfigError(f"sysid must be 1..255 and compid 0..255, got {self.sysid}/{self.compid}")
         if not (self.speed > 0 and math.isfinite(self.speed)):
-            raise ConfigError(f"speed must be a positive factor, got {self.speed}")
+            raise SimConfigError(f"speed must be a positive factor, got {self.speed}")
         if self.control_rate != 100.0:
-            raise ConfigError("control_rate must be 100 Hz (the planner's control period dt = 0.01 s)")
+            raise SimConfigError("control_rate must be 100 Hz (the planner's control period dt = 0.01 s)")
         if self.physics_rate < 500.0:
-            raise ConfigError(f"physics_rate must be >= 500 Hz, got {self.physics_rate}")
-        if self.policy not in ("px4_cascade", "se3"):
-            raise ConfigError(f"policy must be px4_cascade or se3, got {self.policy!r}")
+            raise SimConfigError(f"physics_rate must be >= 500 Hz, got {self.physics_rate}")
+        if self.policy not in QUADROTOR_POLICIES:
+            raise SimConfigError(f"policy must be {' or '.join(QUADROTOR_POLICIES)}, got {self.policy!r}")
         if self.preset not in ("px4_sih", "hummingbird", "crazyflie"):
-            raise ConfigError(f"preset must be px4_sih, hummingbird or crazyflie, got {self.preset!r}")
+            raise SimConfigError(f"preset must be px4_sih, hummingbird or crazyflie, got {self.preset!r}")
         for name, hz in self.rates:
             if name not in DEFAULT_RATES or not hz >= 0:
-                raise ConfigError(f"rates: unknown stream {name!r} or bad rate {hz!r} "
-                                  f"(streams: {', '.join(DEFAULT_RATES)})")
+                raise SimConfigError(f"rates: unknown stream {name!r} or bad rate {hz!r} "
+                                     f"(streams: {', '.join(DEFAULT_RATES)})")
 
     def stream_rates(self) -> dict[str, float]:
         out = dict(DEFAULT_RATES)
@@ -200,17 +202,17 @@ _TOP = {f.name for f in dataclasses.fields(SimConfig)}
 
 def _num(where: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {v!r}")
+        raise SimConfigError(f"{where}: expected a number, got {v!r}")
     return float(v)
 
 
 def _intervals(where: str, v: Any) -> tuple[tuple[float, float], ...]:
     if not isinstance(v, (list, tuple)):
-        raise ConfigError(f"{where}: expected a list of [start, end] intervals")
+        raise SimConfigError(f"{where}: expected a list of [start, end] intervals")
     out = []
     for i, item in enumerate(v):
         if not isinstance(item, (list, tuple)) or len(item) != 2:
-            raise ConfigError(f"{where}[{i}]: expected [start, end], got {item!r}")
+            raise SimConfigError(f"{where}[{i}]: expected [start, end], got {item!r}")
         out.append((_num(f"{where}[{i}]", item[0]), _num(f"{where}[{i}]", item[1])))
     return tuple(out)
 
@@ -219,19 +221,19 @@ def _sub(where: str, cls, raw: Any, conv):
     if raw is None:
         return cls()
     if not isinstance(raw, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(raw).__name__}")
+        raise SimConfigError(f"{where}: expected a mapping, got {type(raw).__name__}")
     names = {f.name for f in dataclasses.fields(cls)}
     kw = {}
     for k, v in raw.items():
         if k not in names:
-            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(sorted(names))})")
+            raise SimConfigError(f"{where}.{k}: unknown key (known: {', '.join(sorted(names))})")
         kw[k] = conv(f"{where}.{k}", k, v)
     try:
         return cls(**kw)
-    except ConfigError as e:  # the dataclass names the key; add the file
-        raise ConfigError(f"{where.rsplit(': ', 1)[0]}: {e}") from None
+    except SimConfigError as e:  # the dataclass names the key; add the file
+        raise SimConfigError(f"{where.rsplit(': ', 1)[0]}: {e}") from None
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}: {e}") from None
+        raise SimConfigError(f"{where}: {e}") from None
 
 
 def _fault_value(where: str, k: str, v: Any):
@@ -241,14 +243,14 @@ def _fault_value(where: str, k: str, v: Any):
         out = []
         for i, e in enumerate(v or []):
             if not isinstance(e, dict) or set(e) != {"t", "offset"} or len(e["offset"]) != 3:
-                raise ConfigError(f"{where}[{i}]: expected {{t: s, offset: [dx, dy, dz]}}, got {e!r}")
+                raise SimConfigError(f"{where}[{i}]: expected {{t: s, offset: [dx, dy, dz]}}, got {e!r}")
             out.append(PositionReset(_num(where, e["t"]), tuple(_num(where, x) for x in e["offset"])))
         return tuple(out)
     if k == "thrust_loss":
         out = []
         for i, e in enumerate(v or []):
             if not isinstance(e, dict) or set(e) != {"t", "scale"}:
-                raise ConfigError(f"{where}[{i}]: expected {{t: s, scale: factor}}, got {e!r}")
+                raise SimConfigError(f"{where}[{i}]: expected {{t: s, scale: factor}}, got {e!r}")
             out.append(ThrustLoss(_num(where, e["t"]), _num(where, e["scale"])))
         return tuple(out)
     return _num(where, v)
@@ -258,23 +260,23 @@ def from_mapping(raw: dict, source: str = "<config>", base: SimConfig | None = N
     """A SimConfig from a mapping such as a parsed YAML file (keys of SimConfig, see module doc)."""
     base = base or SimConfig()
     if not isinstance(raw, dict):
-        raise ConfigError(f"{source}: the top level must be a mapping")
+        raise SimConfigError(f"{source}: the top level must be a mapping")
     kw: dict[str, Any] = {}
     for k, v in raw.items():
         where = f"{source}: {k}"
         if k == "home":
             if not isinstance(v, dict) or not set(v) <= {"lat", "lon", "alt"}:
-                raise ConfigError(f"{where}: expected {{lat, lon, alt}}")
+                raise SimConfigError(f"{where}: expected {{lat, lon, alt}}")
             for kk, name in (("lat", "home_lat"), ("lon", "home_lon"), ("alt", "home_alt")):
                 if kk in v:
                     kw[name] = _num(f"{where}.{kk}", v[kk])
         elif k == "params":
             if not isinstance(v, dict):
-                raise ConfigError(f"{where}: expected a mapping NAME: value")
+                raise SimConfigError(f"{where}: expected a mapping NAME: value")
             kw["params"] = tuple((str(n), _num(f"{where}.{n}", x)) for n, x in v.items())
         elif k == "rates":
             if not isinstance(v, dict):
-                raise ConfigError(f"{where}: expected a mapping MESSAGE: Hz")
+                raise SimConfigError(f"{where}: expected a mapping MESSAGE: Hz")
             kw["rates"] = tuple((str(n), _num(f"{where}.{n}", x)) for n, x in v.items())
         elif k == "noise":
             kw["noise"] = _sub(where, NoiseConfig, v,
@@ -290,18 +292,18 @@ def from_mapping(raw: dict, source: str = "<config>", base: SimConfig | None = N
             cur = getattr(base, k)
             if isinstance(cur, bool):
                 if not isinstance(v, bool):
-                    raise ConfigError(f"{where}: expected true/false, got {v!r}")
+                    raise SimConfigError(f"{where}: expected true/false, got {v!r}")
                 kw[k] = v
             elif isinstance(cur, (int, float)) and not isinstance(cur, bool):
                 kw[k] = type(cur)(_num(where, v)) if isinstance(cur, float) else int(_num(where, v))
             else:
                 kw[k] = v if v is None else str(v)
         else:
-            raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(_TOP | {'home'}))})")
+            raise SimConfigError(f"{where}: unknown key (known: {', '.join(sorted(_TOP | {'home'}))})")
     try:
         return dataclasses.replace(base, **kw)
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from None
+    except SimConfigError as e:
+        raise SimConfigError(f"{source}: {e}") from None
 
 
 def load_yaml(path: str | Path, base: SimConfig | None = None) -> SimConfig:
@@ -311,9 +313,9 @@ def load_yaml(path: str | Path, base: SimConfig | None = None) -> SimConfig:
     try:
         raw = yaml.safe_load(p.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"{p}: file not found") from None
+        raise SimConfigError(f"{p}: file not found") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        raise SimConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
     return from_mapping(raw or {}, str(p), base)
 
 
@@ -324,7 +326,7 @@ def parse_hostport(text: str, where: str = "remote") -> tuple[str, int]:
     try:
         n = int(port)
     except ValueError:
-        raise ConfigError(f"{where}: expected HOST:PORT, got {text!r}") from None
+        raise SimConfigError(f"{where}: expected HOST:PORT, got {text!r}") from None
     if not 1 <= n <= 65535:
-        raise ConfigError(f"{where}: port must be 1..65535, got {n}")
+        raise SimConfigError(f"{where}: port must be 1..65535, got {n}")
     return host or "127.0.0.1", n

@@ -62,7 +62,7 @@ CONTROLLER_NAMES: tuple[str, ...] = PX4CascadeParams.names()
 _DEFAULT_CASCADE = PX4CascadeParams()
 
 
-class ParamError(ValueError):
+class ParamStoreError(ValueError):
     """A parameter name or value the vehicle does not accept."""
 
 
@@ -110,7 +110,7 @@ class ParamStore:
         try:
             return self._info[name]
         except KeyError:
-            raise ParamError(f"unknown parameter {name!r}") from None
+            raise ParamStoreError(f"unknown parameter {name!r}") from None
 
     def name_at(self, index: int) -> str | None:
         return self._names[index] if 0 <= index < len(self._names) else None
@@ -123,19 +123,19 @@ class ParamStore:
         return self.get(name)
 
     def set(self, name: str, value) -> float | int:
-        """Set a value (typed as the parameter); returns the stored value. ParamError if invalid."""
+        """Set a value (typed as the parameter); returns the stored value. ParamStoreError if invalid."""
         info = self.info(name)
         if name in READ_ONLY:
-            raise ParamError(f"parameter {name} is read-only")
+            raise ParamStoreError(f"parameter {name} is read-only")
         try:
             v = float(value)
         except (TypeError, ValueError):
-            raise ParamError(f"parameter {name} needs a number, got {value!r}") from None
+            raise ParamStoreError(f"parameter {name} needs a number, got {value!r}") from None
         if v != v:
-            raise ParamError(f"parameter {name} cannot be NaN")
+            raise ParamStoreError(f"parameter {name} cannot be NaN")
         if info.param_type == INT:
             if v != int(v):
-                raise ParamError(f"parameter {name} is an integer, got {value!r}")
+                raise ParamStoreError(f"parameter {name} is an integer, got {value!r}")
             v = int(v)
         else:
             v = float(struct.unpack("<f", struct.pack("<f", v))[0])  # stored as REAL32, as PX4
@@ -143,7 +143,7 @@ class ParamStore:
             try:  # the controller's own validation (ranges, orderings)
                 dataclasses.replace(self.cascade(), **{name: float(v)})
             except ValueError as e:
-                raise ParamError(f"parameter {name} = {v}: {e}") from None
+                raise ParamStoreError(f"parameter {name} = {v}: {e}") from None
         self._values[name] = v
         return v
 
@@ -171,6 +171,3 @@ class ParamStore:
     def cascade(self) -> PX4CascadeParams:
         """The onboard controller's parameters as they are now."""
         return PX4CascadeParams.from_mapping({n: self._values[n] for n in CONTROLLER_NAMES})
-
-    def as_dict(self) -> dict[str, float | int]:
-        return dict(self._values)

@@ -38,8 +38,7 @@ import jax.numpy as jnp
 from planner import geometry as geo
 from planner import params as qparams
 from planner import quadrotor as quad
-from planner.px4_cascade import PX4CascadePolicy
-from planner.se3 import SE3Policy
+from planner.policies import make_policy
 from sim_link import physics_out as po
 
 # A persistent compilation cache makes a second sim_link process start in a fraction of a second.
@@ -57,8 +56,6 @@ try:
     jax.config.update("jax_cpu_enable_async_dispatch", False)
 except Exception:  # pragma: no cover - older/newer jax without the option
     pass
-
-POLICIES = ("px4_cascade", "se3")
 
 # Layout of the flat read-out vector returned by one control step (one device->host copy per tick).
 OUT_SIZE = po.SIZE
@@ -98,16 +95,6 @@ def true_params(nominal: qparams.QuadParams, mm: Mismatch) -> qparams.QuadParams
         drag=nominal.drag * mm.drag_scale, tau_thrust=nominal.tau_thrust * mm.lag_scale,
         tau_rate=nominal.tau_rate * mm.lag_scale,
         c_min=nominal.c_min / mm.mass_scale, c_max=nominal.c_max / mm.mass_scale)
-
-
-def make_policy(name: str, nominal: qparams.QuadParams, px4: qparams.PX4CascadeParams,
-                dt: float = 0.01):
-    """The onboard controller pi: the planner's PX4 cascade (with PX4 parameters) or SE(3)."""
-    if name == "px4_cascade":
-        return PX4CascadePolicy(params=nominal, px4=px4, dt=dt)
-    if name == "se3":
-        return SE3Policy(params=nominal, dt=dt)
-    raise ValueError(f"unknown policy {name!r} (choose from {', '.join(POLICIES)})")
 
 
 @dataclass(frozen=True)
@@ -186,7 +173,7 @@ def build_spec(policy_name: str, nominal: qparams.QuadParams, px4: qparams.PX4Ca
                mismatch: Mismatch = Mismatch(), dt: float = 0.01, physics_hz: float = 500.0,
                floor_z: float = 0.0) -> PhysicsSpec:
     substeps = max(1, int(math.ceil(physics_hz * dt - 1e-9)))
-    return PhysicsSpec(policy=make_policy(policy_name, nominal, px4, dt),
+    return PhysicsSpec(policy=make_policy(policy_name, nominal, px4=px4, dt=dt),
                        true=true_params(nominal, mismatch),
                        thrust_cmd_scale=1.0 / mismatch.mass_scale, dt=dt, substeps=substeps,
                        latency_steps=mismatch.latency_steps, floor_z=floor_z)
@@ -234,8 +221,3 @@ class Physics:
                                    jnp.asarray(thrust_scale, jnp.float32), jnp.asarray(bool(idle)))
         self.out = np.asarray(out, dtype=float)
         return self.out
-
-
-def compile_async_safe(spec: PhysicsSpec):
-    """Compile (or fetch) the step for spec; safe to run in a worker thread."""
-    return compiled(spec)

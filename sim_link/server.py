@@ -28,7 +28,7 @@ from groundstation.wire import PX4Mode, Result
 from sim_link import physics_out as po
 from sim_link.config import SimConfig
 from sim_link.faults import LinkFaults, VehicleFaults
-from sim_link.params import HASH_CHECK, CONTROLLER_NAMES, ParamError, ParamStore
+from sim_link.params import HASH_CHECK, CONTROLLER_NAMES, ParamStoreError, ParamStore
 from sim_link.stats import (CommandRecord, FailsafeRecord, ModeTransition, Stats, StatsSnapshot,
                             classify, write_json_atomic)
 from sim_link.telemetry import Battery, Streams, TelemetryBuilder, make_estimate
@@ -91,7 +91,7 @@ class SimVehicle:
         self.rx_codec = wire.make_codec(cfg.sysid, cfg.compid)
         try:
             self.params = ParamStore(dict(cfg.params), sysid=cfg.sysid, compid=cfg.compid)
-        except ParamError as e:
+        except ParamStoreError as e:
             raise ValueError(f"vehicle parameters: {e}") from None
         self.vehicle = Vehicle(self.params, ready_time=cfg.ready_time, rc_present=cfg.rc_present)
         self.stats_ = Stats()
@@ -534,7 +534,7 @@ class SimVehicle:
         try:
             value = self.params.set_from_wire(name, m.param_value)
             self.stats_.append("params_set", (t, name, value))
-        except ParamError as e:
+        except ParamStoreError as e:
             self.stats_.state_changing["param_set_rejected"] += 1
             self._statustext(4, f"[param] {e}"[:120])
         self._send_param(name, addr)

@@ -226,9 +226,3 @@ def write_json_atomic(path: str, text: str) -> None:
         except OSError:
             pass
         raise
-
-
-def load_stats_file(path: str) -> dict[str, Any]:
-    """Read a stats file written by a sim_link process (a dict with StatsSnapshot's fields)."""
-    with open(path) as f:
-        return json.load(f)

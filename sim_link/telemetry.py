@@ -13,9 +13,8 @@ import time
 import numpy as np
 
 from groundstation import wire
+from planner.params import GRAVITY
 from sim_link.config import NoiseConfig
-
-G = 9.81
 
 # AUTOPILOT_VERSION as PX4 v1.16 SITL answered it (px4-capture/main/summary.json).
 CAPABILITIES = 0xE8FF
@@ -101,7 +100,7 @@ def make_estimate(p_enu, v_enu, R_enu_flu, w_flu, a_enu, noise: NoiseConfig, rng
         w = w + noise.rate_std * n[9:12]
     R_ned = wire.rotation_flu_enu_to_frd_ned(R)
     # Specific force measured by the accelerometer: R^T (a - g), body FLU -> FRD.
-    f_flu = R.T @ (np.asarray(a_enu, float) + np.array([0.0, 0.0, G]))
+    f_flu = R.T @ (np.asarray(a_enu, float) + np.array([0.0, 0.0, GRAVITY]))
     return Estimate(p=wire.enu_to_ned(p_enu), v=wire.enu_to_ned(v_enu),
                     q=wire.matrix_to_quat_wxyz(R_ned), R=R_ned,
                     rates=wire.body_rates_flu_to_frd(w), euler=wire.euler_zyx_from_matrix(R_ned),
@@ -181,7 +180,7 @@ class TelemetryBuilder:
     def thrust_frac(self) -> float:
         """PX4's normalised thrust of the command: thr = c MPC_THR_HOVER / g, the inverse of the
         cascade's c = g thr / MPC_THR_HOVER (so a log of sim_link and of a real PX4 convert alike)."""
-        return float(self.veh.u[0]) * float(self.veh.params["MPC_THR_HOVER"]) / G
+        return float(self.veh.u[0]) * float(self.veh.params["MPC_THR_HOVER"]) / GRAVITY
 
     def build(self, name: str, t: float):
         try:

@@ -25,10 +25,9 @@ import numpy as np
 
 from groundstation import wire
 from groundstation.wire import LandedState, PX4Mode, Result, SystemStatus
+from planner.params import GRAVITY
 from sim_link import physics_out as po
 from sim_link.params import ParamStore
-
-G = 9.81
 
 SEV_CRITICAL = 2
 SEV_WARNING = 4
@@ -425,7 +424,7 @@ class Vehicle:
                 self.ramp_start = None
             return r
         up_max = float(prm["MPC_Z_VEL_MAX_UP"])
-        v0 = -G / max(float(prm["MPC_Z_VEL_P_ACC"]), 1e-3)
+        v0 = -GRAVITY / max(float(prm["MPC_Z_VEL_P_ACC"]), 1e-3)
         limit = v0 + (up_max - v0) * min(max(s, 0.0), 1.0)
         vz_sp = r[5] + float(prm["MPC_Z_P"]) * (r[2] - self.p[2])
         if vz_sp > limit:

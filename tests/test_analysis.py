@@ -1,4 +1,4 @@
-"""groundstation.analysis and groundstation.review on real flights.
+"""groundstation.postflight.analysis and groundstation.postflight.review on real flights.
 
 One rehearsal per module (module-scoped fixture): ``python -m groundstation rehearse`` flies a one-
 window mission against sim_link (a separate process, loopback UDP, ephemeral ports) with sim_link's
@@ -23,7 +23,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from groundstation import analysis, logdata, review
+from groundstation.exit_codes import ExitCode
+from groundstation.postflight import analysis
+from groundstation.postflight import flight_log
+from groundstation.postflight import plots
+from groundstation.postflight import report
+from groundstation.postflight import review
 
 from test_logdata import simulate, synthetic_flight, window_truth
 
@@ -66,9 +71,9 @@ def _args(fn, *argv):
 
 @pytest.fixture(scope="module")
 def analysed(rehearsal):
-    code = analysis.run_analyze(_args(analysis.add_analyze_arguments, str(rehearsal), "--quiet"))
+    code = report.run_analyze(_args(report.add_analyze_arguments, str(rehearsal), "--quiet"))
     assert code == 0
-    return rehearsal, json.loads((rehearsal / analysis.JSON_NAME).read_text())
+    return rehearsal, json.loads((rehearsal / report.JSON_NAME).read_text())
 
 
 def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
@@ -91,9 +96,9 @@ def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
 
 def test_report_plots_and_json_are_written(analysed):
     folder, a = analysed
-    md = (folder / analysis.REPORT_NAME).read_text()
+    md = (folder / report.REPORT_NAME).read_text()
     assert "| mission[0] | yes |" in md and "## Time alignment" in md and "## Setpoint timing" in md
-    for name in (analysis.PLOT_XYZ, analysis.PLOT_ERROR, analysis.PLOT_COST, analysis.PLOT_TIMING):
+    for name in (plots.PLOT_XYZ, plots.PLOT_ERROR, plots.PLOT_COST, plots.PLOT_TIMING):
         assert (folder / name).stat().st_size > 10_000, name
         assert f"]({name})" in md
         assert (folder / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -110,29 +115,29 @@ def test_a_checkpoint_that_cannot_be_loaded_is_reported_not_fatal(rehearsal, tmp
     folder = tmp_path / rehearsal.name
     shutil.copytree(rehearsal, folder)
     (folder / "checkpoint.json").write_text(json.dumps({"path": str(tmp_path / "nowhere" / "ck")}))
-    a = analysis.analyze(logdata.load_flight(folder), analysis.AnalysisOptions(rollout=False))
+    a = analysis.analyze(flight_log.load_flight(folder), analysis.AnalysisOptions(rollout=False))
     assert a.penalty["available"] is False and "not found" in a.penalty["reason"]
     assert any("learned penalty not evaluated" in n for n in a.notes)
     assert all(w.g_hat is None for w in a.windows)
 
 
 def test_missing_or_corrupt_flight_files_exit_8(rehearsal, tmp_path, capsys):
-    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(tmp_path / "none"))) == 8
+    assert report.run_analyze(_args(report.add_analyze_arguments, str(tmp_path / "none"))) == 8
     assert "no such flight folder" in capsys.readouterr().err
     bad = tmp_path / "bad"
     shutil.copytree(rehearsal, bad)
     (bad / "flight.mcap").write_bytes(b"\x00" * 4096)
-    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(bad))) == 8
+    assert report.run_analyze(_args(report.add_analyze_arguments, str(bad))) == 8
     assert "not an MCAP file" in capsys.readouterr().err
     (bad / "flight.mcap").unlink()
-    assert analysis.run_analyze(_args(analysis.add_analyze_arguments, str(bad))) == 8
+    assert report.run_analyze(_args(report.add_analyze_arguments, str(bad))) == 8
     assert "no flight.mcap" in capsys.readouterr().err
 
 
 def test_review_without_a_display_says_what_to_run(analysed, capsys):
     folder, _ = analysed
     args = _args(review.add_review_arguments, str(folder))
-    assert review.run_review(args, env={}) == review.EXIT_NOT_SHOWN
+    assert review.run_review(args, env={}) == ExitCode.USAGE
     out = capsys.readouterr()
     assert "analysis: g =" in out.out
     assert "no display" in out.err and f"rerun {folder.name}/flight.rrd" in out.err
@@ -157,7 +162,7 @@ def test_model_rollout_of_a_synthetic_se3_flight_matches_its_truth(tmp_path):
     thrust state, which the log only shows as the command)."""
     truth = simulate("se3")
     folder = synthetic_flight(tmp_path, truth)
-    a = analysis.analyze(logdata.load_flight(folder))
+    a = analysis.analyze(flight_log.load_flight(folder))
     assert a.rollout["windows"] == 2
     for w in a.windows:
         E, U, _ = window_truth(truth, w.name)

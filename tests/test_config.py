@@ -1,4 +1,4 @@
-"""groundstation.config: every ready mission loads; every bad file gets a one-line ConfigError
+"""groundstation.flight.mission_config: every ready mission loads; every bad file gets a one-line ConfigError
 that names the file, the key and the reason."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from groundstation.config import (
+from groundstation.flight.mission_config import (
     ConfigError,
     Mission,
     link_budget,

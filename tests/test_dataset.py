@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from groundstation import penalty_io as pio
+from groundstation.storage import penalty_io as pio
 from planner import dataset as dsm
 from planner import lissajous as liss
 from planner import polynomials as poly

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from groundstation import penalty_io as pio
+from groundstation.storage import penalty_io as pio
 from planner import dataset as dsm
 from planner import dynamics_aware as da
 from planner import lissajous as liss

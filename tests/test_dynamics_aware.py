@@ -11,6 +11,7 @@ from planner import dataset as dsm
 from planner import dynamics_aware as da
 from planner import feasibility as fz
 from planner import lissajous as liss
+from planner import mission as pm
 from planner import plan as planmod
 from planner import polynomials as poly
 from planner import training as tr
@@ -35,7 +36,7 @@ def true_g(ref) -> float:
 
 @pytest.fixture(scope="module")
 def exact_plan():
-    return da.plan_with("dynamics_aware", HARD, x0=X0, config=EXACT, system=SYSTEM, policy=POLICY)
+    return pm.plan_with("dynamics_aware", HARD, x0=X0, config=EXACT, system=SYSTEM, policy=POLICY)
 
 
 @pytest.fixture(scope="module")
@@ -92,18 +93,18 @@ def test_solver_interface_returns_a_plan_with_diagnostics(exact_plan):
     assert d.penalty_in_domain is None  # exact penalty: no training domain
     assert d.objective.penalty > 0 and d.objective.jerk_integral > 0
     for method in ("min_jerk", "polynomial"):
-        p = da.plan_with(method, HARD)
+        p = pm.plan_with(method, HARD)
         assert isinstance(p, planmod.Plan) and p.diagnostics.method == method
     with pytest.raises(da.DynamicsAwareError, match="unknown planning method"):
-        da.plan_with("bogus", HARD)
+        pm.plan_with("bogus", HARD)
     with pytest.raises(da.DynamicsAwareError, match="x0"):
-        da.plan_with("dynamics_aware", HARD)
+        pm.plan_with("dynamics_aware", HARD)
 
 
 def test_learned_penalty_plan_holds_waypoints_and_reports_its_domain(tiny_penalty):
     cfg = da.DynamicsAwareConfig(penalty="learned", rho=RHO, solver=SolverConfig(maxiter=15))
     w = liss.lissajous_waypoints(jnp.array([0.4, 0.3, -0.2, 0.8]))
-    plan = da.plan_dynamics_aware(w, X0, cfg, penalty=tiny_penalty)
+    plan = pm.plan_dynamics_aware(w, X0, cfg, penalty=tiny_penalty)
     d = plan.diagnostics
     assert isinstance(d.penalty_in_domain, bool)
     window = da.build_window(w, cfg)
@@ -117,7 +118,7 @@ def test_learned_penalty_plan_holds_waypoints_and_reports_its_domain(tiny_penalt
     # the flown-path objective with the learned head: reference waypoints free, start held
     fcfg = da.DynamicsAwareConfig(objective="flown_path", penalty="learned", rho=RHO,
                                   solver=SolverConfig(maxiter=10))
-    fplan = da.plan_dynamics_aware(w, X0, fcfg, penalty=tiny_penalty)
+    fplan = pm.plan_dynamics_aware(w, X0, fcfg, penalty=tiny_penalty)
     np.testing.assert_allclose(fplan.setpoint(0.0)[:3], np.asarray(w.p)[0], atol=1e-6)
     assert fz.check(fplan, fz.VehicleLimits()).ok
 
@@ -190,6 +191,6 @@ def test_bad_configuration_is_a_clear_error():
     with pytest.raises(ValueError, match="solver"):
         SolverConfig(name="newton")
     with pytest.raises(da.DynamicsAwareError, match="system and policy"):
-        da.plan_dynamics_aware(HARD, X0, da.DynamicsAwareConfig(penalty="exact"))
+        pm.plan_dynamics_aware(HARD, X0, da.DynamicsAwareConfig(penalty="exact"))
     with pytest.raises(da.DynamicsAwareError, match="LearnedPenalty"):
-        da.plan_dynamics_aware(HARD, X0, da.DynamicsAwareConfig(penalty="learned"))
+        pm.plan_dynamics_aware(HARD, X0, da.DynamicsAwareConfig(penalty="learned"))

@@ -6,7 +6,10 @@ from __future__ import annotations
 import json
 
 from groundstation import cli
-from groundstation import evaluate_cmd as ev
+from groundstation.exit_codes import ExitCode
+from groundstation.research import evaluate as ev
+from groundstation.research import scoring
+from groundstation.research.evaluate import command
 
 KEYS = {"J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m"}
 
@@ -15,7 +18,7 @@ def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
     out = tmp_path / "res"
     rc = cli.main(["evaluate", "--out", str(out), "--sets", "2", "--rhos", "10", "--policies", "se3",
                    "--replan-windows", "2", "--skip-unicycle", "--maxiter", "10"])
-    assert rc == ev.EXIT_OK
+    assert rc == ExitCode.OK
     q = json.loads((out / "quadrotor.json").read_text())
     assert q["default_rho"] == 10.0
     row = q["se3"]["10"]
@@ -46,11 +49,11 @@ def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
 
 
 def test_evaluate_refuses_the_checkpoints_own_seed(tmp_path, capsys):
-    from groundstation import penalty_io as pio
+    from groundstation.storage import penalty_io as pio
     meta = pio.load_shipped("quadrotor", "se3", "hummingbird").meta
     rc = cli.main(["evaluate", "--out", str(tmp_path), "--sets", "2", "--rhos", "10", "--policies", "se3",
                    "--skip-replan", "--skip-unicycle", "--seed", str(meta.dataset_seed)])
-    assert rc == ev.EXIT_USAGE
+    assert rc == ExitCode.USAGE
     assert "seed" in capsys.readouterr().err
 
 
@@ -58,8 +61,8 @@ def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path)
     """`groundstation trust` on a copy of the shipped SE(3) checkpoint: the chosen radius is the
     measured best among the flyable ones, and it is what the planner then uses."""
     import math
-    from groundstation import penalty_io as pio
-    from groundstation import trust_cmd as tc
+    from groundstation.storage import penalty_io as pio
+    from groundstation.research import trust as tc
     from planner import dynamics_aware as da
 
     stem = tmp_path / "ck"
@@ -68,10 +71,10 @@ def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path)
     rc = cli.main(["trust", "--policy", "se3", "--checkpoint", str(stem), "--sets", "2", "--radii", "0.25", "1",
                    "--maxiter", "8", "--report", str(report)])
     res = json.loads(report.read_text())
-    if rc == tc.EXIT_NO_GAIN:  # a legitimate outcome, and then nothing is written
+    if rc == ExitCode.INFEASIBLE:  # a legitimate outcome, and then nothing is written
         assert pio.load_penalty(stem).meta.trust_radius == 0.0
         return
-    assert rc == tc.EXIT_OK
+    assert rc == ExitCode.OK
     for objective in ("tracking", "flown_path"):
         f, feas = res["figures"][objective], res["feasible_fraction"][objective]
         eligible = [k for k in ("0.25", "1") if feas[k] >= min(res["min_feasible"], feas["min_jerk"])]
@@ -86,22 +89,21 @@ def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path)
 
 
 def test_trust_refuses_bad_arguments(capsys):
-    from groundstation import trust_cmd as tc
-    assert cli.main(["trust", "--policy", "se3", "--sets", "1"]) == tc.EXIT_USAGE
-    assert cli.main(["trust", "--policy", "se3", "--limit-weight", "-1"]) == tc.EXIT_USAGE
-    assert cli.main(["trust", "--policy", "se3", "--checkpoint", "/nonexistent/ck"]) == tc.EXIT_FILE
+    assert cli.main(["trust", "--policy", "se3", "--sets", "1"]) == ExitCode.USAGE
+    assert cli.main(["trust", "--policy", "se3", "--limit-weight", "-1"]) == ExitCode.USAGE
+    assert cli.main(["trust", "--policy", "se3", "--checkpoint", "/nonexistent/ck"]) == ExitCode.BAD_FILE
     err = capsys.readouterr().err
     assert "groundstation trust:" in err
-    assert cli.main(["evaluate", "--limit-weight", "-1", "--skip-unicycle", "--skip-replan"]) == ev.EXIT_USAGE
+    assert cli.main(["evaluate", "--limit-weight", "-1", "--skip-unicycle", "--skip-replan"]) == ExitCode.USAGE
     assert "--limit-weight" in capsys.readouterr().err
 
 
 def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
-    from groundstation import trust_cmd as tc
+    from groundstation.research import trust as tc
     from planner import dynamics_aware as da
     import argparse
-    assert ev.MISSION_MAXITER == da.DynamicsAwareConfig().solver.maxiter
+    assert scoring.MISSION_MAXITER == da.DynamicsAwareConfig().solver.maxiter
     p = argparse.ArgumentParser()
-    ev.add_evaluate_arguments(p)
-    assert p.parse_args([]).maxiter == ev.MISSION_MAXITER
-    assert tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter == ev.MISSION_MAXITER
+    command.add_evaluate_arguments(p)
+    assert p.parse_args([]).maxiter == scoring.MISSION_MAXITER
+    assert tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter == scoring.MISSION_MAXITER

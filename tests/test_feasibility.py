@@ -1,4 +1,4 @@
-"""planner.feasibility and groundstation.missionplan: limits from PX4 / the vehicle model, the
+"""planner.feasibility and groundstation.flight.planning: limits from PX4 / the vehicle model, the
 flatness check, continuity, and every ready mission planned and checked."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation.config import load_mission, parse_mission
-from groundstation.missionplan import (
+from groundstation.flight.mission_config import load_mission, parse_mission
+from groundstation.flight.planning import (
     InfeasiblePlan,
     MissionFrame,
     mission_frame,

@@ -3,8 +3,8 @@
 One rehearsal of flight_configs/default.yaml (watchdog loosened, see ``flight``; module-scoped:
 ``python -m groundstation rehearse``,
 i.e. ``groundstation.cli.main``, against sim_link as another process over loopback UDP on ephemeral
-ports, logging into tmp). flight.mcap is read with mcap's reader (``groundstation.mcaplog``),
-flight.rrd with Rerun's (``groundstation.rrdlog``), and the counts are compared with three
+ports, logging into tmp). flight.mcap is read with mcap's reader (``groundstation.recording.mcap_file``),
+flight.rrd with Rerun's (``groundstation.recording.rrd_file``), and the counts are compared with three
 independent witnesses: the link's per-type receive/send counters and the streamer's counters (both
 written into summary.json by the mission), and the vehicle's own counters (sim_link's stats file,
 vehicle_stats.json in the flight folder).
@@ -40,8 +40,12 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation import cli, logdata, mcaplog, penalty_io, rrdlog, wire
-from groundstation.config import load_mission
+from groundstation import cli, wire
+from groundstation.postflight import flight_log
+from groundstation.recording import mcap_file
+from groundstation.storage import penalty_io
+from groundstation.recording import rrd_file
+from groundstation.flight.mission_config import load_mission
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "flight_configs" / "default.yaml"
@@ -85,7 +89,7 @@ def flight(tmp_path_factory):
     summary = json.loads((folder / "summary.json").read_text())
     vehicle = json.loads((folder / "vehicle_stats.json").read_text())
     by_topic = collections.defaultdict(list)
-    for m in mcaplog.read_messages(folder / "flight.mcap"):
+    for m in mcap_file.read_messages(folder / "flight.mcap"):
         by_topic[m.topic].append(m.data)
     return folder, summary, vehicle, by_topic
 
@@ -96,7 +100,7 @@ def _per_type(counts: dict, prefix: str) -> dict:
 
 def test_every_mavlink_message_received_or_sent_is_one_record(flight):
     folder, summary, vehicle, by_topic = flight
-    counts, metadata = mcaplog.read_summary(folder / "flight.mcap")
+    counts, metadata = mcap_file.read_summary(folder / "flight.mcap")
     link = summary["link"]
     assert summary["exit_status"] == 0 and summary["dropped_records"] == 0 and summary["writer_errors"] == 0
     # The summary section's statistics and the messages actually decoded agree...
@@ -104,10 +108,10 @@ def test_every_mavlink_message_received_or_sent_is_one_record(flight):
     # ...and equal, type by type, what the link counted.
     rx = link["rx_by_type"]
     assert len(rx) >= 20 and rx["ODOMETRY"] > 500 and rx["HEARTBEAT"] >= 10
-    assert _per_type(counts, mcaplog.TOPIC_MAVLINK_IN) == rx
+    assert _per_type(counts, mcap_file.TOPIC_MAVLINK_IN) == rx
     assert sum(rx.values()) == link["rx_messages"] == summary["records"]["mavlink_in"]
     tx = link["tx_by_type"]
-    assert _per_type(counts, mcaplog.TOPIC_MAVLINK_OUT) == tx
+    assert _per_type(counts, mcap_file.TOPIC_MAVLINK_OUT) == tx
     assert sum(tx.values()) == summary["records"]["mavlink_out"]
     # What the ground station sent from its event loop is what the vehicle received.
     for kind, n in tx.items():
@@ -116,13 +120,13 @@ def test_every_mavlink_message_received_or_sent_is_one_record(flight):
     # station reads its socket and goes on after the link has closed).
     for kind, n in rx.items():
         assert vehicle["tx_by_type"][kind] >= n, kind
-    assert metadata[mcaplog.METADATA_NAME]["mission"] == "default"
+    assert metadata[mcap_file.METADATA_NAME]["mission"] == "default"
 
 
 def test_setpoint_records_equal_setpoints_sent_and_received(flight):
     folder, summary, vehicle, by_topic = flight
     st = summary["streamer"]
-    n = len(by_topic[mcaplog.TOPIC_SETPOINT])
+    n = len(by_topic[mcap_file.TOPIC_SETPOINT])
     assert n > 1000
     assert st["send_failed"] == 0
     assert n == st["sent"] == st["sent_by_type"][SPT] == summary["records"]["setpoint"]
@@ -130,52 +134,52 @@ def test_setpoint_records_equal_setpoints_sent_and_received(flight):
     # sim_link understands the private dialect: the jerk and sequence messages followed each one.
     assert st["sent_by_type"]["GS_SETPOINT_JERK"] == st["sent_by_type"]["GS_SETPOINT_SEQ"] == n
     assert vehicle["rx_by_type"]["GS_SETPOINT_JERK"] == vehicle["rx_by_type"]["GS_SETPOINT_SEQ"] == n
-    seq = [r["seq"] for r in by_topic[mcaplog.TOPIC_SETPOINT]]
+    seq = [r["seq"] for r in by_topic[mcap_file.TOPIC_SETPOINT]]
     assert seq == list(range(n))
 
 
 def test_odometry_records_equal_odometry_received(flight):
     folder, summary, vehicle, by_topic = flight
-    raw = by_topic[mcaplog.TOPIC_MAVLINK_IN + "ODOMETRY"]
+    raw = by_topic[mcap_file.TOPIC_MAVLINK_IN + "ODOMETRY"]
     compid = summary["link"]["target_component"]
     assert compid == 1
     from_autopilot = [r for r in raw if r["compid"] == compid]
-    odo = by_topic[mcaplog.TOPIC_ODOMETRY]
+    odo = by_topic[mcap_file.TOPIC_ODOMETRY]
     assert len(odo) == len(from_autopilot) == len(raw) == summary["link"]["rx_by_type"]["ODOMETRY"]
     assert len(odo) == summary["records"]["odometry"]
-    assert len(by_topic[mcaplog.TOPIC_POSE]) == len(by_topic[mcaplog.TOPIC_TF]) == len(odo)
+    assert len(by_topic[mcap_file.TOPIC_POSE]) == len(by_topic[mcap_file.TOPIC_TF]) == len(odo)
     # One for one, in order: the same receive times and vehicle times.
     assert [r["t"] for r in odo] == [r["t"] for r in from_autopilot]
     assert [r["t_vehicle"] for r in odo] == [r["msg"]["time_usec"] * 1e-6 for r in from_autopilot]
     # The first ODOMETRY came before the first HEARTBEAT (PX4's order): it is recorded all the same.
-    first_hb = by_topic[mcaplog.TOPIC_MAVLINK_IN + "HEARTBEAT"][0]["t"]
+    first_hb = by_topic[mcap_file.TOPIC_MAVLINK_IN + "HEARTBEAT"][0]["t"]
     assert odo[0]["t"] < first_hb
     # Tracking errors: at every odometry sample from the first setpoint on.
-    track = by_topic[mcaplog.TOPIC_TRACKING]
+    track = by_topic[mcap_file.TOPIC_TRACKING]
     assert 0 < len(track) < len(odo)
     assert [r["t"] for r in track] == [r["t"] for r in odo[len(odo) - len(track):]]
-    assert track[0]["setpoint_seq"] == 0 or track[0]["t"] - by_topic[mcaplog.TOPIC_SETPOINT][0]["t"] < 0.1
+    assert track[0]["setpoint_seq"] == 0 or track[0]["t"] - by_topic[mcap_file.TOPIC_SETPOINT][0]["t"] < 0.1
 
 
 def test_rrd_rows_equal_the_records(flight):
     folder, summary, vehicle, by_topic = flight
-    rows = rrdlog.rrd_timeline_rows(folder / "flight.rrd")
-    n_sp = len(by_topic[mcaplog.TOPIC_SETPOINT])
-    n_odo = len(by_topic[mcaplog.TOPIC_ODOMETRY])
-    n_track = len(by_topic[mcaplog.TOPIC_TRACKING])
-    for axis in rrdlog.AXES:
-        assert rows[rrdlog.ENT_SERIES_REF[axis]] == n_sp, axis
-        assert rows[rrdlog.ENT_SERIES_ODOM[axis]] == n_odo, axis
-    assert rows[rrdlog.ENT_TIMING] == n_sp
-    assert rows[rrdlog.ENT_VEHICLE] == n_odo
-    assert rows[rrdlog.ENT_TRACK_POS] == rows[rrdlog.ENT_TRACK_YAW] == n_track
-    assert rows[rrdlog.ENT_EVENTS] == len(by_topic[mcaplog.TOPIC_EVENTS])
-    assert rows[rrdlog.ENT_PLAN] == 1 and rows[rrdlog.ENT_WINDOWS] == 2
+    rows = rrd_file.rrd_timeline_rows(folder / "flight.rrd")
+    n_sp = len(by_topic[mcap_file.TOPIC_SETPOINT])
+    n_odo = len(by_topic[mcap_file.TOPIC_ODOMETRY])
+    n_track = len(by_topic[mcap_file.TOPIC_TRACKING])
+    for axis in rrd_file.AXES:
+        assert rows[rrd_file.ENT_SERIES_REF[axis]] == n_sp, axis
+        assert rows[rrd_file.ENT_SERIES_ODOM[axis]] == n_odo, axis
+    assert rows[rrd_file.ENT_TIMING] == n_sp
+    assert rows[rrd_file.ENT_VEHICLE] == n_odo
+    assert rows[rrd_file.ENT_TRACK_POS] == rows[rrd_file.ENT_TRACK_YAW] == n_track
+    assert rows[rrd_file.ENT_EVENTS] == len(by_topic[mcap_file.TOPIC_EVENTS])
+    assert rows[rrd_file.ENT_PLAN] == 1 and rows[rrd_file.ENT_WINDOWS] == 2
     # What the writer says it sent is what Rerun's reader finds.
     assert {k: v for k, v in rows.items() if k in summary["rrd_rows"]} == summary["rrd_rows"]
     # Same samples on both files: the reference x series against the MCAP setpoints.
-    t, x = rrdlog.rrd_column(folder / "flight.rrd", rrdlog.ENT_SERIES_REF["x"])
-    sp = by_topic[mcaplog.TOPIC_SETPOINT]
+    t, x = rrd_file.rrd_column(folder / "flight.rrd", rrd_file.ENT_SERIES_REF["x"])
+    sp = by_topic[mcap_file.TOPIC_SETPOINT]
     assert np.allclose(t, [r["t"] for r in sp], atol=1e-6)
     assert np.allclose(np.ravel(x), [r["p"]["x"] for r in sp])
 
@@ -210,12 +214,12 @@ def test_logging_switches_of_the_mission_reach_the_recorder(tmp_path, mcap, reru
     assert summary["records"]["setpoint"] == 20 and summary["records"]["odometry"] == 20
     assert summary["writer_errors"] == 0, summary["first_writer_error"]
     if mcap:
-        counts, _ = mcaplog.read_summary(folder / "flight.mcap")
-        assert counts[mcaplog.TOPIC_SETPOINT] == 20
+        counts, _ = mcap_file.read_summary(folder / "flight.mcap")
+        assert counts[mcap_file.TOPIC_SETPOINT] == 20
     else:
         assert summary["mcap_counts"] is None and summary["files_bytes"]["flight.mcap"] is None
     if rerun:
-        assert rrdlog.rrd_timeline_rows(folder / "flight.rrd")[rrdlog.ENT_SERIES_REF["x"]] == 20
+        assert rrd_file.rrd_timeline_rows(folder / "flight.rrd")[rrd_file.ENT_SERIES_REF["x"]] == 20
     else:
         assert summary["rrd_rows"] is None and summary["files_bytes"]["flight.rrd"] is None
     assert json.loads((folder / "summary.json").read_text())["records"] == summary["records"]
@@ -225,7 +229,7 @@ def test_logging_switches_of_the_mission_reach_the_recorder(tmp_path, mcap, reru
 # checkpoint.json names the penalty checkpoint
 # ---------------------------------------------------------------------------------------------
 def test_checkpoint_json_holds_the_shipped_checkpoints_metadata_and_path(tmp_path):
-    from groundstation import analysis
+    from groundstation.postflight import analysis
 
     path = _mission_file(tmp_path, "with_penalty", penalty={"checkpoint": "shipped"})
     mission = load_mission(path)
@@ -244,7 +248,7 @@ def test_checkpoint_json_holds_the_shipped_checkpoints_metadata_and_path(tmp_pat
     import hashlib
     assert ck["weights_sha256"] == hashlib.sha256(mp.read_bytes()).hexdigest()
     # The analysis loads it from the folder (its own loader, its own compatibility check).
-    log = logdata.load_flight(folder)
+    log = flight_log.load_flight(folder)
     assert log.checkpoint == ck
     system, policy, qp = analysis.system_and_policy(mission, {"MPC_THR_HOVER": 0.5})
     pen, info = analysis.load_checkpoint(log, system, policy, qp, mission.penalty.rho,
@@ -254,7 +258,7 @@ def test_checkpoint_json_holds_the_shipped_checkpoints_metadata_and_path(tmp_pat
 
 
 def test_a_missing_checkpoint_is_written_as_no_penalty_with_the_reason(tmp_path):
-    from groundstation import analysis
+    from groundstation.postflight import analysis
 
     path = _mission_file(tmp_path, "missing_penalty", penalty={"checkpoint": str(tmp_path / "nowhere" / "ck")})
     mission = load_mission(path)
@@ -265,7 +269,7 @@ def test_a_missing_checkpoint_is_written_as_no_penalty_with_the_reason(tmp_path)
     ck = json.loads((folder / "checkpoint.json").read_text())
     assert ck["penalty"] is None and "path" not in ck
     assert "not found" in ck["reason"] and "nowhere" in ck["reason"]
-    log = logdata.load_flight(folder)
+    log = flight_log.load_flight(folder)
     system, policy, qp = analysis.system_and_policy(mission, {})
     pen, info = analysis.load_checkpoint(log, system, policy, qp, 10.0, 300, 0.01)
     assert pen is None and info["available"] is False
@@ -280,8 +284,8 @@ def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(t
     """The safety monitor raises mid-mission (a bug): the flight's TaskGroup cancels everything
     and the safe-state path runs at once: AUTO.LAND commanded (no hold, no offboard-loss
     failsafe), streamer stopped, recorder closed; the bug itself is not swallowed."""
-    from groundstation.mission import Phase
-    from groundstation.rehearsal import rehearse
+    from groundstation.flight.phases import Phase
+    from groundstation.flight.rehearsal import rehearse
 
     path = _mission_file(tmp_path, "monitor_fault", logging={"rerun": False},
                          safety={"odometry_max_age_s": 1.0})
@@ -316,8 +320,8 @@ def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(t
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["exit_status"] == 1 and summary["writer_errors"] == 0
     assert not (folder / "flight.rrd").exists()
-    counts, _ = mcaplog.read_summary(folder / "flight.mcap")      # finished: has its summary
-    assert counts[mcaplog.TOPIC_SETPOINT] == summary["streamer"]["sent"]
+    counts, _ = mcap_file.read_summary(folder / "flight.mcap")      # finished: has its summary
+    assert counts[mcap_file.TOPIC_SETPOINT] == summary["streamer"]["sent"]
     stats = json.loads(stats_file.read_text())
     modes = [m["to_mode"] for m in stats["mode_transitions"]]
     assert modes[:2] == ["OFFBOARD", "AUTO.LAND"], modes

@@ -14,6 +14,7 @@ import pytest
 from planner import dynamics_aware as da
 from planner import feasibility as fz
 from planner import lissajous as liss
+from planner import mission as pm
 from planner import objectives as obj
 from planner import plan as planmod
 from planner.params import HUMMINGBIRD
@@ -78,7 +79,7 @@ def test_a_solve_with_the_limit_term_keeps_a_limit_the_unlimited_solve_breaks():
     reference): a body-rate limit between minimum jerk's peak and the unlimited optimum's."""
     system, policy, x0 = Quadrotor(HUMMINGBIRD), SE3Policy(), hover_state(HUMMINGBIRD)
     cfg = da.DynamicsAwareConfig(penalty="exact", rho=100.0, solver=SolverConfig(maxiter=25))
-    free = da.plan_with("dynamics_aware", HARD, x0=x0, config=cfg, system=system, policy=policy)
+    free = pm.plan_with("dynamics_aware", HARD, x0=x0, config=cfg, system=system, policy=policy)
     _, r_free = free.sample(0.01)
     _, r_mj = planmod.plan_min_jerk(HARD).sample(0.01)
     peak_free = fz.flatness_quantities(r_free).body_rate.max()
@@ -86,7 +87,7 @@ def test_a_solve_with_the_limit_term_keeps_a_limit_the_unlimited_solve_breaks():
     assert peak_free > 1.1 * peak_mj, "the unlimited optimum must ask for more body rate than minimum jerk"
     limits = fz.VehicleLimits(max_body_rate=float(peak_mj + 0.5 * (peak_free - peak_mj)))
     assert not fz.within_limits(r_free, limits)
-    held = da.plan_with("dynamics_aware", HARD, x0=x0, config=dataclasses.replace(cfg, limits=limits),
+    held = pm.plan_with("dynamics_aware", HARD, x0=x0, config=dataclasses.replace(cfg, limits=limits),
                         system=system, policy=policy)
     _, r_held = held.sample(0.01)
     report = fz.check(held, limits)

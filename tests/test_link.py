@@ -11,11 +11,11 @@ import time
 import pytest
 
 from groundstation import wire
-from groundstation.commands import Commands, ParamError
-from groundstation.link import GCSIdentity, Link, LinkError, LinkURL, parse_url
+from groundstation.vehicle.commands import Commands, ParamError
+from groundstation.vehicle.link import GCSIdentity, Link, LinkError, LinkURL, parse_url
 
 from px4capture import tlog_packets
-from groundstation.rehearsal import SimLinkProcess
+from groundstation.flight.rehearsal import SimLinkProcess
 
 
 # ---------------------------------------------------------------------------------------------

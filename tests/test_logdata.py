@@ -1,6 +1,6 @@
 """Flight folders written by the real Recorder from a direct closed-loop rollout (a synthetic but
-real-file flight: known truth, known clock offset), read back by groundstation.logdata, analysed by
-groundstation.analysis and turned into training data; plus the TIMESYNC clock alignment.
+real-file flight: known truth, known clock offset), read back by groundstation.postflight.flight_log, analysed by
+groundstation.postflight.analysis and turned into training data; plus the TIMESYNC clock alignment.
 
 ``synthetic_flight`` is imported by tests/test_analysis.py too.
 """
@@ -16,10 +16,15 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation import analysis, logdata, timealign, wire
-from groundstation.config import parse_mission
-from groundstation.missionplan import MissionFrame, plan_mission
-from groundstation.recorder import Recorder, RecorderConfig
+from groundstation import wire
+from groundstation.postflight import analysis
+from groundstation.postflight import flight_log
+from groundstation.postflight import report
+from groundstation.postflight import timealign
+from groundstation.research import flight_data
+from groundstation.flight.mission_config import parse_mission
+from groundstation.flight.planning import MissionFrame, plan_mission
+from groundstation.recording.recorder import Recorder, RecorderConfig
 
 REPO = Path(__file__).resolve().parents[1]
 THETA = 1234.5678          # vehicle clock minus ground clock [s]
@@ -79,7 +84,7 @@ def simulate(policy: str) -> Truth:
     du = u - np.array([qp.gravity, 0, 0, 0])
     return Truth(mission=m, plan=plan, frame=frame, tp=tp, refs=refs, p=p, v=v, R=R,
                  c=np.asarray(ro.xs.c, float), w=np.asarray(ro.xs.w, float), u=u,
-                 E_steps=np.sum((p - refs[:, 0:3]) ** 2, axis=1) + analysis.wrap(yaw - refs[:, 12]) ** 2,
+                 E_steps=np.sum((p - refs[:, 0:3]) ** 2, axis=1) + wire.wrap_pi(yaw - refs[:, 12]) ** 2,
                  q_steps=np.sum(1e-3 * du * du, axis=1))
 
 
@@ -227,7 +232,7 @@ def test_timealign_a_stepping_clock_is_followed_piecewise():
 # --------------------------------------------------------------------------------------------
 
 def test_load_flight_reads_what_the_recorder_wrote(flight_px4, truth_px4):
-    log = logdata.load_flight(flight_px4)
+    log = flight_log.load_flight(flight_px4)
     assert log.recovery is None
     assert [w.name for w in log.windows] == ["mission[0]", "mission[1]"]
     assert log.frame.heading == pytest.approx(0.7) and log.frame.origin == (2.0, -1.0, 1.5)
@@ -242,7 +247,7 @@ def test_load_flight_reads_what_the_recorder_wrote(flight_px4, truth_px4):
 
 
 def test_analysis_reproduces_the_true_cost_of_the_flight(flight_px4, truth_px4):
-    a = analysis.analyze(logdata.load_flight(flight_px4), analysis.AnalysisOptions(rollout=False))
+    a = analysis.analyze(flight_log.load_flight(flight_px4), analysis.AnalysisOptions(rollout=False))
     assert a.time_alignment["aligned"]
     assert a.time_alignment["offset_vs_monotonic_s"] == pytest.approx(THETA + (UP - DOWN) / 2, abs=1e-5)
     assert [w.usable for w in a.windows] == [True, True]
@@ -260,7 +265,7 @@ def test_analysis_reproduces_the_true_cost_of_the_flight(flight_px4, truth_px4):
 
 def test_analysis_without_attitude_target_reports_E_only(truth_px4, tmp_path):
     folder = synthetic_flight(tmp_path, truth_px4, attitude_target=False)
-    a = analysis.analyze(logdata.load_flight(folder), analysis.AnalysisOptions(rollout=False))
+    a = analysis.analyze(flight_log.load_flight(folder), analysis.AnalysisOptions(rollout=False))
     assert all(w.usable and w.U is None and w.g_is_rho_E_only for w in a.windows)
     assert a.overall["g_is_rho_E_only"] and a.overall["U"] is None
     assert any("no ATTITUDE_TARGET" in n for n in a.notes)
@@ -270,10 +275,10 @@ def test_analysis_without_attitude_target_reports_E_only(truth_px4, tmp_path):
 
 def test_analysis_without_timesync_says_the_clocks_are_not_aligned(truth_px4, tmp_path):
     folder = synthetic_flight(tmp_path, truth_px4, timesync=False)
-    a = analysis.analyze(logdata.load_flight(folder), analysis.AnalysisOptions(rollout=False))
+    a = analysis.analyze(flight_log.load_flight(folder), analysis.AnalysisOptions(rollout=False))
     assert a.time_alignment["aligned"] is False
     assert a.notes[0].startswith("CLOCKS NOT ALIGNED")
-    md = analysis.report_markdown(a, [])
+    md = report.report_markdown(a, [])
     assert "Clocks NOT aligned" in md
     # receive times (4 ms late) were used, and the figures say so rather than hiding it
     assert all(w.usable for w in a.windows)
@@ -285,31 +290,31 @@ def test_a_truncated_mcap_is_recovered_and_said_so(flight_px4, tmp_path):
     mc = folder / "flight.mcap"
     data = mc.read_bytes()
     mc.write_bytes(data[: int(len(data) * 0.7)])      # what a SIGKILL leaves behind
-    log = logdata.load_flight(folder)
+    log = flight_log.load_flight(folder)
     assert log.recovery is not None and log.recovery.truncated
-    assert log.mcap_path.name == logdata.RECOVERED_NAME
+    assert log.mcap_path.name == flight_log.RECOVERED_NAME
     assert any("truncated" in n for n in log.notes)
     assert mc.read_bytes() == data[: int(len(data) * 0.7)]   # the original is left as it was
     assert 0 < len(log.setpoints.t)
 
 
 def test_missing_or_corrupt_flight_files_are_clear_errors(tmp_path, flight_px4):
-    with pytest.raises(logdata.FlightLogError, match="no such flight folder"):
-        logdata.load_flight(tmp_path / "nope")
+    with pytest.raises(flight_log.FlightLogError, match="no such flight folder"):
+        flight_log.load_flight(tmp_path / "nope")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(logdata.FlightLogError, match="no flight.mcap"):
-        logdata.load_flight(empty)
+    with pytest.raises(flight_log.FlightLogError, match="no flight.mcap"):
+        flight_log.load_flight(empty)
     bad = tmp_path / "bad"
     shutil.copytree(flight_px4, bad)
     (bad / "flight.mcap").write_bytes(b"this is not an MCAP file at all, just text" * 10)
-    with pytest.raises(logdata.FlightLogError, match="not an MCAP file"):
-        logdata.load_flight(bad)
+    with pytest.raises(flight_log.FlightLogError, match="not an MCAP file"):
+        flight_log.load_flight(bad)
     nomission = tmp_path / "nomission"
     shutil.copytree(flight_px4, nomission)
     (nomission / "mission.yaml").write_text("name: [unclosed\n")
-    with pytest.raises(logdata.FlightLogError, match="mission.yaml"):
-        logdata.load_flight(nomission)
+    with pytest.raises(flight_log.FlightLogError, match="mission.yaml"):
+        flight_log.load_flight(nomission)
 
 
 # --------------------------------------------------------------------------------------------
@@ -317,11 +322,11 @@ def test_missing_or_corrupt_flight_files_are_clear_errors(tmp_path, flight_px4):
 # --------------------------------------------------------------------------------------------
 
 def test_dataset_of_flights_is_in_planner_layout_and_mission_frame(flight_px4, truth_px4, tmp_path):
-    from groundstation import penalty_io
+    from groundstation.storage import penalty_io
     from planner import dataset as dsm
 
     out = tmp_path / "flights.npz"
-    meta = logdata.build_dataset([flight_px4, flight_px4], out)
+    meta = flight_data.build_dataset([flight_px4, flight_px4], out)
     assert meta["samples"] == 4 and meta["policy"] == "px4_cascade" and meta["vehicle"] == "px4_sih"
     assert [s["windows"] for s in meta["sources"]] == [["mission[0]", "mission[1]"]] * 2
     ds = penalty_io.load_dataset(out)
@@ -343,8 +348,8 @@ def test_dataset_of_flights_is_in_planner_layout_and_mission_frame(flight_px4, t
 
 def test_dataset_refuses_to_mix_policies(flight_px4, truth_se3, tmp_path):
     se3 = synthetic_flight(tmp_path / "se3", truth_se3)
-    with pytest.raises(logdata.DatasetError, match="refusing to mix policies.*px4_cascade.*se3"):
-        logdata.build_dataset([flight_px4, se3], tmp_path / "mixed.npz")
+    with pytest.raises(flight_data.FlightDatasetError, match="refusing to mix policies.*px4_cascade.*se3"):
+        flight_data.build_dataset([flight_px4, se3], tmp_path / "mixed.npz")
     assert not (tmp_path / "mixed.npz").exists()
 
     class Args:
@@ -352,17 +357,17 @@ def test_dataset_refuses_to_mix_policies(flight_px4, truth_se3, tmp_path):
         out = str(tmp_path / "mixed.npz")
         flown_stride = 15
         skip_e_only = False
-    assert logdata.run_dataset(Args) == 2
+    assert flight_data.run_dataset(Args) == 2
     Args.folders = [str(se3)]
-    assert logdata.run_dataset(Args) == 0
-    assert logdata.read_dataset_meta(Args.out)["policy"] == "se3"
+    assert flight_data.run_dataset(Args) == 0
+    assert flight_data.read_dataset_meta(Args.out)["policy"] == "se3"
 
 
 def test_dataset_flags_windows_without_input_cost(truth_px4, tmp_path):
     folder = synthetic_flight(tmp_path, truth_px4, attitude_target=False)
-    meta = logdata.build_dataset([folder], tmp_path / "e_only.npz")
+    meta = flight_data.build_dataset([folder], tmp_path / "e_only.npz")
     assert meta["e_only_samples"] == 2
     with np.load(tmp_path / "e_only.npz") as z:
         assert np.all(np.isnan(z["U"])) and np.all(z["family_has_U"] == 0) and np.all(np.isfinite(z["E"]))
-    with pytest.raises(logdata.DatasetError, match="no usable replanning window"):
-        logdata.build_dataset([folder], tmp_path / "none.npz", skip_e_only=True)
+    with pytest.raises(flight_data.FlightDatasetError, match="no usable replanning window"):
+        flight_data.build_dataset([folder], tmp_path / "none.npz", skip_e_only=True)

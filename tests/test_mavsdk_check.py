@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
-from groundstation.mavsdk_check import mavsdk_url
-from groundstation.rehearsal import SimLinkProcess
+from groundstation.vehicle.mavsdk_check import mavsdk_url
+from groundstation.flight.rehearsal import SimLinkProcess
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation import rrdlog
-from groundstation.mcaplog import McapFileError, read_messages, read_summary, recover_mcap
-from groundstation.rrdlog import recover_rrd, rrd_column, rrd_rows
+from groundstation.recording import rrd_file
+from groundstation.recording.mcap_file import McapFileError, read_messages, read_summary, recover_mcap
+from groundstation.recording.rrd_file import recover_rrd, rrd_column, rrd_rows
 
 TESTS = Path(__file__).resolve().parent
 RERUN = str(Path(sys.executable).with_name("rerun"))
@@ -24,7 +24,7 @@ CHILD = r"""
 import signal, sys, time
 sys.path.insert(0, {tests!r})
 from test_recorder import feed, px4_flight
-from groundstation.recorder import Recorder
+from groundstation.recording.recorder import Recorder
 
 if {mode!r} == "term":
     # what the app does: turn SIGTERM into SystemExit so that `with` / atexit close the files
@@ -90,16 +90,16 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     # the .rrd has no footer but reads, and also reaches the last ~second
     with pytest.warns(Warning, match="no footer"):
         rows = rrd_rows(folder / "flight.rrd")
-    assert rows[rrdlog.ENT_SERIES_REF["x"]] > 100 and rows[rrdlog.ENT_VEHICLE] > 30
+    assert rows[rrd_file.ENT_SERIES_REF["x"]] > 100 and rows[rrd_file.ENT_VEHICLE] > 30
     with pytest.warns(Warning, match="no footer"):
-        t, _ = rrd_column(folder / "flight.rrd", rrdlog.ENT_SERIES_REF["x"])
+        t, _ = rrd_column(folder / "flight.rrd", rrd_file.ENT_SERIES_REF["x"])
     assert t_kill - (t0 + t.max()) < 1.5
     # rerun rrd verify rejects the footer-less file; recover_rrd (rerun rrd merge) repairs it
     assert subprocess.run([RERUN, "rrd", "verify", str(folder / "flight.rrd")], capture_output=True,
                           timeout=60).returncode == 1
     fixed = recover_rrd(folder / "flight.rrd", tmp_path / "recovered.rrd")
     assert subprocess.run([RERUN, "rrd", "verify", str(fixed)], capture_output=True, timeout=60).returncode == 0
-    assert rrd_rows(fixed)[rrdlog.ENT_SERIES_REF["x"]] == rows[rrdlog.ENT_SERIES_REF["x"]]
+    assert rrd_rows(fixed)[rrd_file.ENT_SERIES_REF["x"]] == rows[rrd_file.ENT_SERIES_REF["x"]]
 
 
 # SIGTERM: the app's handler raises SystemExit(143); SIGINT: Python's KeyboardInterrupt, which after
@@ -112,7 +112,7 @@ def test_sigterm_sigint_close_cleanly(tmp_path, mode, sig, status, rc_expected):
     counts, metadata = read_summary(folder / "flight.mcap")  # no recovery needed
     n = sum(1 for _ in read_messages(folder / "flight.mcap"))
     assert n == sum(counts.values()) and counts["/setpoint"] > 100
-    from groundstation.logfolder import read_json
+    from groundstation.recording.log_folder import read_json
 
     summary = read_json(folder / "summary.json")
     assert summary["exit_status"] == status
@@ -143,7 +143,7 @@ def test_corrupt_and_missing_files(tmp_path):
 
 
 def test_magic_then_garbage_recovers_nothing(tmp_path):
-    from groundstation.mcaplog import MCAP_MAGIC
+    from groundstation.recording.mcap_file import MCAP_MAGIC
 
     f = tmp_path / "cut.mcap"
     f.write_bytes(MCAP_MAGIC + np.random.default_rng(2).bytes(5000))
@@ -154,7 +154,7 @@ def test_magic_then_garbage_recovers_nothing(tmp_path):
 
 
 def test_recovery_does_not_overwrite_its_source(tmp_path):
-    from groundstation.mcaplog import MCAP_MAGIC
+    from groundstation.recording.mcap_file import MCAP_MAGIC
 
     f = tmp_path / "a.mcap"
     f.write_bytes(MCAP_MAGIC)

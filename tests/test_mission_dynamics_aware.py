@@ -1,8 +1,8 @@
 """Dynamics-aware missions end to end: every window planned offline with the shipped learned
-penalty (groundstation.missionplan), refusals of a checkpoint that does not fit or a plan outside
+penalty (groundstation.flight.planning), refusals of a checkpoint that does not fit or a plan outside
 the penalty's training domain, and one rehearsal (ground station and sim_link as separate
 processes over loopback UDP) whose windows are re-solved in flight from the measured odometry
-and spliced into the streamed plan (groundstation.replanning), or kept with a logged reason."""
+and spliced into the streamed plan (groundstation.flight.live_plan), or kept with a logged reason."""
 
 from __future__ import annotations
 
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation import missionplan as mp
-from groundstation import replanning as rpl
-from groundstation.config import load_mission
+from groundstation.flight import planning as mp
+from groundstation.flight import live_plan as rpl
+from groundstation.flight.mission_config import load_mission
 from planner import feasibility as fz
 from planner.plan import Plan, PlanSegment, plan_min_jerk
 from planner.polynomials import PiecewisePoly
@@ -109,13 +109,13 @@ def test_a_checkpoint_for_another_policy_is_refused_in_one_line(tmp_path, capsys
     # the PX4-cascade checkpoint named by path for a mission flown by the SE(3) controller
     path = _two_windows(tmp_path, "se3", **{"vehicle.policy": "se3", "penalty.checkpoint": str(PX4_CHECKPOINT)})
     m = load_mission(path)
-    with pytest.raises(mp.PenaltyMismatchError) as ei:
+    with pytest.raises(mp.PenaltyMismatchRefused) as ei:
         mp.plan_mission(m)
     msg = str(ei.value)
     assert "\n" not in msg and "policy" in msg and "px4_cascade" in msg and "se3" in msg
     assert ei.value.exit_code == 3
     # a rho the checkpoint was not trained for
-    with pytest.raises(mp.PenaltyMismatchError, match="rho"):
+    with pytest.raises(mp.PenaltyMismatchRefused, match="rho"):
         mp.plan_mission(load_mission(_two_windows(tmp_path, "rho7", **{"penalty.rho": 7.0})))
     # a missing file is a bad file (exit 8), not a mismatch
     with pytest.raises(mp.PenaltyFileError, match="not found"):
@@ -178,9 +178,10 @@ def test_rehearsal_replans_windows_in_flight_and_splices_them_or_says_why(tmp_pa
 def check_replanning_log(folder: Path, stdout: str) -> None:
     """Each window has exactly one in-flight outcome (spliced, or kept with the reason), and a
     spliced window's recorded polynomial is what was streamed."""
-    from groundstation import logdata, mcaplog
+    from groundstation.postflight import flight_log
+    from groundstation.recording import mcap_file
 
-    log = logdata.load_flight(folder)
+    log = flight_log.load_flight(folder)
     outcomes = [e for e in log.events if e.message.startswith("replan mission[")]
     by_window = {}
     for e in outcomes:
@@ -198,7 +199,7 @@ def check_replanning_log(folder: Path, stdout: str) -> None:
     assert "replan mission[0]" in stdout and "replan mission[1]" in stdout
 
     # every re-solved window is in the log as a window record; a spliced one is what was streamed
-    recs = [m.data for m in mcaplog.read_messages(log.mcap_path, topics=[mcaplog.TOPIC_PLAN])]
+    recs = [m.data for m in mcap_file.read_messages(log.mcap_path, topics=[mcap_file.TOPIC_PLAN])]
     replanned = {r["name"]: r for r in recs if r.get("kind") == "window"
                  and (r.get("diagnostics") or {}).get("replanned")}
     sp = log.setpoints

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation.rehearsal import SimLinkProcess
+from groundstation.flight.rehearsal import SimLinkProcess
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "flight_configs" / "default.yaml"
@@ -228,7 +228,7 @@ def test_estimator_reset_aborts_holds_and_lands(tmp_path):
 # ---------------------------------------------------------------------------------------------
 def _state_with(msgs_at):
     from groundstation import wire
-    from groundstation.vehicle import VehicleState
+    from groundstation.vehicle.state import VehicleState
 
     st = VehicleState()
     codec = wire.make_codec(1, 1)
@@ -246,9 +246,9 @@ def _odometry(codec, p_ned=(0.0, 0.0, -1.5), reset=0):
 
 def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
     from groundstation import wire
-    from groundstation.config import load_mission
-    from groundstation.missionplan import mission_frame
-    from groundstation.safety import SafetyLimits, SafetyMonitor
+    from groundstation.flight.mission_config import load_mission
+    from groundstation.flight.planning import mission_frame
+    from groundstation.flight.safety import SafetyLimits, SafetyMonitor
 
     codec = wire.make_codec(1, 1)
     hb = codec.heartbeat_encode(2, 12, 0x91, wire.PX4Mode.OFFBOARD.custom_mode, 4)

@@ -1,5 +1,5 @@
 """The learned tracking penalty: input layout, checkpoint format, compatibility and domain checks,
-and the shipped checkpoints (planner.features, planner.penalty, groundstation.penalty_io)."""
+and the shipped checkpoints (planner.features, planner.penalty, groundstation.storage.penalty_io)."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from groundstation import penalty_io as pio
+from groundstation.storage import penalty_io as pio
 from planner import dataset as dsm
 from planner import features as ft
 from planner import geometry as geo

@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 from planner import geometry as geo
 from planner.params import CRAZYFLIE, HUMMINGBIRD, PX4_SIH, PX4CascadeParams, QuadParams
 from planner.quadrotor import QuadState, hover_state, n_substeps, step, u_hover
+from px4capture import SHARED
 
-PARAM_LIST = Path("/work/shared/px4-capture/main/param_list.json")
+PARAM_LIST = SHARED / "px4-capture" / "main" / "param_list.json"
 
 
 # ------------------------------------------------------------------ parameters

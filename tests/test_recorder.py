@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from groundstation import wire
-from groundstation.logfolder import read_json
-from groundstation.mcaplog import McapFileError, read_messages, read_summary
-from groundstation.recorder import Recorder, RecorderConfig
+from groundstation.recording.log_folder import read_json
+from groundstation.recording.mcap_file import McapFileError, read_messages, read_summary
+from groundstation.recording.recorder import Recorder, RecorderConfig
 
 # PX4 v1.16 default rates on the offboard link (px4-facts.md), about 340 messages/s in all.
 PX4_RATES = {
@@ -238,7 +238,7 @@ def feed(rec: Recorder, item, t0: float) -> None:
     if kind == "in":
         rec.record_mavlink_in(p, ts)
         if p.get_type() == "ODOMETRY":
-            # what groundstation.vehicle does with it: convert to ENU once, hand it over
+            # what groundstation.vehicle.state does with it: convert to ENU once, hand it over
             pe = wire.ned_to_enu([p.x, p.y, p.z])
             ve = wire.ned_to_enu([p.vx, p.vy, p.vz])
             q = wire.quat_frd_ned_to_flu_enu(p.q)
@@ -470,7 +470,7 @@ def test_bad_input_gets_clear_errors(tmp_path):
         RecorderConfig(drain_period_s=1.0, flush_period_s=0.5)
     with pytest.raises(ValueError, match="on/off switches"):
         RecorderConfig(mcap="no")
-    from groundstation.logfolder import FlightFolderError
+    from groundstation.recording.log_folder import FlightFolderError
 
     with pytest.raises(FlightFolderError, match="no usable characters"):
         Recorder(tmp_path, "///")
@@ -522,19 +522,19 @@ def test_mavlink_out_and_unknown_fields(tmp_path):
 def test_folder_names_and_version_outside_git(tmp_path):
     import datetime as dt
 
-    from groundstation import logfolder
+    from groundstation.recording import log_folder
 
     start = dt.datetime(2026, 12, 13, 2, 3, 4, tzinfo=dt.timezone.utc)
-    a = logfolder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
-    b = logfolder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
+    a = log_folder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
+    b = log_folder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
     assert a.path.name == "20261213T020304Z_lissajous-fig-8"
     assert b.path.name == "20261213T020304Z_lissajous-fig-8_2"
-    version = logfolder.code_version(tmp_path)  # not a git work tree: null git fields, no failure
+    version = log_folder.code_version(tmp_path)  # not a git work tree: null git fields, no failure
     assert version["git_commit"] is None and version["git_describe"] is None
-    logfolder.write_json_atomic(a.summary_json, {"x": float("nan"), "y": np.float32(1.5)})
+    log_folder.write_json_atomic(a.summary_json, {"x": float("nan"), "y": np.float32(1.5)})
     assert read_json(a.summary_json) == {"x": None, "y": 1.5}
     (a.path / "broken.json").write_text("{")
-    with pytest.raises(logfolder.FlightFolderError, match="not a readable JSON"):
+    with pytest.raises(log_folder.FlightFolderError, match="not a readable JSON"):
         read_json(a.path / "broken.json")
 
 

@@ -73,12 +73,12 @@ def test_solves_run_ahead_in_the_worker_and_fallback_splices(tiny_penalty):
     cfg = da.DynamicsAwareConfig(penalty="learned", solver=SolverConfig(maxiter=10))
     planner = rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty)
     try:
-        with pytest.raises(rp.ReplanError, match="needs window 0"):
+        with pytest.raises(rp.WindowPlanError, match="needs window 0"):
             planner.submit(1, X0)
         fut = planner.submit(0, X0)
         assert isinstance(fut, cf.Future)  # returned at once; the solve runs in the worker
         planner.submit(1, X0)  # queued behind window 0 (its start is window 0's end)
-        with pytest.raises(rp.ReplanError, match="already"):
+        with pytest.raises(rp.WindowPlanError, match="already"):
             planner.submit(1, X0)
         s0, s1 = planner.result(0, timeout=300), planner.result(1, timeout=300)
         # the minimum-jerk substitute for window 1 starts exactly where window 0 ends
@@ -93,7 +93,7 @@ def test_solves_run_ahead_in_the_worker_and_fallback_splices(tiny_penalty):
         assert s1.window.breaks[0] == pytest.approx(3.0)
     finally:
         planner.close()
-    with pytest.raises(rp.ReplanError, match="not submitted"):
+    with pytest.raises(rp.WindowPlanError, match="not submitted"):
         rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty).result(2)
 
 
@@ -101,7 +101,7 @@ def test_split_windows_requires_waypoints_on_the_window_boundaries():
     long = liss.concatenate_windows(WINDOWS)
     ws = rp.split_windows(long, 300, 0.01)
     assert len(ws) == 3 and [float(w.t[0]) for w in ws] == pytest.approx([0.0, 3.0, 6.0])
-    with pytest.raises(rp.ReplanError, match="window"):
+    with pytest.raises(rp.WindowPlanError, match="window"):
         rp.split_windows(long, 250, 0.01)
 
 
@@ -146,5 +146,5 @@ def test_the_model_check_flies_minimum_jerk_where_the_learned_window_is_worse(ti
                       screen=False) as planner:
         planner.submit(0, X0)
         assert planner.result(0, timeout=300).screen is None
-    with pytest.raises(rp.ReplanError):
+    with pytest.raises(rp.WindowPlanError):
         rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, screen=True)

@@ -2,8 +2,11 @@
 capture (../shared/px4-capture) is replayed against sim_link at the recorded times, and what comes
 back is compared with what PX4 sent (px4_to_gcs.tlog).
 
-The replay runs at speed factor 3 (the vehicle's clock, time_boot_ms and every deadline are the
-simulated ones; the replay sends each packet when the vehicle's clock reaches its recorded time).
+The replay runs in real time (speed factor 1): the vehicle's clock, time_boot_ms and every
+deadline are the simulated ones and the replay sends each packet when the vehicle's clock reaches
+its recorded time, but the receive times are stamped on the client's side, so a faster replay
+divides every tolerance (an ACK's 0.3 s window, a transition's 1.5 s) by the speed factor in wall
+time; at speed 3 a busy machine missed an ACK's window.
 sim_link runs with PX4's identity of the capture (sysid 8) and sends to the replaying client from
 boot, as PX4's onboard link sent to 14547.
 
@@ -30,7 +33,7 @@ from sim_link.server import SimVehicle
 
 from px4capture import load_json, tlog_records
 
-SPEED = 3.0
+SPEED = 1.0
 
 DEFAULT_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "GLOBAL_POSITION_INT",
                    "LOCAL_POSITION_NED", "ODOMETRY", "TIMESYNC", "ATTITUDE_TARGET",

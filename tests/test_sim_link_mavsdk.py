@@ -78,6 +78,10 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_lands_and_sees_disa
                 return math.dist((p.north_m, p.east_m, p.down_m), (1.0, 0.5, -2.5)) < 0.3
 
             assert await _until(at_target, 20.0)
+            # Hold there for 1.5 s of wall time: MAVSDK re-sends at 20 Hz, so >= 30 more setpoints
+            # whatever the replay speed or the machine's load (reaching the target alone can take
+            # under a second of wall time at speed 2).
+            await asyncio.sleep(1.5)
             await off.stop()
             assert await _until(lambda: _eq(tel.flight_mode(), FlightMode.HOLD), 3.0)
 

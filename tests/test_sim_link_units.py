@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from groundstation import wire
-from sim_link.config import ConfigError, SimConfig, load_yaml
-from sim_link.params import ParamError, ParamStore
+from sim_link.config import SimConfigError, SimConfig, load_yaml
+from sim_link.params import ParamStoreError, ParamStore
 from sim_link.vehicle import validate_setpoint
 
 
@@ -40,10 +40,10 @@ faults:
                         ("rates: {NOPE: 3}", "NOPE"), ("policy: pid", "policy"),
                         ("home: {lat: north}", "home.lat")):
         f.write_text(text)
-        with pytest.raises(ConfigError, match=words) as e:
+        with pytest.raises(SimConfigError, match=words) as e:
             load_yaml(f)
         assert str(f) in str(e.value) and "\n" not in str(e.value)
-    with pytest.raises(ConfigError, match="physics_rate"):
+    with pytest.raises(SimConfigError, match="physics_rate"):
         SimConfig(physics_rate=250)
 
 
@@ -56,11 +56,11 @@ def test_param_store_types_wire_encoding_and_validation():
     h0 = ps.hash_check()
     assert ps.set_from_wire("COM_OBL_RC_ACT", wire.encode_param_value(4, 6)) == 4
     assert ps.hash_check() != h0
-    with pytest.raises(ParamError, match="integer"):
+    with pytest.raises(ParamStoreError, match="integer"):
         ps.set("COM_OBL_RC_ACT", 1.5)
-    with pytest.raises(ParamError, match="MPC_THR_HOVER"):
+    with pytest.raises(ParamStoreError, match="MPC_THR_HOVER"):
         ps.set("MPC_THR_HOVER", 1.5)          # the controller's own range check
-    with pytest.raises(ParamError, match="unknown"):
+    with pytest.raises(ParamStoreError, match="unknown"):
         ps.set("NO_SUCH", 1)
     ps.set("MPC_XY_VEL_MAX", 3.0)
     assert ps.cascade().MPC_XY_VEL_MAX == 3.0

@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from groundstation import wire
-from groundstation.link import GCSIdentity, Link
-from groundstation.streamer import LoopHealth, Streamer, StreamerConfig, encode_setpoint
+from groundstation.vehicle.link import GCSIdentity, Link
+from groundstation.flight.streamer import LoopHealth, Streamer, StreamerConfig, encode_setpoint
 
 RATE = 100.0
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from groundstation import penalty_io as pio
-from groundstation import train_cmd
+from groundstation.storage import penalty_io as pio
+from groundstation.research import train
 from planner import training as tr
 
 
@@ -54,12 +54,12 @@ def test_spearman_and_r2():
 
 
 def test_train_command_writes_checkpoint_dataset_and_report(tmp_path):
-    parser = train_cmd.add_train_arguments(argparse.ArgumentParser())
+    parser = train.add_train_arguments(argparse.ArgumentParser())
     args = parser.parse_args([
         "--policy", "se3", "--seed", "7", "--n-sets", "4", "--test-sets", "4", "--refs-per-set", "4",
         "--hidden", "8", "--flown-hidden", "8", "--max-steps", "16", "--batch", "8", "--out", str(tmp_path / "ck"),
         "--dataset-dir", str(tmp_path / "data"), "--report-dir", str(tmp_path / "rep"), "--no-progress"])
-    assert train_cmd.run_train(args) == 0
+    assert train.run_train(args) == 0
     p = pio.load_penalty(tmp_path / "ck", system="quadrotor", policy="se3", vehicle="hummingbird")
     assert p.meta.dataset_seed == 7 and p.meta.test_seed == 1007 and p.meta.dataset_size == 16
     assert len(p.meta.metrics) == 5
@@ -68,4 +68,4 @@ def test_train_command_writes_checkpoint_dataset_and_report(tmp_path):
     assert (tmp_path / "rep" / "ck.png").stat().st_size > 1000
     assert len(list((tmp_path / "data").glob("*.npz"))) == 2
     bad = parser.parse_args(["--system", "unicycle", "--policy", "se3", "--out", str(tmp_path / "x")])
-    assert train_cmd.run_train(bad) == 2
+    assert train.run_train(bad) == 2

@@ -1,0 +1,30 @@
+"""The exit codes of every ``groundstation`` command, in one place (README, "Exit codes").
+
+Each code also says where the vehicle is when the command ends (the safe state a failure leaves).
+Nothing here imports anything heavy: the CLI reads it before it decides what to load.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class ExitCode(enum.IntEnum):
+    OK = 0
+    #: bad command-line usage (argparse's own code), or a review that could not be shown
+    USAGE = 2
+    #: the mission config is invalid (the message names file, key and reason); nothing was sent
+    CONFIG = 3
+    #: the plan is infeasible for the vehicle's limits, or the penalty is outside its training
+    #: domain (``trust``: no trust radius beats minimum jerk); nothing was sent
+    INFEASIBLE = 4
+    #: the vehicle check failed (link, preflight, parameters); the vehicle was not armed
+    VEHICLE_CHECK = 5
+    #: a safety watchdog aborted the mission; the vehicle is landed (disarmed) or holding
+    ABORTED = 6
+    #: the pilot or another GCS took the vehicle out of OFFBOARD; it flies in their mode
+    PILOT = 7
+    #: a bad or missing file (log folder, checkpoint, dataset)
+    BAD_FILE = 8
+    #: Ctrl-C; the vehicle was landed and disarmed first
+    SIGINT = 130

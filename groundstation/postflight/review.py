@@ -1,0 +1,181 @@
+"""``groundstation review FLIGHT_FOLDER``: open the flight's Rerun recording in the Rerun viewer.
+
+The viewer is the ``rerun`` binary that rerun-sdk installs beside the interpreter (.venv/bin/rerun;
+else the one on PATH). Before anything is opened the recording is checked with ``rerun rrd verify``
+(headless; a damaged file is refused). If the flight was analysed (``groundstation analyze``), the
+report's path and the overall tracking cost are printed too.
+
+Without a display (neither DISPLAY nor WAYLAND_DISPLAY set) no viewer can open: the command says so
+and prints what to run instead: copy the folder to a machine with a display and run
+``rerun flight.rrd`` there, or serve it to a browser (``rerun --web-viewer flight.rrd``), or take a
+headless screenshot (``--screenshot OUT.png``: ``rerun --headless --renderer vulkan --screenshot-to``,
+which needs a Vulkan driver such as Debian's mesa-vulkan-drivers).
+
+Exit codes: 0 the viewer ran and was closed (or the screenshot was written); 2 nothing could be shown
+here (no display, or the viewer / screenshot failed: the message says why and what to run instead);
+8 missing flight folder, missing or damaged flight.rrd, or no rerun binary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from groundstation.exit_codes import ExitCode
+from groundstation.recording import log_folder
+
+
+class ReviewError(Exception):
+    """A flight folder or recording that cannot be reviewed (exit 8)."""
+
+    exit_code = ExitCode.BAD_FILE
+
+
+@dataclass(frozen=True)
+class ReviewTarget:
+    folder: Path
+    rrd: Path
+    rerun: Path
+
+
+def rerun_binary() -> Path:
+    """The rerun CLI of this environment: beside sys.executable (the venv's), else on PATH."""
+    here = Path(sys.executable).parent / "rerun"
+    if here.is_file() and os.access(here, os.X_OK):
+        return here
+    found = shutil.which("rerun")
+    if found:
+        return Path(found)
+    raise ReviewError("no rerun binary (rerun-sdk installs it as .venv/bin/rerun; `pip install rerun-sdk`)")
+
+
+def has_display(env=None) -> bool:
+    env = os.environ if env is None else env
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+
+
+def locate(folder: str | os.PathLike) -> ReviewTarget:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ReviewError(f"{folder}: no such flight folder")
+    rrd = folder / log_folder.RRD_NAME
+    if not rrd.is_file():
+        raise ReviewError(f"{folder}: no {log_folder.RRD_NAME} (the mission logged with rerun: false, or the "
+                          f"recording never started)")
+    return ReviewTarget(folder=folder, rrd=rrd, rerun=rerun_binary())
+
+
+def verify(target: ReviewTarget, timeout_s: float = 60.0) -> None:
+    """``rerun rrd verify``: ReviewError (exit 8) when the file is damaged."""
+    try:
+        out = subprocess.run([str(target.rerun), "rrd", "verify", str(target.rrd)], capture_output=True,
+                             text=True, timeout=timeout_s)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise ReviewError(f"cannot run {target.rerun} rrd verify: {exc}") from None
+    if out.returncode != 0:
+        why = (out.stderr or out.stdout).strip().splitlines()
+        raise ReviewError(f"{target.rrd}: damaged Rerun recording (rerun rrd verify: "
+                          f"{why[-1] if why else 'exit ' + str(out.returncode)})")
+
+
+def instructions(target: ReviewTarget) -> str:
+    """What to run where there is a display (or a browser, or a Vulkan driver)."""
+    name = target.folder.name
+    return "\n".join([
+        "no display here (DISPLAY and WAYLAND_DISPLAY are unset): the Rerun viewer cannot open.",
+        "Instead, either:",
+        f"  - copy the folder to a machine with a display (e.g. scp -r {target.folder} laptop:) and run there:",
+        f"      rerun {name}/{target.rrd.name}      (pip install rerun-sdk==0.41.* gives the same viewer)",
+        f"  - serve it to a browser: {target.rerun} --web-viewer {target.rrd}   (open the printed URL; "
+        f"forward the port over ssh if remote)",
+        "  - take a headless screenshot (needs a Vulkan driver, e.g. mesa-vulkan-drivers):",
+        f"      groundstation review {target.folder} --screenshot {target.folder / 'rerun.png'}",
+        f"  - or read the analysis: groundstation analyze {target.folder}  ->  {target.folder / 'report.md'}",
+    ])
+
+
+def analysis_line(folder: Path) -> str | None:
+    p = folder / "analysis.json"
+    if not p.is_file():
+        return None
+    try:
+        a = json.loads(p.read_text())
+        o = a.get("overall", {})
+        if o.get("usable_windows"):
+            return (f"analysis: g = {o['g']:.4g} over {o['usable_windows']} window(s), RMS position error "
+                    f"{o['rms_position_m']:.3f} m; report {folder / 'report.md'}")
+        return f"analysis: no usable window; report {folder / 'report.md'}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def screenshot_command(target: ReviewTarget, out: Path, size: str = "1600x1000") -> list[str]:
+    return [str(target.rerun), "--headless", "--renderer", "vulkan", "--window-size", size,
+            "--screenshot-to", str(out), str(target.rrd)]
+
+
+def add_review_arguments(parser) -> None:
+    """``groundstation review FLIGHT_FOLDER [--screenshot PNG] [--no-verify] [--print-command]``."""
+    parser.description = __doc__.split("\n\n")[0] + " Exit 0 shown, 2 not shown here (no display: prints " \
+        "what to run instead), 8 missing or damaged flight.rrd."
+    parser.add_argument("folder", metavar="FLIGHT_FOLDER", help="logs/<UTC>_<mission>/")
+    parser.add_argument("--screenshot", metavar="PNG", help="write a headless screenshot instead of opening "
+                                                            "the viewer (needs a Vulkan driver)")
+    parser.add_argument("--no-verify", action="store_true", help="skip `rerun rrd verify`")
+    parser.add_argument("--print-command", action="store_true",
+                        help="print the viewer command and exit 0 without running it")
+
+
+def run_review(args, env=None) -> int:
+    try:
+        target = locate(args.folder)
+        if not getattr(args, "no_verify", False):
+            verify(target)
+    except ReviewError as exc:
+        print(f"groundstation review: {exc}", file=sys.stderr)
+        return exc.exit_code
+    line = analysis_line(target.folder)
+    if line:
+        print(line)
+    else:
+        print(f"not analysed yet: groundstation analyze {target.folder}")
+    if getattr(args, "screenshot", None):
+        out = Path(args.screenshot)
+        cmd = screenshot_command(target, out)
+        if getattr(args, "print_command", False):
+            print(" ".join(cmd))
+            return ExitCode.OK
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.SubprocessError) as exc:
+            print(f"groundstation review: screenshot failed: {exc}", file=sys.stderr)
+            return ExitCode.USAGE
+        if res.returncode != 0 or not out.is_file():
+            text = res.stderr + res.stdout
+            why = "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)" \
+                if "adapter" in text.lower() else f"rerun exited {res.returncode}"
+            print(f"groundstation review: screenshot failed: {why}", file=sys.stderr)
+            return ExitCode.USAGE
+        print(f"screenshot: {out}")
+        return ExitCode.OK
+    cmd = [str(target.rerun), str(target.rrd)]
+    if getattr(args, "print_command", False):
+        print(" ".join(cmd))
+        return ExitCode.OK
+    if not has_display(env):
+        print(instructions(target), file=sys.stderr)
+        return ExitCode.USAGE
+    try:
+        res = subprocess.run(cmd)
+    except OSError as exc:
+        print(f"groundstation review: cannot start the viewer: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    if res.returncode != 0:
+        print(f"groundstation review: the viewer exited with {res.returncode}", file=sys.stderr)
+        return ExitCode.USAGE
+    return ExitCode.OK

@@ -1,0 +1,591 @@
+"""The MAVLink link: pymavlink's codec (``wire.make_codec``) on asyncio, UDP or serial.
+
+URLs (``parse_url``):
+  ``udpin://HOST:PORT``  bind HOST:PORT and learn the peer from the first packet (PX4's offboard
+                         link sends to 14540+i; ``udp://`` is the same, as in MAVSDK)
+  ``udpout://HOST:PORT`` send to a known address (from an ephemeral local port)
+  ``serial://DEVICE[:BAUD]`` a radio or USB (termios, no extra dependency; default 57600 baud)
+
+The link speaks MAVLink 2 with a stable ground-station identity (not 255/190, which MAVSDK and PX4
+treat as QGroundControl), sends its own 1 Hz HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID), answers
+and sends TIMESYNC (clock offset and round-trip estimate), keeps ``VehicleState`` up to date from
+the autopilot's messages and hands every message to its subscribers. Unknown message ids are
+skipped quietly (``wire.parse_datagram``); nothing here blocks the event loop. ``send_threadsafe``
+is the streamer thread's path: it packs under a lock (the codec's sequence number) and writes the
+datagram directly to the socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from groundstation import wire
+from groundstation.vehicle.state import StatusText, VehicleState
+
+RCVBUF_BYTES = 4 << 20
+
+
+class LinkError(Exception):
+    """The link cannot be opened or used (bad URL, port in use, device missing)."""
+
+
+# --------------------------------------------------------------------------------------------
+# URLs and identity
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LinkURL:
+    kind: str              # "udpin" | "udpout" | "serial"
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 57600
+
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"serial://{self.device}:{self.baud}"
+        return f"{self.kind}://{self.host}:{self.port}"
+
+
+_UDP_RE = re.compile(r"^(udp|udpin|udpout)://(\[[^\]]*\]|[^:/]*):(\d+)$")
+_SERIAL_RE = re.compile(r"^serial://(/[^:?]+)(?::(\d+)|\?baud=(\d+))?$")
+SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600,
+                1000000, 1152000, 1500000, 2000000, 3000000)
+
+
+def parse_url(url: str) -> LinkURL:
+    """Parse a connection URL; raises ``LinkError`` with a one-line reason."""
+    if not isinstance(url, str) or not url:
+        raise LinkError("empty connection URL")
+    m = _UDP_RE.match(url.strip())
+    if m:
+        scheme, host, port_s = m.groups()
+        port = int(port_s)
+        host = host.strip("[]")
+        if not 0 <= port <= 65535:
+            raise LinkError(f"{url!r}: port {port} out of range 0..65535")
+        if scheme == "udpout":
+            if not host:
+                raise LinkError(f"{url!r}: udpout needs a host (udpout://HOST:PORT)")
+            if port == 0:
+                raise LinkError(f"{url!r}: udpout needs a non-zero port")
+            return LinkURL("udpout", host, port)
+        return LinkURL("udpin", host or "0.0.0.0", port)
+    m = _SERIAL_RE.match(url.strip())
+    if m:
+        device, baud_a, baud_b = m.groups()
+        baud_s = baud_a or baud_b
+        baud = int(baud_s) if baud_s else 57600
+        if baud not in SERIAL_BAUDS:
+            raise LinkError(f"{url!r}: unsupported baud rate {baud} (one of {', '.join(map(str, SERIAL_BAUDS))})")
+        return LinkURL("serial", device=device, baud=baud)
+    raise LinkError(f"{url!r}: expected udp://HOST:PORT, udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEVICE[:BAUD | ?baud=BAUD]")
+
+
+@dataclass(frozen=True)
+class GCSIdentity:
+    """Our MAVLink identity (the config's default 217/190). 255/190 is QGroundControl's, and
+    MAVSDK's own 245/190: both are refused."""
+
+    sysid: int = 217
+    compid: int = 190
+
+    def __post_init__(self):
+        if not (1 <= self.sysid <= 255 and 1 <= self.compid <= 255):
+            raise ValueError(f"GCS identity {self.sysid}/{self.compid} out of range 1..255")
+        if (self.sysid, self.compid) in ((255, 190), (245, 190)):
+            raise ValueError(f"GCS identity {self.sysid}/{self.compid} is QGroundControl's or MAVSDK's")
+
+
+# --------------------------------------------------------------------------------------------
+# Link statistics and time sync
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class LinkStats:
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_messages: int = 0
+    rx_other_source: int = 0     # messages from other systems / components (not our vehicle)
+    rx_foreign_peer: int = 0     # datagrams from an address other than the learned peer
+    tx_messages: int = 0
+    tx_bytes: int = 0
+    tx_dropped: int = 0          # no peer yet, or the socket buffer was full
+    #: messages of the vehicle counted in rx_messages, per MAVLink type (what the recorder's
+    #: ``on_receive`` hook sees, one for one)
+    rx_by_type: dict[str, int] = field(default_factory=dict)
+    #: messages sent from the event loop (``send``), per type; the streamer's setpoints go through
+    #: ``send_threadsafe`` as bytes and are counted by the streamer itself
+    tx_by_type: dict[str, int] = field(default_factory=dict)
+    #: autopilot HEARTBEATs of the target system from a component other than the pinned one
+    rx_other_autopilot: int = 0
+    last_rx: float = -math.inf
+    seq_lost: int = 0            # gaps in the vehicle's MAVLink sequence numbers
+    _last_seq: int | None = None
+
+    def link_quality(self) -> float:
+        """Fraction of the vehicle's packets received (from its sequence numbers)."""
+        total = self.rx_messages + self.seq_lost
+        return 1.0 if total == 0 else self.rx_messages / total
+
+
+@dataclass
+class TimeSync:
+    """TIMESYNC estimate: offset_ns = vehicle clock - our monotonic clock; rtt_s round trip.
+
+    Uses the sample of smallest round trip among the recent ones (the least queued).
+    """
+
+    offset_ns: float | None = None
+    rtt_s: float | None = None
+    samples: int = 0
+    _recent: list = field(default_factory=list)
+
+    def add(self, ts1_ns: int, tc1_ns: int, now_ns: int) -> None:
+        rtt = (now_ns - ts1_ns) * 1e-9
+        if rtt < 0 or rtt > 10:
+            return
+        offset = tc1_ns - (ts1_ns + now_ns) / 2.0
+        self._recent.append((rtt, offset))
+        del self._recent[:-10]
+        best = min(self._recent)
+        self.rtt_s, self.offset_ns = rtt, best[1]
+        self.samples += 1
+
+
+# --------------------------------------------------------------------------------------------
+# Transports
+# --------------------------------------------------------------------------------------------
+
+class _UDPProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: Link):
+        self.link = link
+
+    def datagram_received(self, data, addr):
+        self.link._on_datagram(data, addr)
+
+    def error_received(self, exc):
+        # ICMP port unreachable (vehicle not up yet) arrives here on Linux: not fatal.
+        self.link.last_error = repr(exc)
+
+
+def _configure_tty(fd: int, baud: int) -> None:
+    import termios
+    import tty
+
+    tty.setraw(fd)
+    attrs = termios.tcgetattr(fd)
+    speed = getattr(termios, f"B{baud}")
+    attrs[4] = attrs[5] = speed
+    attrs[2] |= termios.CLOCAL | termios.CREAD
+    attrs[2] &= ~termios.CRTSCTS if hasattr(termios, "CRTSCTS") else ~0
+    termios.tcsetattr(fd, termios.TCSANOW, attrs)
+
+
+# --------------------------------------------------------------------------------------------
+# The link
+# --------------------------------------------------------------------------------------------
+
+Subscriber = Callable[[object, float], None]
+
+
+class Link:
+    """One MAVLink connection to one vehicle (async context manager).
+
+    ``target_system``: the vehicle's sysid; None learns it from the first autopilot HEARTBEAT.
+    ``target_component``: the autopilot's component id; None learns it from the first autopilot
+    HEARTBEAT (PX4 starts streaming telemetry about 1 s before its first HEARTBEAT: with the
+    component pinned, ``state`` follows those first messages too).
+    Subscribers ``fn(msg, t_recv)`` see every message of the vehicle (any component) on the event
+    loop, except commands and ACKs addressed to someone else; ``on_receive`` hooks see every
+    message counted in ``stats.rx_messages`` / ``stats.rx_by_type`` (the recorder). Neither may block.
+    ``task_group``: the asyncio.TaskGroup the link's periodic tasks (HEARTBEAT, TIMESYNC) belong
+    to (the mission's flight group); None creates plain tasks. Either way ``close()`` ends them.
+    """
+
+    HEARTBEAT_PERIOD = 1.0
+    TIMESYNC_PERIOD = 1.0
+
+    def __init__(self, url: str | LinkURL, identity: GCSIdentity = GCSIdentity(), *,
+                 target_system: int | None = None, target_component: int | None = None,
+                 sock: socket.socket | None = None, task_group: asyncio.TaskGroup | None = None):
+        self.url = parse_url(url) if isinstance(url, str) else url
+        self.identity = identity
+        self.target_system = target_system
+        self.target_component: int | None = target_component
+        self.codec = wire.make_codec(identity.sysid, identity.compid)
+        self.dialect = wire.dialect()
+        self.state = VehicleState()
+        self.stats = LinkStats()
+        self.timesync = TimeSync()
+        self.last_error: str | None = None
+        self.t_open = time.monotonic()
+        self._pack_lock = threading.Lock()
+        self._subs: list[Subscriber] = []
+        self._text_subs: list[Callable[[StatusText], None]] = []
+        self._transport = None
+        self._sock: socket.socket | None = None
+        self._serial_fd: int | None = None
+        self._serial_out = bytearray()
+        self.peer: tuple | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._heartbeat_event: asyncio.Event | None = None
+        self._closed = False
+        self._adopt_sock = sock       # an already bound UDP socket (rehearse: no port race)
+        self._task_group = task_group
+        #: fn(msg, t_tx) for every message sent from the event loop (not the streamer's setpoints)
+        self.on_send: list[Callable[[object, float], None]] = []
+        #: fn(msg, t_rx) for every message of the vehicle counted in stats.rx_by_type
+        self.on_receive: list[Subscriber] = []
+
+    # ------------------------------------------------------------------------------------------
+    async def __aenter__(self) -> Link:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    @property
+    def local_port(self) -> int | None:
+        if self._sock is None:
+            return None
+        return self._sock.getsockname()[1]
+
+    async def open(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._heartbeat_event = asyncio.Event()
+        u = self.url
+        try:
+            if u.kind in ("udpin", "udpout"):
+                # Our own socket object: the streamer thread writes to it directly (asyncio's
+                # TransportSocket wrapper has no sendto).
+                if self._adopt_sock is not None:
+                    raw = self._adopt_sock
+                else:
+                    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    try:
+                        if u.kind == "udpin":
+                            raw.bind((u.host, u.port))
+                        else:
+                            raw.bind(("0.0.0.0", 0))
+                    except OSError:
+                        raw.close()
+                        raise
+                raw.setblocking(False)
+                # A deep receive buffer: PX4 bursts (905 PARAM_VALUEs in 0.94 s, telemetry while
+                # the ground station is still starting) must not overflow the kernel's default.
+                raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+                self._sock = raw
+                transport, _ = await self._loop.create_datagram_endpoint(lambda: _UDPProtocol(self), sock=raw)
+                if u.kind == "udpout":
+                    infos = await self._loop.getaddrinfo(u.host, u.port, family=socket.AF_INET,
+                                                         type=socket.SOCK_DGRAM)
+                    self.peer = infos[0][4]
+            else:
+                transport = None
+                self._open_serial()
+        except OSError as exc:
+            raise LinkError(f"cannot open {u}: {exc.strerror or exc}") from exc
+        self._transport = transport
+        self.t_open = time.monotonic()
+        spawn = self._task_group.create_task if self._task_group is not None else asyncio.create_task
+        self._tasks = [spawn(self._heartbeat_loop(), name="gcs-heartbeat"),
+                       spawn(self._timesync_loop(), name="gcs-timesync")]
+
+    def _open_serial(self) -> None:
+        fd = os.open(self.url.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            _configure_tty(fd, self.url.baud)
+        except Exception:
+            os.close(fd)
+            raise
+        self._serial_fd = fd
+        self._loop.add_reader(fd, self._on_serial_readable)
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+        if self._transport is not None:
+            self._transport.close()
+        if self._serial_fd is not None:
+            self._loop.remove_reader(self._serial_fd)
+            try:
+                self._loop.remove_writer(self._serial_fd)
+            except Exception:
+                pass
+            os.close(self._serial_fd)
+            self._serial_fd = None
+
+    # ------------------------------------------------------------------------------------------
+    # Receive
+    # ------------------------------------------------------------------------------------------
+    def subscribe(self, fn: Subscriber) -> Callable[[], None]:
+        self._subs.append(fn)
+        return lambda: self._subs.remove(fn) if fn in self._subs else None
+
+    def on_statustext(self, fn: Callable[[StatusText], None]) -> None:
+        self._text_subs.append(fn)
+
+    def _on_serial_readable(self) -> None:
+        try:
+            data = os.read(self._serial_fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self.last_error = repr(exc)
+            return
+        if data:
+            self._on_datagram(data, None)
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        t = time.monotonic()
+        st = self.stats
+        if self.url.kind == "udpin":
+            if self.peer is None:
+                self.peer = addr      # learn the peer from the first packet, as PX4 does
+            elif addr != self.peer:
+                st.rx_foreign_peer += 1
+                return
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        try:
+            msgs = self.codec.parse_buffer(data) or []
+        except Exception:
+            # A malformed packet the robust parser still chokes on: drop the datagram, count it.
+            self.codec.total_receive_errors += 1
+            return
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA" or kind.startswith("UNKNOWN"):
+                # PX4's development-dialect ids (410, 411, 8, 380) and packets that fail their
+                # CRC: skipped quietly, but their sequence numbers still count for the link quality.
+                buf = msg.get_msgbuf()
+                if len(buf) >= 7 and buf[0] == 0xFD and buf[5] == self.target_system:
+                    self._count_seq_raw(buf[6], buf[4])    # pymavlink leaves its header empty
+                continue
+            self._dispatch(msg, t)
+
+    def _dispatch(self, msg, t: float) -> None:
+        st = self.stats
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        kind = msg.get_type()
+        if self.target_system is None:
+            if (kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID
+                    and msg.type != wire.MAV_TYPE_GCS):
+                self.target_system = src_sys
+            else:
+                st.rx_other_source += 1
+                return
+        if src_sys != self.target_system:
+            st.rx_other_source += 1
+            return
+        if kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID:
+            if self.target_component is None:
+                self.target_component = src_comp
+            elif src_comp != self.target_component:
+                st.rx_other_autopilot += 1
+        st.rx_messages += 1
+        st.rx_by_type[kind] = st.rx_by_type.get(kind, 0) + 1
+        st.last_rx = t
+        self._count_seq(msg)
+        for fn in self.on_receive:
+            fn(msg, t)
+        if kind == "COMMAND_LONG" or kind == "COMMAND_INT":
+            # Commands are for their target: PX4 sends gimbal commands to itself (sysid, 0).
+            if msg.target_system != self.identity.sysid:
+                return
+        if kind == "COMMAND_ACK":
+            ts, tc = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+            if ts not in (0, self.identity.sysid) or tc not in (0, self.identity.compid):
+                return
+        if kind == "TIMESYNC":
+            self._on_timesync(msg)
+        if src_comp == self.target_component:
+            if kind == "HEARTBEAT" and msg.autopilot == wire.MAV_AUTOPILOT_INVALID:
+                pass
+            else:
+                text = self.state.apply(msg, t)
+                if kind == "HEARTBEAT":
+                    self.state.sysid, self.state.compid = src_sys, src_comp
+                    self._heartbeat_event.set()
+                if text is not None:
+                    for fn in list(self._text_subs):
+                        fn(text)
+        for fn in list(self._subs):
+            fn(msg, t)
+
+    def _count_seq(self, msg) -> None:
+        self._count_seq_raw(msg.get_srcComponent(), msg.get_seq())
+
+    def _count_seq_raw(self, compid: int, seq: int) -> None:
+        """Loss from the autopilot component's MAVLink sequence numbers."""
+        if compid != (self.target_component or 1):
+            return
+        st = self.stats
+        if st._last_seq is not None:
+            gap = (seq - st._last_seq - 1) % 256
+            if gap >= 128:
+                # A late packet (PX4's receiver-thread replies overtake its streams): it was
+                # counted lost when the later ones came; keep the newest sequence number.
+                st.seq_lost = max(0, st.seq_lost - 1)
+                return
+            st.seq_lost += gap
+        st._last_seq = seq
+
+    def _on_timesync(self, msg) -> None:
+        now_ns = time.monotonic_ns()
+        if msg.tc1 == 0:
+            # The vehicle asks: answer with our time (PX4 estimates its own offset from it).
+            self.send(self.codec.timesync_encode(now_ns, msg.ts1))
+        else:
+            self.timesync.add(int(msg.ts1), int(msg.tc1), now_ns)
+
+    async def wait_heartbeat(self, timeout: float) -> bool:
+        """Wait for the first autopilot HEARTBEAT; False on timeout."""
+        if self.state.heartbeat is not None:
+            return True
+        try:
+            await asyncio.wait_for(self._heartbeat_event.wait(), timeout)
+            return True
+        except TimeoutError:
+            return False
+
+    async def wait_for(self, predicate: Callable[[object], bool], timeout: float):
+        """The first message of the vehicle for which ``predicate(msg)`` is true, or None on timeout."""
+        fut = self._loop.create_future()
+
+        def sub(msg, t):
+            if not fut.done() and predicate(msg):
+                fut.set_result(msg)
+
+        unsub = self.subscribe(sub)
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            return None
+        finally:
+            unsub()
+
+    # ------------------------------------------------------------------------------------------
+    # Send
+    # ------------------------------------------------------------------------------------------
+    def pack(self, msg) -> bytes:
+        with self._pack_lock:
+            return msg.pack(self.codec)
+
+    def send(self, msg) -> bool:
+        """Send one message (event-loop thread). False if it could not be sent (no peer yet)."""
+        ok = self.send_bytes(self.pack(msg))
+        if ok:
+            kind = msg.get_type()
+            self.stats.tx_by_type[kind] = self.stats.tx_by_type.get(kind, 0) + 1
+        if ok and self.on_send:
+            t = time.monotonic()
+            for fn in self.on_send:
+                fn(msg, t)
+        return ok
+
+    def send_bytes(self, buf: bytes) -> bool:
+        st = self.stats
+        if self._serial_fd is not None:
+            self._serial_write(buf)
+        elif self.peer is None or self._transport is None or self._transport.is_closing():
+            st.tx_dropped += 1
+            return False
+        else:
+            self._transport.sendto(buf, self.peer)
+        st.tx_messages += 1
+        st.tx_bytes += len(buf)
+        return True
+
+    def send_threadsafe(self, buf: bytes) -> bool:
+        """Send packed bytes from another thread (the streamer): straight to the socket, never queued.
+
+        A full socket buffer drops the datagram (counted) rather than blocking or queueing a stale
+        setpoint behind fresh ones.
+        """
+        st = self.stats
+        if self._serial_fd is not None:
+            try:
+                os.write(self._serial_fd, buf)
+            except (BlockingIOError, OSError):
+                st.tx_dropped += 1
+                return False
+        else:
+            peer, sock = self.peer, self._sock
+            if peer is None or sock is None or self._closed:
+                st.tx_dropped += 1
+                return False
+            try:
+                sock.sendto(buf, peer)
+            except (BlockingIOError, InterruptedError, OSError):
+                st.tx_dropped += 1
+                return False
+        st.tx_messages += 1
+        st.tx_bytes += len(buf)
+        return True
+
+    def _serial_write(self, buf: bytes) -> None:
+        if self._serial_out:
+            self._serial_out += buf
+            return
+        try:
+            n = os.write(self._serial_fd, buf)
+        except BlockingIOError:
+            n = 0
+        if n < len(buf):
+            self._serial_out += buf[n:]
+            self._loop.add_writer(self._serial_fd, self._on_serial_writable)
+
+    def _on_serial_writable(self) -> None:
+        try:
+            n = os.write(self._serial_fd, self._serial_out)
+        except BlockingIOError:
+            return
+        del self._serial_out[:n]
+        if not self._serial_out:
+            self._loop.remove_writer(self._serial_fd)
+
+    def time_boot_ms(self, t: float | None = None) -> int:
+        """Our own boot clock for outgoing time_boot_ms fields (ms since the link opened) at
+        monotonic time ``t`` (default: now)."""
+        if t is None:
+            t = time.monotonic()
+        return int((t - self.t_open) * 1000) & 0xFFFFFFFF
+
+    @property
+    def target(self) -> tuple[int, int]:
+        return (self.target_system or 1, self.target_component or 1)
+
+    async def _heartbeat_loop(self) -> None:
+        msg = self.codec.heartbeat_encode(wire.MAV_TYPE_GCS, wire.MAV_AUTOPILOT_INVALID, 0, 0,
+                                          wire.SystemStatus.ACTIVE)
+        next_t = time.monotonic()
+        while True:
+            self.send(msg)
+            next_t += self.HEARTBEAT_PERIOD
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+    async def _timesync_loop(self) -> None:
+        while True:
+            if self.peer is not None or self._serial_fd is not None:
+                self.send(self.codec.timesync_encode(0, time.monotonic_ns()))
+            await asyncio.sleep(self.TIMESYNC_PERIOD)
