@@ -25,6 +25,7 @@ Measures (the last line of output is one JSON object with these keys):
 The penalty is the shipped checkpoint if present; otherwise a network of the shipped
 architecture fitted for a few steps in this run (timing only: "penalty" says which).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,6 +46,7 @@ def _penalty(log):
     from groundstation.storage import penalty_io as pio
     from planner.params import HUMMINGBIRD
     from planner.se3 import SE3Policy
+
     try:
         p = pio.load_shipped("quadrotor", SE3Policy(), HUMMINGBIRD)
         return p, "shipped"
@@ -52,9 +54,15 @@ def _penalty(log):
         log(f"no shipped checkpoint ({e}); fitting the shipped architecture for a few steps")
     from planner import dataset as dsm
     from planner import training as tr
+
     cfg = dsm.DatasetConfig(n_sets=4, refs_per_set=4, chunk=16)
-    out = tr.fit_penalty(dsm.generate(cfg, seed=41), dsm.generate(cfg, seed=42), tr.PenaltySpec(),
-                         tr.TrainConfig(batch=8, max_steps=2, eval_every=1, warmup=1), code_version="bench")
+    out = tr.fit_penalty(
+        dsm.generate(cfg, seed=41),
+        dsm.generate(cfg, seed=42),
+        tr.PenaltySpec(),
+        tr.TrainConfig(batch=8, max_steps=2, eval_every=1, warmup=1),
+        code_version="bench",
+    )
     return out.penalty, "fitted-in-bench (untrained quality, shipped architecture)"
 
 
@@ -66,15 +74,21 @@ def _config(solver=None, policy="se3", vehicle=None):
     from planner import dynamics_aware as da
     from planner.params import HUMMINGBIRD
     from planner.solvers import SolverConfig
+
     cfg = da.DynamicsAwareConfig(limits=vehicle_limits(policy, vehicle or HUMMINGBIRD))
-    return cfg if solver is None else dataclasses.replace(
-        cfg, solver=SolverConfig(name=solver, maxiter=cfg.solver.maxiter))
+    return (
+        cfg
+        if solver is None
+        else dataclasses.replace(cfg, solver=SolverConfig(name=solver, maxiter=cfg.solver.maxiter))
+    )
 
 
 def _windows(n, seed=123):
     import jax
-    from planner import lissajous as liss
     import numpy as np
+
+    from planner import lissajous as liss
+
     amps = np.asarray(liss.sample_amplitudes(jax.random.PRNGKey(seed), n))
     return [liss.lissajous_waypoints(a) for a in amps]
 
@@ -83,11 +97,13 @@ def child(mode: str, penalty_stem: str) -> None:
     """One fresh process: imports, cache, first solve. Prints one JSON line."""
     t0 = time.perf_counter()
     import jax  # noqa: F401
+
     from groundstation.storage import penalty_io as pio
     from planner import compile_cache
     from planner import dynamics_aware as da
     from planner.params import HUMMINGBIRD
     from planner.quadrotor import hover_state
+
     t_imp = time.perf_counter() - t0
     compile_cache.enable()
     penalty = pio.load_penalty(penalty_stem)
@@ -97,8 +113,7 @@ def child(mode: str, penalty_stem: str) -> None:
     win = da.build_window(w, cfg)
     sol = da.solve_window(win, hover_state(HUMMINGBIRD), cfg, penalty=penalty)
     t_first = time.perf_counter() - t1
-    print(json.dumps({"mode": mode, "imports_s": t_imp, "first_solve_s": t_first,
-                      "iterations": sol.iterations}))
+    print(json.dumps({"mode": mode, "imports_s": t_imp, "first_solve_s": t_first, "iterations": sol.iterations}))
 
 
 def main(argv=None) -> int:
@@ -112,8 +127,8 @@ def main(argv=None) -> int:
         return 0
     log = lambda s: print(s, file=sys.stderr, flush=True)
     import jax
-    import jax.numpy as jnp
     import numpy as np
+
     from groundstation.storage import penalty_io as pio
     from planner import compile_cache
     from planner import dynamics_aware as da
@@ -125,8 +140,14 @@ def main(argv=None) -> int:
 
     reps = 8 if args.quick else 30
     penalty, source = _penalty(log)
-    result = {"penalty": source, "N": 300, "waypoints": 5, "rho": 10.0, "maxiter": _config().solver.maxiter,
-              "default_solver": _config().solver.name}
+    result = {
+        "penalty": source,
+        "N": 300,
+        "waypoints": 5,
+        "rho": 10.0,
+        "maxiter": _config().solver.maxiter,
+        "default_solver": _config().solver.name,
+    }
     # cold and cached-cold in fresh processes sharing a fresh cache folder
     with tempfile.TemporaryDirectory() as tmp:
         stem = Path(tmp) / "penalty"
@@ -134,8 +155,13 @@ def main(argv=None) -> int:
         env = dict(os.environ, DYNAWARE_JAX_CACHE=str(Path(tmp) / "jax-cache"))
         runs = []
         for mode in ("cold", "cached"):
-            out = subprocess.run([sys.executable, __file__, "--child", mode, "--penalty-stem", str(stem)],
-                                 env=env, capture_output=True, text=True, check=True)
+            out = subprocess.run(
+                [sys.executable, __file__, "--child", mode, "--penalty-stem", str(stem)],
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         result["cold_s"] = runs[0]["first_solve_s"]
         result["cached_cold_s"] = runs[1]["first_solve_s"]
@@ -149,9 +175,11 @@ def main(argv=None) -> int:
         """(solve times ms, mean objective relative to the warm start, mean iterations)."""
         da.solve_window(wins[0], x0, cfg, **kw)  # compile
         sols = [da.solve_window(win, x0, cfg, **kw) for win in wins]
-        return (np.asarray([s.solve_time_s * 1e3 for s in sols]),
-                float(np.mean([s.after.total / max(s.before.total, 1e-12) for s in sols])),
-                float(np.mean([s.iterations for s in sols])))
+        return (
+            np.asarray([s.solve_time_s * 1e3 for s in sols]),
+            float(np.mean([s.after.total / max(s.before.total, 1e-12) for s in sols])),
+            float(np.mean([s.iterations for s in sols])),
+        )
 
     by_solver = {}
     for name in ("lbfgs", "lbfgsb"):  # optax L-BFGS and the paper's jaxopt L-BFGS-B, same windows
@@ -191,14 +219,14 @@ def main(argv=None) -> int:
     result["exact_warm_median_ms"] = float(np.median(te))
     try:
         from planner import dataset as dsm
+
         _, pol_px4, PX4_SIH = dsm.make_system_policy("quadrotor", "px4_cascade", "px4_sih")
         pen_px4 = pio.load_shipped("quadrotor", pol_px4, PX4_SIH)
     except pio.CheckpointError as e:
         log(f"no shipped PX4 checkpoint ({e}): px4_* not measured")
     else:
         for name in ("lbfgs", "lbfgsb"):
-            tp, obj_p, it_p = timed(_config(name, "px4_cascade", PX4_SIH), x0=hover_state(PX4_SIH),
-                                    penalty=pen_px4)
+            tp, obj_p, it_p = timed(_config(name, "px4_cascade", PX4_SIH), x0=hover_state(PX4_SIH), penalty=pen_px4)
             result[f"px4_{name}_median_ms"] = float(np.median(tp))
             result[f"px4_{name}_objective"] = obj_p
             if name == _config().solver.name:
@@ -207,9 +235,21 @@ def main(argv=None) -> int:
                 result["px4_iterations_mean"] = it_p
     targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
     result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
-    for k in ("warm_median_ms", "warm_p95_ms", "cold_s", "cached_cold_s", "imports_s", "min_jerk_median_ms",
-              "ilqr_median_ms", "lbfgs_median_ms", "lbfgsb_median_ms", "exact_warm_median_ms",
-              "px4_warm_median_ms", "px4_warm_p95_ms", "px4_lbfgsb_median_ms"):
+    for k in (
+        "warm_median_ms",
+        "warm_p95_ms",
+        "cold_s",
+        "cached_cold_s",
+        "imports_s",
+        "min_jerk_median_ms",
+        "ilqr_median_ms",
+        "lbfgs_median_ms",
+        "lbfgsb_median_ms",
+        "exact_warm_median_ms",
+        "px4_warm_median_ms",
+        "px4_warm_p95_ms",
+        "px4_lbfgsb_median_ms",
+    ):
         if k in result:
             log(f"{k:>22}: {result[k]:.4g}")
     print(json.dumps(result))

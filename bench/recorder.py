@@ -51,6 +51,7 @@ MSG_SETPOINT = 84
 # The relay (runs as its own process: python bench/recorder.py --relay A_PORT OUT.json)
 # --------------------------------------------------------------------------------------------
 
+
 def mavlink_ids(data: bytes) -> list[int]:
     """Message ids of the MAVLink frames in one datagram (v1 and v2, signed or not)."""
     ids, i, n = [], 0, len(data)
@@ -73,9 +74,9 @@ def mavlink_ids(data: bytes) -> list[int]:
 
 def relay_main(gcs_port: int, out: str) -> int:
     """Forward vehicle <-> ground station; stamp each setpoint datagram from the ground station."""
-    to_veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # sim_link sends here (its --remote)
+    to_veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # sim_link sends here (its --remote)
     to_veh.bind(("127.0.0.1", 0))
-    to_gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # the ground station's peer
+    to_gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the ground station's peer
     to_gcs.bind(("127.0.0.1", 0))
     print(f"RELAY vehicle_side={to_veh.getsockname()[1]} gcs_side={to_gcs.getsockname()[1]}", flush=True)
     stamps: list[int] = []
@@ -117,6 +118,7 @@ def relay_main(gcs_port: int, out: str) -> int:
 # One flight
 # --------------------------------------------------------------------------------------------
 
+
 def bench_mission(seconds: float, root: Path):
     """The default mission with as many 3 s Lissajous windows as make ~``seconds`` of flight."""
     import yaml
@@ -138,40 +140,57 @@ def receiver_jitter(stamps_ns: list[int], rate_hz: float) -> dict:
     if len(t) < 3:
         return {"n": int(len(t))}
     dev = np.abs(np.diff(t) - 1.0 / rate_hz)
-    return {"n": int(len(t)), "p50_ms": float(np.percentile(dev, 50) * 1e3),
-            "p99_ms": float(np.percentile(dev, 99) * 1e3), "max_ms": float(dev.max() * 1e3),
-            "gaps": int(np.sum(np.diff(t) > 1.5 / rate_hz))}
+    return {
+        "n": int(len(t)),
+        "p50_ms": float(np.percentile(dev, 50) * 1e3),
+        "p99_ms": float(np.percentile(dev, 99) * 1e3),
+        "max_ms": float(dev.max() * 1e3),
+        "gaps": int(np.sum(np.diff(t) > 1.5 / rate_hz)),
+    }
 
 
 def fly_once(mission, workdir: Path, recording: bool) -> dict:
     """One flight against sim_link through the relay; the figures of this flight."""
-    from groundstation.vehicle.link import GCSIdentity
     from groundstation.flight.console import Console
+    from groundstation.flight.rehearsal import SimLinkProcess
     from groundstation.flight.runner import FlightOptions, MissionRunner
     from groundstation.recording.recorder import Recorder, RecorderConfig
-    from groundstation.flight.rehearsal import SimLinkProcess
+    from groundstation.vehicle.link import GCSIdentity
 
     workdir.mkdir(parents=True, exist_ok=True)
     gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs_sock.bind(("127.0.0.1", 0))
     stamps_file = workdir / "relay_stamps.json"
-    relay = subprocess.Popen([sys.executable, __file__, "--relay", str(gcs_sock.getsockname()[1]), str(stamps_file)],
-                             stdout=subprocess.PIPE, text=True, start_new_session=True)
+    relay = subprocess.Popen(
+        [sys.executable, __file__, "--relay", str(gcs_sock.getsockname()[1]), str(stamps_file)],
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     line = relay.stdout.readline()
     veh_side = int(line.split("vehicle_side=")[1].split()[0])
-    sim = SimLinkProcess(workdir / "sim", extra_args=["--remote", f"127.0.0.1:{veh_side}"],
-                         sysid=mission.link.target_sysid)
+    sim = SimLinkProcess(
+        workdir / "sim", extra_args=["--remote", f"127.0.0.1:{veh_side}"], sysid=mission.link.target_sysid
+    )
     rec = None
     try:
         sim.start()
-        sim.gcs_sock.close()         # sim_link talks to the relay, not to this socket
+        sim.gcs_sock.close()  # sim_link talks to the relay, not to this socket
         sys.setswitchinterval(0.0005)  # as the CLI's _fly
-        options = FlightOptions(url=f"udp://127.0.0.1:{gcs_sock.getsockname()[1]}",
-                                identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
-                                target_sysid=mission.link.target_sysid, private_dialect="on", sock=gcs_sock)
+        options = FlightOptions(
+            url=f"udp://127.0.0.1:{gcs_sock.getsockname()[1]}",
+            identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
+            target_sysid=mission.link.target_sysid,
+            private_dialect="on",
+            sock=gcs_sock,
+        )
         if recording:
-            rec = Recorder(mission.logging.root, mission.name, mission_yaml=mission.to_yaml(),
-                           config=RecorderConfig(rerun=mission.logging.rerun))
+            rec = Recorder(
+                mission.logging.root,
+                mission.name,
+                mission_yaml=mission.to_yaml(),
+                config=RecorderConfig(rerun=mission.logging.rerun),
+            )
             rec.start()
         runner = MissionRunner(mission, options, recorder=rec, console=Console(quiet=True))
         cpu0 = time.process_time()
@@ -186,13 +205,24 @@ def fly_once(mission, workdir: Path, recording: bool) -> dict:
         relay.send_signal(signal.SIGTERM)
         relay.wait(10)
     stamps = json.loads(stamps_file.read_text()) if stamps_file.exists() else []
-    out = {"recording": recording, "exit_code": int(result.exit_code), "reason": result.reason,
-           "wall_s": wall, "process_cpu_s": cpu, "streamer": result.streamer,
-           "receiver": receiver_jitter(stamps, mission.stream.rate_hz)}
+    out = {
+        "recording": recording,
+        "exit_code": int(result.exit_code),
+        "reason": result.reason,
+        "wall_s": wall,
+        "process_cpu_s": cpu,
+        "streamer": result.streamer,
+        "receiver": receiver_jitter(stamps, mission.stream.rate_hz),
+    }
     if summary is not None:
-        out.update(duration_s=summary["duration_s"], writer_cpu_s=summary["writer_cpu_s"],
-                   files_bytes=summary["files_bytes"], dropped=summary["dropped_records"],
-                   writer_errors=summary["writer_errors"], folder=summary["folder"])
+        out.update(
+            duration_s=summary["duration_s"],
+            writer_cpu_s=summary["writer_cpu_s"],
+            files_bytes=summary["files_bytes"],
+            dropped=summary["dropped_records"],
+            writer_errors=summary["writer_errors"],
+            folder=summary["folder"],
+        )
     return out
 
 
@@ -205,8 +235,7 @@ def analysis_check(tmp: Path) -> dict:
 
     import yaml
 
-    from groundstation.postflight import analysis
-    from groundstation.postflight import flight_log
+    from groundstation.postflight import analysis, flight_log
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_analysis"
@@ -217,20 +246,37 @@ def analysis_check(tmp: Path) -> dict:
     mfile = tmp / "bench_analysis.yaml"
     mfile.write_text(yaml.safe_dump(raw, sort_keys=False))
     out = {}
-    for label, sim_args in (("noise_latency_off", ["--sim-arg=--no-noise"]),
-                            ("noise_latency_on", ["--sim-arg=--latency=0.02", "--sim-arg=--jitter=0.005"])):
-        res = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(mfile), "--quiet", *sim_args],
-                             cwd=REPO, capture_output=True, text=True, timeout=600)
+    for label, sim_args in (
+        ("noise_latency_off", ["--sim-arg=--no-noise"]),
+        ("noise_latency_on", ["--sim-arg=--latency=0.02", "--sim-arg=--jitter=0.005"]),
+    ):
+        res = subprocess.run(
+            [sys.executable, "-m", "groundstation", "rehearse", str(mfile), "--quiet", *sim_args],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         m = re.search(r"^log folder: (.+)$", res.stdout, re.M)
         if res.returncode != 0 or not m:
             out[label] = {"error": f"rehearse exit {res.returncode}", "tail": res.stdout[-500:]}
             continue
         a = analysis.analyze(flight_log.load_flight(m.group(1)))
         ws = [w for w in a.windows if w.usable]
-        out[label] = {"windows": [{"name": w.name, "g": w.g, "rollout_g": w.rollout_g,
-                                   "discrepancy": (w.g - w.rollout_g) / w.rollout_g, "lag_s": w.lag_s,
-                                   "setpoint_gaps": w.setpoint_gaps} for w in ws],
-                      "latency_one_way_ms": a.time_alignment.get("latency_one_way_ms")}
+        out[label] = {
+            "windows": [
+                {
+                    "name": w.name,
+                    "g": w.g,
+                    "rollout_g": w.rollout_g,
+                    "discrepancy": (w.g - w.rollout_g) / w.rollout_g,
+                    "lag_s": w.lag_s,
+                    "setpoint_gaps": w.setpoint_gaps,
+                }
+                for w in ws
+            ],
+            "latency_one_way_ms": a.time_alignment.get("latency_one_way_ms"),
+        }
         print(f"{label}: {out[label]}", flush=True)
     return out
 
@@ -242,8 +288,11 @@ def main(argv=None) -> int:
     ap.add_argument("--order", choices=("on-off", "off-on"), default="off-on")
     ap.add_argument("--repeat", type=int, default=1, help="fly this many on/off pairs (median pair reported)")
     ap.add_argument("--keep", action="store_true", help="keep the flight folder (printed)")
-    ap.add_argument("--analysis-check", action="store_true",
-                    help="instead: analysis vs direct rollout on two rehearsals (noise/latency off and on)")
+    ap.add_argument(
+        "--analysis-check",
+        action="store_true",
+        help="instead: analysis vs direct rollout on two rehearsals (noise/latency off and on)",
+    )
     ap.add_argument("--relay", nargs=2, metavar=("GCS_PORT", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.relay:
@@ -268,12 +317,17 @@ def main(argv=None) -> int:
         for mode in args.order.split("-"):
             runs[mode] = fly_once(mission, tmp / f"{mode}{k}", recording=(mode == "on"))
             r = runs[mode]
-            print(f"recording {mode}: exit {r['exit_code']} {r['reason']!r}, {r['wall_s']:.1f} s wall, process CPU "
-                  f"{r['process_cpu_s']:.2f} s, receiver {r['receiver']}", flush=True)
+            print(
+                f"recording {mode}: exit {r['exit_code']} {r['reason']!r}, {r['wall_s']:.1f} s wall, process CPU "
+                f"{r['process_cpu_s']:.2f} s, receiver {r['receiver']}",
+                flush=True,
+            )
         pairs.append(runs)
     # With --repeat > 1 the pair with the median ratio is reported (a shared machine is noisy).
-    ratios = [(p["on"]["receiver"].get("p99_ms") or math.nan) / (p["off"]["receiver"].get("p99_ms") or math.nan)
-              for p in pairs]
+    ratios = [
+        (p["on"]["receiver"].get("p99_ms") or math.nan) / (p["off"]["receiver"].get("p99_ms") or math.nan)
+        for p in pairs
+    ]
     runs = pairs[int(np.argsort(ratios)[len(ratios) // 2])]
     on, off = runs["on"], runs["off"]
     minutes = on["duration_s"] / 60.0
@@ -283,7 +337,8 @@ def main(argv=None) -> int:
         "flight_min_recorded": minutes,
         "exit_codes": [on["exit_code"], off["exit_code"]],
         "cpu_s_per_min": on["writer_cpu_s"] / minutes,
-        "process_cpu_delta_s_per_min": (on["process_cpu_s"] / on["wall_s"] - off["process_cpu_s"] / off["wall_s"]) * 60.0,
+        "process_cpu_delta_s_per_min": (on["process_cpu_s"] / on["wall_s"] - off["process_cpu_s"] / off["wall_s"])
+        * 60.0,
         "bytes_per_min": files / minutes,
         "mcap_bytes_per_min": (on["files_bytes"].get("flight.mcap") or 0) / minutes,
         "rrd_bytes_per_min": (on["files_bytes"].get("flight.rrd") or 0) / minutes,
@@ -307,6 +362,7 @@ def main(argv=None) -> int:
         res["folder"] = on["folder"]
     else:
         import shutil
+
         shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps(res))
     return 0 if all(p[m]["exit_code"] == 0 for p in pairs for m in p) else 1

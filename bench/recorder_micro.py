@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from test_recorder import feed, px4_flight  # noqa: E402  (the synthetic PX4 flight of the tests)
+from test_recorder import feed, px4_flight
 
-from groundstation.recording import rrd_file  # noqa: E402
-from groundstation.recording.recorder import Recorder, RecorderConfig, preload  # noqa: E402
+from groundstation.recording import rrd_file
+from groundstation.recording.recorder import Recorder, RecorderConfig, preload
 
 
 class TimedRecorder:
@@ -50,6 +50,7 @@ class TimedRecorder:
             t = clock()
             fn(*a, **k)
             samples.append(clock() - t)
+
         return call
 
 
@@ -80,14 +81,21 @@ async def run_flight(flight, sink) -> list[float]:
 
 def stats_us(ns: list[int]) -> dict:
     a = np.asarray(ns, dtype=float) / 1e3
-    return {"n": int(a.size), "median_us": round(float(np.median(a)), 3),
-            "p99_us": round(float(np.percentile(a, 99)), 3), "max_us": round(float(a.max()), 1)}
+    return {
+        "n": int(a.size),
+        "median_us": round(float(np.median(a)), 3),
+        "p99_us": round(float(np.percentile(a, 99)), 3),
+        "max_us": round(float(a.max()), 1),
+    }
 
 
 def lateness_ms(late: list[float]) -> dict:
     a = np.asarray(late) * 1e3
-    return {"median_ms": round(float(np.median(a)), 3), "p99_ms": round(float(np.percentile(a, 99)), 3),
-            "max_ms": round(float(a.max()), 3)}
+    return {
+        "median_ms": round(float(np.median(a)), 3),
+        "p99_ms": round(float(np.percentile(a, 99)), 3),
+        "max_ms": round(float(a.max()), 3),
+    }
 
 
 def rerun_row_vs_columns(flight, tmp: Path) -> dict:
@@ -111,12 +119,18 @@ def rerun_row_vs_columns(flight, tmp: Path) -> dict:
     # cold start in a fresh process: import, first RecordingStream + save, first rr.log
     import subprocess
 
-    probe = ("import time, json; t0 = time.perf_counter(); import rerun as rr; t1 = time.perf_counter(); "
-             "rec = rr.RecordingStream('probe'); rec.save(%r); t2 = time.perf_counter(); "
-             "rec.log('/warm', rr.Scalars(0.0)); t3 = time.perf_counter(); rec.disconnect(); "
-             "print(json.dumps([t1 - t0, t2 - t1, t3 - t2]))") % str(tmp / "probe.rrd")
-    cold = json.loads(subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                                     check=True).stdout.strip().splitlines()[-1])
+    probe_rrd = str(tmp / "probe.rrd")
+    probe = (
+        "import time, json; t0 = time.perf_counter(); import rerun as rr; t1 = time.perf_counter(); "
+        f"rec = rr.RecordingStream('probe'); rec.save({probe_rrd!r}); t2 = time.perf_counter(); "
+        "rec.log('/warm', rr.Scalars(0.0)); t3 = time.perf_counter(); rec.disconnect(); "
+        "print(json.dumps([t1 - t0, t2 - t1, t3 - t2]))"
+    )
+    cold = json.loads(
+        subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+        .stdout.strip()
+        .splitlines()[-1]
+    )
 
     rec = new("rows")
     per_sp, per_od = [], []
@@ -155,21 +169,31 @@ def rerun_row_vs_columns(flight, tmp: Path) -> dict:
         if s.any():
             idx = [rr.TimeColumn(rrd_file.FLIGHT_TIME, duration=t_sp[s])]
             for k, a in enumerate(rrd_file.AXES):
-                rec.send_columns(rrd_file.ENT_SERIES_REF[a], indexes=idx,
-                                 columns=rr.Scalars.columns(scalars=r[s, (0, 1, 2, 12)[k]]))
-            rec.send_columns(rrd_file.ENT_TIMING, indexes=idx,
-                             columns=rr.Scalars.columns(scalars=np.tile([10.0, 0.1], (s.sum(), 1))))
+                rec.send_columns(
+                    rrd_file.ENT_SERIES_REF[a], indexes=idx, columns=rr.Scalars.columns(scalars=r[s, (0, 1, 2, 12)[k]])
+                )
+            rec.send_columns(
+                rrd_file.ENT_TIMING, indexes=idx, columns=rr.Scalars.columns(scalars=np.tile([10.0, 0.1], (s.sum(), 1)))
+            )
         if o.any():
             idx = [rr.TimeColumn(rrd_file.FLIGHT_TIME, duration=t_od[o])]
             for k, a in enumerate(rrd_file.AXES):
-                rec.send_columns(rrd_file.ENT_SERIES_ODOM[a], indexes=idx,
-                                 columns=rr.Scalars.columns(scalars=p_od[o, k % 3]))
-            rec.send_columns(rrd_file.ENT_VEHICLE, indexes=idx,
-                             columns=rr.Transform3D.columns(translation=p_od[o], quaternion=q_od[o]))
-            rec.send_columns(rrd_file.ENT_TRACK_POS, indexes=idx,
-                             columns=rr.Scalars.columns(scalars=np.tile([0.1, 0.1, 0.0, 0.14], (o.sum(), 1))))
-            rec.send_columns(rrd_file.ENT_TRACK_YAW, indexes=idx,
-                             columns=rr.Scalars.columns(scalars=np.full(o.sum(), 0.01)))
+                rec.send_columns(
+                    rrd_file.ENT_SERIES_ODOM[a], indexes=idx, columns=rr.Scalars.columns(scalars=p_od[o, k % 3])
+                )
+            rec.send_columns(
+                rrd_file.ENT_VEHICLE,
+                indexes=idx,
+                columns=rr.Transform3D.columns(translation=p_od[o], quaternion=q_od[o]),
+            )
+            rec.send_columns(
+                rrd_file.ENT_TRACK_POS,
+                indexes=idx,
+                columns=rr.Scalars.columns(scalars=np.tile([0.1, 0.1, 0.0, 0.14], (o.sum(), 1))),
+            )
+            rec.send_columns(
+                rrd_file.ENT_TRACK_YAW, indexes=idx, columns=rr.Scalars.columns(scalars=np.full(o.sum(), 0.01))
+            )
         batch_s.append(time.perf_counter() - t)
     rec.flush()
     cols_s = time.perf_counter() - t_all
@@ -194,8 +218,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--seconds", type=float, default=60.0, help="recorded flight length [s]")
     ap.add_argument("--baseline-seconds", type=float, default=20.0, help="flight length without recording [s]")
     ap.add_argument("--no-rerun", action="store_true", help="record flight.mcap only")
-    ap.add_argument("--flush-period", type=float, default=RecorderConfig().flush_period_s,
-                    help="RecorderConfig.flush_period_s [s]")
+    ap.add_argument(
+        "--flush-period", type=float, default=RecorderConfig().flush_period_s, help="RecorderConfig.flush_period_s [s]"
+    )
     ap.add_argument("--skip-rerun-compare", action="store_true", help="skip rr.log vs send_columns")
     ap.add_argument("--quick", action="store_true", help="a 15 s flight and a 5 s baseline")
     args = ap.parse_args(argv)
@@ -217,8 +242,9 @@ def main(argv=None) -> dict:
         print(f"  loop lateness at setpoint deadlines: {late_base}", flush=True)
 
     preload()
-    rec = Recorder(tmp / "logs", "bench", config=RecorderConfig(rerun=not args.no_rerun,
-                                                                  flush_period_s=args.flush_period))
+    rec = Recorder(
+        tmp / "logs", "bench", config=RecorderConfig(rerun=not args.no_rerun, flush_period_s=args.flush_period)
+    )
     timed = TimedRecorder(rec)
     print(f"recording {args.seconds:.0f} s in real time ...", flush=True)
     cpu0 = time.process_time()
@@ -238,8 +264,11 @@ def main(argv=None) -> dict:
         "writer_thread_cpu_s_per_flight_minute": round(summary["writer_cpu_s"] * per_min, 3),
         "process_cpu_s_per_flight_minute": round(cpu_process * per_min, 3),
         "mcap_bytes_per_flight_minute": int(summary["files_bytes"]["flight.mcap"] * per_min),
-        "rrd_bytes_per_flight_minute": (int(summary["files_bytes"]["flight.rrd"] * per_min)
-                                        if summary["files_bytes"]["flight.rrd"] is not None else None),
+        "rrd_bytes_per_flight_minute": (
+            int(summary["files_bytes"]["flight.rrd"] * per_min)
+            if summary["files_bytes"]["flight.rrd"] is not None
+            else None
+        ),
         "dropped_records": summary["dropped_records"],
         "writer_errors": summary["writer_errors"],
         "loop_lateness_without_recorder": late_base,

@@ -13,6 +13,7 @@ controller, the physics and every stream are busy), and over the measurement win
 
 The LAST line printed is one JSON object with those keys (and a few more).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,9 +53,24 @@ async def _fresh_stats(path: Path, after_wall: float) -> dict:
 async def bench(duration: float, speed: float) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="sim_bench_"))
     stats = tmp / "stats.json"
-    proc = subprocess.Popen([sys.executable, "-m", "sim_link", "--port", "0", "--stats-file", str(stats),
-                             "--speed", str(speed), "--ready-time", "1.0"],
-                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_link",
+            "--port",
+            "0",
+            "--stats-file",
+            str(stats),
+            "--speed",
+            str(speed),
+            "--ready-time",
+            "1.0",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = proc.stdout.readline()
         if not line.startswith("SIM_LINK_READY"):
@@ -133,8 +149,10 @@ def main(argv=None) -> int:
     res = asyncio.run(bench(duration, a.speed))
     ok = abs(res["clock_drift_pct"]) < 1.0 and res["cpu_pct_one_core"] < 30.0 and res["armed_offboard"]
     res["pass"] = bool(ok)
-    print(f"sim_link real-time bench: drift {res['clock_drift_pct']} %, CPU {res['cpu_pct_one_core']} % "
-          f"of one core over {res['window_wall_s']} s, {res['tx_msgs_per_s']} msgs/s")
+    print(
+        f"sim_link real-time bench: drift {res['clock_drift_pct']} %, CPU {res['cpu_pct_one_core']} % "
+        f"of one core over {res['window_wall_s']} s, {res['tx_msgs_per_s']} msgs/s"
+    )
     print(json.dumps(res))
     return 0 if ok else 1
 

@@ -81,9 +81,9 @@ class Tap(threading.Thread):
 
     def __init__(self):
         super().__init__(daemon=True, name="tap")
-        self.gs_side = _timestamped_socket()        # the ground station sends here (udpout)
-        self.vehicle_side = _timestamped_socket()   # sim_link sends here (--remote)
-        self.bare_side = _timestamped_socket()      # the bare sender sends here
+        self.gs_side = _timestamped_socket()  # the ground station sends here (udpout)
+        self.vehicle_side = _timestamped_socket()  # sim_link sends here (--remote)
+        self.bare_side = _timestamped_socket()  # the bare sender sends here
         self.gs_addr = None
         self.vehicle_addr = None
         self.t84: list[float] = []
@@ -126,8 +126,7 @@ def bare_sender(port: int, rate: float, stop: threading.Event) -> None:
             now = time.monotonic()
         due = int((now - t0) * rate)
         k = max(k, due)
-        msg = codec.set_position_target_local_ned_encode(int(now * 1000) & 0xFFFFFFFF, 1, 1, 1, 0,
-                                                         *([0.0] * 11))
+        msg = codec.set_position_target_local_ned_encode(int(now * 1000) & 0xFFFFFFFF, 1, 1, 1, 0, *([0.0] * 11))
         s.sendto(msg.pack(codec), ("127.0.0.1", port))
         k += 1
     s.close()
@@ -139,10 +138,15 @@ def figures(t: list[float], rate: float) -> dict:
         raise SystemExit(f"bench: only {len(t)} setpoints received")
     d = np.diff(t)
     dev = np.abs(d - 1.0 / rate) * 1e3
-    return {"n": int(len(t)), "p50_ms": float(np.percentile(dev, 50)), "p99_ms": float(np.percentile(dev, 99)),
-            "max_ms": float(dev.max()), "max_gap_ms": float(d.max() * 1e3),
-            "bursts": int(np.sum(d < 0.25 / rate)),
-            "receiver_missing": int(np.sum(np.maximum(np.round(d * rate) - 1, 0)))}
+    return {
+        "n": int(len(t)),
+        "p50_ms": float(np.percentile(dev, 50)),
+        "p99_ms": float(np.percentile(dev, 99)),
+        "max_ms": float(dev.max()),
+        "max_gap_ms": float(d.max() * 1e3),
+        "bursts": int(np.sum(d < 0.25 / rate)),
+        "receiver_missing": int(np.sum(np.maximum(np.round(d * rate) - 1, 0))),
+    }
 
 
 def mission_yaml(windows: int, log_root: Path) -> str:
@@ -154,7 +158,7 @@ def mission_yaml(windows: int, log_root: Path) -> str:
     # A looser odometry watchdog (1 s): on a loaded 2-core machine sim_link's own control loop
     # was seen to stall 0.3-0.6 s, which aborts the flight (rightly) and cuts the measurement short.
     text = text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 1.0")
-    assert "rerun: true" in text and "mcap: true" in text     # logging on
+    assert "rerun: true" in text and "mcap: true" in text  # logging on
     return text
 
 
@@ -177,8 +181,13 @@ def main(argv=None) -> int:
     sim.start()
     gs_url = f"udpout://127.0.0.1:{tap.gs_side.getsockname()[1]}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    gs = subprocess.Popen([sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes",
-                           "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    gs = subprocess.Popen(
+        [sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes", "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
     stop_bare = threading.Event()
     bare = None
     out_lines: list[str] = []
@@ -188,8 +197,7 @@ def main(argv=None) -> int:
         t_limit = time.monotonic() + 300
         while not tap.t84 and gs.poll() is None and time.monotonic() < t_limit:
             time.sleep(0.05)
-        bare = threading.Thread(target=bare_sender, args=(tap.bare_side.getsockname()[1], rate, stop_bare),
-                                daemon=True)
+        bare = threading.Thread(target=bare_sender, args=(tap.bare_side.getsockname()[1], rate, stop_bare), daemon=True)
         bare.start()
         rc = gs.wait(timeout=300)
     finally:
@@ -211,8 +219,10 @@ def main(argv=None) -> int:
         print(f"bench: the flight ended early (exit {rc}): {why.group(0) if why else '?'}")
     try:
         vstats = json.loads(sim.stats_file.read_text())
-        vehicle_late = {"vehicle_max_tick_lateness_ms": round(vstats["max_lateness_s"] * 1e3, 1),
-                        "vehicle_late_ticks": vstats["late_ticks"]}
+        vehicle_late = {
+            "vehicle_max_tick_lateness_ms": round(vstats["max_lateness_s"] * 1e3, 1),
+            "vehicle_late_ticks": vstats["late_ticks"],
+        }
     except (OSError, ValueError, KeyError):
         vehicle_late = {}
     # The bare sender ran while the ground station streamed; compare over the same span.
@@ -221,24 +231,42 @@ def main(argv=None) -> int:
     f = figures(t84, rate)
     b = figures(tb, rate)
     result = {
-        "flight_s": round(t84[-1] - t84[0], 2), "rate_hz": rate, "n": f["n"],
-        "p50_ms": round(f["p50_ms"], 4), "p99_ms": round(f["p99_ms"], 4), "max_ms": round(f["max_ms"], 3),
-        "max_gap_ms": round(f["max_gap_ms"], 3), "skipped": int(m.group(3)), "bursts": f["bursts"],
+        "flight_s": round(t84[-1] - t84[0], 2),
+        "rate_hz": rate,
+        "n": f["n"],
+        "p50_ms": round(f["p50_ms"], 4),
+        "p99_ms": round(f["p99_ms"], 4),
+        "max_ms": round(f["max_ms"], 3),
+        "max_gap_ms": round(f["max_gap_ms"], 3),
+        "skipped": int(m.group(3)),
+        "bursts": f["bursts"],
         "receiver_missing": f["receiver_missing"],
-        "bare_p50_ms": round(b["p50_ms"], 4), "bare_p99_ms": round(b["p99_ms"], 4),
-        "bare_max_ms": round(b["max_ms"], 3), "bare_max_gap_ms": round(b["max_gap_ms"], 3),
+        "bare_p50_ms": round(b["p50_ms"], 4),
+        "bare_p99_ms": round(b["p99_ms"], 4),
+        "bare_max_ms": round(b["max_ms"], 3),
+        "bare_max_gap_ms": round(b["max_gap_ms"], 3),
         "p99_ratio": round(f["p99_ms"] / b["p99_ms"], 3) if b["p99_ms"] > 0 else None,
-        "exit_code": rc, "load_avg_1min": round(os.getloadavg()[0], 2), **vehicle_late,
+        "exit_code": rc,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        **vehicle_late,
     }
     g = re.search(r"longest GC pause ([\d.]+) ms \((\d+) collections\)", out)
     if g:
         result["gs_gc_max_pause_ms"] = float(g.group(1))
-    result["targets_met"] = bool(result["p99_ratio"] is not None and result["p99_ratio"] <= 1.25
-                                 and result["max_gap_ms"] <= 250 and result["bursts"] == 0)
-    print(f"streamer (receiver, kernel timestamps): n={f['n']} p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms, "
-          f"max {f['max_ms']:.2f} ms, max gap {f['max_gap_ms']:.2f} ms, skipped {result['skipped']}, bursts {f['bursts']}")
-    print(f"bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, p99 {b['p99_ms']:.3f} ms, "
-          f"max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms")
+    result["targets_met"] = bool(
+        result["p99_ratio"] is not None
+        and result["p99_ratio"] <= 1.25
+        and result["max_gap_ms"] <= 250
+        and result["bursts"] == 0
+    )
+    print(
+        f"streamer (receiver, kernel timestamps): n={f['n']} p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms, "
+        f"max {f['max_ms']:.2f} ms, max gap {f['max_gap_ms']:.2f} ms, skipped {result['skipped']}, bursts {f['bursts']}"
+    )
+    print(
+        f"bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, p99 {b['p99_ms']:.3f} ms, "
+        f"max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms"
+    )
     print(json.dumps(result))
     return 0
 

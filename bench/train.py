@@ -11,6 +11,7 @@ command's default step budget with early stopping), then measures it on a held-o
 The LAST line is one JSON object: dataset_s, train_s, dataset_size, rollouts_per_s, steps,
 test_size, spearman, r2 (held-out, log g at rho = 10).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,8 +51,7 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     test = dsm.generate(dsm.DatasetConfig(n_sets=test_sets), args.seed + 1000)
     test_s = time.perf_counter() - t
-    print(f"dataset: {train.size} rollouts in {dataset_s:.1f} s; test {test.size} in {test_s:.1f} s",
-          file=sys.stderr)
+    print(f"dataset: {train.size} rollouts in {dataset_s:.1f} s; test {test.size} in {test_s:.1f} s", file=sys.stderr)
 
     layout = ft.FeatureLayout()
     t = time.perf_counter()
@@ -67,10 +67,19 @@ def main(argv=None) -> int:
     zt = (tr.dataset_inputs(test, layout) - m) / s
     pred = np.asarray(pen.apply_mlp(res.params, hidden, 1, jnp.asarray(zt)))[:, 0] * ys[0] + ym[0]
     true = np.log(test.g(rho))
-    out = dict(dataset_s=round(dataset_s, 2), train_s=round(train_s, 2), dataset_size=train.size,
-               rollouts_per_s=round(test.size / test_s, 1), steps=res.steps, best_step=res.best_step,
-               test_size=test.size, rho=rho, spearman=round(tr.spearman(pred, true), 4),
-               r2=round(tr.r2(pred, true), 4), quick=args.quick)
+    out = dict(
+        dataset_s=round(dataset_s, 2),
+        train_s=round(train_s, 2),
+        dataset_size=train.size,
+        rollouts_per_s=round(test.size / test_s, 1),
+        steps=res.steps,
+        best_step=res.best_step,
+        test_size=test.size,
+        rho=rho,
+        spearman=round(tr.spearman(pred, true), 4),
+        r2=round(tr.r2(pred, true), 4),
+        quick=args.quick,
+    )
     print(json.dumps(out))
     return 0
 

@@ -23,8 +23,8 @@ check failed, 6 aborted by safety, 7 ended by pilot / other GCS, 8 bad or missin
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import asyncio
+import dataclasses
 import importlib
 import json
 import signal
@@ -38,18 +38,42 @@ from groundstation.flight.runner import FlightOptions
 
 # Subcommands provided by other modules: name -> (help, module, add-arguments fn, run fn).
 SUBCOMMANDS = {
-    "train": ("train the learned tracking penalty g_hat on closed-loop rollouts",
-              "groundstation.research.train", "add_train_arguments", "run_train"),
-    "trust": ("select a learned penalty's trust radius on validation sets by the true closed-loop cost",
-              "groundstation.research.trust", "add_trust_arguments", "run_trust"),
-    "evaluate": ("the paper's evaluation: planners compared by their true closed-loop cost",
-                 "groundstation.research.evaluate.command", "add_evaluate_arguments", "run_evaluate"),
-    "analyze": ("post-flight analysis of a flight folder (tracking cost from the log)",
-                "groundstation.postflight.report", "add_analyze_arguments", "run_analyze"),
-    "review": ("open a flight folder in the Rerun viewer (or say what to run without a display)",
-               "groundstation.postflight.review", "add_review_arguments", "run_review"),
-    "dataset": ("turn flight folders into training samples for the penalty",
-                "groundstation.research.flight_data", "add_dataset_arguments", "run_dataset"),
+    "train": (
+        "train the learned tracking penalty g_hat on closed-loop rollouts",
+        "groundstation.research.train",
+        "add_train_arguments",
+        "run_train",
+    ),
+    "trust": (
+        "select a learned penalty's trust radius on validation sets by the true closed-loop cost",
+        "groundstation.research.trust",
+        "add_trust_arguments",
+        "run_trust",
+    ),
+    "evaluate": (
+        "the paper's evaluation: planners compared by their true closed-loop cost",
+        "groundstation.research.evaluate.command",
+        "add_evaluate_arguments",
+        "run_evaluate",
+    ),
+    "analyze": (
+        "post-flight analysis of a flight folder (tracking cost from the log)",
+        "groundstation.postflight.report",
+        "add_analyze_arguments",
+        "run_analyze",
+    ),
+    "review": (
+        "open a flight folder in the Rerun viewer (or say what to run without a display)",
+        "groundstation.postflight.review",
+        "add_review_arguments",
+        "run_review",
+    ),
+    "dataset": (
+        "turn flight folders into training samples for the penalty",
+        "groundstation.research.flight_data",
+        "add_dataset_arguments",
+        "run_dataset",
+    ),
 }
 
 
@@ -65,64 +89,92 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="groundstation", description=__doc__.split("\n\n")[0],
-                formatter_class=argparse.RawDescriptionHelpFormatter,
-                epilog="Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible, 5 vehicle check "
-                       "failed, 6 aborted by safety, 7 ended by pilot/other GCS, 8 bad/missing file, 130 Ctrl-C.")
+    p = _Parser(
+        prog="groundstation",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible, 5 vehicle check "
+        "failed, 6 aborted by safety, 7 ended by pilot/other GCS, 8 bad/missing file, 130 Ctrl-C.",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    sp = sub.add_parser("plan", help="plan and check a mission, no vehicle",
-                        description="Load MISSION, plan the whole flight (take-off, mission windows, "
-                                    "landing) offline and check it against the mission's limits and "
-                                    "PX4's v1.16 defaults. Prints the plan summary and feasibility; "
-                                    "exit 3 for an invalid file, 4 for an infeasible plan.")
+    sp = sub.add_parser(
+        "plan",
+        help="plan and check a mission, no vehicle",
+        description="Load MISSION, plan the whole flight (take-off, mission windows, "
+        "landing) offline and check it against the mission's limits and "
+        "PX4's v1.16 defaults. Prints the plan summary and feasibility; "
+        "exit 3 for an invalid file, 4 for an infeasible plan.",
+    )
     sp.add_argument("mission", help="mission YAML (flight_configs/*.yaml)")
     sp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
-    sp = sub.add_parser("rehearse", help="fly a mission against sim_link (the README's main job)",
-                        description="Start sim_link (a PX4-like vehicle) as a separate process on "
-                                    "ephemeral UDP ports on 127.0.0.1, fly MISSION against it exactly "
-                                    "as `fly` would fly a real PX4, write the log folder and print a "
-                                    "summary with its path. The vehicle process is stopped at the end.")
+    sp = sub.add_parser(
+        "rehearse",
+        help="fly a mission against sim_link (the README's main job)",
+        description="Start sim_link (a PX4-like vehicle) as a separate process on "
+        "ephemeral UDP ports on 127.0.0.1, fly MISSION against it exactly "
+        "as `fly` would fly a real PX4, write the log folder and print a "
+        "summary with its path. The vehicle process is stopped at the end.",
+    )
     sp.add_argument("mission", help="mission YAML")
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
     sp.add_argument("--vehicle-config", help="sim_link vehicle YAML (faults, noise, parameters)")
-    sp.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
-                    help="extra argument passed to `python -m sim_link` (repeatable)")
+    sp.add_argument(
+        "--sim-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="extra argument passed to `python -m sim_link` (repeatable)",
+    )
     sp.add_argument("--stats-file", help="where sim_link writes its JSON counters (default: in the log folder)")
     sp.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
-    sp.add_argument("--no-report", action="store_true",
-                    help="skip the post-flight analysis (report.md, analysis.json, plots) of the log")
+    sp.add_argument(
+        "--no-report",
+        action="store_true",
+        help="skip the post-flight analysis (report.md, analysis.json, plots) of the log",
+    )
 
-    sp = sub.add_parser("fly", help="fly a mission on a real vehicle",
-                        description="Connect to the vehicle at --url, run the read-only checks, plan "
-                                    "completely, then ask for a typed confirmation (unless --yes) before "
-                                    "anything changes on the vehicle. First Ctrl-C: hold then land; "
-                                    "second: land at once.")
+    sp = sub.add_parser(
+        "fly",
+        help="fly a mission on a real vehicle",
+        description="Connect to the vehicle at --url, run the read-only checks, plan "
+        "completely, then ask for a typed confirmation (unless --yes) before "
+        "anything changes on the vehicle. First Ctrl-C: hold then land; "
+        "second: land at once.",
+    )
     sp.add_argument("mission", help="mission YAML")
-    sp.add_argument("--url", required=True,
-                    help="udp://HOST:PORT (bind; PX4 SITL offboard link: udp://127.0.0.1:14540), "
-                         "udpout://HOST:PORT, serial:///dev/ttyUSB0:57600")
-    sp.add_argument("--yes", action="store_true",
-                    help="do not ask for the typed confirmation (never skips a check)")
+    sp.add_argument(
+        "--url",
+        required=True,
+        help="udp://HOST:PORT (bind; PX4 SITL offboard link: udp://127.0.0.1:14540), "
+        "udpout://HOST:PORT, serial:///dev/ttyUSB0:57600",
+    )
+    sp.add_argument("--yes", action="store_true", help="do not ask for the typed confirmation (never skips a check)")
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
     sp.add_argument("--quiet", action="store_true")
 
-    sp = sub.add_parser("check", help="preflight checks of a vehicle (read-only)",
-                        description="Connect to URL, wait for the vehicle and report heartbeat, mode, "
-                                    "system status, odometry, battery, landed state, home and the "
-                                    "failsafe parameters. Sends nothing that changes the vehicle. "
-                                    "--backend mavsdk does the same through MAVSDK (an independent "
-                                    "implementation). Exit 0 ready, 5 not ready.")
+    sp = sub.add_parser(
+        "check",
+        help="preflight checks of a vehicle (read-only)",
+        description="Connect to URL, wait for the vehicle and report heartbeat, mode, "
+        "system status, odometry, battery, landed state, home and the "
+        "failsafe parameters. Sends nothing that changes the vehicle. "
+        "--backend mavsdk does the same through MAVSDK (an independent "
+        "implementation). Exit 0 ready, 5 not ready.",
+    )
     sp.add_argument("url", help="udp://HOST:PORT | udpout://HOST:PORT | serial:///dev/DEVICE:BAUD")
     sp.add_argument("--backend", choices=("native", "mavsdk"), default="native")
     sp.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for readiness (default 20)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
 
-    sp = sub.add_parser("kill", help="forced disarm (motors stop at once)",
-                        description="Send MAV_CMD_COMPONENT_ARM_DISARM with the force magic 21196: the "
-                                    "motors stop even in the air. Asks for the typed word KILL.")
+    sp = sub.add_parser(
+        "kill",
+        help="forced disarm (motors stop at once)",
+        description="Send MAV_CMD_COMPONENT_ARM_DISARM with the force magic 21196: the "
+        "motors stop even in the air. Asks for the typed word KILL.",
+    )
     sp.add_argument("url")
     sp.add_argument("--confirm", metavar="WORD", help="give the confirmation word (KILL) non-interactively")
 
@@ -134,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # --------------------------------------------------------------------------------------------
 
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -142,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         except UsageError as exc:
             print(str(exc), file=sys.stderr)
             return ExitCode.USAGE
-        except SystemExit as exc:          # --help
+        except SystemExit as exc:  # --help
             return int(exc.code or 0)
         handler = _COMMANDS.get(args.command)
         if handler is None:
@@ -188,6 +241,7 @@ def _guard(fn):
         except MissionFailure as exc:
             print(f"{exc}", file=sys.stderr)
             return exc.exit_code
+
     return wrapper
 
 
@@ -209,20 +263,35 @@ def cmd_plan(args) -> int:
         return exc.exit_code
     d = plan.diagnostics
     if args.json:
-        print(json.dumps({"mission": mission.name, "feasible": True, "duration_s": plan.duration,
-                          "segments": [{"name": s.name, "t0": s.t0, "t1": s.t1, "method": s.method}
-                                       for s in plan.segments],
-                          "method": d.method, "solve_time_s": d.solve_time_s, "converged": d.converged,
-                          "waypoint_error": d.objective.waypoint_error,
-                          "jerk_integral": d.objective.jerk_integral,
-                          "windows": [dataclasses.asdict(s.diagnostics) for s in plan.mission_segments
-                                      if s.diagnostics is not None]}, default=str))
+        print(
+            json.dumps(
+                {
+                    "mission": mission.name,
+                    "feasible": True,
+                    "duration_s": plan.duration,
+                    "segments": [{"name": s.name, "t0": s.t0, "t1": s.t1, "method": s.method} for s in plan.segments],
+                    "method": d.method,
+                    "solve_time_s": d.solve_time_s,
+                    "converged": d.converged,
+                    "waypoint_error": d.objective.waypoint_error,
+                    "jerk_integral": d.objective.jerk_integral,
+                    "windows": [
+                        dataclasses.asdict(s.diagnostics) for s in plan.mission_segments if s.diagnostics is not None
+                    ],
+                },
+                default=str,
+            )
+        )
         return ExitCode.OK
-    print(f"mission {mission.name} ({mission.source}): {mission.trajectory.planner}, "
-          f"{len(mission.trajectory.windows)} window(s) of {mission.trajectory.window_duration_s:g} s")
-    print(f"plan: {plan.duration:.2f} s, method {d.method}, solve {d.solve_time_s:.2f} s, "
-          f"converged {d.converged}, waypoint error {d.objective.waypoint_error:.3g}, "
-          f"jerk integral {d.objective.jerk_integral:.3g}")
+    print(
+        f"mission {mission.name} ({mission.source}): {mission.trajectory.planner}, "
+        f"{len(mission.trajectory.windows)} window(s) of {mission.trajectory.window_duration_s:g} s"
+    )
+    print(
+        f"plan: {plan.duration:.2f} s, method {d.method}, solve {d.solve_time_s:.2f} s, "
+        f"converged {d.converged}, waypoint error {d.objective.waypoint_error:.3g}, "
+        f"jerk integral {d.objective.jerk_integral:.3g}"
+    )
     for s in plan.segments:
         print(f"  {s.name:<12} [{s.t0:6.2f}, {s.t1:6.2f}] s  {s.method}")
     for line in planning.plan_diagnostics_lines(plan):
@@ -255,45 +324,71 @@ def penalty_checkpoint_record(mission) -> dict | None:
         return None
     import hashlib
 
-    from groundstation.storage import penalty_io
     from groundstation.flight.planning import mission_penalty_path
+    from groundstation.storage import penalty_io
 
     source = "shipped" if pc.shipped else "mission.penalty.checkpoint"
-    stem = mission_penalty_path(mission)       # the stem the planner itself loads
+    stem = mission_penalty_path(mission)  # the stem the planner itself loads
     jp, mp = penalty_io.checkpoint_paths(stem)
     missing = [str(f) for f in (jp, mp) if not f.is_file()]
     if missing:
-        return {"penalty": None, "source": source, "expected_path": str(jp),
-                "reason": f"{source} checkpoint not found: {', '.join(missing)}"}
+        return {
+            "penalty": None,
+            "source": source,
+            "expected_path": str(jp),
+            "reason": f"{source} checkpoint not found: {', '.join(missing)}",
+        }
     try:
         from planner.penalty import PenaltyFormatError, meta_from_json
 
         text = jp.read_text()
-        meta_from_json(text)                       # refuse a malformed file, as load_penalty does
+        meta_from_json(text)  # refuse a malformed file, as load_penalty does
         meta = json.loads(text)
         digest = hashlib.sha256(mp.read_bytes()).hexdigest()
     except (OSError, UnicodeDecodeError, PenaltyFormatError, json.JSONDecodeError) as exc:
-        return {"penalty": None, "source": source, "expected_path": str(jp),
-                "reason": f"{source} checkpoint {jp} unreadable: {exc}"}
-    return {**meta, "penalty": penalty_io.checkpoint_stem(meta.get("system", "quadrotor"),
-                                                         str(meta.get("policy")), str(meta.get("vehicle"))),
-            "path": str(jp.resolve()), "weights_path": str(mp.resolve()), "weights_sha256": digest,
-            "source": source}
+        return {
+            "penalty": None,
+            "source": source,
+            "expected_path": str(jp),
+            "reason": f"{source} checkpoint {jp} unreadable: {exc}",
+        }
+    return {
+        **meta,
+        "penalty": penalty_io.checkpoint_stem(
+            meta.get("system", "quadrotor"), str(meta.get("policy")), str(meta.get("vehicle"))
+        ),
+        "path": str(jp.resolve()),
+        "weights_path": str(mp.resolve()),
+        "weights_sha256": digest,
+        "source": source,
+    }
 
 
 def _recorder_for(mission, log_root: str | None):
     from groundstation.recording.recorder import Recorder
 
     root = Path(log_root) if log_root else Path(mission.logging.root)
-    return Recorder(root, mission.name, mission_yaml=mission.to_yaml(), config=recorder_config(mission),
-                    checkpoint=penalty_checkpoint_record(mission))
+    return Recorder(
+        root,
+        mission.name,
+        mission_yaml=mission.to_yaml(),
+        config=recorder_config(mission),
+        checkpoint=penalty_checkpoint_record(mission),
+    )
 
 
-def _fly(mission, options: FlightOptions, *, log_root: str | None, quiet: bool,
-         extra_summary: dict | None = None, on_started=None) -> tuple[int, dict]:
+def _fly(
+    mission,
+    options: FlightOptions,
+    *,
+    log_root: str | None,
+    quiet: bool,
+    extra_summary: dict | None = None,
+    on_started=None,
+) -> tuple[int, dict]:
     """Fly with a recorder and signal handling; returns (exit code, summary dict)."""
-    from groundstation.recording.log_folder import FlightFolderError
     from groundstation.flight.runner import MissionRunner
+    from groundstation.recording.log_folder import FlightFolderError
 
     console = Console(quiet=quiet)
     _enable_compile_cache()
@@ -329,16 +424,27 @@ def _fly(mission, options: FlightOptions, *, log_root: str | None, quiet: bool,
         # The link's and the streamer's counters (received / sent per message type) go into
         # summary.json beside the recorder's own counts: the log says what it should contain.
         link_stats = result.link if result is not None else (runner._link_summary() if runner.link else None)
-        streamer_stats = result.streamer if result is not None else \
-            (runner._streamer_summary() if runner.streamer is not None else None)
-        rec_summary = rec.close(exit_status=code, reason=reason, tracking=tracking, link=link_stats,
-                                streamer=streamer_stats)
+        streamer_stats = (
+            result.streamer
+            if result is not None
+            else (runner._streamer_summary() if runner.streamer is not None else None)
+        )
+        rec_summary = rec.close(
+            exit_status=code, reason=reason, tracking=tracking, link=link_stats, streamer=streamer_stats
+        )
     summary = {
-        "mission": mission.name, "exit_code": code, "phase": result.phase.value, "reason": result.reason,
-        "log_folder": str(folder.path), "streamer": result.streamer, "link": result.link,
-        "tracking": result.tracking, "failsafe_params": result.failsafe_params,
-        "recorder": {k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors")
-                     if k in rec_summary},
+        "mission": mission.name,
+        "exit_code": code,
+        "phase": result.phase.value,
+        "reason": result.reason,
+        "log_folder": str(folder.path),
+        "streamer": result.streamer,
+        "link": result.link,
+        "tracking": result.tracking,
+        "failsafe_params": result.failsafe_params,
+        "recorder": {
+            k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors") if k in rec_summary
+        },
     }
     if extra_summary:
         summary.update(extra_summary)
@@ -350,18 +456,24 @@ def _print_summary(summary: dict) -> None:
     t = summary.get("tracking") or {}
     lk = summary.get("link") or {}
     print("-" * 72)
-    print(f"mission {summary['mission']}: exit {summary['exit_code']} ({ExitCode(summary['exit_code']).name}), "
-          f"final phase {summary['phase']}" + (f": {summary['reason']}" if summary.get("reason") else ""))
+    print(
+        f"mission {summary['mission']}: exit {summary['exit_code']} ({ExitCode(summary['exit_code']).name}), "
+        f"final phase {summary['phase']}" + (f": {summary['reason']}" if summary.get("reason") else "")
+    )
     if s:
-        print(f"setpoints: {s.get('sent')} sent at {s.get('rate_hz')} Hz, {s.get('skipped')} deadlines skipped, "
-              f"worst lateness {s.get('max_late_ms')} ms, longest GC pause {s.get('gc_max_pause_ms')} ms "
-              f"({s.get('gc_collections')} collections), stopped: {s.get('stop_reason')}")
+        print(
+            f"setpoints: {s.get('sent')} sent at {s.get('rate_hz')} Hz, {s.get('skipped')} deadlines skipped, "
+            f"worst lateness {s.get('max_late_ms')} ms, longest GC pause {s.get('gc_max_pause_ms')} ms "
+            f"({s.get('gc_collections')} collections), stopped: {s.get('stop_reason')}"
+        )
     if t:
         print(f"tracking (setpoint vs odometry, 2 Hz samples): RMS {t['rms_m']:.3f} m, max {t['max_m']:.3f} m")
     if lk:
         rtt = lk.get("timesync_rtt_ms")
-        print(f"link: {lk.get('rx_messages')} in, {lk.get('tx_messages')} out, quality "
-              f"{lk.get('link_quality', 0) * 100:.1f} %, rtt {'-' if rtt is None else f'{rtt:.2f} ms'}")
+        print(
+            f"link: {lk.get('rx_messages')} in, {lk.get('tx_messages')} out, quality "
+            f"{lk.get('link_quality', 0) * 100:.1f} %, rtt {'-' if rtt is None else f'{rtt:.2f} ms'}"
+        )
     if "vehicle_stats" in summary and summary["vehicle_stats"]:
         print(f"vehicle: {summary['vehicle_stats']}")
     print(f"log folder: {summary['log_folder']}")
@@ -372,9 +484,15 @@ def cmd_rehearse(args) -> int:
     from groundstation.flight.rehearsal import rehearse
 
     mission = _load(args.mission)
-    code, summary = rehearse(mission, log_root=args.log_root, vehicle_config=args.vehicle_config,
-                             sim_args=args.sim_arg, stats_file=args.stats_file, quiet=args.quiet,
-                             fly=_fly)
+    code, summary = rehearse(
+        mission,
+        log_root=args.log_root,
+        vehicle_config=args.vehicle_config,
+        sim_args=args.sim_arg,
+        stats_file=args.stats_file,
+        quiet=args.quiet,
+        fly=_fly,
+    )
     if summary:
         _print_summary(summary)
         if not args.no_report and summary.get("log_folder"):
@@ -385,16 +503,13 @@ def cmd_rehearse(args) -> int:
 def _report(folder: Path) -> None:
     """The post-flight analysis of a rehearsal: the same as ``groundstation analyze FOLDER``.
     A failure here never changes the flight's exit code; it is said, with the command to retry."""
-    from groundstation.postflight import analysis
-    from groundstation.postflight import flight_log
-    from groundstation.postflight import report
+    from groundstation.postflight import analysis, flight_log, report
 
     try:
         a = analysis.analyze(flight_log.load_flight(folder))
         paths = report.write_outputs(a, folder)
-    except Exception as exc:  # noqa: BLE001 - the flight is over and logged; report what failed
-        print(f"report: failed ({type(exc).__name__}: {exc}); retry: groundstation analyze {folder}",
-              file=sys.stderr)
+    except Exception as exc:
+        print(f"report: failed ({type(exc).__name__}: {exc}); retry: groundstation analyze {folder}", file=sys.stderr)
         return
     print(f"report: {paths['report']}")
 
@@ -407,9 +522,13 @@ def cmd_fly(args) -> int:
     if not _url_ok("fly", args.url):
         return ExitCode.USAGE
     confirm = None if args.yes else _typed_confirmation
-    options = FlightOptions(url=args.url, identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
-                            target_sysid=mission.link.target_sysid, confirm=confirm,
-                            private_dialect=mission.link.sim_link_dialect)
+    options = FlightOptions(
+        url=args.url,
+        identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
+        target_sysid=mission.link.target_sysid,
+        confirm=confirm,
+        private_dialect=mission.link.sim_link_dialect,
+    )
     code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet)
     if summary:
         _print_summary(summary)
@@ -481,8 +600,8 @@ def cmd_kill(args) -> int:
             out = await Commands(link).disarm(force=True)
             print(f"forced disarm: {out.result.name if out.result is not None else 'no ACK'}")
             return ExitCode.OK if out.accepted else ExitCode.VEHICLE_CHECK
+
     return asyncio.run(go())
 
 
-_COMMANDS = {"plan": cmd_plan, "rehearse": cmd_rehearse, "fly": cmd_fly, "check": cmd_check,
-             "kill": cmd_kill}
+_COMMANDS = {"plan": cmd_plan, "rehearse": cmd_rehearse, "fly": cmd_fly, "check": cmd_check, "kill": cmd_kill}

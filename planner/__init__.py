@@ -20,6 +20,7 @@ from rollouts. The names a user needs are re-exported here:
 ``import planner`` is cheap: each name is imported from its module on first use (PEP 562), so
 code that needs only ``planner.params`` or ``planner.plan`` (numpy) never loads JAX.
 """
+
 from __future__ import annotations
 
 import importlib

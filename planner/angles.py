@@ -4,6 +4,7 @@ Written with arithmetic operators only, so the same function serves the traced c
 (``planner.geometry`` re-exports it) and the host-side numpy code that must not import JAX
 (``planner.plan``, evaluated at 100 Hz by the streamer). No import here but ``math``.
 """
+
 from __future__ import annotations
 
 import math

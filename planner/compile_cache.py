@@ -8,15 +8,15 @@ vehicle): compiling it takes seconds, loading it from this cache a fraction of t
 Folder: ``$DYNAWARE_JAX_CACHE`` if set, else ``$XDG_CACHE_HOME/dynaware-groundstation/jax``
 (``~/.cache/dynaware-groundstation/jax``).
 """
+
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 import jax
 
-_ENABLED: Optional[Path] = None
+_ENABLED: Path | None = None
 
 
 def default_cache_dir() -> Path:
@@ -27,7 +27,7 @@ def default_cache_dir() -> Path:
     return Path(base) / "dynaware-groundstation" / "jax"
 
 
-def enable(path: Optional[os.PathLike] = None) -> Path:
+def enable(path: os.PathLike | None = None) -> Path:
     """Switch the persistent cache on (idempotent; the first call's folder wins) and return the
     folder. Every compiled program is cached, however quick its compilation was: the planner's
     small programs add up at start-up."""
@@ -46,6 +46,6 @@ def enable(path: Optional[os.PathLike] = None) -> Path:
     return folder
 
 
-def enabled() -> Optional[Path]:
+def enabled() -> Path | None:
     """The folder in use, or None if ``enable`` has not been called."""
     return _ENABLED

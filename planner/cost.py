@@ -15,6 +15,7 @@ is then mostly the yaw-rate feed-forward the reference itself demands, can excee
 (fractions 0.03-0.86 measured); choose a smaller D there if g must stay tracking-dominated.
 E and U do not depend on rho.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -57,13 +57,15 @@ half the hard plain polynomials (planner.unicycle.polynomial_reference), from x_
 Every draw comes from ``seed`` (numpy Generator and jax PRNGKey of the same seed), so
 (seed, DatasetConfig) determines the data; groundstation.storage.penalty_io saves both with it.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -136,8 +138,7 @@ class DatasetConfig:
         if self.system not in POLICIES:
             raise DatasetError(f"system must be one of {tuple(POLICIES)}, got {self.system!r}")
         if self.policy not in POLICIES[self.system]:
-            raise DatasetError(f"policy for {self.system} must be one of {POLICIES[self.system]}, "
-                               f"got {self.policy!r}")
+            raise DatasetError(f"policy for {self.system} must be one of {POLICIES[self.system]}, got {self.policy!r}")
         if self.system == "quadrotor" and self.vehicle not in prm.PRESETS:
             raise DatasetError(f"vehicle must be one of {tuple(prm.PRESETS)}, got {self.vehicle!r}")
         if self.n_sets < 1 or self.refs_per_set < (2 if self.system == "quadrotor" else 1):
@@ -157,11 +158,15 @@ class DatasetConfig:
         if self.exact_sets and self.system != "quadrotor":
             raise DatasetError("exact_sets (exact-bound references) exist for the quadrotor only")
         if not 0 <= self.planned_sets <= self.n_sets - self.exact_sets:
-            raise DatasetError(f"planned_sets must lie in 0..n_sets - exact_sets = "
-                               f"{self.n_sets - self.exact_sets}, got {self.planned_sets}")
+            raise DatasetError(
+                f"planned_sets must lie in 0..n_sets - exact_sets = "
+                f"{self.n_sets - self.exact_sets}, got {self.planned_sets}"
+            )
         if self.planned_sets and (self.system != "quadrotor" or not self.planned_penalty):
-            raise DatasetError("planned_sets needs the quadrotor and planned_penalty (the fingerprint "
-                               "of the learned penalty that plans them, planner.penalty.fingerprint)")
+            raise DatasetError(
+                "planned_sets needs the quadrotor and planned_penalty (the fingerprint "
+                "of the learned penalty that plans them, planner.penalty.fingerprint)"
+            )
         object.__setattr__(self, "planned_trust", float(self.planned_trust))
         if not self.planned_trust > 0:
             raise DatasetError(f"planned_trust must be > 0, got {self.planned_trust}")
@@ -186,9 +191,9 @@ class Dataset:
     config: DatasetConfig
     seed: int
     x0: dict  # name -> (n, ...) array
-    breaks: Optional[np.ndarray]  # (n, S+1) or None
-    coefficients: Optional[np.ndarray]  # (n, 4, S, K) or None
-    refs: Optional[np.ndarray]  # (n, N+1, 6) unicycle, else None
+    breaks: np.ndarray | None  # (n, S+1) or None
+    coefficients: np.ndarray | None  # (n, 4, S, K) or None
+    refs: np.ndarray | None  # (n, N+1, 6) unicycle, else None
     E: np.ndarray  # (n,)
     U: np.ndarray  # (n,)
     flown: np.ndarray  # (n, K, 3) flown positions at config.flown_indices (unicycle z = 0)
@@ -206,6 +211,7 @@ class Dataset:
 # Systems and policies named in configs
 # --------------------------------------------------------------------------------------------
 
+
 def make_system_policy(system: str, policy: str, vehicle: str):
     """(system object for planner.rollout, policy object, vehicle parameters) by name."""
     if system == "quadrotor":
@@ -214,6 +220,7 @@ def make_system_policy(system: str, policy: str, vehicle: str):
             raise DatasetError(f"unknown quadrotor policy {policy!r}")
         return quad.Quadrotor(params), make_policy(policy, params), params
     from planner import unicycle as uni
+
     return uni.Unicycle(), uni.UnicyclePolicy(), uni.Unicycle()
 
 
@@ -221,14 +228,14 @@ def make_system_policy(system: str, policy: str, vehicle: str):
 # Quadrotor: references and initial states
 # --------------------------------------------------------------------------------------------
 
+
 def _draws(cfg: DatasetConfig, rng: np.random.Generator, n_null: int) -> dict:
     """Per-sample random parameters (numpy; order of draws fixed => reproducible)."""
     n, W = cfg.size, cfg.n_waypoints
     variant = np.tile(np.arange(cfg.refs_per_set), cfg.n_sets)
     free = variant >= 2
     u = rng.uniform(size=n)
-    alpha = np.where(u < cfg.p_minjerk, 0.0,
-                     np.where(u < cfg.p_minjerk + cfg.p_poly, 1.0, rng.uniform(size=n)))
+    alpha = np.where(u < cfg.p_minjerk, 0.0, np.where(u < cfg.p_minjerk + cfg.p_poly, 1.0, rng.uniform(size=n)))
     alpha = np.where(variant == 0, 0.0, np.where(variant == 1, 1.0, alpha))
     lo, hi = cfg.coef_noise
     sigma = np.exp(rng.uniform(math.log(lo), math.log(hi), size=n))
@@ -244,13 +251,21 @@ def _draws(cfg: DatasetConfig, rng: np.random.Generator, n_null: int) -> dict:
     off_on = free & (rng.uniform(size=n) < cfg.p_offset)
     m = off_on[:, None].astype(float)
     return dict(
-        variant=variant, alpha=alpha, sigma=sigma, xi=xi, scale=scale,
-        jitter_on=jit_on.astype(float), jit_p=jit_p, jit_y=jit_y, offset_on=off_on.astype(float),
+        variant=variant,
+        alpha=alpha,
+        sigma=sigma,
+        xi=xi,
+        scale=scale,
+        jitter_on=jit_on.astype(float),
+        jit_p=jit_p,
+        jit_y=jit_y,
+        offset_on=off_on.astype(float),
         dp=rng.standard_normal((n, 3)) * cfg.offset_pos * m,
         dv=rng.standard_normal((n, 3)) * cfg.offset_vel * m,
         dyaw=rng.standard_normal(n) * cfg.offset_yaw * off_on,
         dtilt=rng.standard_normal((n, 2)) * cfg.offset_tilt * m,
-        dw=rng.standard_normal((n, 3)) * cfg.offset_rate * m)
+        dw=rng.standard_normal((n, 3)) * cfg.offset_rate * m,
+    )
 
 
 def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star, xi_hat=None) -> dict:
@@ -277,12 +292,12 @@ def _extend_draws(cfg: DatasetConfig, rng: np.random.Generator, d: dict, xi_star
     if cfg.exact_sets:
         xs = np.where(exact[:, None, None], xi_star[np.clip(set_idx, 0, cfg.exact_sets - 1)], xs)
     if cfg.planned_sets:
-        xs = np.where(planned[:, None, None],
-                      xi_hat[np.clip(set_idx - cfg.exact_sets, 0, cfg.planned_sets - 1)], xs)
+        xs = np.where(planned[:, None, None], xi_hat[np.clip(set_idx - cfg.exact_sets, 0, cfg.planned_sets - 1)], xs)
     exact = exact | planned  # one line recipe for both; "family" tells them apart
     both = wide | exact
-    out["xi"] = np.where(wide[:, None, None], xi_wide,
-                         np.where(exact[:, None, None], beta[:, None, None] * xs + d["xi"], d["xi"]))
+    out["xi"] = np.where(
+        wide[:, None, None], xi_wide, np.where(exact[:, None, None], beta[:, None, None] * xs + d["xi"], d["xi"])
+    )
     out["alpha"] = np.where(both, 0.0, d["alpha"])
     out["scale"] = np.where(both, 1.0, d["scale"])
     for k in ("jit_p", "jit_y"):
@@ -307,16 +322,19 @@ def planned_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, penal
     ``penalty``, rho = cfg.exact_rho, trust radius cfg.planned_trust) for the planned_sets waypoint
     sets after the exact ones (``line_optima``)."""
     from planner import penalty as pen_mod
+
     got = pen_mod.fingerprint(penalty)
     if got != cfg.planned_penalty:
-        raise DatasetError(f"planned_penalty is {cfg.planned_penalty[:12]}..., but the penalty given has "
-                           f"fingerprint {got[:12]}...")
+        raise DatasetError(
+            f"planned_penalty is {cfg.planned_penalty[:12]}..., but the penalty given has fingerprint {got[:12]}..."
+        )
     sets = range(cfg.exact_sets, cfg.exact_sets + cfg.planned_sets)
     return line_optima(cfg, wps, Z, sets, penalty=penalty, progress=progress)
 
 
-def line_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *, penalty=None,
-                progress=None) -> np.ndarray:
+def line_optima(
+    cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *, penalty=None, progress=None
+) -> np.ndarray:
     """The dynamics-aware planner's optimum xi (len(sets), 4, n_null) in the dataset's basis Z for
     the waypoint sets ``sets``: hard waypoints, rho = cfg.exact_rho, cfg.exact_maxiter L-BFGS
     iterations, from hover at the first waypoint, solved in batches of cfg.exact_batch
@@ -331,9 +349,13 @@ def line_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *,
 
     system, policy, params = make_system_policy("quadrotor", cfg.policy, cfg.vehicle)
     kind = "exact" if penalty is None else "learned"
-    dcfg = da.DynamicsAwareConfig(penalty=kind, rho=float(cfg.exact_rho),
-                                  trust_radius=math.inf if penalty is None else cfg.planned_trust,
-                                  dt=cfg.dt, solver=SolverConfig(maxiter=int(cfg.exact_maxiter)))
+    dcfg = da.DynamicsAwareConfig(
+        penalty=kind,
+        rho=float(cfg.exact_rho),
+        trust_radius=math.inf if penalty is None else cfg.planned_trust,
+        dt=cfg.dt,
+        solver=SolverConfig(maxiter=int(cfg.exact_maxiter)),
+    )
     sets = list(sets)
     n, B = len(sets), cfg.exact_batch
     Z64 = np.asarray(Z, np.float64)
@@ -343,14 +365,18 @@ def line_optima(cfg: DatasetConfig, wps: poly.Waypoints, Z: np.ndarray, sets, *,
         idx = list(range(s, min(n, s + B)))
         pad = B - len(idx)  # one compiled batch shape: repeat the last set
         rows = [sets[i] for i in idx] + [sets[idx[-1]]] * pad
-        wins = [da.build_window(poly.Waypoints(t=wt[i], p=wp[i], yaw=wy[i]), dcfg, n_steps=cfg.N)
-                for i in rows[:len(idx)]]
+        wins = [
+            da.build_window(poly.Waypoints(t=wt[i], p=wp[i], yaw=wy[i]), dcfg, n_steps=cfg.N) for i in rows[: len(idx)]
+        ]
         win = da.stack_windows(wins + wins[-1:] * pad)
         x0s = jax.vmap(lambda p, y: quad.hover_state(params, p, y))(
-            jnp.asarray(wp[rows, 0], jnp.float32), jnp.asarray(wy[rows, 0], jnp.float32))
+            jnp.asarray(wp[rows, 0], jnp.float32), jnp.asarray(wy[rows, 0], jnp.float32)
+        )
         sol = da.solve_batch(win, x0s, dcfg, penalty=penalty, system=system, policy=policy)
         for k, i in enumerate(idx):
-            c = da.host_coefficients(win._replace(c_p64=win.c_p64[k]), (np.asarray(sol.xi[0][k]), np.asarray(sol.xi[1][k])))
+            c = da.host_coefficients(
+                win._replace(c_p64=win.c_p64[k]), (np.asarray(sol.xi[0][k]), np.asarray(sol.xi[1][k]))
+            )
             dc = c - win.c_p64[k]  # (4, S K)
             xi = dc @ Z64
             resid = np.max(np.abs(dc - xi @ Z64.T))
@@ -383,7 +409,8 @@ def sample_references(breaks, coefficients, dt: float, N: int):
     """r_{0:N} (n, N+1, 14) of stored polynomials (jnp, exact re-sampling)."""
     t = dt * jnp.arange(N + 1, dtype=jnp.float32)
     return jax.vmap(lambda b, c: poly.evaluate(poly.PiecewisePoly(b, c), b[0] + t))(
-        jnp.asarray(breaks, jnp.float32), jnp.asarray(coefficients, jnp.float32))
+        jnp.asarray(breaks, jnp.float32), jnp.asarray(coefficients, jnp.float32)
+    )
 
 
 def x0_tree(ds_x0: dict, system: str):
@@ -413,8 +440,14 @@ def _quad_chunk_fn(policy_name: str, vehicle: str, D: tuple, dt: float, N: int, 
     return chunk_fn
 
 
-def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], None]] = None,
-             exact_progress: Optional[Callable[[int], None]] = None, *, penalty=None) -> Dataset:
+def generate(
+    cfg: DatasetConfig,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
+    exact_progress: Callable[[int], None] | None = None,
+    *,
+    penalty=None,
+) -> Dataset:
     """Draw and label a dataset (deterministic in (cfg, seed)). ``progress(n_done)`` is called after
     each chunk of rollouts, ``exact_progress(n_solved)`` after each batch of exact-bound or
     planned solves. ``penalty``: the learned penalty of the "planned line" family (needed iff
@@ -422,8 +455,7 @@ def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], N
     if cfg.system == "unicycle":
         return _generate_unicycle(cfg, seed, progress)
     rng = np.random.default_rng(seed)
-    wps = liss.sample_waypoints(jax.random.PRNGKey(seed), cfg.n_sets, T=cfg.period,
-                                n_waypoints=cfg.n_waypoints)
+    wps = liss.sample_waypoints(jax.random.PRNGKey(seed), cfg.n_sets, T=cfg.period, n_waypoints=cfg.n_waypoints)
     nominal = poly.Waypoints(t=np.asarray(wps.t[0]), p=np.asarray(wps.p[0]), yaw=np.asarray(wps.yaw[0]))
     _, Z = poly.affine_parametrisation(nominal, continuity=2, rest_ends=True)
     Z = jnp.asarray(Z, jnp.float32)
@@ -433,8 +465,7 @@ def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], N
     extended = cfg.p_wide > 0 or cfg.exact_sets > 0 or cfg.planned_sets > 0
     if extended:
         xi_star = exact_optima(cfg, wps, np.asarray(Z), exact_progress) if cfg.exact_sets else None
-        xi_hat = (planned_optima(cfg, wps, np.asarray(Z), penalty, exact_progress)
-                  if cfg.planned_sets else None)
+        xi_hat = planned_optima(cfg, wps, np.asarray(Z), penalty, exact_progress) if cfg.planned_sets else None
         d = _extend_draws(cfg, rng, d, xi_star, xi_hat)
     rep = lambda a: np.repeat(np.asarray(a), cfg.refs_per_set, axis=0)
     w_all = (rep(wps.t), rep(wps.p), rep(wps.yaw))
@@ -448,11 +479,11 @@ def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], N
         pad = chunk - (e - s)  # pad the last chunk: one compiled shape
 
         def sl(a):
-            a = np.asarray(a[s:e], np.float32)
-            return np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a
+            a = np.asarray(a[s:e], np.float32)  # noqa: B023 - called within this iteration
+            return np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a  # noqa: B023 - called within this iteration
 
         out = chunk_fn(Z, *(sl(a) for a in w_all), *(sl(d[k]) for k in keys))
-        res.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: e - s], out))
+        res.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: e - s], out))  # noqa: B023 - called within this iteration
         if progress is not None:
             progress(e)
     cat = lambda i: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[r[i] for r in res])
@@ -461,17 +492,28 @@ def generate(cfg: DatasetConfig, seed: int, progress: Optional[Callable[[int], N
     fam["set_index"] = np.repeat(np.arange(cfg.n_sets), cfg.refs_per_set)
     if extended:
         fam.update({k: d[k] for k in ("family", "beta", "wide_scale")})
-    return Dataset(config=cfg, seed=int(seed), x0={k: getattr(x0, k) for k in quad.QuadState._fields},
-                   breaks=cat(0), coefficients=cat(1), refs=None, E=cat(3), U=cat(4), flown=cat(5),
-                   family=fam)
+    return Dataset(
+        config=cfg,
+        seed=int(seed),
+        x0={k: getattr(x0, k) for k in quad.QuadState._fields},
+        breaks=cat(0),
+        coefficients=cat(1),
+        refs=None,
+        E=cat(3),
+        U=cat(4),
+        flown=cat(5),
+        family=fam,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Unicycle
 # --------------------------------------------------------------------------------------------
 
+
 def _generate_unicycle(cfg: DatasetConfig, seed: int, progress) -> Dataset:
     from planner import unicycle as uni
+
     system, policy, _ = make_system_policy("unicycle", "unicycle", "unicycle")
     if cfg.N != uni.N or abs(cfg.dt - uni.DT) > 1e-12:
         raise DatasetError(f"the unicycle data use N={uni.N}, dt={uni.DT} (planner.unicycle)")
@@ -491,22 +533,32 @@ def _generate_unicycle(cfg: DatasetConfig, seed: int, progress) -> Dataset:
     res = []
     for s in range(0, n_tasks, cfg.chunk):
         e = min(n_tasks, s + cfg.chunk)
-        sub = jax.tree_util.tree_map(lambda a: a[s:e], tasks)
+        sub = jax.tree_util.tree_map(lambda a: a[s:e], tasks)  # noqa: B023 - called within this iteration
         res.append(jax.tree_util.tree_map(np.asarray, chunk_fn(sub, jnp.asarray(easy[s:e]))))
         if progress is not None:
             progress(e)
     refs, E, U, fl = (np.concatenate([r[i] for r in res]) for i in range(4))
     flown = np.concatenate([fl, np.zeros(fl.shape[:-1] + (1,), fl.dtype)], axis=-1)
-    return Dataset(config=cfg, seed=int(seed), x0={"x": np.asarray(tasks.x0)}, breaks=None,
-                   coefficients=None, refs=refs, E=E, U=U, flown=flown,
-                   family={"variant": easy.astype(np.int64), "set_index": np.arange(n_tasks)})
+    return Dataset(
+        config=cfg,
+        seed=int(seed),
+        x0={"x": np.asarray(tasks.x0)},
+        breaks=None,
+        coefficients=None,
+        refs=refs,
+        E=E,
+        U=U,
+        flown=flown,
+        family={"variant": easy.astype(np.int64), "set_index": np.arange(n_tasks)},
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # From a dataset to network inputs
 # --------------------------------------------------------------------------------------------
 
-def references(ds: Dataset, start: int = 0, stop: Optional[int] = None):
+
+def references(ds: Dataset, start: int = 0, stop: int | None = None):
     """r_{0:N} of samples start:stop (jnp)."""
     stop = ds.size if stop is None else stop
     if ds.refs is not None:

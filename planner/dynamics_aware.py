@@ -43,13 +43,14 @@ objective is divided by its value at the warm start, so the gradient tolerance i
 Every solve is compiled once per shape (number of segments, order, N, policy, vehicle, solver)
 by ``jax.jit``'s cache; ``planner.compile_cache`` keeps the programs across processes.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
 from functools import partial
-from typing import TYPE_CHECKING, Any, NamedTuple, Optional
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -144,22 +145,27 @@ class DynamicsAwareConfig:
     flown_samples: str = "path"
     flown_stride: int = 15
     hold_end: bool = True
-    trust_radius: Optional[float] = None
-    limits: Optional[Any] = None
+    trust_radius: float | None = None
+    limits: Any | None = None
     limit_weight: float = 10.0
     limit_margin: float = 0.95
     dt: float = DT
     solver: SolverConfig = SolverConfig()
 
     def __post_init__(self):
-        for name, allowed in (("objective", OBJECTIVES), ("penalty", PENALTIES),
-                              ("waypoints", WAYPOINT_FORMS), ("flown_samples", FLOWN_SAMPLES)):
+        for name, allowed in (
+            ("objective", OBJECTIVES),
+            ("penalty", PENALTIES),
+            ("waypoints", WAYPOINT_FORMS),
+            ("flown_samples", FLOWN_SAMPLES),
+        ):
             if getattr(self, name) not in allowed:
-                raise DynamicsAwareError(
-                    f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+                raise DynamicsAwareError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.objective == "flown_path" and self.waypoints == "soft":
-            raise DynamicsAwareError("waypoints='soft' is the paper's tracking form; the flown-path "
-                                     "objective does not hold the reference's waypoints at all")
+            raise DynamicsAwareError(
+                "waypoints='soft' is the paper's tracking form; the flown-path "
+                "objective does not hold the reference's waypoints at all"
+            )
         if not self.rho > 0:
             raise DynamicsAwareError(f"rho must be > 0, got {self.rho}")
         if not self.waypoint_weight > 0:
@@ -169,8 +175,7 @@ class DynamicsAwareConfig:
         if self.continuity < 2:
             raise DynamicsAwareError(f"continuity must be >= 2 (flyable plans are C^2), got {self.continuity}")
         if self.order < self.continuity + 1 or self.order < 5:
-            raise DynamicsAwareError(
-                f"order {self.order} is too low for rest ends and C^{self.continuity} (need >= 5)")
+            raise DynamicsAwareError(f"order {self.order} is too low for rest ends and C^{self.continuity} (need >= 5)")
         if self.trust_radius is not None and not self.trust_radius > 0:
             raise DynamicsAwareError(f"trust_radius must be > 0 (inf: none), got {self.trust_radius}")
         if not self.limit_weight >= 0:
@@ -187,22 +192,24 @@ class DynamicsAwareConfig:
 # Problem construction (host side, float64): constraints, null space, sampling rows
 # --------------------------------------------------------------------------------------------
 
+
 def _row(s: float, h: float, d: int, K: int) -> np.ndarray:
     """d-th *time* derivative row at normalised time s of a segment of duration h."""
     row = np.zeros(K)
     for k in range(d, K):
-        row[k] = math.perm(k, d) * (s ** (k - d) if k > d else 1.0) / h ** d
+        row[k] = math.perm(k, d) * (s ** (k - d) if k > d else 1.0) / h**d
     return row
 
 
 def _place(row: np.ndarray, seg: int, n_seg: int) -> np.ndarray:
     out = np.zeros(n_seg * row.shape[0])
-    out[seg * row.shape[0]:(seg + 1) * row.shape[0]] = row
+    out[seg * row.shape[0] : (seg + 1) * row.shape[0]] = row
     return out
 
 
-def constraint_system(breaks, values, hold, start: Boundary, end: Optional[Boundary],
-                      continuity: int, order: int, dim: int):
+def constraint_system(
+    breaks, values, hold, start: Boundary, end: Boundary | None, continuity: int, order: int, dim: int
+):
     """A (m, S K), b (m,) for one dimension ``dim`` (0..3 = x, y, z, yaw).
 
     Rows: continuity of the time derivatives 0..continuity at the interior knots; the value at
@@ -216,8 +223,9 @@ def constraint_system(breaks, values, hold, start: Boundary, end: Optional[Bound
     for i in range(1, n_seg):
         for d in range(continuity + 1):
             scale = (0.5 * (h[i - 1] + h[i])) ** d
-            rows.append((_place(_row(1.0, h[i - 1], d, K), i - 1, n_seg)
-                         - _place(_row(0.0, h[i], d, K), i, n_seg)) * scale)
+            rows.append(
+                (_place(_row(1.0, h[i - 1], d, K), i - 1, n_seg) - _place(_row(0.0, h[i], d, K), i, n_seg)) * scale
+            )
             rhs.append(0.0)
     for i in range(n_seg + 1):
         if hold[i]:
@@ -232,8 +240,9 @@ def constraint_system(breaks, values, hold, start: Boundary, end: Optional[Bound
             rhs.append(getattr(end, key)[dim] * h[-1] ** d)
     A = np.stack(rows)
     if A.shape[0] > A.shape[1]:
-        raise DynamicsAwareError(f"{A.shape[0]} constraints exceed the {A.shape[1]} coefficients: "
-                                 "lower the continuity or raise the order")
+        raise DynamicsAwareError(
+            f"{A.shape[0]} constraints exceed the {A.shape[1]} coefficients: lower the continuity or raise the order"
+        )
     return A, np.asarray(rhs)
 
 
@@ -249,7 +258,7 @@ def _jerk_matrix(breaks, order: int) -> np.ndarray:
     h = np.diff(t)
     Q = np.zeros((len(h) * K, len(h) * K))
     for i, hi in enumerate(h):
-        Q[i * K:(i + 1) * K, i * K:(i + 1) * K] = q / hi ** 5
+        Q[i * K : (i + 1) * K, i * K : (i + 1) * K] = q / hi**5
     return Q
 
 
@@ -284,7 +293,7 @@ def _sampling_rows(breaks, dt: float, n_steps: int, order: int) -> np.ndarray:
         inside = tn <= t[-1] + slack
         for d in range(4):
             if d == 0 or inside:
-                B[d, n, seg * K:(seg + 1) * K] = _row(s, h, d, K)
+                B[d, n, seg * K : (seg + 1) * K] = _row(s, h, d, K)
     return B
 
 
@@ -312,13 +321,13 @@ class Window(NamedTuple):
     """A planning window: its device data and the host-side facts about it."""
 
     data: WindowData
-    breaks: np.ndarray           # (S+1,) knot times = waypoint times
-    waypoint_idx: np.ndarray     # (W+1,) sample index of each waypoint time (nearest)
-    flown_idx: tuple             # sample indices of J_flown
-    n_steps: int                 # N
-    c_p64: np.ndarray            # float64 copies: the plan's coefficients are assembled on the
-    Zp64: np.ndarray             # host in float64 from the solver's xi, so that the constraints
-    Zy64: np.ndarray             # (waypoints, splices) hold to ~1e-12, not to float32 rounding
+    breaks: np.ndarray  # (S+1,) knot times = waypoint times
+    waypoint_idx: np.ndarray  # (W+1,) sample index of each waypoint time (nearest)
+    flown_idx: tuple  # sample indices of J_flown
+    n_steps: int  # N
+    c_p64: np.ndarray  # float64 copies: the plan's coefficients are assembled on the
+    Zp64: np.ndarray  # host in float64 from the solver's xi, so that the constraints
+    Zy64: np.ndarray  # (waypoints, splices) hold to ~1e-12, not to float32 rounding
     B64: np.ndarray
 
 
@@ -329,9 +338,14 @@ def flown_indices(config: DynamicsAwareConfig, waypoint_idx, n_steps: int) -> tu
     return tuple(range(config.flown_stride, n_steps + 1, config.flown_stride))
 
 
-def build_window(waypoints: poly.Waypoints, config: DynamicsAwareConfig, n_steps: Optional[int] = None,
-                 start: Boundary = REST, end: Optional[Boundary] = REST,
-                 flown_idx: Optional[tuple] = None) -> Window:
+def build_window(
+    waypoints: poly.Waypoints,
+    config: DynamicsAwareConfig,
+    n_steps: int | None = None,
+    start: Boundary = REST,
+    end: Boundary | None = REST,
+    flown_idx: tuple | None = None,
+) -> Window:
     """Host-side construction of one window (float64, then float32 on the device).
 
     ``n_steps`` defaults to the waypoints' span / dt (300 for the paper's 3 s). ``end=None``
@@ -371,8 +385,9 @@ def build_window(waypoints: poly.Waypoints, config: DynamicsAwareConfig, n_steps
     c_p = np.stack(c_p)
     B = _sampling_rows(t, config.dt, n_steps, order)
     K = order + 1
-    Bw = np.stack([_place(_row(0.0 if i < n_seg else 1.0, 1.0, 0, K), min(i, n_seg - 1), n_seg)
-                   for i in range(n_seg + 1)])
+    Bw = np.stack(
+        [_place(_row(0.0 if i < n_seg else 1.0, 1.0, 0, K), min(i, n_seg - 1), n_seg) for i in range(n_seg + 1)]
+    )
     waypoint_idx = np.clip(np.round((t - t[0]) / config.dt).astype(int), 0, n_steps)
     if flown_idx is None:
         flown_idx = flown_indices(config, waypoint_idx, n_steps)
@@ -382,11 +397,28 @@ def build_window(waypoints: poly.Waypoints, config: DynamicsAwareConfig, n_steps
     r_int = np.einsum("ns,js->nj", B[0], c_p)  # (N+1, 4)
     jerk0 = float(np.einsum("js,st,jt->", c_p, Q, c_p))
     f32 = lambda a: jnp.asarray(a, jnp.float32)
-    data = WindowData(c_p=f32(c_p), Zp=f32(Zs["p"]), Zy=f32(Zs["y"]), B=f32(B), Bw=f32(Bw),
-                      w_vals=f32(vals), Q=f32(Q), p_int=f32(r_int[list(flown_idx), :3]),
-                      jerk0=f32(jerk0))
-    return Window(data=data, breaks=t, waypoint_idx=waypoint_idx, flown_idx=flown_idx, n_steps=n_steps,
-                  c_p64=c_p, Zp64=Zs["p"], Zy64=Zs["y"], B64=B)
+    data = WindowData(
+        c_p=f32(c_p),
+        Zp=f32(Zs["p"]),
+        Zy=f32(Zs["y"]),
+        B=f32(B),
+        Bw=f32(Bw),
+        w_vals=f32(vals),
+        Q=f32(Q),
+        p_int=f32(r_int[list(flown_idx), :3]),
+        jerk0=f32(jerk0),
+    )
+    return Window(
+        data=data,
+        breaks=t,
+        waypoint_idx=waypoint_idx,
+        flown_idx=flown_idx,
+        n_steps=n_steps,
+        c_p64=c_p,
+        Zp64=Zs["p"],
+        Zy64=Zs["y"],
+        B64=B,
+    )
 
 
 def host_coefficients(window: Window, xi) -> np.ndarray:
@@ -398,8 +430,7 @@ def host_coefficients(window: Window, xi) -> np.ndarray:
 def host_reference(window: Window, coeffs64: np.ndarray) -> np.ndarray:
     """r_{0:N} (N+1, 14) in float64 from float64 coefficients."""
     D = np.einsum("dns,js->dnj", window.B64, coeffs64)
-    return np.concatenate([D[0, :, :3], D[1, :, :3], D[2, :, :3], D[3, :, :3], D[0, :, 3:4],
-                           D[1, :, 3:4]], axis=-1)
+    return np.concatenate([D[0, :, :3], D[1, :, :3], D[2, :, :3], D[3, :, :3], D[0, :, 3:4], D[1, :, 3:4]], axis=-1)
 
 
 def stack_windows(windows) -> Window:
@@ -419,10 +450,10 @@ def stack_windows(windows) -> Window:
 # The objective and the compiled solve
 # --------------------------------------------------------------------------------------------
 
+
 def zero_xi(data: WindowData):
     """The warm start xi = 0 (minimum jerk) for a window: (xi_p (3, nzp), xi_y (nzy,))."""
-    return (jnp.zeros((3, data.Zp.shape[-1]), data.c_p.dtype),
-            jnp.zeros((data.Zy.shape[-1],), data.c_p.dtype))
+    return (jnp.zeros((3, data.Zp.shape[-1]), data.c_p.dtype), jnp.zeros((data.Zy.shape[-1],), data.c_p.dtype))
 
 
 def squash(xi, radius: float):
@@ -468,7 +499,7 @@ class _Static:
     soft_weight: float  # 0: waypoints not in the objective (hard, or flown path)
     n_steps: int
     trust_radius: float = math.inf
-    limits: Optional[obj.LimitBounds] = None
+    limits: obj.LimitBounds | None = None
     limit_weight: float = 0.0
 
 
@@ -482,14 +513,13 @@ def _terms(st: _Static, params, z, data: WindowData, x0) -> ObjectiveTerms:
         pen = obj.flown_objective(st.term, params, x0, r, data.p_int, st.n_steps)
     total = st.soft_weight * wp + pen
     lim = obj.limit_excess(r, st.limits) if st.limits is not None else jnp.zeros((), r.dtype)
-    return ObjectiveTerms(waypoint=wp, penalty=pen, jerk=obj.jerk_energy(data.Q, c), total=total,
-                          limits=lim)
+    return ObjectiveTerms(waypoint=wp, penalty=pen, jerk=obj.jerk_energy(data.Q, c), total=total, limits=lim)
 
 
 class SolveOutput(NamedTuple):
     xi: Any
-    coeffs: jax.Array      # (4, S K)
-    ref: jax.Array         # (N+1, 14)
+    coeffs: jax.Array  # (4, S K)
+    ref: jax.Array  # (N+1, 14)
     before: ObjectiveTerms
     after: ObjectiveTerms
     iterations: jax.Array
@@ -512,9 +542,16 @@ def _solve_one(st: _Static, params, data: WindowData, x0) -> SolveOutput:
     after = _terms(st, params, res.x, data, x0)
     xi = squash(res.x, st.trust_radius)
     c = coefficients(xi, data)
-    return SolveOutput(xi=xi, coeffs=c, ref=obj.assemble_reference(data.B, c), before=before,
-                       after=after, iterations=res.iterations, converged=res.converged,
-                       grad_norm=res.grad_norm)
+    return SolveOutput(
+        xi=xi,
+        coeffs=c,
+        ref=obj.assemble_reference(data.B, c),
+        before=before,
+        after=after,
+        iterations=res.iterations,
+        converged=res.converged,
+        grad_norm=res.grad_norm,
+    )
 
 
 @partial(jax.jit, static_argnums=0)
@@ -531,8 +568,15 @@ def _solve_batch_jit(st: _Static, params, data: WindowData, x0) -> SolveOutput:
 # Penalty terms from the configuration
 # --------------------------------------------------------------------------------------------
 
-def make_term(config: DynamicsAwareConfig, window: Window, *, penalty=None, system: Optional[System] = None,
-              policy: Optional[TrackingPolicy] = None):
+
+def make_term(
+    config: DynamicsAwareConfig,
+    window: Window,
+    *,
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+):
     """The objective's penalty term (planner.objectives) and its run-time params."""
     if config.penalty == "exact":
         if system is None or policy is None:
@@ -547,18 +591,21 @@ def make_term(config: DynamicsAwareConfig, window: Window, *, penalty=None, syst
     if meta is None or not hasattr(penalty, "cost_params"):
         raise DynamicsAwareError(f"penalty must be a planner.penalty.LearnedPenalty, got {type(penalty).__name__}")
     if int(meta.N) != window.n_steps or abs(float(meta.dt) - config.dt) > 1e-12:
-        raise DynamicsAwareError(f"the penalty was trained for N = {meta.N}, dt = {meta.dt} s; the "
-                                 f"window has N = {window.n_steps}, dt = {config.dt} s")
+        raise DynamicsAwareError(
+            f"the penalty was trained for N = {meta.N}, dt = {meta.dt} s; the "
+            f"window has N = {window.n_steps}, dt = {config.dt} s"
+        )
     params = obj.learned_params(penalty, config.rho)
     if config.objective == "tracking":
         from planner.penalty import check_rho
+
         check_rho(meta, config.rho)  # the rho must be one the checkpoint was trained / measured for
         per_rho = None if meta.mode == "rho_free" else float(config.rho)
         return obj.LearnedTracking(meta=meta, per_rho=per_rho), params
     return obj.LearnedFlown(meta=meta, idx=window.flown_idx), params
 
 
-def learned_flown_indices(penalty) -> Optional[tuple]:
+def learned_flown_indices(penalty) -> tuple | None:
     """The sample steps the penalty's flown-path head predicts (``meta.flown_indices``)."""
     meta = getattr(penalty, "meta", None)
     idx = getattr(meta, "flown_indices", None)
@@ -584,26 +631,32 @@ def static_for(config: DynamicsAwareConfig, term, n_steps: int) -> _Static:
     bounds = None
     if config.limits is not None and config.limit_weight > 0:
         bounds = obj.LimitBounds.from_limits(config.limits, config.limit_margin)
-    return _Static(term=term, solver=config.solver, smoothness=float(config.smoothness),
-                   soft_weight=float(soft), n_steps=int(n_steps),
-                   trust_radius=trust_radius_for(config, getattr(term, "meta", None)),
-                   limits=bounds, limit_weight=float(config.limit_weight) if bounds else 0.0)
+    return _Static(
+        term=term,
+        solver=config.solver,
+        smoothness=float(config.smoothness),
+        soft_weight=float(soft),
+        n_steps=int(n_steps),
+        trust_radius=trust_radius_for(config, getattr(term, "meta", None)),
+        limits=bounds,
+        limit_weight=float(config.limit_weight) if bounds else 0.0,
+    )
 
 
 class Solution(NamedTuple):
     """One solved window, host side: the polynomial, its sampled reference and the numbers."""
 
     poly: poly.PiecewisePoly
-    ref: np.ndarray             # (N+1, 14)
-    before: ObjectiveTerms      # at the minimum-jerk warm start
+    ref: np.ndarray  # (N+1, 14)
+    before: ObjectiveTerms  # at the minimum-jerk warm start
     after: ObjectiveTerms
     iterations: int
     converged: bool
     grad_norm: float
     solve_time_s: float
-    waypoint_rms_m: float       # reference vs waypoints at the waypoint times
+    waypoint_rms_m: float  # reference vs waypoints at the waypoint times
     window: Window
-    screen: Optional["Screen"] = None  # planner.replan's model check, when it ran
+    screen: Screen | None = None  # planner.replan's model check, when it ran
 
 
 class Screen(NamedTuple):
@@ -621,27 +674,30 @@ class Screen(NamedTuple):
 
     def describe(self) -> str:
         verdict = "kept" if self.accepted else "replaced by minimum jerk"
-        return (f"model check: objective {self.learned:.4g} (learned) vs {self.min_jerk:.4g} "
-                f"(minimum jerk), limit excess {self.limits_learned:.3g} vs {self.limits_min_jerk:.3g}: "
-                f"{verdict}")
+        return (
+            f"model check: objective {self.learned:.4g} (learned) vs {self.min_jerk:.4g} "
+            f"(minimum jerk), limit excess {self.limits_learned:.3g} vs {self.limits_min_jerk:.3g}: "
+            f"{verdict}"
+        )
 
 
 def _to_poly(window: Window, coeffs64: np.ndarray, order: int) -> poly.PiecewisePoly:
     """Host float64 PiecewisePoly (the form planner.plan stores)."""
     n_seg = window.breaks.shape[0] - 1
-    return poly.PiecewisePoly(breaks=np.asarray(window.breaks, np.float64),
-                              coefficients=np.asarray(coeffs64, np.float64).reshape(4, n_seg, order + 1))
+    return poly.PiecewisePoly(
+        breaks=np.asarray(window.breaks, np.float64),
+        coefficients=np.asarray(coeffs64, np.float64).reshape(4, n_seg, order + 1),
+    )
 
 
 def _waypoint_residual64(window: Window, coeffs64: np.ndarray) -> np.ndarray:
     """(W+1, 4) reference minus waypoint (x, y, z, yaw) at the waypoint times, host float64."""
-    return (np.asarray(window.data.Bw, np.float64) @ coeffs64.T
-            - np.asarray(window.data.w_vals, np.float64))
+    return np.asarray(window.data.Bw, np.float64) @ coeffs64.T - np.asarray(window.data.w_vals, np.float64)
 
 
 def _waypoint_rms64(window: Window, coeffs64: np.ndarray) -> float:
     d = _waypoint_residual64(window, coeffs64)[:, :3]
-    return float(np.sqrt(np.mean(np.sum(d ** 2, axis=-1))))
+    return float(np.sqrt(np.mean(np.sum(d**2, axis=-1))))
 
 
 def min_jerk_solution(window: Window, order: int) -> Solution:
@@ -653,13 +709,29 @@ def min_jerk_solution(window: Window, order: int) -> Solution:
     jerk = float(np.einsum("js,st,jt->", c64, np.asarray(window.data.Q, np.float64), c64))
     nan = float("nan")
     terms = ObjectiveTerms(waypoint=wp, penalty=nan, jerk=jerk, total=nan, limits=nan)
-    return Solution(poly=_to_poly(window, c64, order), ref=host_reference(window, c64), before=terms,
-                    after=terms, iterations=0, converged=True, grad_norm=0.0, solve_time_s=0.0,
-                    waypoint_rms_m=_waypoint_rms64(window, c64), window=window)
+    return Solution(
+        poly=_to_poly(window, c64, order),
+        ref=host_reference(window, c64),
+        before=terms,
+        after=terms,
+        iterations=0,
+        converged=True,
+        grad_norm=0.0,
+        solve_time_s=0.0,
+        waypoint_rms_m=_waypoint_rms64(window, c64),
+        window=window,
+    )
 
 
-def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=None,
-                 system: Optional[System] = None, policy: Optional[TrackingPolicy] = None) -> Solution:
+def solve_window(
+    window: Window,
+    x0,
+    config: DynamicsAwareConfig,
+    *,
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+) -> Solution:
     """Solve one window (compiled once per shape; later calls reuse the program). The returned
     polynomial and reference are assembled in float64 (``host_coefficients``)."""
     term, params = make_term(config, window, penalty=penalty, system=system, policy=policy)
@@ -670,14 +742,29 @@ def solve_window(window: Window, x0, config: DynamicsAwareConfig, *, penalty=Non
     dt = time.perf_counter() - t0
     c64 = host_coefficients(window, out.xi)
     host = lambda t: ObjectiveTerms(*(float(v) for v in t))
-    return Solution(poly=_to_poly(window, c64, config.order), ref=host_reference(window, c64),
-                    before=host(out.before), after=host(out.after), iterations=int(out.iterations),
-                    converged=bool(out.converged), grad_norm=float(out.grad_norm), solve_time_s=dt,
-                    waypoint_rms_m=_waypoint_rms64(window, c64), window=window)
+    return Solution(
+        poly=_to_poly(window, c64, config.order),
+        ref=host_reference(window, c64),
+        before=host(out.before),
+        after=host(out.after),
+        iterations=int(out.iterations),
+        converged=bool(out.converged),
+        grad_norm=float(out.grad_norm),
+        solve_time_s=dt,
+        waypoint_rms_m=_waypoint_rms64(window, c64),
+        window=window,
+    )
 
 
-def solve_batch(windows: Window, x0s, config: DynamicsAwareConfig, *, penalty=None,
-                system: Optional[System] = None, policy: Optional[TrackingPolicy] = None) -> SolveOutput:
+def solve_batch(
+    windows: Window,
+    x0s,
+    config: DynamicsAwareConfig,
+    *,
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+) -> SolveOutput:
     """vmapped solve of a stacked batch of windows (``stack_windows``) from a batch of x0 (leading
     axis); returns the device SolveOutput with a leading batch axis (for the evaluation)."""
     term, params = make_term(config, windows, penalty=penalty, system=system, policy=policy)
@@ -692,8 +779,9 @@ def _model_value_jit(term, n_steps: int, params, x0, ref, p_int):
     return obj.flown_objective(term, params, x0, ref, p_int, n_steps)
 
 
-def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, system: System,
-                    policy: TrackingPolicy) -> float:
+def model_objective(
+    config: DynamicsAwareConfig, window: Window, x0, ref, *, system: System, policy: TrackingPolicy
+) -> float:
     """The configured objective's penalty part, exact (closed-loop rollout of the planner's model
     from x0 along ``ref`` (N+1, 14)): rho E + U for tracking, J_flown for the flown path; plus the
     soft waypoint term when the waypoints are soft."""
@@ -707,7 +795,7 @@ def model_objective(config: DynamicsAwareConfig, window: Window, x0, ref, *, sys
     return v
 
 
-def limit_value(config: DynamicsAwareConfig, ref, margin: Optional[float] = None) -> float:
+def limit_value(config: DynamicsAwareConfig, ref, margin: float | None = None) -> float:
     """L(r) of the configured limits (0 without limits), aimed at ``margin`` of each (default the
     configuration's; 1: the limits themselves, 0 exactly when the feasibility check passes)."""
     if config.limits is None:
@@ -725,6 +813,7 @@ def _limit_jit(bounds, ref):
 # A solved window as a segment of the Plan
 # --------------------------------------------------------------------------------------------
 
+
 def jerk_integral(window: Window, coeffs) -> float:
     """Integral of |d^3 p / dt^3|^2 over x, y, z (m^2/s^5), host float64."""
     c = np.asarray(coeffs, float).reshape(4, -1)[:3]
@@ -732,11 +821,13 @@ def jerk_integral(window: Window, coeffs) -> float:
     return float(np.einsum("js,st,jt->", c, Q, c))
 
 
-def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: DynamicsAwareConfig,
-                     *, penalty=None, x0=None):
+def solution_segment(
+    sol: Solution, k: int, waypoints: poly.Waypoints, config: DynamicsAwareConfig, *, penalty=None, x0=None
+):
     """The PlanSegment ``mission[k]`` of a solved window, with its PlanDiagnostics (objective terms
     at the solution, iterations, solve time, converged, penalty in its training domain)."""
-    from planner.plan import ObjectiveTerms as PlanTerms, PlanDiagnostics, PlanSegment
+    from planner.plan import ObjectiveTerms as PlanTerms
+    from planner.plan import PlanDiagnostics, PlanSegment
 
     in_domain = None
     if config.penalty == "learned" and penalty is not None and x0 is not None:
@@ -745,13 +836,25 @@ def solution_segment(sol: Solution, k: int, waypoints: poly.Waypoints, config: D
     host = sol.poly
     coef = np.asarray(host.coefficients, np.float64)
     pen = None if math.isnan(sol.after.penalty) else sol.after.penalty  # nan: minimum jerk, no solve
-    terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef),
-                      penalty=pen)
-    diag = PlanDiagnostics(method=method, iterations=sol.iterations, objective=terms,
-                           solve_time_s=sol.solve_time_s, converged=sol.converged,
-                           penalty_in_domain=in_domain,
-                           note=None if sol.screen is None else sol.screen.describe())
-    w_host = poly.Waypoints(t=np.asarray(waypoints.t, float), p=np.asarray(waypoints.p, float),
-                            yaw=np.asarray(waypoints.yaw, float))
-    return PlanSegment(name=f"mission[{k}]", t0=float(host.breaks[0]), t1=float(host.breaks[-1]),
-                       poly=host, method=method, waypoints=w_host, diagnostics=diag)
+    terms = PlanTerms(waypoint_error=sol.after.waypoint, jerk_integral=jerk_integral(sol.window, coef), penalty=pen)
+    diag = PlanDiagnostics(
+        method=method,
+        iterations=sol.iterations,
+        objective=terms,
+        solve_time_s=sol.solve_time_s,
+        converged=sol.converged,
+        penalty_in_domain=in_domain,
+        note=None if sol.screen is None else sol.screen.describe(),
+    )
+    w_host = poly.Waypoints(
+        t=np.asarray(waypoints.t, float), p=np.asarray(waypoints.p, float), yaw=np.asarray(waypoints.yaw, float)
+    )
+    return PlanSegment(
+        name=f"mission[{k}]",
+        t0=float(host.breaks[0]),
+        t1=float(host.breaks[-1]),
+        poly=host,
+        method=method,
+        waypoints=w_host,
+        diagnostics=diag,
+    )

@@ -17,11 +17,13 @@ the limits should keep a margin.
 
 Everything here is numpy on the host; ``check`` runs once per plan, before flight.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Mapping, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,6 +41,7 @@ __all__ = [
     "Flatness",
     "GRAVITY",
 ]
+
 
 @dataclass(frozen=True)
 class Geofence:
@@ -69,19 +72,23 @@ class Geofence:
         if self.shape == "box" and None in (self.x_min, self.x_max, self.y_min, self.y_max):
             raise ValueError("a box geofence needs x_min, x_max, y_min, y_max")
         if not self.z_ground <= self.z_min < self.z_max:
-            raise ValueError(f"need z_ground <= z_min < z_max, got {self.z_ground}, {self.z_min}, "
-                             f"{self.z_max}")
+            raise ValueError(f"need z_ground <= z_min < z_max, got {self.z_ground}, {self.z_min}, {self.z_max}")
 
     def horizontal_excess(self, p: np.ndarray) -> np.ndarray:
         """How far (m) each position (..., 3) is outside horizontally (<= 0 inside)."""
         if self.shape == "cylinder":
             return np.hypot(p[..., 0], p[..., 1]) - self.max_radius
-        return np.max(np.stack([self.x_min - p[..., 0], p[..., 0] - self.x_max,
-                                self.y_min - p[..., 1], p[..., 1] - self.y_max]), axis=0)
+        return np.max(
+            np.stack([self.x_min - p[..., 0], p[..., 0] - self.x_max, self.y_min - p[..., 1], p[..., 1] - self.y_max]),
+            axis=0,
+        )
 
     def describe(self) -> str:
-        h = (f"radius {self.max_radius:g} m" if self.shape == "cylinder" else
-             f"x [{self.x_min:g}, {self.x_max:g}] m, y [{self.y_min:g}, {self.y_max:g}] m")
+        h = (
+            f"radius {self.max_radius:g} m"
+            if self.shape == "cylinder"
+            else f"x [{self.x_min:g}, {self.x_max:g}] m, y [{self.y_min:g}, {self.y_max:g}] m"
+        )
         return f"{h}, z [{self.z_min:g}, {self.z_max:g}] m"
 
 
@@ -107,22 +114,30 @@ class VehicleLimits:
     geofence: Geofence | None = None
 
     def __post_init__(self):
-        for n in ("max_speed_xy", "max_speed_up", "max_speed_down", "max_accel", "max_tilt",
-                  "max_body_rate", "max_yaw_rate", "thrust_max"):
+        for n in (
+            "max_speed_xy",
+            "max_speed_up",
+            "max_speed_down",
+            "max_accel",
+            "max_tilt",
+            "max_body_rate",
+            "max_yaw_rate",
+            "thrust_max",
+        ):
             v = float(getattr(self, n))
             if math.isnan(v) or v <= 0:
                 raise ValueError(f"{n} must be > 0, got {v}")
             object.__setattr__(self, n, v)
         object.__setattr__(self, "thrust_min", float(self.thrust_min))
         if not self.thrust_min < GRAVITY < self.thrust_max:
-            raise ValueError(f"thrust limits [{self.thrust_min:g}, {self.thrust_max:g}] m/s^2 must "
-                             f"contain hover g = {GRAVITY}")
+            raise ValueError(
+                f"thrust limits [{self.thrust_min:g}, {self.thrust_max:g}] m/s^2 must contain hover g = {GRAVITY}"
+            )
         if self.max_tilt > math.pi / 2:
             raise ValueError(f"max_tilt must be <= pi/2, got {self.max_tilt}")
 
     @classmethod
-    def from_px4_params(cls, values: Mapping[str, float],
-                        geofence: Geofence | None = None) -> "VehicleLimits":
+    def from_px4_params(cls, values: Mapping[str, float], geofence: Geofence | None = None) -> VehicleLimits:
         """From PX4 parameters (names as PX4 spells them; missing ones take v1.16 defaults via
         ``planner.params.PX4CascadeParams``): MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP,
         MPC_Z_VEL_MAX_DN (m/s), MPC_TILTMAX_AIR (deg), MC_ROLLRATE_MAX, MC_PITCHRATE_MAX,
@@ -142,8 +157,7 @@ class VehicleLimits:
             max_speed_xy=p.MPC_XY_VEL_MAX,
             max_speed_up=p.MPC_Z_VEL_MAX_UP,
             max_speed_down=p.MPC_Z_VEL_MAX_DN,
-            max_accel=min(c_max - GRAVITY, GRAVITY * math.tan(tilt)) if tilt < math.pi / 2
-            else c_max - GRAVITY,
+            max_accel=min(c_max - GRAVITY, GRAVITY * math.tan(tilt)) if tilt < math.pi / 2 else c_max - GRAVITY,
             max_tilt=tilt,
             max_body_rate=math.radians(min(p.MC_ROLLRATE_MAX, p.MC_PITCHRATE_MAX)),
             max_yaw_rate=math.radians(p.MC_YAWRATE_MAX),
@@ -153,7 +167,7 @@ class VehicleLimits:
         )
 
     @classmethod
-    def from_quad_params(cls, params, geofence: Geofence | None = None) -> "VehicleLimits":
+    def from_quad_params(cls, params, geofence: Geofence | None = None) -> VehicleLimits:
         """From a ``planner.params.QuadParams``: thrust [c_min, c_max], body rates rate_max
         (roll/pitch: the smaller of x, y; yaw: z), the tilt at which c_max still holds altitude
         (acos(g / c_max)) and |a| <= c_max - g. Speeds are not limited by the model (inf)."""
@@ -169,7 +183,7 @@ class VehicleLimits:
             geofence=geofence,
         )
 
-    def intersect(self, other: "VehicleLimits") -> "VehicleLimits":
+    def intersect(self, other: VehicleLimits) -> VehicleLimits:
         """The tighter of two sets of limits (the first one's geofence unless it has none)."""
         return VehicleLimits(
             max_speed_xy=min(self.max_speed_xy, other.max_speed_xy),
@@ -184,7 +198,7 @@ class VehicleLimits:
             geofence=self.geofence if self.geofence is not None else other.geofence,
         )
 
-    def with_geofence(self, geofence: Geofence | None) -> "VehicleLimits":
+    def with_geofence(self, geofence: Geofence | None) -> VehicleLimits:
         return replace(self, geofence=geofence)
 
 
@@ -214,11 +228,15 @@ class Violation:
 
     def reason(self) -> str:
         if self.quantity.endswith("jump"):
-            return (f"{self.segment} at t={self.t:.2f} s: {self.quantity} {self.value:.3g} "
-                    f"{self.unit} (plan must be continuous; tolerance {self.limit:.3g} {self.unit})")
+            return (
+                f"{self.segment} at t={self.t:.2f} s: {self.quantity} {self.value:.3g} "
+                f"{self.unit} (plan must be continuous; tolerance {self.limit:.3g} {self.unit})"
+            )
         rel = "below" if self.quantity.startswith("thrust min") else "exceeds"
-        return (f"{self.segment} at t={self.t:.2f} s: {self.quantity} {self.value:.3g} {self.unit} "
-                f"{rel} the limit {self.limit:.3g} {self.unit} (worst at t={self.t_worst:.2f} s)")
+        return (
+            f"{self.segment} at t={self.t:.2f} s: {self.quantity} {self.value:.3g} {self.unit} "
+            f"{rel} the limit {self.limit:.3g} {self.unit} (worst at t={self.t_worst:.2f} s)"
+        )
 
 
 @dataclass(frozen=True)
@@ -278,7 +296,8 @@ class FeasibilityReport:
                 f"m/s^2, tilt {s.peak_tilt_deg:.1f} deg, body rate {s.peak_body_rate_deg_s:.0f} "
                 f"deg/s, yaw rate {s.peak_yaw_rate_deg_s:.0f} deg/s, thrust "
                 f"[{s.thrust_min:.2f}, {s.thrust_max:.2f}] m/s^2"
-                + ("" if s.ok else f"  ({len(s.violations)} violation(s))"))
+                + ("" if s.ok else f"  ({len(s.violations)} violation(s))")
+            )
         lines += [f"join {v.reason()}" for v in self.joins]
         return "\n".join(lines)
 
@@ -319,24 +338,41 @@ def _over(name, times, values, limit, quantity, unit, scale=1.0, below=False) ->
         return []
     first = int(np.argmax(bad))
     worst = int(np.argmin(values) if below else np.argmax(values))
-    return [Violation(segment=name, t=float(times[first]), quantity=quantity,
-                      value=float(values[worst]) * scale, limit=float(limit) * scale, unit=unit,
-                      t_worst=float(times[worst]))]
+    return [
+        Violation(
+            segment=name,
+            t=float(times[first]),
+            quantity=quantity,
+            value=float(values[worst]) * scale,
+            limit=float(limit) * scale,
+            unit=unit,
+            t_worst=float(times[worst]),
+        )
+    ]
 
 
-def _jumps(name: str, t: float, left: np.ndarray, right: np.ndarray,
-           tol: ContinuityTolerance) -> list[Violation]:
+def _jumps(name: str, t: float, left: np.ndarray, right: np.ndarray, tol: ContinuityTolerance) -> list[Violation]:
     out = []
     dyaw = abs((left[12] - right[12] + math.pi) % (2 * math.pi) - math.pi)
     for quantity, value, limit, unit in (
-            ("position jump", np.linalg.norm(left[0:3] - right[0:3]), tol.position, "m"),
-            ("velocity jump", np.linalg.norm(left[3:6] - right[3:6]), tol.velocity, "m/s"),
-            ("acceleration jump", np.linalg.norm(left[6:9] - right[6:9]), tol.acceleration, "m/s^2"),
-            ("yaw jump", dyaw, tol.yaw, "rad"),
-            ("yaw rate jump", abs(left[13] - right[13]), tol.velocity, "rad/s")):
+        ("position jump", np.linalg.norm(left[0:3] - right[0:3]), tol.position, "m"),
+        ("velocity jump", np.linalg.norm(left[3:6] - right[3:6]), tol.velocity, "m/s"),
+        ("acceleration jump", np.linalg.norm(left[6:9] - right[6:9]), tol.acceleration, "m/s^2"),
+        ("yaw jump", dyaw, tol.yaw, "rad"),
+        ("yaw rate jump", abs(left[13] - right[13]), tol.velocity, "rad/s"),
+    ):
         if value > limit:
-            out.append(Violation(segment=name, t=float(t), quantity=quantity, value=float(value),
-                                 limit=float(limit), unit=unit, t_worst=float(t)))
+            out.append(
+                Violation(
+                    segment=name,
+                    t=float(t),
+                    quantity=quantity,
+                    value=float(value),
+                    limit=float(limit),
+                    unit=unit,
+                    t_worst=float(t),
+                )
+            )
     return out
 
 
@@ -367,16 +403,19 @@ def within_limits(r: np.ndarray, limits: VehicleLimits) -> bool:
     """Whether every sample of the reference r (n, 14) respects every limit but the geofence
     (the same quantities as ``check``, without its report)."""
     r = np.asarray(r, np.float64)
-    return all(bool(np.all(values >= limit if below else values <= limit))
-               for _, values, limit, _, _, below in _limit_rows(r, limits))
+    return all(
+        bool(np.all(values >= limit if below else values <= limit))
+        for _, values, limit, _, _, below in _limit_rows(r, limits)
+    )
 
 
-def check(plan, limits: VehicleLimits, dt: float = 0.01,
-          tolerance: ContinuityTolerance = ContinuityTolerance()) -> FeasibilityReport:
+def check(
+    plan, limits: VehicleLimits, dt: float = 0.01, tolerance: ContinuityTolerance = ContinuityTolerance()
+) -> FeasibilityReport:
     """Check every segment of ``plan`` (a ``planner.plan.Plan``) against ``limits``, sampling
     each segment on its own polynomial every ``dt`` s (both ends included), and check
     continuity at every knot inside each segment and at every join between segments."""
-    from planner.plan import Plan, PlanDiagnostics, ObjectiveTerms
+    from planner.plan import ObjectiveTerms, Plan, PlanDiagnostics
 
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt}")
@@ -397,28 +436,42 @@ def check(plan, limits: VehicleLimits, dt: float = 0.01,
         q = {quantity: values for quantity, values, *_ in rows}  # the peaks' per-sample values
         if fence is not None:
             p = r[:, 0:3]
-            v += _over(name, times, fence.horizontal_excess(p), 0.0,
-                       f"geofence horizontal excess ({fence.describe()})", "m")
-            v += _over(name, times, p[:, 2] - fence.z_max, 0.0,
-                       f"geofence excess above z_max {fence.z_max:g} m", "m")
+            v += _over(
+                name, times, fence.horizontal_excess(p), 0.0, f"geofence horizontal excess ({fence.describe()})", "m"
+            )
+            v += _over(name, times, p[:, 2] - fence.z_max, 0.0, f"geofence excess above z_max {fence.z_max:g} m", "m")
             ground = name in ("takeoff", "land")
             low = fence.z_ground if ground else fence.z_min
-            v += _over(name, times, low - p[:, 2], fence.ground_slack if ground else 0.0,
-                       f"geofence excess below z {low:g} m", "m")
+            v += _over(
+                name,
+                times,
+                low - p[:, 2],
+                fence.ground_slack if ground else 0.0,
+                f"geofence excess below z {low:g} m",
+                "m",
+            )
         # continuity inside the segment, at its own knots
         tab = own._table
         for k in range(1, tab.shape[0]):
-            v += _jumps(name, float(own._knots[k]), _table_eval(tab[k - 1], 1.0),
-                        _table_eval(tab[k], 0.0), tolerance)
+            v += _jumps(name, float(own._knots[k]), _table_eval(tab[k - 1], 1.0), _table_eval(tab[k], 0.0), tolerance)
         ends.append((_table_eval(tab[0], 0.0), _table_eval(tab[-1], 1.0)))
-        reports.append(SegmentReport(
-            name=name, t0=seg.t0, t1=seg.t1, peak_speed_xy=float(q["horizontal speed"].max()),
-            peak_speed_up=float(q["climb speed"].max()), peak_speed_down=float(q["descent speed"].max()),
-            peak_accel=float(q["acceleration"].max()), peak_tilt_deg=float(q["tilt"].max() * deg),
-            peak_body_rate_deg_s=float(q["body rate"].max() * deg),
-            peak_yaw_rate_deg_s=float(q["yaw rate"].max() * deg),
-            thrust_min=float(q["thrust"].min()), thrust_max=float(q["thrust"].max()),
-            violations=tuple(sorted(v, key=lambda x: x.t))))
+        reports.append(
+            SegmentReport(
+                name=name,
+                t0=seg.t0,
+                t1=seg.t1,
+                peak_speed_xy=float(q["horizontal speed"].max()),
+                peak_speed_up=float(q["climb speed"].max()),
+                peak_speed_down=float(q["descent speed"].max()),
+                peak_accel=float(q["acceleration"].max()),
+                peak_tilt_deg=float(q["tilt"].max() * deg),
+                peak_body_rate_deg_s=float(q["body rate"].max() * deg),
+                peak_yaw_rate_deg_s=float(q["yaw rate"].max() * deg),
+                thrust_min=float(q["thrust"].min()),
+                thrust_max=float(q["thrust"].max()),
+                violations=tuple(sorted(v, key=lambda x: x.t)),
+            )
+        )
     joins: list[Violation] = []
     for i in range(1, len(plan.segments)):
         a, b = plan.segments[i - 1], plan.segments[i]

@@ -29,6 +29,7 @@ Layouts (``FeatureLayout.kind``):
 
 Everything here is pure jnp, differentiable in ``ref`` and ``x0``, and vmap-able.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -40,10 +41,8 @@ from planner import reference as rf
 
 SYSTEMS = ("quadrotor", "unicycle")
 KINDS = ("relative", "paper_raw")
-QUAD_X0_NAMES = ("v0_x", "v0_y", "v0_z", "tilt_x", "tilt_y", "yaw_offset", "c0", "w0_x", "w0_y",
-                 "w0_z")
-QUAD_ROW_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz", "yaw",
-                  "yaw_rate")
+QUAD_X0_NAMES = ("v0_x", "v0_y", "v0_z", "tilt_x", "tilt_y", "yaw_offset", "c0", "w0_x", "w0_y", "w0_z")
+QUAD_ROW_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz", "yaw", "yaw_rate")
 
 
 class FeatureError(ValueError):
@@ -127,7 +126,7 @@ def featurize_quadrotor(layout: FeatureLayout, x0, ref):
     if layout.kind == "paper_raw":
         head = jnp.concatenate([x0.p, geo.yaw_of(x0.R)[None]])
         rows = ref[1:]
-        body = jnp.concatenate([rows[:, rf.POS], rows[:, rf.YAW:rf.YAW + 1]], axis=-1)
+        body = jnp.concatenate([rows[:, rf.POS], rows[:, rf.YAW : rf.YAW + 1]], axis=-1)
         return jnp.concatenate([head, body.reshape(-1)])
     Rz, psi0 = _quad_frame(ref)
     RzT = Rz.T
@@ -140,9 +139,17 @@ def featurize_quadrotor(layout: FeatureLayout, x0, ref):
     def rot(block):
         return block @ Rz  # row-wise Rz^T b
 
-    body = jnp.concatenate([
-        rot(r[:, rf.POS] - x0.p), rot(r[:, rf.VEL]), rot(r[:, rf.ACC]), rot(r[:, rf.JERK]),
-        (r[:, rf.YAW] - psi0)[:, None], r[:, rf.YAW_RATE][:, None]], axis=-1)
+    body = jnp.concatenate(
+        [
+            rot(r[:, rf.POS] - x0.p),
+            rot(r[:, rf.VEL]),
+            rot(r[:, rf.ACC]),
+            rot(r[:, rf.JERK]),
+            (r[:, rf.YAW] - psi0)[:, None],
+            r[:, rf.YAW_RATE][:, None],
+        ],
+        axis=-1,
+    )
     return jnp.concatenate([head, body.reshape(-1)])
 
 

@@ -11,6 +11,7 @@ a batch held in the trailing axes (structure of arrays), which XLA vectorises we
 how planner.rollout.rollout_batch runs quadrotor batches; vmap works too). All functions are pure
 and have finite gradients everywhere the quadrotor can be (safe norms, no acos).
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -23,11 +24,13 @@ _TINY = 1e-12
 def hat(w):
     """[w]x: the skew matrix with hat(w) @ a = w x a. w: (3,) -> (3, 3)."""
     z = jnp.zeros_like(w[0])
-    return jnp.stack([
-        jnp.stack([z, -w[2], w[1]]),
-        jnp.stack([w[2], z, -w[0]]),
-        jnp.stack([-w[1], w[0], z]),
-    ])
+    return jnp.stack(
+        [
+            jnp.stack([z, -w[2], w[1]]),
+            jnp.stack([w[2], z, -w[0]]),
+            jnp.stack([-w[1], w[0], z]),
+        ]
+    )
 
 
 def transpose(A):
@@ -86,15 +89,14 @@ def matvec(A, x):
 
 def matmul(A, B):
     """A @ B for 3x3 matrices as a broadcast sum (see matvec)."""
-    return jnp.stack([jnp.stack([A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-                                 for j in range(3)]) for i in range(3)])  # (3, 3, *batch)
+    return jnp.stack(
+        [jnp.stack([A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] for j in range(3)]) for i in range(3)]
+    )  # (3, 3, *batch)
 
 
 def cross(a, b):
     """a x b for (3,) vectors."""
-    return jnp.stack([a[1] * b[2] - a[2] * b[1],
-                      a[2] * b[0] - a[0] * b[2],
-                      a[0] * b[1] - a[1] * b[0]])
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def norm(v):
@@ -150,16 +152,19 @@ def expm_so3(phi):
 
 # ---------------------------------------------------------------- quaternions [w, x, y, z]
 
+
 def quat_mul(p, q):
     """Hamilton product p * q (scalar first)."""
     pw, px, py, pz = p[0], p[1], p[2], p[3]
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
-    return jnp.stack([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ])
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ]
+    )
 
 
 def quat_conj(q):
@@ -171,11 +176,13 @@ def quat_to_rot(q):
     """Unit quaternion [w, x, y, z] -> rotation matrix (3, 3)."""
     q = q / jnp.sqrt(jnp.sum(q * q, axis=0))
     w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-    ])
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
 
 
 def rot_to_quat(R):

@@ -15,10 +15,12 @@ over traced arrays, such as augmented-Lagrangian multipliers, are fine) and ``vm
 the data the closures capture. The paper's unicycle problem (eq. uni-ocp) that uses it is
 ``planner.unicycle.easy_reference``.
 """
+
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +29,7 @@ import jax.numpy as jnp
 @dataclasses.dataclass(frozen=True)
 class ILQRConfig:
     """Solver settings (hashable, static)."""
+
     max_iter: int = 100
     tol: float = 1e-6  # relative cost decrease at which an accepted step counts as converged
     reg_init: float = 1e-6
@@ -58,10 +61,12 @@ TerminalCost = Callable[[jax.Array], jax.Array]
 
 def rollout(dynamics: Dynamics, x0: jax.Array, us: jax.Array) -> jax.Array:
     """Open-loop states x_{0:N} (N+1, n) under inputs u_{0:N-1}."""
+
     def body(x, tu):
         t, u = tu
         xn = dynamics(x, u, t)
         return xn, xn
+
     ts = jnp.arange(us.shape[0])
     _, xs = jax.lax.scan(body, x0, (ts, us))
     return jnp.concatenate([x0[None], xs], axis=0)
@@ -106,8 +111,7 @@ def _backward(lin, reg):
         return (vx, vxx, d1 + k @ qu, d2 + 0.5 * k @ quu @ k, ok), (k, K)
 
     init = (vx, vxx, jnp.zeros((), vx.dtype), jnp.zeros((), vx.dtype), jnp.array(True))
-    (_, _, d1, d2, ok), (k, K) = jax.lax.scan(
-        body, init, (A, B, lx, lu, lxx, lux, luu), reverse=True)
+    (_, _, d1, d2, ok), (k, K) = jax.lax.scan(body, init, (A, B, lx, lu, lxx, lux, luu), reverse=True)
     return k, K, d1, d2, ok
 
 
@@ -116,13 +120,20 @@ def _forward(dynamics, xs, us, k, K, alpha):
         t, xb, ub, kt, Kt = z
         u = ub + alpha * kt + Kt @ (x - xb)
         return dynamics(x, u, t), (x, u)
+
     ts = jnp.arange(us.shape[0])
     xN, (xs_new, us_new) = jax.lax.scan(body, xs[0], (ts, xs[:-1], us, k, K))
     return jnp.concatenate([xs_new, xN[None]], axis=0), us_new
 
 
-def ilqr(dynamics: Dynamics, stage_cost: StageCost, terminal_cost: TerminalCost,
-         x0: jax.Array, us_init: jax.Array, config: ILQRConfig = ILQRConfig()) -> ILQRResult:
+def ilqr(
+    dynamics: Dynamics,
+    stage_cost: StageCost,
+    terminal_cost: TerminalCost,
+    x0: jax.Array,
+    us_init: jax.Array,
+    config: ILQRConfig = ILQRConfig(),
+) -> ILQRResult:
     """Solve the problem in the module docstring from the input guess ``us_init`` (N, m)."""
     x0 = jnp.asarray(x0)
     us_init = jnp.asarray(us_init, x0.dtype)
@@ -144,7 +155,7 @@ def ilqr(dynamics: Dynamics, stage_cost: StageCost, terminal_cost: TerminalCost,
         k, K, d1, d2, ok = _backward(lin, reg)
         trial_x, trial_u = jax.vmap(lambda a: _forward(dynamics, xs, us, k, K, a))(alphas)
         trial_j = jax.vmap(cost)(trial_x, trial_u)
-        predicted = -(alphas * d1 + alphas ** 2 * d2)  # > 0 for a descent direction
+        predicted = -(alphas * d1 + alphas**2 * d2)  # > 0 for a descent direction
         actual = j - trial_j
         good = ok & jnp.isfinite(trial_j) & (actual > 0) & (actual >= config.armijo * predicted)
         accept = jnp.any(good)
@@ -155,8 +166,7 @@ def ilqr(dynamics: Dynamics, stage_cost: StageCost, terminal_cost: TerminalCost,
         conv = accept & ((j - new_j) < config.tol * (1.0 + jnp.abs(j)))
         # A step too small to count is also convergence if the model predicts nothing more.
         conv = conv | (ok & (jnp.abs(d1) < config.tol * (1.0 + jnp.abs(j))))
-        reg = jnp.where(accept, jnp.maximum(reg / config.reg_factor, config.reg_min),
-                        reg * config.reg_factor)
+        reg = jnp.where(accept, jnp.maximum(reg / config.reg_factor, config.reg_min), reg * config.reg_factor)
         return xs, us, new_j, reg, it + 1, conv
 
     init = (xs0, us_init, j0, jnp.asarray(config.reg_init, x0.dtype), jnp.array(0), jnp.array(False))

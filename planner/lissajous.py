@@ -9,6 +9,7 @@ figures for replanning. Amplitudes are drawn uniformly from the symmetric interv
 states (the authors' released code drew one-sided amplitudes and used 7 waypoints; we follow the
 paper). Positions are ENU metres relative to ``offset``; yaw is the ENU heading in rad.
 """
+
 from __future__ import annotations
 
 import functools
@@ -26,8 +27,9 @@ AMPLITUDE_BOUNDS = (0.65, 0.55, 0.55, 0.6 * math.pi)
 
 
 @functools.partial(jax.jit, static_argnames=("T", "n_waypoints"))
-def lissajous_waypoints(amplitudes, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS,
-                        t0: float = 0.0, offset=(0.0, 0.0, 0.0)) -> Waypoints:
+def lissajous_waypoints(
+    amplitudes, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS, t0: float = 0.0, offset=(0.0, 0.0, 0.0)
+) -> Waypoints:
     """Waypoints of one Lissajous period for amplitudes (A_x, A_y, A_z, A_psi).
 
     Times t0 + linspace(0, T, n_waypoints); the phase 2 pi (t - t0) / T restarts at t0.
@@ -55,8 +57,9 @@ def sample_amplitudes(key: jax.Array, n: int) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("n", "T", "n_waypoints"))
-def sample_waypoints(key: jax.Array, n: int, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS,
-                     t0: float = 0.0, offset=(0.0, 0.0, 0.0)) -> Waypoints:
+def sample_waypoints(
+    key: jax.Array, n: int, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS, t0: float = 0.0, offset=(0.0, 0.0, 0.0)
+) -> Waypoints:
     """A batch of n random Lissajous waypoint sets: Waypoints with t (n, W+1), p (n, W+1, 3),
     yaw (n, W+1). The draw is determined by ``key`` (record its seed)."""
     amps = sample_amplitudes(key, n)
@@ -64,8 +67,9 @@ def sample_waypoints(key: jax.Array, n: int, T: float = PERIOD, n_waypoints: int
 
 
 @functools.partial(jax.jit, static_argnames=("T", "n_waypoints"))
-def lissajous_windows(amplitudes, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS,
-                      t0: float = 0.0, offset=(0.0, 0.0, 0.0)) -> Waypoints:
+def lissajous_windows(
+    amplitudes, T: float = PERIOD, n_waypoints: int = N_WAYPOINTS, t0: float = 0.0, offset=(0.0, 0.0, 0.0)
+) -> Waypoints:
     """Consecutive windows for replanning: ``amplitudes`` (K, 4), one Lissajous period per row.
 
     Window k covers [t0 + k T, t0 + (k + 1) T]; returns a batch Waypoints with leading axis K.
@@ -85,8 +89,7 @@ def concatenate_windows(windows: Waypoints) -> Waypoints:
     t, p, yaw = windows.t, windows.p, windows.yaw
     if t.ndim != 2:
         raise ValueError(f"expected a batch of windows with t of shape (K, W+1), got {t.shape}")
-    if not (jnp.allclose(t[1:, 0], t[:-1, -1], atol=1e-6)
-            and jnp.allclose(p[1:, 0], p[:-1, -1], atol=1e-5)):
+    if not (jnp.allclose(t[1:, 0], t[:-1, -1], atol=1e-6) and jnp.allclose(p[1:, 0], p[:-1, -1], atol=1e-5)):
         raise ValueError("windows are not consecutive: each must start where the previous ends")
     return Waypoints(
         t=jnp.concatenate([t[:, :-1].reshape(-1), t[-1:, -1]]),

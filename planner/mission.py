@@ -6,6 +6,7 @@ previous reference), so neither of them needs the other lazily: a mission of one
 goes ``plan_with`` -> ``plan_dynamics_aware`` -> ``replan.plan_mission`` -> ``dynamics_aware``.
 Every method returns a ``planner.plan.Plan`` with segments ``mission[k]``.
 """
+
 from __future__ import annotations
 
 from planner import plan as planmod
@@ -19,9 +20,15 @@ __all__ = ["METHODS", "plan_dynamics_aware", "plan_with"]
 METHODS = ("min_jerk", "polynomial", "dynamics_aware")
 
 
-def plan_dynamics_aware(windows, x0, config: DynamicsAwareConfig = DynamicsAwareConfig(), *,
-                        penalty=None, system: System | None = None,
-                        policy: TrackingPolicy | None = None) -> planmod.Plan:
+def plan_dynamics_aware(
+    windows,
+    x0,
+    config: DynamicsAwareConfig = DynamicsAwareConfig(),
+    *,
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+) -> planmod.Plan:
     """The dynamics-aware Plan of one or more consecutive windows (planner.plan.window_list forms).
 
     One window: solved from the vehicle state x0, at rest at both ends. Several: solved in order
@@ -32,9 +39,16 @@ def plan_dynamics_aware(windows, x0, config: DynamicsAwareConfig = DynamicsAware
     return replan.plan_mission(windows, x0, config, penalty=penalty, system=system, policy=policy)
 
 
-def plan_with(method: str, windows, *, x0=None, config: DynamicsAwareConfig = DynamicsAwareConfig(),
-              penalty=None, system: System | None = None,
-              policy: TrackingPolicy | None = None) -> planmod.Plan:
+def plan_with(
+    method: str,
+    windows,
+    *,
+    x0=None,
+    config: DynamicsAwareConfig = DynamicsAwareConfig(),
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+) -> planmod.Plan:
     """One entry point for every planning method, each returning a planner.plan.Plan:
     ``min_jerk``, ``polynomial`` (the non-smooth baseline, evaluation only) and ``dynamics_aware``
     (``config.objective`` tracking | flown_path, ``config.penalty`` learned | exact)."""

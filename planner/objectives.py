@@ -22,11 +22,12 @@ Each penalty term is a frozen (hashable) dataclass: a static argument of ``jit``
 arrays it needs at run time (network weights) come in separately as ``params`` so that one
 compiled program serves every checkpoint of the same shape.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,17 +36,16 @@ from planner.cost import CostWeights
 from planner.params import GRAVITY
 from planner.rollout import rollout
 
-
 # --------------------------------------------------------------------------------------------
 # Reference from coefficients, and the terms that depend only on it
 # --------------------------------------------------------------------------------------------
+
 
 def assemble_reference(B: jax.Array, coeffs: jax.Array) -> jax.Array:
     """r_{0:N} (N+1, 14) from the derivative sampling rows B (4 derivatives, N+1, S*K) and the
     flattened coefficients (4 dims, S*K): [p, v, a, j] of x, y, z then yaw and yaw rate."""
     D = jnp.einsum("dns,js->dnj", B, coeffs)  # (4 derivatives, N+1, 4 dims)
-    return jnp.concatenate([D[0, :, :3], D[1, :, :3], D[2, :, :3], D[3, :, :3],
-                            D[0, :, 3:4], D[1, :, 3:4]], axis=-1)
+    return jnp.concatenate([D[0, :, :3], D[1, :, :3], D[2, :, :3], D[3, :, :3], D[0, :, 3:4], D[1, :, 3:4]], axis=-1)
 
 
 def waypoint_error(Bw: jax.Array, coeffs: jax.Array, w_vals: jax.Array) -> jax.Array:
@@ -71,6 +71,7 @@ def flown_error(p_flown: jax.Array, p_int: jax.Array) -> jax.Array:
 
 # Every term is called as term(params, x0, ref) with params = (rho, weights): rho is a run-time
 # scalar (one compiled program serves every rho), weights the network's arrays (None if exact).
+
 
 @dataclasses.dataclass(frozen=True)
 class ExactTracking:
@@ -99,6 +100,7 @@ def exact_params(rho):
 
 def _rebuild(meta, weights):
     from planner.penalty import LearnedPenalty
+
     return LearnedPenalty(meta=meta, cost_params=tuple(weights[0]), flown_params=weights[1])
 
 
@@ -113,7 +115,7 @@ class LearnedTracking:
     network (static: it selects the network)."""
 
     meta: Any
-    per_rho: Optional[float] = None
+    per_rho: float | None = None
     kind: str = dataclasses.field(default="tracking", init=False)
     learned: bool = dataclasses.field(default=True, init=False)
 
@@ -153,8 +155,7 @@ class LearnedFlown:
 
     def __post_init__(self):
         if tuple(self.idx) != tuple(self.meta.flown_indices):
-            raise ValueError(f"flown-path samples {self.idx} differ from the head's "
-                             f"{tuple(self.meta.flown_indices)}")
+            raise ValueError(f"flown-path samples {self.idx} differ from the head's {tuple(self.meta.flown_indices)}")
 
     def __call__(self, params, x0, ref):
         return _rebuild(self.meta, params[1]).flown_hat(x0, ref)
@@ -167,8 +168,16 @@ def flown_objective(term, params, x0, ref, p_int_samples, n_steps: int):
     return params[0] * (n_steps + 1) / K * flown_error(p_flown, p_int_samples)
 
 
-def true_costs(system, policy, x0, ref, rho, weights: CostWeights = CostWeights(),
-               waypoint_idx: Optional[jax.Array] = None, w_pos: Optional[jax.Array] = None):
+def true_costs(
+    system,
+    policy,
+    x0,
+    ref,
+    rho,
+    weights: CostWeights = CostWeights(),
+    waypoint_idx: jax.Array | None = None,
+    w_pos: jax.Array | None = None,
+):
     """The fair comparison's numbers from one closed-loop rollout: E, U, g_true = rho E + U and,
     given the waypoint sample indices and positions, the flown path's RMS waypoint distance (m)."""
     ro = rollout(system, policy, x0, ref, weights)
@@ -211,7 +220,7 @@ class LimitBounds:
     fence: tuple = ()
 
     @classmethod
-    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: Optional[float] = None) -> "LimitBounds":
+    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: float | None = None) -> LimitBounds:
         if not 0 < margin <= 1:
             raise ValueError(f"limit margin must be in (0, 1], got {margin}")
         if fence_inset_m is None:
@@ -224,15 +233,26 @@ class LimitBounds:
             if gf.shape == "cylinder":
                 fence = ("cylinder", float(gf.max_radius) - fence_inset_m) + z
             else:
-                fence = ("box", gf.x_min + fence_inset_m, gf.x_max - fence_inset_m,
-                         gf.y_min + fence_inset_m, gf.y_max - fence_inset_m) + z
+                fence = (
+                    "box",
+                    gf.x_min + fence_inset_m,
+                    gf.x_max - fence_inset_m,
+                    gf.y_min + fence_inset_m,
+                    gf.y_max - fence_inset_m,
+                ) + z
         t_min = float(limits.thrust_min)
-        return cls(speed_xy=m(limits.max_speed_xy), speed_up=m(limits.max_speed_up),
-                   speed_down=m(limits.max_speed_down), accel=m(limits.max_accel),
-                   thrust_max=GRAVITY + margin * (float(limits.thrust_max) - GRAVITY),
-                   thrust_min=t_min + (1 - margin) * (GRAVITY - t_min) if t_min > 0 else 0.0,
-                   cos_tilt=math.cos(margin * float(limits.max_tilt)),
-                   body_rate=m(limits.max_body_rate), yaw_rate=m(limits.max_yaw_rate), fence=fence)
+        return cls(
+            speed_xy=m(limits.max_speed_xy),
+            speed_up=m(limits.max_speed_up),
+            speed_down=m(limits.max_speed_down),
+            accel=m(limits.max_accel),
+            thrust_max=GRAVITY + margin * (float(limits.thrust_max) - GRAVITY),
+            thrust_min=t_min + (1 - margin) * (GRAVITY - t_min) if t_min > 0 else 0.0,
+            cos_tilt=math.cos(margin * float(limits.max_tilt)),
+            body_rate=m(limits.max_body_rate),
+            yaw_rate=m(limits.max_yaw_rate),
+            fence=fence,
+        )
 
 
 def _safe_norm(x, axis=-1):

@@ -14,12 +14,13 @@
 All instances are hashable so that they can be static arguments of ``jax.jit``; fields are Python
 floats or tuples of floats, never arrays.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 GRAVITY = 9.81  # m/s^2, as RotorPy and the paper (g = (0, 0, -9.81) in ENU)
 
@@ -89,18 +90,18 @@ class QuadParams:
         if any(r <= 0 for r in self.rate_max):
             raise ValueError(f"rate_max must be > 0, got {self.rate_max}")
         if not self.c_min < self.gravity < self.c_max:
-            raise ValueError(
-                f"thrust limits [{self.c_min}, {self.c_max}] m/s^2 must contain hover g = {self.gravity}")
+            raise ValueError(f"thrust limits [{self.c_min}, {self.c_max}] m/s^2 must contain hover g = {self.gravity}")
 
     @property
     def c_hover(self) -> float:
         """Mass-normalised hover thrust (drag-free hover): g."""
         return self.gravity
 
-    def ideal(self) -> "QuadParams":
+    def ideal(self) -> QuadParams:
         """The same vehicle with every imperfection off: the paper's model exactly."""
-        return dataclasses.replace(self, tau_thrust=0.0, tau_rate=0.0, c_min=-math.inf,
-                                   c_max=math.inf, rate_max=(math.inf,) * 3, drag=0.0)
+        return dataclasses.replace(
+            self, tau_thrust=0.0, tau_rate=0.0, c_min=-math.inf, c_max=math.inf, rate_max=(math.inf,) * 3, drag=0.0
+        )
 
 
 # --- Presets. Numbers copied from their sources (rotorpy is a test-only dependency). -------------
@@ -121,7 +122,7 @@ HUMMINGBIRD = QuadParams(
     tau_thrust=0.005,
     tau_rate=0.005,
     c_min=0.0,
-    c_max=4 * _HB_K_ETA * _HB_W_MAX ** 2 / _HB_MASS,
+    c_max=4 * _HB_K_ETA * _HB_W_MAX**2 / _HB_MASS,
     drag=0.0,
 )
 
@@ -136,7 +137,7 @@ CRAZYFLIE = QuadParams(
     tau_thrust=0.072,
     tau_rate=0.072,
     c_min=0.0,
-    c_max=4 * _CF_K_ETA * _CF_W_MAX ** 2 / _CF_MASS,
+    c_max=4 * _CF_K_ETA * _CF_W_MAX**2 / _CF_MASS,
     drag=0.0,
 )
 
@@ -230,16 +231,25 @@ class PX4CascadeParams:
         if not 0.0 < self.MPC_THR_HOVER <= 1.0:
             raise ValueError(f"MPC_THR_HOVER must be in (0, 1], got {self.MPC_THR_HOVER}")
         if not self.MPC_THR_MIN < self.MPC_THR_HOVER < self.MPC_THR_MAX <= 1.0:
-            raise ValueError("need MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX <= 1, got "
-                             f"{self.MPC_THR_MIN}, {self.MPC_THR_HOVER}, {self.MPC_THR_MAX}")
+            raise ValueError(
+                "need MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX <= 1, got "
+                f"{self.MPC_THR_MIN}, {self.MPC_THR_HOVER}, {self.MPC_THR_MAX}"
+            )
         if not 0.0 < self.MPC_TILTMAX_AIR <= 90.0:
             raise ValueError(f"MPC_TILTMAX_AIR must be in (0, 90] deg, got {self.MPC_TILTMAX_AIR}")
         if self.MPC_THR_XY_MARG >= self.MPC_THR_MAX:
             raise ValueError("MPC_THR_XY_MARG must be below MPC_THR_MAX")
         if self.MC_YAW_WEIGHT > 1.0:
             raise ValueError(f"MC_YAW_WEIGHT must be in [0, 1], got {self.MC_YAW_WEIGHT}")
-        for n in ("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_VELD_LP",
-                  "MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX"):
+        for n in (
+            "MPC_XY_VEL_MAX",
+            "MPC_Z_VEL_MAX_UP",
+            "MPC_Z_VEL_MAX_DN",
+            "MPC_VELD_LP",
+            "MC_ROLLRATE_MAX",
+            "MC_PITCHRATE_MAX",
+            "MC_YAWRATE_MAX",
+        ):
             if getattr(self, n) <= 0:
                 raise ValueError(f"{n} must be > 0, got {getattr(self, n)}")
 
@@ -249,7 +259,7 @@ class PX4CascadeParams:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, float], *, strict: bool = False) -> "PX4CascadeParams":
+    def from_mapping(cls, values: Mapping[str, float], *, strict: bool = False) -> PX4CascadeParams:
         """Build from {PX4 name: value}, e.g. the PARAM_VALUEs read from a vehicle.
 
         Names this class does not use are ignored (a vehicle sends ~900). Missing names keep the

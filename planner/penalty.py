@@ -17,19 +17,21 @@ This module is pure (no file I/O): ``penalty_to_bytes`` / ``penalty_from_bytes``
 writes and reads the files. Everything a flight must agree with (system, policy and its gains,
 vehicle parameters, rho, D, N, dt) is in ``PenaltyMeta`` and checked by ``check_compatible``.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import functools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import flax.linen as nn
 from flax import serialization
 
 from planner import features as ft
@@ -47,8 +49,9 @@ class PenaltyMismatch(ValueError):
         self.field = field_name
         self.expected = expected
         self.got = got
-        super().__init__(f"penalty checkpoint mismatch on {field_name}: checkpoint has {expected!r}, "
-                         f"mission has {got!r}")
+        super().__init__(
+            f"penalty checkpoint mismatch on {field_name}: checkpoint has {expected!r}, mission has {got!r}"
+        )
 
 
 class PenaltyFormatError(ValueError):
@@ -58,6 +61,7 @@ class PenaltyFormatError(ValueError):
 # --------------------------------------------------------------------------------------------
 # The network phi
 # --------------------------------------------------------------------------------------------
+
 
 class MLP(nn.Module):
     """phi: Dense layers of ``hidden`` widths with ELU, then a linear output of ``out`` values."""
@@ -88,6 +92,7 @@ def apply_mlp(params, hidden: Sequence[int], out: int, x):
 # --------------------------------------------------------------------------------------------
 # Metadata
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Normalisation:
@@ -230,16 +235,14 @@ def meta_from_json(text: str) -> PenaltyMeta:
     try:
         d = _from_json_float(json.loads(text))
         if d.get("format_version") != FORMAT_VERSION:
-            raise PenaltyFormatError(f"checkpoint format_version {d.get('format_version')!r} is not "
-                                     f"{FORMAT_VERSION}")
+            raise PenaltyFormatError(f"checkpoint format_version {d.get('format_version')!r} is not {FORMAT_VERSION}")
         kw = dict(d)
         for k in ("policy_gains", "vehicle_params", "dataset_config", "train_config", "trust_selection"):
             kw[k] = _pairs(d.get(k, {}))
         kw["layout"] = ft.FeatureLayout(**d["layout"])
         kw["normalisation"] = Normalisation(**{k: tuple(v) for k, v in d["normalisation"].items()})
         dom = d["domain"]
-        kw["domain"] = TrainingDomain(names=tuple(dom["names"]), limits=tuple(dom["limits"]),
-                                      margin=dom["margin"])
+        kw["domain"] = TrainingDomain(names=tuple(dom["names"]), limits=tuple(dom["limits"]), margin=dom["margin"])
         kw["metrics"] = tuple(RhoMetrics(**m) for m in d.get("metrics", []))
         for k in ("rhos", "rho_range", "D", "hidden", "flown_hidden", "flown_indices"):
             kw[k] = tuple(d[k])
@@ -258,12 +261,14 @@ def meta_from_json(text: str) -> PenaltyMeta:
 # Describing a mission's policy and vehicle (what check_compatible compares)
 # --------------------------------------------------------------------------------------------
 
+
 def _scalar_pairs(obj) -> tuple[tuple[str, Any], ...]:
     out = []
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         if isinstance(v, (int, float, str, bool)) or (
-                isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v)):
+            isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v)
+        ):
             out.append((f.name, v))
     return tuple(out)
 
@@ -317,9 +322,16 @@ def _compare_vehicle(meta: PenaltyMeta, vehicle, suffix: str = "") -> None:
     _compare_pairs("vehicle_params" + suffix, meta.vehicle_params, vpars)
 
 
-def check_compatible(meta: PenaltyMeta, system: str | None = None, policy=None, vehicle=None,
-                     rho: float | None = None, N: int | None = None, dt: float | None = None,
-                     D: Sequence[float] | None = None) -> None:
+def check_compatible(
+    meta: PenaltyMeta,
+    system: str | None = None,
+    policy=None,
+    vehicle=None,
+    rho: float | None = None,
+    N: int | None = None,
+    dt: float | None = None,
+    D: Sequence[float] | None = None,
+) -> None:
     """Raise PenaltyMismatch (naming the field) unless the checkpoint fits the mission.
 
     policy: a policy object (its name and every gain are compared, and its own vehicle
@@ -378,11 +390,30 @@ def check_rho(meta: PenaltyMeta, rho) -> int:
 # The training domain
 # --------------------------------------------------------------------------------------------
 
-QUAD_DOMAIN_NAMES = ("extent_x", "extent_y", "extent_z", "extent_yaw", "max_speed", "max_acc",
-                     "max_jerk", "max_yaw_rate", "pos_offset", "vel_offset", "yaw_offset", "tilt",
-                     "rate_offset")
-UNI_DOMAIN_NAMES = ("extent_x1", "extent_x2", "extent_theta", "max_speed", "max_turn_rate",
-                    "pos_offset", "heading_offset")
+QUAD_DOMAIN_NAMES = (
+    "extent_x",
+    "extent_y",
+    "extent_z",
+    "extent_yaw",
+    "max_speed",
+    "max_acc",
+    "max_jerk",
+    "max_yaw_rate",
+    "pos_offset",
+    "vel_offset",
+    "yaw_offset",
+    "tilt",
+    "rate_offset",
+)
+UNI_DOMAIN_NAMES = (
+    "extent_x1",
+    "extent_x2",
+    "extent_theta",
+    "max_speed",
+    "max_turn_rate",
+    "pos_offset",
+    "heading_offset",
+)
 
 
 def domain_names(system: str) -> tuple[str, ...]:
@@ -404,19 +435,37 @@ def domain_features(system: str, x0, ref):
         ext_yaw = jnp.max(jnp.abs(ref[:, rf.YAW] - ref[0, rf.YAW]))
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=-1) + 1e-30)
         tilt = jnp.arccos(jnp.clip(x0.R[2, 2], -1.0, 1.0))
-        return jnp.stack([
-            ext[0], ext[1], ext[2], ext_yaw,
-            jnp.max(nrm(ref[:, rf.VEL])), jnp.max(nrm(ref[:, rf.ACC])), jnp.max(nrm(ref[:, rf.JERK])),
-            jnp.max(jnp.abs(ref[:, rf.YAW_RATE])),
-            nrm(x0.p - ref[0, rf.POS]), nrm(x0.v - ref[0, rf.VEL]),
-            jnp.abs(geo.wrap_angle(geo.yaw_of(x0.R) - ref[0, rf.YAW])), tilt, nrm(x0.w)])
+        return jnp.stack(
+            [
+                ext[0],
+                ext[1],
+                ext[2],
+                ext_yaw,
+                jnp.max(nrm(ref[:, rf.VEL])),
+                jnp.max(nrm(ref[:, rf.ACC])),
+                jnp.max(nrm(ref[:, rf.JERK])),
+                jnp.max(jnp.abs(ref[:, rf.YAW_RATE])),
+                nrm(x0.p - ref[0, rf.POS]),
+                nrm(x0.v - ref[0, rf.VEL]),
+                jnp.abs(geo.wrap_angle(geo.yaw_of(x0.R) - ref[0, rf.YAW])),
+                tilt,
+                nrm(x0.w),
+            ]
+        )
     x0 = jnp.asarray(x0)
     d = ref[:, :3] - ref[0, :3]
     ext = jnp.max(jnp.abs(d), axis=0)
-    return jnp.stack([
-        ext[0], ext[1], ext[2], jnp.max(jnp.sqrt(jnp.sum(ref[:, 3:5] ** 2, axis=-1))),
-        jnp.max(jnp.abs(ref[:, 5])), jnp.sqrt(jnp.sum((x0[:2] - ref[0, :2]) ** 2)),
-        jnp.abs(geo.wrap_angle(x0[2] - ref[0, 2]))])
+    return jnp.stack(
+        [
+            ext[0],
+            ext[1],
+            ext[2],
+            jnp.max(jnp.sqrt(jnp.sum(ref[:, 3:5] ** 2, axis=-1))),
+            jnp.max(jnp.abs(ref[:, 5])),
+            jnp.sqrt(jnp.sum((x0[:2] - ref[0, :2]) ** 2)),
+            jnp.abs(geo.wrap_angle(x0[2] - ref[0, 2])),
+        ]
+    )
 
 
 @dataclass(frozen=True)
@@ -440,7 +489,8 @@ class DomainReport:
         if self.in_domain:
             return "penalty input inside the training domain"
         return "penalty input outside the training domain: " + ", ".join(
-            f"{v.feature} = {v.value:.3g} > {v.limit:.3g}" for v in self.violations)
+            f"{v.feature} = {v.value:.3g} > {v.limit:.3g}" for v in self.violations
+        )
 
 
 def zscore_max(meta: PenaltyMeta, mu):
@@ -452,14 +502,14 @@ def zscore_max(meta: PenaltyMeta, mu):
 def domain_report_from_values(meta: PenaltyMeta, values: Sequence[float]) -> DomainReport:
     names = meta.domain.names
     vals = tuple(float(v) for v in values)
-    bad = tuple(DomainViolation(n, v, lim) for n, v, lim in zip(names, vals, meta.domain.limits)
-                if not v <= lim)
+    bad = tuple(DomainViolation(n, v, lim) for n, v, lim in zip(names, vals, meta.domain.limits) if not v <= lim)
     return DomainReport(in_domain=not bad, violations=bad, values=tuple(zip(names, vals)))
 
 
 # --------------------------------------------------------------------------------------------
 # The penalty
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class LearnedPenalty:
@@ -476,8 +526,9 @@ class LearnedPenalty:
     def __post_init__(self):
         want = 1 if self.meta.mode == "rho_free" else len(self.meta.rhos)
         if len(self.cost_params) != want:
-            raise PenaltyFormatError(f"{self.meta.mode} penalty needs {want} cost networks, got "
-                                     f"{len(self.cost_params)}")
+            raise PenaltyFormatError(
+                f"{self.meta.mode} penalty needs {want} cost networks, got {len(self.cost_params)}"
+            )
 
     # -- inputs ------------------------------------------------------------------------------
     def mu(self, x0, ref):
@@ -565,6 +616,7 @@ def _domain_values_jit(meta: PenaltyMeta, x0, ref):
 # (De)serialisation, pure: bytes in, bytes out
 # --------------------------------------------------------------------------------------------
 
+
 def _to_storage(tree, dtype: str):
     return jax.tree_util.tree_map(lambda a: np.asarray(a, dtype=np.dtype(dtype)), tree)
 
@@ -577,8 +629,11 @@ def canonical_meta(meta: PenaltyMeta) -> PenaltyMeta:
 def make_penalty(meta: PenaltyMeta, cost_params: Sequence, flown_params) -> LearnedPenalty:
     """A penalty whose weights are cast to ``meta.storage_dtype`` (what a checkpoint stores, so
     that metrics measured on it are those of the saved file) and whose metadata is canonical."""
-    return LearnedPenalty(meta=canonical_meta(meta), cost_params=tuple(_to_storage(p, meta.storage_dtype) for p in cost_params),
-                          flown_params=_to_storage(flown_params, meta.storage_dtype))
+    return LearnedPenalty(
+        meta=canonical_meta(meta),
+        cost_params=tuple(_to_storage(p, meta.storage_dtype) for p in cost_params),
+        flown_params=_to_storage(flown_params, meta.storage_dtype),
+    )
 
 
 def weights_to_bytes(pen: LearnedPenalty) -> bytes:
@@ -597,6 +652,7 @@ def fingerprint(pen: LearnedPenalty) -> str:
     """sha256 (hex) of the penalty's metadata JSON and weights: names one checkpoint exactly (a
     dataset planned with it records this, planner.dataset "planned line")."""
     import hashlib
+
     text, weights = penalty_to_bytes(pen)
     return hashlib.sha256(text.encode() + b"\0" + weights).hexdigest()
 
@@ -619,18 +675,20 @@ def _check_tree(name: str, tree, want, dtype: str):
     try:
         flat_t = jax.tree_util.tree_flatten_with_path(tree)[0]
         flat_w = dict(jax.tree_util.tree_flatten_with_path(want, is_leaf=lambda x: isinstance(x, tuple))[0])
-    except Exception as e:  # noqa: BLE001 - any structural failure is a format error
+    except Exception as e:
         raise PenaltyFormatError(f"{name}: unreadable weights ({e})") from None
     got = {jax.tree_util.keystr(k): v for k, v in flat_t}
     exp = {jax.tree_util.keystr(k): v for k, v in flat_w.items()}
     if set(got) != set(exp):
-        raise PenaltyFormatError(f"{name}: weight names {sorted(got)} do not match the metadata's "
-                                 f"network {sorted(exp)}")
+        raise PenaltyFormatError(
+            f"{name}: weight names {sorted(got)} do not match the metadata's network {sorted(exp)}"
+        )
     for k, shape in exp.items():
         a = got[k]
         if tuple(a.shape) != tuple(shape) or str(a.dtype) != dtype:
-            raise PenaltyFormatError(f"{name}{k}: has shape {tuple(a.shape)} {a.dtype}, metadata "
-                                     f"says {tuple(shape)} {dtype}")
+            raise PenaltyFormatError(
+                f"{name}{k}: has shape {tuple(a.shape)} {a.dtype}, metadata says {tuple(shape)} {dtype}"
+            )
 
 
 def penalty_from_bytes(meta_text: str, weights: bytes) -> LearnedPenalty:
@@ -638,7 +696,7 @@ def penalty_from_bytes(meta_text: str, weights: bytes) -> LearnedPenalty:
     meta = meta_from_json(meta_text)
     try:
         tree = serialization.msgpack_restore(weights)
-    except Exception as e:  # noqa: BLE001 - msgpack raises several types
+    except Exception as e:
         raise PenaltyFormatError(f"weights are not flax msgpack: {e}") from None
     if not isinstance(tree, dict) or set(tree) != {"cost", "flown"}:
         raise PenaltyFormatError("weights must hold 'cost' and 'flown' networks")
@@ -649,8 +707,12 @@ def penalty_from_bytes(meta_text: str, weights: bytes) -> LearnedPenalty:
     cost = tuple(tree["cost"][str(i)] for i in range(n_cost))
     for i, p in enumerate(cost):
         _check_tree(f"cost[{i}]", p, _expected_shapes(n_in, meta.hidden, meta.n_out), meta.storage_dtype)
-    _check_tree("flown", tree["flown"],
-                _expected_shapes(n_in, meta.flown_hidden, 3 * len(meta.flown_indices)), meta.storage_dtype)
+    _check_tree(
+        "flown",
+        tree["flown"],
+        _expected_shapes(n_in, meta.flown_hidden, 3 * len(meta.flown_indices)),
+        meta.storage_dtype,
+    )
     if len(meta.normalisation.mu_mean) != n_in or len(meta.normalisation.mu_std) != n_in:
         raise PenaltyFormatError(f"normalisation has {len(meta.normalisation.mu_mean)} entries, layout {n_in}")
     return LearnedPenalty(meta=meta, cost_params=cost, flown_params=tree["flown"])

@@ -24,14 +24,15 @@ Constructors (pure; they compute with JAX in float64 since planning happens once
 Continuity is not asserted here (the baseline is deliberately discontinuous):
 ``planner.feasibility.check`` measures it and refuses a plan that is not C^2.
 """
+
 from __future__ import annotations
 
 import bisect
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -75,11 +76,9 @@ class ObjectiveTerms:
     jerk_integral: float
     penalty: float | None = None
 
-    def __add__(self, other: "ObjectiveTerms") -> "ObjectiveTerms":
-        pen = None if self.penalty is None and other.penalty is None else \
-            (self.penalty or 0.0) + (other.penalty or 0.0)
-        return ObjectiveTerms(self.waypoint_error + other.waypoint_error,
-                              self.jerk_integral + other.jerk_integral, pen)
+    def __add__(self, other: ObjectiveTerms) -> ObjectiveTerms:
+        pen = None if self.penalty is None and other.penalty is None else (self.penalty or 0.0) + (other.penalty or 0.0)
+        return ObjectiveTerms(self.waypoint_error + other.waypoint_error, self.jerk_integral + other.jerk_integral, pen)
 
 
 @dataclass(frozen=True)
@@ -106,7 +105,7 @@ class PlanDiagnostics:
     note: str | None = None
 
     @staticmethod
-    def combine(parts: Sequence["PlanDiagnostics"]) -> "PlanDiagnostics":
+    def combine(parts: Sequence[PlanDiagnostics]) -> PlanDiagnostics:
         """One summary of several windows: sums, all-converged, all-in-domain; the method is the
         common one (or ``mixed``)."""
         if not parts:
@@ -144,16 +143,16 @@ class PlanSegment:
     waypoints: object | None = None
     diagnostics: PlanDiagnostics | None = None
 
-    def shifted(self, dt: float) -> "PlanSegment":
+    def shifted(self, dt: float) -> PlanSegment:
         """The same segment dt seconds later."""
         from planner.polynomials import PiecewisePoly, Waypoints
 
-        poly = PiecewisePoly(breaks=np.asarray(self.poly.breaks) + dt,
-                             coefficients=np.asarray(self.poly.coefficients))
+        poly = PiecewisePoly(breaks=np.asarray(self.poly.breaks) + dt, coefficients=np.asarray(self.poly.coefficients))
         wps = None
         if self.waypoints is not None:
-            wps = Waypoints(t=np.asarray(self.waypoints.t) + dt, p=np.asarray(self.waypoints.p),
-                            yaw=np.asarray(self.waypoints.yaw))
+            wps = Waypoints(
+                t=np.asarray(self.waypoints.t) + dt, p=np.asarray(self.waypoints.p), yaw=np.asarray(self.waypoints.yaw)
+            )
         return dataclasses.replace(self, t0=self.t0 + dt, t1=self.t1 + dt, poly=poly, waypoints=wps)
 
 
@@ -166,7 +165,7 @@ def _derivative_table(breaks: np.ndarray, coef: np.ndarray, k_max: int) -> np.nd
     out = np.zeros((n_seg, 14, k_max))
     for i, (d, j) in enumerate(_ROWS):
         for m in range(K - d):
-            out[:, i, m] = coef[j, :, m + d] * (math.perm(m + d, d)) / h ** d
+            out[:, i, m] = coef[j, :, m + d] * (math.perm(m + d, d)) / h**d
     return out
 
 
@@ -192,7 +191,7 @@ class Plan:
     _hold_end: np.ndarray = dataclasses.field(default=None, repr=False)
 
     @staticmethod
-    def from_segments(segments: Sequence[PlanSegment], diagnostics: PlanDiagnostics) -> "Plan":
+    def from_segments(segments: Sequence[PlanSegment], diagnostics: PlanDiagnostics) -> Plan:
         """Check the segments are contiguous (t1 of one = t0 of the next, breaks matching) and
         build the host evaluation table."""
         segs = tuple(segments)
@@ -209,18 +208,23 @@ class Plan:
             br = np.asarray(s.poly.breaks, dtype=float)
             cf = np.asarray(s.poly.coefficients, dtype=float)
             if cf.ndim != 3 or cf.shape[0] != 4 or cf.shape[1] != br.shape[0] - 1:
-                raise PlanError(f"segment {s.name}: coefficients of shape {cf.shape} do not match "
-                                f"{br.shape[0] - 1} pieces in x, y, z, yaw")
+                raise PlanError(
+                    f"segment {s.name}: coefficients of shape {cf.shape} do not match "
+                    f"{br.shape[0] - 1} pieces in x, y, z, yaw"
+                )
             if not (np.all(np.isfinite(br)) and np.all(np.isfinite(cf))):
                 raise PlanError(f"segment {s.name}: non-finite breaks or coefficients")
             if np.any(np.diff(br) <= 0):
                 raise PlanError(f"segment {s.name}: breaks must increase")
             if abs(br[0] - s.t0) > 1e-9 or abs(br[-1] - s.t1) > 1e-9:
-                raise PlanError(f"segment {s.name}: breaks [{br[0]:g}, {br[-1]:g}] differ from "
-                                f"[t0, t1] = [{s.t0:g}, {s.t1:g}]")
+                raise PlanError(
+                    f"segment {s.name}: breaks [{br[0]:g}, {br[-1]:g}] differ from [t0, t1] = [{s.t0:g}, {s.t1:g}]"
+                )
             if i and abs(s.t0 - segs[i - 1].t1) > 1e-9:
-                raise PlanError(f"segment {s.name} starts at {s.t0:g} s but {segs[i - 1].name} "
-                                f"ends at {segs[i - 1].t1:g} s: segments must be contiguous")
+                raise PlanError(
+                    f"segment {s.name} starts at {s.t0:g} s but {segs[i - 1].name} "
+                    f"ends at {segs[i - 1].t1:g} s: segments must be contiguous"
+                )
             knots.extend(br[:-1].tolist())
             tables.append(_derivative_table(br, cf, k_max))
         knots.append(float(segs[-1].t1))
@@ -233,9 +237,18 @@ class Plan:
         for hv in (hold_start, hold_end):
             hv[3:12] = 0.0
             hv[13] = 0.0
-        return Plan(segments=segs, t_start=float(segs[0].t0), t_end=float(segs[-1].t1),
-                    diagnostics=diagnostics, _knots=tuple(knots), _knots_np=knots_np, _h=h,
-                    _table=table, _hold_start=hold_start, _hold_end=hold_end)
+        return Plan(
+            segments=segs,
+            t_start=float(segs[0].t0),
+            t_end=float(segs[-1].t1),
+            diagnostics=diagnostics,
+            _knots=tuple(knots),
+            _knots_np=knots_np,
+            _h=h,
+            _table=table,
+            _hold_start=hold_start,
+            _hold_end=hold_end,
+        )
 
     # ---- evaluation (numpy only) ----------------------------------------------------------
     @property
@@ -303,7 +316,7 @@ class Plan:
     def mission_segments(self) -> tuple[PlanSegment, ...]:
         return tuple(s for s in self.segments if s.name.startswith("mission["))
 
-    def shifted(self, dt: float) -> "Plan":
+    def shifted(self, dt: float) -> Plan:
         """The same plan dt seconds later."""
         return Plan.from_segments([s.shifted(dt) for s in self.segments], self.diagnostics)
 
@@ -330,14 +343,12 @@ def window_list(windows) -> list:
     try:
         items = list(windows)
     except TypeError:
-        raise PlanError(f"windows: expected Waypoints or a sequence of them, got "
-                        f"{type(windows).__name__}") from None
+        raise PlanError(f"windows: expected Waypoints or a sequence of them, got {type(windows).__name__}") from None
     out = []
     for k, w in enumerate(items):
         if not isinstance(w, Waypoints) or np.asarray(w.t).ndim != 1:
             raise PlanError(f"windows[{k}]: expected a single-window Waypoints")
-        out.append(Waypoints(t=np.asarray(w.t, float), p=np.asarray(w.p, float),
-                             yaw=np.asarray(w.yaw, float)))
+        out.append(Waypoints(t=np.asarray(w.t, float), p=np.asarray(w.p, float), yaw=np.asarray(w.yaw, float)))
     if not out:
         raise PlanError("windows: need at least one window")
     return out
@@ -347,24 +358,24 @@ def _check_windows_contiguous(ws: list) -> None:
     for k in range(1, len(ws)):
         a, b = ws[k - 1], ws[k]
         if abs(float(a.t[-1]) - float(b.t[0])) > 1e-9:
-            raise PlanError(f"window {k} starts at {float(b.t[0]):g} s but window {k - 1} ends at "
-                            f"{float(a.t[-1]):g} s")
-        gap = np.abs(np.append(np.asarray(a.p)[-1] - np.asarray(b.p)[0],
-                               float(a.yaw[-1]) - float(b.yaw[0])))
+            raise PlanError(f"window {k} starts at {float(b.t[0]):g} s but window {k - 1} ends at {float(a.t[-1]):g} s")
+        gap = np.abs(np.append(np.asarray(a.p)[-1] - np.asarray(b.p)[0], float(a.yaw[-1]) - float(b.yaw[0])))
         if np.max(gap) > 1e-9:
-            raise PlanError(f"window {k} starts at {np.asarray(b.p)[0].tolist()} but window "
-                            f"{k - 1} ends at {np.asarray(a.p)[-1].tolist()}: windows must meet")
+            raise PlanError(
+                f"window {k} starts at {np.asarray(b.p)[0].tolist()} but window "
+                f"{k - 1} ends at {np.asarray(a.p)[-1].tolist()}: windows must meet"
+            )
 
 
 def _objective(poly_np, w) -> ObjectiveTerms:
     """Waypoint error and jerk integral of one window's polynomial (host numpy, float64)."""
     plan = Plan.from_segments(
         [PlanSegment("w", float(poly_np.breaks[0]), float(poly_np.breaks[-1]), poly_np, "tmp")],
-        PlanDiagnostics("tmp", 0, ObjectiveTerms(0.0, 0.0), 0.0, True))
+        PlanDiagnostics("tmp", 0, ObjectiveTerms(0.0, 0.0), 0.0, True),
+    )
     r = plan.evaluate(np.asarray(w.t))
     # the polynomial's own value at each waypoint: the last waypoint is the end of the last piece
-    err = float(np.sum((r[:, :3] - np.asarray(w.p)) ** 2) +
-                np.sum(wrap_angle(r[:, 12] - np.asarray(w.yaw)) ** 2))
+    err = float(np.sum((r[:, :3] - np.asarray(w.p)) ** 2) + np.sum(wrap_angle(r[:, 12] - np.asarray(w.yaw)) ** 2))
     # integral of |jerk|^2 over x, y, z: jerk of a quintic piece in u is quadratic, integrate
     # exactly with 4-point Gauss-Legendre per piece (exact to degree 7)
     br, cf = np.asarray(poly_np.breaks), np.asarray(poly_np.coefficients)
@@ -376,15 +387,16 @@ def _objective(poly_np, w) -> ObjectiveTerms:
         u = 0.5 * (gx + 1.0)
         pw = u[:, None] ** np.arange(tab.shape[-1])[None, :]
         jerk = pw @ tab[s, 9:12].T  # (4, 3)
-        total += 0.5 * h * float(np.sum(gw[:, None] * jerk ** 2))
+        total += 0.5 * h * float(np.sum(gw[:, None] * jerk**2))
     return ObjectiveTerms(waypoint_error=err, jerk_integral=float(total))
 
 
 def _host_poly(poly):
     from planner.polynomials import PiecewisePoly
 
-    return PiecewisePoly(breaks=np.asarray(poly.breaks, dtype=np.float64),
-                         coefficients=np.asarray(poly.coefficients, dtype=np.float64))
+    return PiecewisePoly(
+        breaks=np.asarray(poly.breaks, dtype=np.float64), coefficients=np.asarray(poly.coefficients, dtype=np.float64)
+    )
 
 
 _JITTED: dict = {}
@@ -412,10 +424,20 @@ def _plan_windows(windows, method: str, fn) -> Plan:
         with jax.enable_x64(True):  # planning happens once, before flight: do it in float64
             poly = _host_poly(fn(w))
         solve = time.perf_counter() - t0
-        diag = PlanDiagnostics(method=method, iterations=0, objective=_objective(poly, w),
-                               solve_time_s=solve, converged=True)
-        segs.append(PlanSegment(name=f"mission[{k}]", t0=float(w.t[0]), t1=float(w.t[-1]),
-                                poly=poly, method=method, waypoints=w, diagnostics=diag))
+        diag = PlanDiagnostics(
+            method=method, iterations=0, objective=_objective(poly, w), solve_time_s=solve, converged=True
+        )
+        segs.append(
+            PlanSegment(
+                name=f"mission[{k}]",
+                t0=float(w.t[0]),
+                t1=float(w.t[-1]),
+                poly=poly,
+                method=method,
+                waypoints=w,
+                diagnostics=diag,
+            )
+        )
     return Plan.from_segments(segs, PlanDiagnostics.combine([s.diagnostics for s in segs]))
 
 
@@ -448,10 +470,21 @@ _PEAK_J = 60.0
 _SIGMA = np.array([0.0, 0.0, 0.0, 10.0, -15.0, 6.0])
 
 
-def rest_to_rest_duration(p0, p1, yaw0: float, yaw1: float, *, max_speed_xy: float,
-                          max_speed_up: float, max_speed_down: float, max_accel: float,
-                          max_yaw_rate: float, max_jerk: float = math.inf,
-                          margin: float = 0.5, min_duration: float = 1.0) -> float:
+def rest_to_rest_duration(
+    p0,
+    p1,
+    yaw0: float,
+    yaw1: float,
+    *,
+    max_speed_xy: float,
+    max_speed_up: float,
+    max_speed_down: float,
+    max_accel: float,
+    max_yaw_rate: float,
+    max_jerk: float = math.inf,
+    margin: float = 0.5,
+    min_duration: float = 1.0,
+) -> float:
     """The shortest duration T of a minimum-jerk rest-to-rest move p0 -> p1 (yaw0 -> yaw1) whose
     peak speeds, acceleration and yaw rate stay within ``margin`` times the limits:
     peak speed 15/8 D / T, peak acceleration 10/sqrt(3) D / T^2, peak jerk 60 D / T^3."""
@@ -462,19 +495,31 @@ def rest_to_rest_duration(p0, p1, yaw0: float, yaw1: float, *, max_speed_xy: flo
     dist = float(np.linalg.norm(d))
     dyaw = abs(float(wrap_angle(yaw1 - yaw0)))
     vz = max_speed_up if dz > 0 else max_speed_down
-    cands = [min_duration,
-             _PEAK_V * dxy / (margin * max_speed_xy),
-             _PEAK_V * abs(dz) / (margin * vz),
-             math.sqrt(_PEAK_A * dist / (margin * max_accel)),
-             _PEAK_V * dyaw / (margin * max_yaw_rate)]
+    cands = [
+        min_duration,
+        _PEAK_V * dxy / (margin * max_speed_xy),
+        _PEAK_V * abs(dz) / (margin * vz),
+        math.sqrt(_PEAK_A * dist / (margin * max_accel)),
+        _PEAK_V * dyaw / (margin * max_yaw_rate),
+    ]
     if math.isfinite(max_jerk):
         cands.append((_PEAK_J * dist / (margin * max_jerk)) ** (1.0 / 3.0))
     # round up to the 0.01 s control grid so that segment joins fall on samples
     return math.ceil(max(cands) * 100.0 - 1e-9) / 100.0
 
 
-def rest_to_rest_segment(name: str, t0: float, p0, yaw0: float, p1, yaw1: float, duration: float,
-                         *, hold_before: float = 0.0, hold_after: float = 0.0) -> PlanSegment:
+def rest_to_rest_segment(
+    name: str,
+    t0: float,
+    p0,
+    yaw0: float,
+    p1,
+    yaw1: float,
+    duration: float,
+    *,
+    hold_before: float = 0.0,
+    hold_after: float = 0.0,
+) -> PlanSegment:
     """A segment at rest at (p0, yaw0), optionally holding for ``hold_before`` s, moving along the
     minimum-jerk rest-to-rest profile to (p1, yaw1) in ``duration`` s, then holding
     ``hold_after`` s. Quintic pieces; v = a = j = 0 at both ends of the move. Yaw takes the
@@ -482,8 +527,7 @@ def rest_to_rest_segment(name: str, t0: float, p0, yaw0: float, p1, yaw1: float,
     from planner.polynomials import PiecewisePoly
 
     if not duration > 0 or hold_before < 0 or hold_after < 0:
-        raise PlanError(f"{name}: duration must be > 0 and holds >= 0 (got {duration}, "
-                        f"{hold_before}, {hold_after})")
+        raise PlanError(f"{name}: duration must be > 0 and holds >= 0 (got {duration}, {hold_before}, {hold_after})")
     # The end yaw is kept exactly (the next segment starts there); the start is moved by a whole
     # turn if need be so that the yaw takes the shorter way round (same heading physically).
     end = np.append(np.asarray(p1, float), float(yaw1))
@@ -510,9 +554,17 @@ def rest_to_rest_segment(name: str, t0: float, p0, yaw0: float, p1, yaw1: float,
     return PlanSegment(name=name, t0=breaks[0], t1=breaks[-1], poly=poly, method="rest_to_rest")
 
 
-def with_takeoff_and_landing(mission: Plan, *, start_p, start_yaw: float, takeoff_duration: float,
-                             land_p, land_duration: float, hover_before: float = 0.0,
-                             hover_after: float = 0.0) -> Plan:
+def with_takeoff_and_landing(
+    mission: Plan,
+    *,
+    start_p,
+    start_yaw: float,
+    takeoff_duration: float,
+    land_p,
+    land_duration: float,
+    hover_before: float = 0.0,
+    hover_after: float = 0.0,
+) -> Plan:
     """The whole flight: ``takeoff`` (rest at start_p on the ground -> rest at the first mission
     point, then hover ``hover_before`` s), the mission windows shifted to follow it, and ``land``
     (hover ``hover_after`` s at the last mission point, then rest at land_p on the ground).
@@ -520,11 +572,13 @@ def with_takeoff_and_landing(mission: Plan, *, start_p, start_yaw: float, takeof
     whole plan is continuous in p, v and a wherever the mission windows are."""
     r0 = mission.setpoint(mission.t_start)
     r1 = mission.setpoint(mission.t_end)
-    takeoff = rest_to_rest_segment("takeoff", 0.0, start_p, start_yaw, r0[:3], float(r0[12]),
-                                   takeoff_duration, hold_after=hover_before)
+    takeoff = rest_to_rest_segment(
+        "takeoff", 0.0, start_p, start_yaw, r0[:3], float(r0[12]), takeoff_duration, hold_after=hover_before
+    )
     shift = takeoff.t1 - mission.t_start
     segs = [takeoff] + [s.shifted(shift) for s in mission.segments]
     end = segs[-1].t1
-    land = rest_to_rest_segment("land", end, r1[:3], float(r1[12]), land_p, float(r1[12]),
-                                land_duration, hold_before=hover_after)
+    land = rest_to_rest_segment(
+        "land", end, r1[:3], float(r1[12]), land_p, float(r1[12]), land_duration, hold_before=hover_after
+    )
     return Plan.from_segments(segs + [land], mission.diagnostics)

@@ -7,6 +7,7 @@ dataset, the training, the mission planner and sim_link's onboard controller all
 here, so a checkpoint learned for a (policy, vehicle, dt) is queried with the same controller the
 vehicle flies. Importing this module is cheap; the controllers (JAX) are imported on first use.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -25,8 +26,9 @@ class PolicyNameError(ValueError):
     """A policy name that is not one of QUADROTOR_POLICIES."""
 
 
-def make_policy(name: str, params: QuadParams, *, px4: PX4CascadeParams | None = None,
-                dt: float = 0.01) -> TrackingPolicy:
+def make_policy(
+    name: str, params: QuadParams, *, px4: PX4CascadeParams | None = None, dt: float = 0.01
+) -> TrackingPolicy:
     """The tracking policy pi called ``name`` for the vehicle ``params``, run every ``dt`` s.
 
     ``px4``: the PX4 cascade's parameters (default: PX4 v1.16's defaults, ``PX4CascadeParams()``);

@@ -23,6 +23,7 @@ Time outside [t_0, t_S] is clamped: the value is that of the nearest end and eve
 zero (the vehicle holds the end point). Inside, a time exactly on an interior knot belongs to the
 later segment (right-continuous), which matters only for ``piecewise_linear``'s velocity steps.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -99,7 +100,8 @@ def validate_waypoints(w: Waypoints) -> None:
         i = int(np.argwhere(dt <= 0)[0][-1])
         raise ValueError(
             f"Waypoint times must be strictly increasing: t[{i}]={t.reshape(-1, t.shape[-1])[0, i]:g} "
-            f"is not before t[{i + 1}]={t.reshape(-1, t.shape[-1])[0, i + 1]:g}")
+            f"is not before t[{i + 1}]={t.reshape(-1, t.shape[-1])[0, i + 1]:g}"
+        )
 
 
 @jax.tree_util.register_dataclass
@@ -143,6 +145,7 @@ class PiecewisePoly:
 # Polynomial basis on the normalised segment
 # --------------------------------------------------------------------------------------------
 
+
 def _powers(s, n):
     """[1, s, s^2, ..., s^(n-1)] along a new last axis; built by products so that 0^0 = 1 and
     gradients stay finite at s = 0."""
@@ -166,8 +169,7 @@ def _basis(s, h, d: int, n_coef: int):
         return jnp.zeros(jnp.broadcast_shapes(s.shape, jnp.shape(h)) + (n_coef,), s.dtype)
     pw = _powers(s, n_coef)
     # shift the powers: entry k gets s^(k-d)
-    shifted = jnp.concatenate([jnp.zeros(s.shape + (d,), pw.dtype), pw[..., : n_coef - d]], axis=-1) \
-        if d > 0 else pw
+    shifted = jnp.concatenate([jnp.zeros(s.shape + (d,), pw.dtype), pw[..., : n_coef - d]], axis=-1) if d > 0 else pw
     return shifted * jnp.asarray(_falling(n_coef, d), pw.dtype) / jnp.asarray(h)[..., None] ** d
 
 
@@ -219,6 +221,7 @@ def evaluate(poly: PiecewisePoly, t) -> jax.Array:
 # --------------------------------------------------------------------------------------------
 # Linear maps: coefficients -> sampled reference, constraints on the coefficients
 # --------------------------------------------------------------------------------------------
+
 
 @functools.partial(jax.jit, static_argnames=("N", "order"))
 def derivative_sampling_matrices(breaks, dt: float, N: int, order: int = MIN_JERK_ORDER):
@@ -277,7 +280,8 @@ def _check_constraint_args(n_seg: int, continuity: int, rest_ends: bool, order: 
     if m > n_seg * (order + 1):
         raise ValueError(
             f"{m} constraints exceed the {n_seg * (order + 1)} coefficients of {n_seg} segments of "
-            f"order {order}: lower the continuity")
+            f"order {order}: lower the continuity"
+        )
     return m
 
 
@@ -305,19 +309,19 @@ def _constraint_rows(breaks, continuity: int, rest_ends: bool, order: int):
     r = 0
     for i in range(n_seg):
         for end in (0, 1):
-            const[r, i * n_coef:(i + 1) * n_coef] = _s_basis(float(end), 0, n_coef)
+            const[r, i * n_coef : (i + 1) * n_coef] = _s_basis(float(end), 0, n_coef)
             E[r, i + end] = 1.0
             r += 1
     if rest_ends:
         for d in (1, 2):
             const[r, :n_coef] = _s_basis(0.0, d, n_coef)
-            const[r + 1, n - n_coef:] = _s_basis(1.0, d, n_coef)
+            const[r + 1, n - n_coef :] = _s_basis(1.0, d, n_coef)
             r += 2
     knot, power = [], []
     for i in range(1, n_seg):
         for d in range(1, continuity + 1):
-            left[r, (i - 1) * n_coef:i * n_coef] = _s_basis(1.0, d, n_coef)
-            right[r, i * n_coef:(i + 1) * n_coef] = -_s_basis(0.0, d, n_coef)
+            left[r, (i - 1) * n_coef : i * n_coef] = _s_basis(1.0, d, n_coef)
+            right[r, i * n_coef : (i + 1) * n_coef] = -_s_basis(0.0, d, n_coef)
             knot.append(i)
             power.append(d)
             r += 1
@@ -340,8 +344,7 @@ def _waypoint_values(w: Waypoints) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("continuity", "rest_ends", "order"))
-def constraint_matrix(waypoints: Waypoints, continuity: int = 2, rest_ends: bool = True,
-                      order: int = MIN_JERK_ORDER):
+def constraint_matrix(waypoints: Waypoints, continuity: int = 2, rest_ends: bool = True, order: int = MIN_JERK_ORDER):
     """Affine constraints A c_j = b_j on the coefficients of each dimension j.
 
     Returns A (m, S*K), shared by the four dimensions, and b (4, m), so that
@@ -382,7 +385,7 @@ def jerk_cost_matrix(breaks, order: int = MIN_JERK_ORDER) -> jax.Array:
     h = jnp.diff(breaks)
     n_seg = h.shape[0]
     pattern = jnp.asarray(np.kron(np.eye(n_seg), q), breaks.dtype)
-    return pattern * jnp.repeat(h ** -5.0, n_coef)[:, None]
+    return pattern * jnp.repeat(h**-5.0, n_coef)[:, None]
 
 
 @functools.partial(jax.jit, static_argnames=("dims",))
@@ -394,8 +397,7 @@ def jerk_cost(poly: PiecewisePoly, dims=(0, 1, 2, 3)) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("continuity", "rest_ends", "order"))
-def min_jerk_operator(t, continuity: int = 2, rest_ends: bool = True,
-                      order: int = MIN_JERK_ORDER) -> jax.Array:
+def min_jerk_operator(t, continuity: int = 2, rest_ends: bool = True, order: int = MIN_JERK_ORDER) -> jax.Array:
     """G (S*K, W+1): the minimum-jerk coefficients of one dimension are G @ waypoint_values.
 
     Solves the KKT system of  min c^T Q c  s.t.  A c = b:  [[Q, A^T], [A, 0]] [c; lambda] = [0; b]
@@ -436,8 +438,9 @@ def min_jerk(waypoints: Waypoints) -> PiecewisePoly:
 
 
 @functools.partial(jax.jit, static_argnames=("continuity", "rest_ends", "order"))
-def affine_parametrisation(waypoints: Waypoints, continuity: int = 2, rest_ends: bool = True,
-                           order: int = MIN_JERK_ORDER):
+def affine_parametrisation(
+    waypoints: Waypoints, continuity: int = 2, rest_ends: bool = True, order: int = MIN_JERK_ORDER
+):
     """(c_p, Z): every coefficient set satisfying ``constraint_matrix(...)`` exactly is
     ``coefficients[j].reshape(-1) = c_p[j].reshape(-1) + Z @ xi[j]`` for some xi (4, n - m).
 
@@ -469,6 +472,7 @@ def piecewise_linear(waypoints: Waypoints, order: int = MIN_JERK_ORDER) -> Piece
 
 class ReferenceWindow(NamedTuple):
     """A sampled reference r_{0:N} (N+1, 14) and its sample times (N+1,)."""
+
     t: jax.Array
     r: jax.Array
 

@@ -17,6 +17,7 @@ protocols say the same thing to a reader and a type checker. The way optax state
 ``GradientTransformation`` (a pair ``init``, ``update``) is the model: a policy is a pair
 ``init``, ``act``. Nothing here imports JAX.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -77,6 +78,13 @@ class Solver(Protocol):
     for projected gradient descent; the planners keep their equality constraints in the
     parametrisation c = c_p + Z xi, so they call it unconstrained."""
 
-    def __call__(self, fun: Callable[[PyTree], Array], x0: PyTree, config: SolverConfig = ..., *,
-                 bounds: tuple[PyTree, PyTree] | None = None, projection: Callable | None = None,
-                 hyperparams_proj: Any = None) -> SolverResult: ...
+    def __call__(
+        self,
+        fun: Callable[[PyTree], Array],
+        x0: PyTree,
+        config: SolverConfig = ...,
+        *,
+        bounds: tuple[PyTree, PyTree] | None = None,
+        projection: Callable | None = None,
+        hyperparams_proj: Any = None,
+    ) -> SolverResult: ...

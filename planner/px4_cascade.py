@@ -39,6 +39,7 @@ a batch in the trailing axes (x.p (3, B), r (14, B)).
 cstate (``PX4CascadeState``): the velocity integrator, the filtered velocity derivative, and the
 previous velocity.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,7 +50,7 @@ import jax.numpy as jnp
 
 from planner import geometry as geo
 from planner import reference as ref
-from planner.params import PX4CascadeParams, QuadParams, PX4_SIH
+from planner.params import PX4_SIH, PX4CascadeParams, QuadParams
 from planner.quadrotor import QuadState
 
 _EPS = 1e-12
@@ -66,12 +67,12 @@ class PX4CascadeState(NamedTuple):
 class PX4CascadeTerms(NamedTuple):
     """Intermediate quantities (for tests and diagnostics)."""
 
-    vel_sp: jnp.ndarray   # (3,) velocity setpoint after limits, m/s
-    acc_sp: jnp.ndarray   # (3,) acceleration setpoint, m/s^2
-    thr_sp: jnp.ndarray   # (3,) normalised thrust vector after limits (ENU, up positive)
-    R_sp: jnp.ndarray     # (3, 3) attitude setpoint
+    vel_sp: jnp.ndarray  # (3,) velocity setpoint after limits, m/s
+    acc_sp: jnp.ndarray  # (3,) acceleration setpoint, m/s^2
+    thr_sp: jnp.ndarray  # (3,) normalised thrust vector after limits (ENU, up positive)
+    R_sp: jnp.ndarray  # (3, 3) attitude setpoint
     rate_sp: jnp.ndarray  # (3,) body-rate command, rad/s
-    c: jnp.ndarray        # () mass-normalised thrust command, m/s^2
+    c: jnp.ndarray  # () mass-normalised thrust command, m/s^2
 
 
 def _safe_sqrt(x):
@@ -146,8 +147,7 @@ def attitude_p(px4: PX4CascadeParams, R, R_sp, yaw_rate_sp):
     eq = 2.0 * qe[1:]
     k_yaw = px4.MC_YAW_P / yaw_w if yaw_w > 1e-4 else px4.MC_YAW_P
     rate_sp = geo.scale(eq, (px4.MC_ROLL_P, px4.MC_PITCH_P, k_yaw)) + R[2, :] * yaw_rate_sp  # R^T e3
-    lim = (math.radians(px4.MC_ROLLRATE_MAX), math.radians(px4.MC_PITCHRATE_MAX),
-           math.radians(px4.MC_YAWRATE_MAX))
+    lim = (math.radians(px4.MC_ROLLRATE_MAX), math.radians(px4.MC_PITCHRATE_MAX), math.radians(px4.MC_YAWRATE_MAX))
     return geo.clip(rate_sp, tuple(-x for x in lim), lim)
 
 
@@ -163,8 +163,9 @@ def attitude_p_reference(px4: PX4CascadeParams, R, R_sp, yaw_rate_sp):
     w0 = jnp.clip(q_mix[0], -1.0, 1.0)
     w3 = jnp.clip(q_mix[3], -1.0, 1.0)
     yaw_w = min(max(px4.MC_YAW_WEIGHT, 0.0), 1.0)
-    qd = geo.quat_mul(qd_red, jnp.stack([jnp.cos(yaw_w * jnp.arccos(w0)), 0.0 * w0, 0.0 * w0,
-                                         jnp.sin(yaw_w * jnp.arcsin(w3))]))
+    qd = geo.quat_mul(
+        qd_red, jnp.stack([jnp.cos(yaw_w * jnp.arccos(w0)), 0.0 * w0, 0.0 * w0, jnp.sin(yaw_w * jnp.arcsin(w3))])
+    )
     qe = geo.quat_mul(geo.quat_conj(q), qd)
     qe = jnp.where(qe[0] < 0, -qe, qe)
     eq = 2.0 * qe[1:]
@@ -174,8 +175,7 @@ def attitude_p_reference(px4: PX4CascadeParams, R, R_sp, yaw_rate_sp):
     return jnp.clip(rate_sp, -lim, lim)
 
 
-def cascade_step(px4: PX4CascadeParams, gravity: float, dt: float, cs: PX4CascadeState,
-                 x: QuadState, r):
+def cascade_step(px4: PX4CascadeParams, gravity: float, dt: float, cs: PX4CascadeState, x: QuadState, r):
     """One controller step: (PX4CascadeTerms, new cstate). gravity = |g| (PX4's CONSTANTS_ONE_G)."""
     g = gravity
     p = x.p
@@ -188,7 +188,9 @@ def cascade_step(px4: PX4CascadeParams, gravity: float, dt: float, cs: PX4Cascad
     vel_dot = alpha * (x.v - cs.v_prev) / dt + (1.0 - alpha) * cs.vel_dot
 
     # 1. Position P + velocity feed-forward, velocity limits.
-    vel_sp_pos = geo.scale(r[ref.POS] - p, (px4.MPC_XY_P, px4.MPC_XY_P, px4.MPC_Z_P))  # r is component-first: r[POS] is p_ref (3, *batch)
+    vel_sp_pos = geo.scale(
+        r[ref.POS] - p, (px4.MPC_XY_P, px4.MPC_XY_P, px4.MPC_Z_P)
+    )  # r is component-first: r[POS] is p_ref (3, *batch)
     v_ff = r[ref.VEL]
     vxy = constrain_xy(vel_sp_pos[:2], v_ff[:2], px4.MPC_XY_VEL_MAX)
     vz = jnp.clip(v_ff[2] + vel_sp_pos[2], -px4.MPC_Z_VEL_MAX_DN, px4.MPC_Z_VEL_MAX_UP)
@@ -217,8 +219,8 @@ def cascade_step(px4: PX4CascadeParams, gravity: float, dt: float, cs: PX4Cascad
     thr_xy = thr_sp[:2]
     xy_norm = geo.norm(thr_xy)
     allocated_xy = jnp.minimum(xy_norm, px4.MPC_THR_XY_MARG)
-    thr_z = jnp.minimum(thr_sp[2], _safe_sqrt(thr_max ** 2 - allocated_xy ** 2))
-    max_xy = _safe_sqrt(thr_max ** 2 - thr_z ** 2)
+    thr_z = jnp.minimum(thr_sp[2], _safe_sqrt(thr_max**2 - allocated_xy**2))
+    max_xy = _safe_sqrt(thr_max**2 - thr_z**2)
     thr_xy = jnp.where(xy_norm > max_xy, thr_xy / xy_norm * max_xy, thr_xy)
     thr_sp = jnp.concatenate([thr_xy, thr_z[None]], axis=0)
 
@@ -235,8 +237,7 @@ def cascade_step(px4: PX4CascadeParams, gravity: float, dt: float, cs: PX4Cascad
     rate_sp = attitude_p(px4, x.R, R_sp, r[ref.YAW_RATE])
     c = g * thr_mag / hover
 
-    terms = PX4CascadeTerms(vel_sp=vel_sp, acc_sp=acc_sp, thr_sp=thr_sp, R_sp=R_sp,
-                            rate_sp=rate_sp, c=c)
+    terms = PX4CascadeTerms(vel_sp=vel_sp, acc_sp=acc_sp, thr_sp=thr_sp, R_sp=R_sp, rate_sp=rate_sp, c=c)
     return terms, PX4CascadeState(vel_int=vel_int, vel_dot=vel_dot, v_prev=x.v)
 
 

@@ -23,6 +23,7 @@ Gram-Schmidt step on its columns (planner.geometry.orthonormalize): RK4 leaves R
 O(h^5), which that step removes to rounding, and it is smooth (differentiable).
 Saturation acts on the command, so the lagged actual values stay inside the limits too.
 """
+
 from __future__ import annotations
 
 import math
@@ -56,8 +57,13 @@ def hover_state(params: QuadParams, p=(0.0, 0.0, 0.0), yaw=0.0, dtype=jnp.float3
     p = jnp.asarray(p, dtype)
     if p.shape != (3,):
         raise ValueError(f"p must have shape (3,), got {p.shape}")
-    return QuadState(p=p, v=jnp.zeros(3, dtype), R=geo.rot_z(jnp.asarray(yaw, dtype)),
-                     c=jnp.asarray(params.gravity, dtype), w=jnp.zeros(3, dtype))
+    return QuadState(
+        p=p,
+        v=jnp.zeros(3, dtype),
+        R=geo.rot_z(jnp.asarray(yaw, dtype)),
+        c=jnp.asarray(params.gravity, dtype),
+        w=jnp.zeros(3, dtype),
+    )
 
 
 def saturate(params: QuadParams, u):

@@ -9,6 +9,7 @@ rate. A window r_{0:N} has shape (N+1, 14). These slices are the one place the l
 component-first instead, ``r[POS]``, so that the same code runs on a batch held in trailing axes
 (r_t of shape (14, B), see planner.rollout); for a single row (14,) both are the same.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp

@@ -32,12 +32,13 @@ segment's diagnostics carry the line). The learned penalty proposes; the model i
 from decides. Without the check (``groundstation evaluate``, SE(3), 4 windows, every window
 inside the penalty's domain) the learned replanned mission's true g was 1.25x minimum jerk's.
 """
+
 from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
 import threading
-from typing import TYPE_CHECKING, Optional
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -58,8 +59,7 @@ class WindowPlanError(ValueError):
 
 
 def _host_window(w) -> poly.Waypoints:
-    return poly.Waypoints(t=np.asarray(w.t, float), p=np.asarray(w.p, float),
-                          yaw=np.asarray(w.yaw, float))
+    return poly.Waypoints(t=np.asarray(w.t, float), p=np.asarray(w.p, float), yaw=np.asarray(w.yaw, float))
 
 
 def split_windows(waypoints: poly.Waypoints, window_steps: int = 300, dt: float = da.DT) -> list:
@@ -70,15 +70,14 @@ def split_windows(waypoints: poly.Waypoints, window_steps: int = 300, dt: float 
     T = window_steps * dt
     n_win = int(round((t[-1] - t[0]) / T))
     if n_win < 1 or abs(t[0] + n_win * T - t[-1]) > 1e-6:
-        raise WindowPlanError(f"the mission lasts {t[-1] - t[0]:g} s, not a whole number of "
-                              f"{T:g} s windows")
+        raise WindowPlanError(f"the mission lasts {t[-1] - t[0]:g} s, not a whole number of {T:g} s windows")
     out = []
     for k in range(n_win):
         a, b = t[0] + k * T, t[0] + (k + 1) * T
         ia, ib = np.argmin(np.abs(t - a)), np.argmin(np.abs(t - b))
         if abs(t[ia] - a) > 1e-6 or abs(t[ib] - b) > 1e-6:
             raise WindowPlanError(f"window {k} boundary at {a:g} s or {b:g} s is not a waypoint time")
-        out.append(poly.Waypoints(t=t[ia:ib + 1], p=w.p[ia:ib + 1], yaw=w.yaw[ia:ib + 1]))
+        out.append(poly.Waypoints(t=t[ia : ib + 1], p=w.p[ia : ib + 1], yaw=w.yaw[ia : ib + 1]))
     return out
 
 
@@ -100,8 +99,7 @@ def anchor_boundaries(windows: list, config: da.DynamicsAwareConfig) -> list:
     held = np.ones(t.shape[0], bool)
     coef = []
     for j in range(4):
-        A, b = da.constraint_system(t, vals[:, j], held, da.REST, da.REST, config.continuity,
-                                    config.order, j)
+        A, b = da.constraint_system(t, vals[:, j], held, da.REST, da.REST, config.continuity, config.order, j)
         coef.append(da._min_jerk_coeffs(Q, A, b).reshape(-1, K))
     coef = np.stack(coef)  # (4, S, K)
     out, seg = [], 0
@@ -142,7 +140,7 @@ class WindowRequest:
     k: int
     waypoints: poly.Waypoints
     start: da.Boundary
-    end: Optional[da.Boundary]
+    end: da.Boundary | None
 
 
 class Replanner:
@@ -155,22 +153,36 @@ class Replanner:
     learned penalty when system and policy are given.
     """
 
-    def __init__(self, windows, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
-                 penalty=None, system: Optional[System] = None, policy: Optional[TrackingPolicy] = None,
-                 end: str = "anchored", window_steps: int = 300, executor: Optional[cf.Executor] = None,
-                 screen: Optional[bool] = None):
+    def __init__(
+        self,
+        windows,
+        config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(),
+        *,
+        penalty=None,
+        system: System | None = None,
+        policy: TrackingPolicy | None = None,
+        end: str = "anchored",
+        window_steps: int = 300,
+        executor: cf.Executor | None = None,
+        screen: bool | None = None,
+    ):
         if end not in END_MODES:
             raise WindowPlanError(f"end must be one of {', '.join(END_MODES)}, got {end!r}")
-        if isinstance(windows, poly.Waypoints) and np.asarray(windows.t).ndim == 1 and \
-                np.asarray(windows.t)[-1] - np.asarray(windows.t)[0] > window_steps * config.dt + 1e-6:
+        if (
+            isinstance(windows, poly.Waypoints)
+            and np.asarray(windows.t).ndim == 1
+            and np.asarray(windows.t)[-1] - np.asarray(windows.t)[0] > window_steps * config.dt + 1e-6
+        ):
             ws = split_windows(windows, window_steps, config.dt)
         else:
             from planner.plan import window_list
+
             ws = [_host_window(w) for w in window_list(windows)]
         for k in range(1, len(ws)):
             if abs(ws[k].t[0] - ws[k - 1].t[-1]) > 1e-9:
-                raise WindowPlanError(f"window {k} starts at {ws[k].t[0]:g} s, window {k - 1} ends at "
-                                      f"{ws[k - 1].t[-1]:g} s")
+                raise WindowPlanError(
+                    f"window {k} starts at {ws[k].t[0]:g} s, window {k - 1} ends at {ws[k - 1].t[-1]:g} s"
+                )
         self.windows = ws
         self.config = config
         self.penalty, self.system, self.policy = penalty, system, policy
@@ -181,8 +193,7 @@ class Replanner:
             raise WindowPlanError("the model check of learned windows needs the system and policy")
         self.screen = bool(screen)
         self.end_mode = end
-        self._anchors = anchor_boundaries(ws, config) if end == "anchored" else \
-            [None] * (len(ws) - 1) + [da.REST]
+        self._anchors = anchor_boundaries(ws, config) if end == "anchored" else [None] * (len(ws) - 1) + [da.REST]
         self._own_executor = executor is None
         self._executor = executor or cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan")
         self._futures: dict[int, cf.Future] = {}
@@ -195,7 +206,7 @@ class Replanner:
     def n_windows(self) -> int:
         return len(self.windows)
 
-    def _request(self, k: int, previous: Optional[da.Solution]) -> WindowRequest:
+    def _request(self, k: int, previous: da.Solution | None) -> WindowRequest:
         w = self.windows[k]
         if previous is None:
             start = da.REST
@@ -211,15 +222,13 @@ class Replanner:
         flown_idx = None
         if self.config.objective == "flown_path" and self.config.penalty == "learned" and self.penalty is not None:
             flown_idx = da.learned_flown_indices(self.penalty)
-        return da.build_window(req.waypoints, self.config, start=req.start, end=req.end,
-                               flown_idx=flown_idx)
+        return da.build_window(req.waypoints, self.config, start=req.start, end=req.end, flown_idx=flown_idx)
 
     def _solve(self, k: int, x0) -> da.Solution:
         prev = self._futures[k - 1].result() if k > 0 else None
         req = self._request(k, prev)
         window = self._build(req)
-        sol = da.solve_window(window, x0, self.config, penalty=self.penalty, system=self.system,
-                              policy=self.policy)
+        sol = da.solve_window(window, x0, self.config, penalty=self.penalty, system=self.system, policy=self.policy)
         if self.screen:
             sol = self._screened(sol, window, x0)
         with self._lock:
@@ -230,8 +239,7 @@ class Replanner:
         """The learned solution, or minimum jerk under the same boundary conditions if the model
         finds the learned one worse (objective or limit excess); either way with its Screen."""
         mj = da.min_jerk_solution(window, self.config.order)
-        value = lambda ref: da.model_objective(self.config, window, x0, ref, system=self.system,
-                                               policy=self.policy)
+        value = lambda ref: da.model_objective(self.config, window, x0, ref, system=self.system, policy=self.policy)
         j_l, j_m = value(sol.ref), value(mj.ref)
         # the limits themselves (margin 1), not the 95 % the objective aims at: a learned window
         # inside the vehicle's limits is never turned down for grazing the aim
@@ -240,8 +248,13 @@ class Replanner:
         scr = da.Screen(learned=j_l, min_jerk=j_m, limits_learned=l_l, limits_min_jerk=l_m, accepted=ok)
         if ok:
             return sol._replace(screen=scr)
-        return mj._replace(iterations=sol.iterations, converged=sol.converged, grad_norm=sol.grad_norm,
-                           solve_time_s=sol.solve_time_s, screen=scr)
+        return mj._replace(
+            iterations=sol.iterations,
+            converged=sol.converged,
+            grad_norm=sol.grad_norm,
+            solve_time_s=sol.solve_time_s,
+            screen=scr,
+        )
 
     # -- the API the mission uses ------------------------------------------------------------
     def warmup(self, x0) -> float:
@@ -249,8 +262,9 @@ class Replanner:
         one program serves them all; planner.compile_cache keeps it across processes). Returns
         the seconds it took; nothing is stored."""
         req = self._request(0, None)
-        sol = da.solve_window(self._build(req), x0, self.config, penalty=self.penalty,
-                              system=self.system, policy=self.policy)
+        sol = da.solve_window(
+            self._build(req), x0, self.config, penalty=self.penalty, system=self.system, policy=self.policy
+        )
         return sol.solve_time_s
 
     def submit(self, k: int, x0_predicted) -> cf.Future:
@@ -268,7 +282,7 @@ class Replanner:
             self._futures[k] = fut
         return fut
 
-    def result(self, k: int, timeout: Optional[float] = None) -> da.Solution:
+    def result(self, k: int, timeout: float | None = None) -> da.Solution:
         """Window k's solution, waiting at most ``timeout`` s (concurrent.futures.TimeoutError)."""
         if k not in self._futures:
             raise WindowPlanError(f"window {k} was not submitted")
@@ -286,8 +300,9 @@ class Replanner:
     def segment(self, k: int):
         """planner.plan.PlanSegment ``mission[k]`` of window k's solution."""
         sol = self.result(k)
-        return da.solution_segment(sol, k, self._requests[k].waypoints, self.config,
-                                   penalty=self.penalty, x0=self._x0[k])
+        return da.solution_segment(
+            sol, k, self._requests[k].waypoints, self.config, penalty=self.penalty, x0=self._x0[k]
+        )
 
     def plan(self):
         """planner.plan.Plan of every window (all must have been submitted)."""
@@ -309,17 +324,25 @@ class Replanner:
         self.close()
 
 
-def plan_mission(windows, x0, config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(), *,
-                 penalty=None, system: Optional[System] = None, policy: Optional[TrackingPolicy] = None,
-                 end: str = "anchored", screen: Optional[bool] = None):
+def plan_mission(
+    windows,
+    x0,
+    config: da.DynamicsAwareConfig = da.DynamicsAwareConfig(),
+    *,
+    penalty=None,
+    system: System | None = None,
+    policy: TrackingPolicy | None = None,
+    end: str = "anchored",
+    screen: bool | None = None,
+):
     """All windows solved in order (offline planning): window k's penalty x0 is the state the
     planner's closed loop (system, policy) reaches at the end of window k-1 from x0. ``screen``:
     the model check of learned windows (Replanner)."""
-    with Replanner(windows, config, penalty=penalty, system=system, policy=policy, end=end,
-                   screen=screen) as rp:
+    with Replanner(windows, config, penalty=penalty, system=system, policy=policy, end=end, screen=screen) as rp:
         if rp.n_windows > 1 and (system is None or policy is None):
-            raise WindowPlanError("planning several windows needs the system and policy to predict "
-                                  "each window's initial state")
+            raise WindowPlanError(
+                "planning several windows needs the system and policy to predict each window's initial state"
+            )
         xk = x0
         for k in range(rp.n_windows):
             rp.submit(k, xk)

@@ -27,6 +27,7 @@ se3 / px4_cascade do), the batch is moved to the trailing axis and the same scan
 structure-of-arrays data, which XLA vectorises far better on CPU; results come back batch-first
 either way. ``chunk`` runs the batch as sequential chunks (lax.map), see ``_batched``.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -35,7 +36,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from planner.cost import CostWeights, input_cost, tracking_cost, tracking_error, RHO_DEFAULT
+from planner.cost import RHO_DEFAULT, CostWeights, input_cost, tracking_cost, tracking_error
 from planner.geometry import dot, wrap_angle
 
 if TYPE_CHECKING:
@@ -136,26 +137,29 @@ def _batched(fn, system, policy, x0s, refs, chunk: int | None):
     x0c = jax.tree_util.tree_map(split, x0s)
     rc = split(refs)
     if soa:
+
         def one(args):
             x0, r = args
             to_last = partial(jnp.moveaxis, source=0, destination=-1)
             out = fn(jax.tree_util.tree_map(to_last, x0), to_last(r))
             return jax.tree_util.tree_map(partial(jnp.moveaxis, source=-1, destination=0), out)
     else:
+
         def one(args):
             return jax.vmap(fn)(*args)
+
     out = jax.lax.map(one, (x0c, rc))
     return jax.tree_util.tree_map(lambda a: a.reshape((n * chunk,) + a.shape[2:])[:B], out)
 
 
-def rollout_batch(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
-                  chunk: int | None = 64) -> Rollout:
+def rollout_batch(
+    system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(), chunk: int | None = 64
+) -> Rollout:
     """A batch of rollouts: x0s pytree with leading B, refs (B, N+1, d) -> Rollout with leading B.
     ``chunk``: run the batch in sequential chunks of this size (see ``_batched``; None: at once).
     The result does not depend on chunk."""
     _check(system, policy, refs, 3)
-    return _batched(lambda x0, r: _scan(system, policy, x0, r, weights), system, policy, x0s,
-                    refs, chunk)
+    return _batched(lambda x0, r: _scan(system, policy, x0, r, weights), system, policy, x0s, refs, chunk)
 
 
 def _scan_cost(system: System, policy: TrackingPolicy, x0, ref, weights: CostWeights):
@@ -189,17 +193,18 @@ def rollout_cost(system: System, policy: TrackingPolicy, x0, ref, weights: CostW
     return _scan_cost(system, policy, x0, ref, weights)
 
 
-def rollout_cost_batch(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
-                       chunk: int | None = 64):
+def rollout_cost_batch(
+    system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(), chunk: int | None = 64
+):
     """(E (B,), U (B,)) for a batch, in chunks (default 64, the fastest size measured on CPU)."""
     _check(system, policy, refs, 3)
-    return _batched(lambda x0, r: _scan_cost(system, policy, x0, r, weights), system, policy,
-                    x0s, refs, chunk)
+    return _batched(lambda x0, r: _scan_cost(system, policy, x0, r, weights), system, policy, x0s, refs, chunk)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def rollout_cost_batch_jit(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
-                           chunk: int | None = 64):
+def rollout_cost_batch_jit(
+    system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(), chunk: int | None = 64
+):
     """jit-compiled rollout_cost_batch (system, policy, weights, chunk static)."""
     return rollout_cost_batch(system, policy, x0s, refs, weights, chunk)
 
@@ -211,8 +216,9 @@ def rollout_jit(system: System, policy: TrackingPolicy, x0, ref, weights: CostWe
 
 
 @partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def rollout_batch_jit(system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(),
-                      chunk: int | None = 64) -> Rollout:
+def rollout_batch_jit(
+    system: System, policy: TrackingPolicy, x0s, refs, weights: CostWeights = CostWeights(), chunk: int | None = 64
+) -> Rollout:
     """jit-compiled rollout_batch."""
     return rollout_batch(system, policy, x0s, refs, weights, chunk)
 

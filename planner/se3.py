@@ -26,6 +26,7 @@ The policy does not saturate c; the vehicle does.
 Layout: component-first (planner.geometry), so ``act`` runs on one sample (x.p (3,), r (14,)) or
 on a batch in the trailing axes (x.p (3, B), r (14, B)).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -35,19 +36,19 @@ import jax.numpy as jnp
 
 from planner import geometry as geo
 from planner import reference as ref
-from planner.params import SE3Gains, QuadParams, HUMMINGBIRD
+from planner.params import HUMMINGBIRD, QuadParams, SE3Gains
 from planner.quadrotor import QuadState
 
 
 class SE3Terms(NamedTuple):
     """Intermediate quantities of one SE(3) evaluation (for tests and diagnostics)."""
 
-    a_des: jnp.ndarray    # F_des / m, (3,)
-    c: jnp.ndarray        # commanded mass-normalised thrust, ()
-    R_des: jnp.ndarray    # (3, 3)
-    e_R: jnp.ndarray      # (3,)
-    w_ff: jnp.ndarray     # (3,), desired body frame
-    w_cmd: jnp.ndarray    # (3,), actual body frame
+    a_des: jnp.ndarray  # F_des / m, (3,)
+    c: jnp.ndarray  # commanded mass-normalised thrust, ()
+    R_des: jnp.ndarray  # (3, 3)
+    e_R: jnp.ndarray  # (3,)
+    w_ff: jnp.ndarray  # (3,), desired body frame
+    w_cmd: jnp.ndarray  # (3,), actual body frame
 
 
 def se3_terms(params: QuadParams, gains: SE3Gains, x: QuadState, r) -> SE3Terms:
@@ -56,8 +57,7 @@ def se3_terms(params: QuadParams, gains: SE3Gains, x: QuadState, r) -> SE3Terms:
     # r is component-first like the state: r[POS] is p_ref (3, *batch).
     e_p = p - r[ref.POS]
     e_v = x.v - r[ref.VEL]
-    a_des = geo.offset(r[ref.ACC] - geo.scale(e_p, gains.kp) - geo.scale(e_v, gains.kd),
-                       (0.0, 0.0, params.gravity))
+    a_des = geo.offset(r[ref.ACC] - geo.scale(e_p, gains.kp) - geo.scale(e_v, gains.kd), (0.0, 0.0, params.gravity))
     c = geo.dot(a_des, x.R[:, 2])
     a_norm = geo.norm(a_des)
     b3 = a_des / a_norm

@@ -22,11 +22,13 @@ value at the warm start, so ``tol`` is scale-free.
 JAXopt is unmaintained and warns so at import; that one warning is filtered here, around the
 import, and nowhere else.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Any, Callable, NamedTuple, Optional
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,8 +36,7 @@ import optax
 import optax.tree_utils as otu
 
 with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", message="JAXopt is no longer maintained",
-                            category=DeprecationWarning)
+    warnings.filterwarnings("ignore", message="JAXopt is no longer maintained", category=DeprecationWarning)
     import jaxopt
 
 SOLVERS = ("lbfgs", "lbfgsb", "pgd")
@@ -93,8 +94,10 @@ def _lbfgs_optax(fun: Callable, x0, config: SolverConfig) -> SolverResult:
         # Armijo backtracking that stores the gradient of the accepted point. Measured on the
         # exact SE(3) window (50 iterations): slower to compile and to run than zoom, and the
         # same objective; kept selectable.
-        opt = optax.lbfgs(memory_size=config.memory, linesearch=optax.scale_by_backtracking_linesearch(
-            max_backtracking_steps=20, store_grad=True))
+        opt = optax.lbfgs(
+            memory_size=config.memory,
+            linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20, store_grad=True),
+        )
     value_and_grad = optax.value_and_grad_from_state(fun)
 
     def body(carry):
@@ -108,43 +111,59 @@ def _lbfgs_optax(fun: Callable, x0, config: SolverConfig) -> SolverResult:
         it = otu.tree_get(state, "count")
         g = otu.tree_get(state, "grad")
         v = otu.tree_get(state, "value")
-        return (it == 0) | ((it < config.maxiter) & (otu.tree_norm(g) >= config.tol)
-                            & jnp.isfinite(v))
+        return (it == 0) | ((it < config.maxiter) & (otu.tree_norm(g) >= config.tol) & jnp.isfinite(v))
 
     x, state = jax.lax.while_loop(cond, body, (x0, opt.init(x0)))
     # The state carries value and grad at the last accepted point (== x).
     value = otu.tree_get(state, "value")
     gnorm = otu.tree_norm(otu.tree_get(state, "grad"))
     it = otu.tree_get(state, "count")
-    return SolverResult(x=x, value=value, iterations=it,
-                        converged=(gnorm < config.tol) & jnp.isfinite(value), grad_norm=gnorm)
+    return SolverResult(
+        x=x, value=value, iterations=it, converged=(gnorm < config.tol) & jnp.isfinite(value), grad_norm=gnorm
+    )
 
 
 def _lbfgsb_jaxopt(fun: Callable, x0, config: SolverConfig, bounds=None) -> SolverResult:
-    solver = jaxopt.LBFGSB(fun=fun, maxiter=config.maxiter, tol=config.tol,
-                           history_size=config.memory, unroll=False)
+    solver = jaxopt.LBFGSB(fun=fun, maxiter=config.maxiter, tol=config.tol, history_size=config.memory, unroll=False)
     if bounds is None:
-        bounds = (jax.tree_util.tree_map(lambda a: jnp.full_like(a, -jnp.inf), x0),
-                  jax.tree_util.tree_map(lambda a: jnp.full_like(a, jnp.inf), x0))
+        bounds = (
+            jax.tree_util.tree_map(lambda a: jnp.full_like(a, -jnp.inf), x0),
+            jax.tree_util.tree_map(lambda a: jnp.full_like(a, jnp.inf), x0),
+        )
     x, state = solver.run(x0, bounds=bounds)
-    return SolverResult(x=x, value=state.value, iterations=state.iter_num,
-                        converged=(state.error < config.tol) & jnp.isfinite(state.value),
-                        grad_norm=state.error)
+    return SolverResult(
+        x=x,
+        value=state.value,
+        iterations=state.iter_num,
+        converged=(state.error < config.tol) & jnp.isfinite(state.value),
+        grad_norm=state.error,
+    )
 
 
-def _pgd_jaxopt(fun: Callable, x0, config: SolverConfig, projection: Callable,
-                hyperparams_proj=None) -> SolverResult:
-    solver = jaxopt.ProjectedGradient(fun=fun, projection=projection, maxiter=config.maxiter,
-                                      tol=config.tol, stepsize=config.stepsize, unroll=False)
+def _pgd_jaxopt(fun: Callable, x0, config: SolverConfig, projection: Callable, hyperparams_proj=None) -> SolverResult:
+    solver = jaxopt.ProjectedGradient(
+        fun=fun, projection=projection, maxiter=config.maxiter, tol=config.tol, stepsize=config.stepsize, unroll=False
+    )
     x, state = solver.run(x0, hyperparams_proj=hyperparams_proj)
     value = fun(x)
-    return SolverResult(x=x, value=value, iterations=state.iter_num,
-                        converged=(state.error < config.tol) & jnp.isfinite(value),
-                        grad_norm=state.error)
+    return SolverResult(
+        x=x,
+        value=value,
+        iterations=state.iter_num,
+        converged=(state.error < config.tol) & jnp.isfinite(value),
+        grad_norm=state.error,
+    )
 
 
-def minimise(fun: Callable, x0, config: SolverConfig = SolverConfig(), *,
-             bounds=None, projection: Optional[Callable] = None, hyperparams_proj=None) -> SolverResult:
+def minimise(
+    fun: Callable,
+    x0,
+    config: SolverConfig = SolverConfig(),
+    *,
+    bounds=None,
+    projection: Callable | None = None,
+    hyperparams_proj=None,
+) -> SolverResult:
     """Minimise ``fun`` from ``x0`` with the solver named in ``config`` (see the module docstring).
 
     ``bounds`` (lower, upper pytrees) only for "lbfgsb"; ``projection(x, hyperparams_proj)`` is

@@ -10,12 +10,14 @@ validation loss; it stops at ``max_steps`` or when the validation loss has not i
 
 Metrics (``spearman``, ``r2``) are plain numpy so that they do not need scipy.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -97,8 +99,9 @@ def _loss(loss_fn, params, hidden, out, x, y):
 
 
 def make_optimizer(cfg: TrainConfig):
-    sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, min(cfg.warmup, cfg.max_steps - 1)),
-                                               cfg.max_steps, end_value=cfg.lr * 1e-2)
+    sched = optax.warmup_cosine_decay_schedule(
+        0.0, cfg.lr, max(1, min(cfg.warmup, cfg.max_steps - 1)), cfg.max_steps, end_value=cfg.lr * 1e-2
+    )
     return optax.sgd(sched, momentum=cfg.momentum)
 
 
@@ -110,8 +113,10 @@ def _chunk_fn(hidden, out, opt, loss_fn):
             loss, g = jax.value_and_grad(lambda q: _loss(loss_fn, q, hidden, out, x[b], y[b]))(p)
             upd, s = opt.update(g, s, p)
             return (optax.apply_updates(p, upd), s), loss
+
         (params, opt_state), losses = jax.lax.scan(body, (params, opt_state), idx)
         return params, opt_state, jnp.mean(losses)
+
     return run
 
 
@@ -122,14 +127,21 @@ def _eval_fn(hidden, out, loss_fn):
 def _batched_loss(f, params, x, y, chunk: int = 4096) -> float:
     tot = 0.0
     for s in range(0, x.shape[0], chunk):
-        tot += float(f(params, x[s:s + chunk], y[s:s + chunk]))
+        tot += float(f(params, x[s : s + chunk], y[s : s + chunk]))
     return tot / x.shape[0]
 
 
-def train_mlp(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
-              hidden: Sequence[int], cfg: TrainConfig = TrainConfig(),
-              callback: Optional[Callable[[int, float, float], None]] = None,
-              loss_fn: Optional[Callable] = None, n_out: Optional[int] = None) -> TrainResult:
+def train_mlp(
+    x: np.ndarray,
+    y: np.ndarray,
+    x_val: np.ndarray,
+    y_val: np.ndarray,
+    hidden: Sequence[int],
+    cfg: TrainConfig = TrainConfig(),
+    callback: Callable[[int, float, float], None] | None = None,
+    loss_fn: Callable | None = None,
+    n_out: int | None = None,
+) -> TrainResult:
     """Fit MLP(hidden, n_out) to normalised (x, y) (mean squared error, or ``loss_fn(pred, y)``;
     n_out defaults to y.shape[1]); returns the best-validation parameters.
 
@@ -162,7 +174,7 @@ def train_mlp(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray
         for i in range(k):  # epochs of reshuffled permutations (no sample repeats within one)
             if pos + cfg.batch > n:
                 perm, pos = rng.permutation(n), 0
-            idx[i] = perm[pos:pos + cfg.batch]
+            idx[i] = perm[pos : pos + cfg.batch]
             pos += cfg.batch
         params, opt_state, tl = run(params, opt_state, x, y, jnp.asarray(idx))
         step += k
@@ -179,13 +191,13 @@ def train_mlp(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray
             bad += 1
             if bad >= cfg.patience:
                 break
-    return TrainResult(params=best[1], history=tuple(history), best_step=best[2], best_val=best[0],
-                       steps=step)
+    return TrainResult(params=best[1], history=tuple(history), best_step=best[2], best_val=best[0], steps=step)
 
 
 # --------------------------------------------------------------------------------------------
 # Metrics
 # --------------------------------------------------------------------------------------------
+
 
 def _ranks(a: np.ndarray) -> np.ndarray:
     """Ranks with ties averaged."""
@@ -200,7 +212,7 @@ def _ranks(a: np.ndarray) -> np.ndarray:
         while j + 1 < len(s) and s[j + 1] == s[i]:
             j += 1
         if j > i:
-            ranks[order[i:j + 1]] = 0.5 * (i + j)
+            ranks[order[i : j + 1]] = 0.5 * (i + j)
         i = j + 1
     return ranks
 
@@ -228,6 +240,7 @@ def config_pairs(cfg: TrainConfig):
 # --------------------------------------------------------------------------------------------
 # From datasets to a LearnedPenalty
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PenaltySpec:
@@ -270,6 +283,7 @@ class FitOutput(NamedTuple):
 
 def _layout_for(ds, spec: PenaltySpec):
     from planner import features as ft
+
     stride = spec.stride if ds.config.system == "quadrotor" else 1
     return ft.FeatureLayout(system=ds.config.system, kind=spec.layout_kind, N=ds.config.N, stride=stride)
 
@@ -278,6 +292,7 @@ def dataset_inputs(ds, layout):
     """mu for every sample of ds (numpy (n, layout.size))."""
     from planner import dataset as dsm
     from planner import features as ft
+
     return dsm.map_inputs(ds, lambda x0, r: ft.featurize(layout, x0, r))
 
 
@@ -287,15 +302,25 @@ def _targets(ds, spec: PenaltySpec) -> np.ndarray:
     return np.stack([np.log(ds.g(r)) for r in spec.rhos], axis=1)
 
 
-def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig(),
-                code_version: str = "unknown",
-                callback: Optional[Callable[[str, int, float, float], None]] = None) -> FitOutput:
+def fit_penalty(
+    train,
+    test,
+    spec: PenaltySpec,
+    cfg: TrainConfig = TrainConfig(),
+    code_version: str = "unknown",
+    callback: Callable[[str, int, float, float], None] | None = None,
+) -> FitOutput:
     """Fit a LearnedPenalty on dataset ``train`` and measure it on ``test`` (planner.dataset.Dataset,
     same DatasetConfig up to size, other seed). ``callback(network_name, step, train, val)``."""
     from planner import dataset as dsm
     from planner import features as ft
-    if train.config.system != test.config.system or train.config.policy != test.config.policy or \
-            train.config.vehicle != test.config.vehicle or train.config.N != test.config.N:
+
+    if (
+        train.config.system != test.config.system
+        or train.config.policy != test.config.policy
+        or train.config.vehicle != test.config.vehicle
+        or train.config.N != test.config.N
+    ):
         raise ValueError("train and test datasets must share system, policy, vehicle and N")
     if train.seed == test.seed:
         raise ValueError("the test set must be drawn with another seed than the training set")
@@ -303,13 +328,20 @@ def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig()
     sysname = train.config.system
     fidx = train.config.flown_indices
     # One pass over the training set: network inputs, domain summary, flown-path targets.
-    both = dsm.map_inputs_with_flown(train, lambda x0, r, fl: jnp.concatenate([
-        ft.featurize(layout, x0, r), pen.domain_features(sysname, x0, r),
-        dsm.flown_deviation(sysname, x0, r, fl, fidx)]))
+    both = dsm.map_inputs_with_flown(
+        train,
+        lambda x0, r, fl: jnp.concatenate(
+            [
+                ft.featurize(layout, x0, r),
+                pen.domain_features(sysname, x0, r),
+                dsm.flown_deviation(sysname, x0, r, fl, fidx),
+            ]
+        ),
+    )
     n_dom = len(pen.domain_names(sysname))
-    mu = both[:, :layout.size]
-    dom = both[:, layout.size:layout.size + n_dom]
-    Dv = both[:, layout.size + n_dom:]
+    mu = both[:, : layout.size]
+    dom = both[:, layout.size : layout.size + n_dom]
+    Dv = both[:, layout.size + n_dom :]
     mu_mean, mu_std = fit_normalisation(mu)
     z = (mu - mu_mean) / mu_std
     val = (train.family["set_index"] % spec.val_fraction_mod) == 0
@@ -327,18 +359,25 @@ def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig()
     if spec.mode == "rho_free":
         G = np.stack([np.log(train.g(r)) for r in spec.rhos], axis=1)
         g_mean, g_std = fit_normalisation(G)
-        loss = GridLoss(rhos=spec.rhos, y_mean=tuple(map(float, y_mean)), y_std=tuple(map(float, y_std)),
-                        g_mean=tuple(map(float, g_mean)), g_std=tuple(map(float, g_std)),
-                        direct=spec.direct_weight)
+        loss = GridLoss(
+            rhos=spec.rhos,
+            y_mean=tuple(map(float, y_mean)),
+            y_std=tuple(map(float, y_std)),
+            g_mean=tuple(map(float, g_mean)),
+            g_std=tuple(map(float, g_std)),
+            direct=spec.direct_weight,
+        )
         Yg = np.concatenate([Yn, G], axis=1)
-        r = train_mlp(z[tr], Yg[tr], z[val], Yg[val], spec.hidden, cfg, cb("cost (log E, log U)"),
-                      loss_fn=loss, n_out=2)
+        r = train_mlp(
+            z[tr], Yg[tr], z[val], Yg[val], spec.hidden, cfg, cb("cost (log E, log U)"), loss_fn=loss, n_out=2
+        )
         results.append(r)
         cost_params.append(r.params)
     else:
         for i, rho in enumerate(spec.rhos):
-            r = train_mlp(z[tr], Yn[tr, i:i + 1], z[val], Yn[val, i:i + 1], spec.hidden, cfg,
-                          cb(f"cost rho={rho:g}"))
+            r = train_mlp(
+                z[tr], Yn[tr, i : i + 1], z[val], Yn[val, i : i + 1], spec.hidden, cfg, cb(f"cost rho={rho:g}")
+            )
             results.append(r)
             cost_params.append(r.params)
     rf_ = train_mlp(z[tr], Dn[tr], z[val], Dn[val], spec.flown_hidden, cfg, cb("flown path"))
@@ -355,17 +394,40 @@ def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig()
     vname, vpars = pen.describe_vehicle(vehicle)
     f32 = lambda a: tuple(float(v) for v in np.asarray(a, np.float32))
     meta = pen.PenaltyMeta(
-        system=sysname, policy=pname, policy_gains=gains, vehicle=vname, vehicle_params=vpars,
-        mode=spec.mode, rhos=spec.rhos, rho_range=(min(spec.rhos), max(spec.rhos)),
-        D=tuple(train.config.D), N=train.config.N, dt=train.config.dt, layout=layout,
-        hidden=spec.hidden, flown_hidden=spec.flown_hidden, flown_indices=train.config.flown_indices,
-        normalisation=pen.Normalisation(mu_mean=f32(mu_mean), mu_std=f32(mu_std), y_mean=f32(y_mean),
-                                        y_std=f32(y_std), d_mean=f32(d_mean), d_std=f32(d_std)),
-        domain=domain, dataset_seed=train.seed, dataset_size=train.size,
-        dataset_config=dsm.config_pairs(train.config), test_seed=test.seed, test_size=test.size,
-        train_config=config_pairs(cfg) + tuple(("spec." + f.name, getattr(spec, f.name))
-                                               for f in dataclasses.fields(spec)),
-        storage_dtype=spec.storage_dtype, code_version=code_version)
+        system=sysname,
+        policy=pname,
+        policy_gains=gains,
+        vehicle=vname,
+        vehicle_params=vpars,
+        mode=spec.mode,
+        rhos=spec.rhos,
+        rho_range=(min(spec.rhos), max(spec.rhos)),
+        D=tuple(train.config.D),
+        N=train.config.N,
+        dt=train.config.dt,
+        layout=layout,
+        hidden=spec.hidden,
+        flown_hidden=spec.flown_hidden,
+        flown_indices=train.config.flown_indices,
+        normalisation=pen.Normalisation(
+            mu_mean=f32(mu_mean),
+            mu_std=f32(mu_std),
+            y_mean=f32(y_mean),
+            y_std=f32(y_std),
+            d_mean=f32(d_mean),
+            d_std=f32(d_std),
+        ),
+        domain=domain,
+        dataset_seed=train.seed,
+        dataset_size=train.size,
+        dataset_config=dsm.config_pairs(train.config),
+        test_seed=test.seed,
+        test_size=test.size,
+        train_config=config_pairs(cfg)
+        + tuple(("spec." + f.name, getattr(spec, f.name)) for f in dataclasses.fields(spec)),
+        storage_dtype=spec.storage_dtype,
+        code_version=code_version,
+    )
     p = pen.make_penalty(meta, cost_params, rf_.params)
 
     # Held-out fidelity, measured on the stored (storage_dtype) weights (one pass: cost terms
@@ -376,14 +438,16 @@ def fit_penalty(train, test, spec: PenaltySpec, cfg: TrainConfig = TrainConfig()
     else:
         terms = lambda x0, r: p.log_terms(x0, r)
     both = dsm.map_inputs(test, lambda x0, r: jnp.concatenate([terms(x0, r), p.flown_hat(x0, r).reshape(-1)]))
-    lt, fl = both[:, :-3 * k], both[:, -3 * k:].reshape(-1, k, 3)
+    lt, fl = both[:, : -3 * k], both[:, -3 * k :].reshape(-1, k, 3)
     if p.meta.mode == "rho_free":
         pred = {r: np.logaddexp(np.log(r) + lt[:, 0], lt[:, 1]) for r in spec.rhos}
     else:
         pred = {r: lt[:, i] for i, r in enumerate(spec.rhos)}
     true = {r: np.log(test.g(r)) for r in spec.rhos}
-    metrics = tuple(pen.RhoMetrics(rho=r, spearman=spearman(pred[r], true[r]), r2=r2(pred[r], true[r]),
-                                   n=test.size) for r in spec.rhos)
+    metrics = tuple(
+        pen.RhoMetrics(rho=r, spearman=spearman(pred[r], true[r]), r2=r2(pred[r], true[r]), n=test.size)
+        for r in spec.rhos
+    )
     flown_rmse = float(np.sqrt(np.mean(np.sum((fl - test.flown) ** 2, axis=-1))))
     meta = dataclasses.replace(meta, metrics=metrics, flown_rmse=flown_rmse)
     p = dataclasses.replace(p, meta=pen.canonical_meta(meta))

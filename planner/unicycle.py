@@ -30,6 +30,7 @@ the easy references below the two state trajectories differ by under 1 mm).
 The constrained problem for easy references (eq. uni-ocp) and the paper's data recipe are at the
 end of this module; the generic solver is ``planner.ilqr``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -74,6 +75,7 @@ class Unicycle:
     """The vehicle f_uni and its cost read-outs (hashable; a static argument to jit).
 
     dt: default step [s]; input_weight: diagonal of R in u^T R u, for (v, omega)."""
+
     dt: float = DT
     input_weight: tuple[float, float] = (0.01, 0.01)
     state_dim: ClassVar[int] = 3
@@ -83,8 +85,7 @@ class Unicycle:
         if not self.dt > 0:
             raise ValueError(f"Unicycle.dt must be positive, got {self.dt}")
         if len(self.input_weight) != 2 or min(self.input_weight) < 0:
-            raise ValueError(f"Unicycle.input_weight must be two non-negative weights, got "
-                             f"{self.input_weight}")
+            raise ValueError(f"Unicycle.input_weight must be two non-negative weights, got {self.input_weight}")
 
     def derivative(self, x, u):
         """dx/dt = g(x) u."""
@@ -133,6 +134,7 @@ class UnicyclePolicy:
 
     kp: diagonal of K_p for (x1, x2, theta) [1/s]; dt: the control period it runs at [s].
     The controller has no memory: the cstate is ()."""
+
     kp: tuple[float, float, float] = (2.0, 2.0, 2.0)
     dt: float = DT
 
@@ -181,11 +183,13 @@ def tracking_cost(E, U, rho):
 # The paper's data recipe and the constrained problem for 'easy' references (eq. uni-ocp)
 # --------------------------------------------------------------------------------------------
 
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class UnicycleTask:
     """A waypoint problem: start state x0 = (x1, x2, theta) (3,), waypoint states w (M, 3) at
     the time steps ``steps`` (static; the last is the goal at step N)."""
+
     x0: jax.Array
     w: jax.Array
     steps: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
@@ -212,8 +216,7 @@ def sample_task(key: jax.Array, n_waypoints: int = 1, n_steps: int = N) -> Unicy
     x0 = jnp.concatenate([start, th0[None]])
     xg = jnp.concatenate([goal, jnp.zeros(1)])
     mids = lam[:, None] * x0[None] + (1.0 - lam[:, None]) * xg[None]
-    return UnicycleTask(x0=x0, w=jnp.concatenate([mids, xg[None]], axis=0),
-                        steps=waypoint_steps(n_waypoints, n_steps))
+    return UnicycleTask(x0=x0, w=jnp.concatenate([mids, xg[None]], axis=0), steps=waypoint_steps(n_waypoints, n_steps))
 
 
 def sample_tasks(key: jax.Array, n: int, n_waypoints: int = 1, n_steps: int = N) -> UnicycleTask:
@@ -257,6 +260,7 @@ class EasyReferenceConfig:
     J + lambda^T h + mu/2 |h|^2 with h = x_N - r_N (heading wrapped), then lambda += mu h,
     mu *= mu_factor, until |h|_inf <= constraint_tol or al_iters outer rounds.
     x_0 = r_0 holds by construction (xbar_0 = (x_0, x_0))."""
+
     rw: tuple[float, float, float] = (0.01, 0.01, 0.01)
     tracking_weight: float = 1.0
     mu_init: float = 10.0
@@ -276,9 +280,12 @@ class EasyReference(NamedTuple):
     converged: jax.Array  # last iLQR round converged and the constraint holds
 
 
-def easy_reference(task: UnicycleTask, policy: UnicyclePolicy = UnicyclePolicy(),
-                   config: EasyReferenceConfig = EasyReferenceConfig(),
-                   dr_init: jax.Array | None = None) -> EasyReference:
+def easy_reference(
+    task: UnicycleTask,
+    policy: UnicyclePolicy = UnicyclePolicy(),
+    config: EasyReferenceConfig = EasyReferenceConfig(),
+    dr_init: jax.Array | None = None,
+) -> EasyReference:
     """Solve eq. uni-ocp with iLQR over the closed loop f_{pi,uni}:
 
         min_{Delta r}  sum_{tau in T_w} |x_tau - w_tau|^2 + sum_t Delta r_t^T R_w Delta r_t
@@ -312,33 +319,56 @@ def easy_reference(task: UnicycleTask, policy: UnicyclePolicy = UnicyclePolicy()
 
     def al_round(state):
         dr, lam, mu, k, iters, _, _ = state
-        terminal = lambda xb: waypoint_cost(xb, n_steps) + lam @ violation(xb) \
-            + 0.5 * mu * violation(xb) @ violation(xb)
+        terminal = lambda xb: (
+            waypoint_cost(xb, n_steps) + lam @ violation(xb) + 0.5 * mu * violation(xb) @ violation(xb)
+        )
         res = ilqr(dyn, stage, terminal, xbar0, dr, config.ilqr)
         h = violation(res.xs[-1])
-        return (res.us, lam + mu * h, mu * config.mu_factor, k + 1, iters + res.iterations,
-                res.converged, jnp.max(jnp.abs(h)))
+        return (
+            res.us,
+            lam + mu * h,
+            mu * config.mu_factor,
+            k + 1,
+            iters + res.iterations,
+            res.converged,
+            jnp.max(jnp.abs(h)),
+        )
 
     def not_done(state):
         _, _, _, k, _, conv, h = state
         return (k < config.al_iters) & ((k == 0) | (h > config.constraint_tol) | ~conv)
 
     dtype = task.w.dtype
-    init = (jnp.asarray(dr_init, dtype), jnp.zeros(3, dtype), jnp.asarray(config.mu_init, dtype),
-            jnp.array(0), jnp.array(0), jnp.array(False), jnp.asarray(jnp.inf, dtype))
+    init = (
+        jnp.asarray(dr_init, dtype),
+        jnp.zeros(3, dtype),
+        jnp.asarray(config.mu_init, dtype),
+        jnp.array(0),
+        jnp.array(0),
+        jnp.array(False),
+        jnp.asarray(jnp.inf, dtype),
+    )
     dr, _, _, _, iters, conv, _ = jax.lax.while_loop(not_done, al_round, init)
     xbar = _closed_loop_states(policy, xbar0, dr, dt)
     ts = jnp.arange(n_steps)
     cost = jnp.sum(jax.vmap(stage)(xbar[:-1], dr, ts)) + waypoint_cost(xbar[-1], n_steps)
     viol = jnp.max(jnp.abs(violation(xbar[-1])))
     ref = jnp.concatenate([xbar[:, 3:], jnp.concatenate([dr, jnp.zeros((1, 3), dr.dtype)])], axis=1)
-    return EasyReference(ref=ref, xbar=xbar, dr=dr, cost=cost, violation=viol, iterations=iters,
-                         converged=conv & (viol <= config.constraint_tol))
+    return EasyReference(
+        ref=ref,
+        xbar=xbar,
+        dr=dr,
+        cost=cost,
+        violation=viol,
+        iterations=iters,
+        converged=conv & (viol <= config.constraint_tol),
+    )
 
 
 def _closed_loop_states(policy, xbar0, dr, dt):
     def body(xb, d):
         xn = closed_loop_step(policy, xb, d, dt)
         return xn, xn
+
     _, xs = jax.lax.scan(body, xbar0, dr)
     return jnp.concatenate([xbar0[None], xs], axis=0)

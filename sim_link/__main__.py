@@ -4,6 +4,7 @@ Prints one machine-readable line once bound, e.g.
 ``SIM_LINK_READY port=40123 sysid=1 compid=1 control_port=40124 pid=4711``, then runs until
 SIGINT/SIGTERM (exit code 0). Exit code 2 for bad arguments or configuration.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,8 +14,7 @@ import os
 import signal
 import sys
 
-from sim_link.config import (SimConfigError, PositionReset, SimConfig, ThrustLoss, load_yaml,
-                             parse_hostport)
+from sim_link.config import PositionReset, SimConfig, SimConfigError, ThrustLoss, load_yaml, parse_hostport
 
 
 def _interval(text: str) -> tuple[float, float]:
@@ -55,9 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="YAML", help="vehicle config file (command-line options override it)")
     p.add_argument("--bind", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, required=True, help="UDP port to bind; 0 = ephemeral (printed)")
-    p.add_argument("--remote", metavar="HOST:PORT",
-                   help="send to this GCS address until a peer talks (PX4's onboard link: 14580+i -> 14540+i);"
-                        " without it, the vehicle waits for the first peer and locks onto it")
+    p.add_argument(
+        "--remote",
+        metavar="HOST:PORT",
+        help="send to this GCS address until a peer talks (PX4's onboard link: 14580+i -> 14540+i);"
+        " without it, the vehicle waits for the first peer and locks onto it",
+    )
     p.add_argument("--sysid", type=int)
     p.add_argument("--compid", type=int)
     p.add_argument("--preset", choices=("px4_sih", "hummingbird", "crazyflie"))
@@ -67,11 +70,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="no sensor noise on the telemetry")
     p.add_argument("--rc", action="store_true", help="an RC transmitter is present")
     p.add_argument("--ready-time", type=float, help="seconds until health checks pass (default 4.0)")
-    p.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
-                   help="boot-time parameter value (repeatable)")
+    p.add_argument(
+        "--param",
+        action="append",
+        type=_param,
+        default=[],
+        metavar="NAME=VALUE",
+        help="boot-time parameter value (repeatable)",
+    )
     p.add_argument("--stats-file", metavar="PATH", help="write the stats as JSON here (every second and at exit)")
-    p.add_argument("--control-port", type=int, metavar="PORT",
-                   help="UDP text control hook ('rc_mode POSCTL', 'rc_loss'); 0 = ephemeral")
+    p.add_argument(
+        "--control-port",
+        type=int,
+        metavar="PORT",
+        help="UDP text control hook ('rc_mode POSCTL', 'rc_loss'); 0 = ephemeral",
+    )
     f = p.add_argument_group("faults (seeded)")
     f.add_argument("--loss-rx", type=float, help="drop probability GCS -> vehicle")
     f.add_argument("--loss-tx", type=float, help="drop probability vehicle -> GCS")
@@ -92,8 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(a: argparse.Namespace) -> SimConfig:
     cfg = load_yaml(a.config) if a.config else SimConfig()
     kw = {}
-    for k in ("bind", "port", "sysid", "compid", "preset", "policy", "seed", "speed", "stats_file",
-              "control_port"):
+    for k in ("bind", "port", "sysid", "compid", "preset", "policy", "seed", "speed", "stats_file", "control_port"):
         v = getattr(a, k)
         if v is not None:
             kw[k] = v
@@ -116,8 +128,11 @@ def config_from_args(a: argparse.Namespace) -> SimConfig:
             fk[k] = tuple(getattr(a, k))
     if fk:
         kw["faults"] = dataclasses.replace(cfg.faults, **fk)
-    mk = {k: getattr(a, k) for k in ("mass_scale", "drag_scale", "lag_scale", "latency_steps")
-          if getattr(a, k) is not None}
+    mk = {
+        k: getattr(a, k)
+        for k in ("mass_scale", "drag_scale", "lag_scale", "latency_steps")
+        if getattr(a, k) is not None
+    }
     if mk:
         kw["mismatch"] = dataclasses.replace(cfg.mismatch, **mk)
     return dataclasses.replace(cfg, **kw)
@@ -133,8 +148,7 @@ async def _serve(cfg: SimConfig) -> int:
     v = SimVehicle(cfg)
     await v.start()
     extra = f" control_port={v.control_port}" if v.control_port is not None else ""
-    print(f"SIM_LINK_READY port={v.port} sysid={cfg.sysid} compid={cfg.compid}{extra} pid={os.getpid()}",
-          flush=True)
+    print(f"SIM_LINK_READY port={v.port} sysid={cfg.sysid} compid={cfg.compid}{extra} pid={os.getpid()}", flush=True)
     waiter = asyncio.create_task(stop.wait())
     await asyncio.wait({waiter, v._task}, return_when=asyncio.FIRST_COMPLETED)
     failed = v.error is not None

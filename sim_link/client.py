@@ -4,6 +4,7 @@ It records every message it receives with the monotonic receive time, sends GCS 
 on request, and offers ``command`` (COMMAND_LONG, collecting the ACKs that follow) and
 ``wait_for``. Real UDP on 127.0.0.1; its port is chosen by binding 0.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -22,8 +23,7 @@ class _Proto(asyncio.DatagramProtocol):
 
 
 class MavClient:
-    def __init__(self, sysid: int = 42, compid: int = 191, target: tuple[int, int] = (1, 1),
-                 clock=time.monotonic):
+    def __init__(self, sysid: int = 42, compid: int = 191, target: tuple[int, int] = (1, 1), clock=time.monotonic):
         self.clock = clock  # receive timestamps (e.g. a vehicle's simulated clock)
         self.codec = wire.make_codec(sysid, compid)
         self.rx_codec = wire.make_codec(sysid, compid)
@@ -36,7 +36,7 @@ class MavClient:
         self._waiters: list = []
         self._hb_task = None
 
-    async def open(self, dest: tuple[str, int] | None = None, port: int = 0) -> "MavClient":
+    async def open(self, dest: tuple[str, int] | None = None, port: int = 0) -> MavClient:
         loop = asyncio.get_running_loop()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
@@ -109,6 +109,7 @@ class MavClient:
             while True:
                 self.heartbeat()
                 await asyncio.sleep(interval)
+
         self._hb_task = asyncio.get_running_loop().create_task(beat())
 
     def command_long_msg(self, command: int, params, confirmation: int = 0):
@@ -130,8 +131,17 @@ class MavClient:
             await asyncio.sleep(0.01)  # a further, unexpected ACK would show here
         return acks()
 
-    def setpoint_msg(self, ned_pos=(0.0, 0.0, -2.0), type_mask: int = 0, frame: int = wire.MAV_FRAME_LOCAL_NED,
-                     vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), yaw: float = 0.0, yaw_rate: float = 0.0,
-                     time_boot_ms: int = 0):
+    def setpoint_msg(
+        self,
+        ned_pos=(0.0, 0.0, -2.0),
+        type_mask: int = 0,
+        frame: int = wire.MAV_FRAME_LOCAL_NED,
+        vel=(0.0, 0.0, 0.0),
+        acc=(0.0, 0.0, 0.0),
+        yaw: float = 0.0,
+        yaw_rate: float = 0.0,
+        time_boot_ms: int = 0,
+    ):
         return self.codec.set_position_target_local_ned_encode(
-            time_boot_ms, self.target[0], self.target[1], frame, type_mask, *ned_pos, *vel, *acc, yaw, yaw_rate)
+            time_boot_ms, self.target[0], self.target[1], frame, type_mask, *ned_pos, *vel, *acc, yaw, yaw_rate
+        )

@@ -25,6 +25,7 @@ A vehicle YAML file looks like (every key optional; unknown keys are an error na
 
 (sim_link may not import ``groundstation.flight.mission_config``; this module is its own YAML reader.)
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -159,10 +160,10 @@ class SimConfig:
     stats_interval: float = 1.0
     control_port: int | None = None
     # Boot timeline (simulated seconds), as observed on PX4 SITL.
-    stream_start: float = 0.5       # first telemetry
-    first_heartbeat: float = 1.65   # first HEARTBEAT (PX4 SITL: 1.54-1.65 s)
+    stream_start: float = 0.5  # first telemetry
+    first_heartbeat: float = 1.65  # first HEARTBEAT (PX4 SITL: 1.54-1.65 s)
     heartbeat_interval: float = 1.0
-    ready_time: float = 4.0         # health checks pass: STANDBY, arming allowed
+    ready_time: float = 4.0  # health checks pass: STANDBY, arming allowed
     gcs_heartbeat_ignore: float = 2.5
     control_rate: float = 100.0
     physics_rate: float = 500.0
@@ -184,15 +185,16 @@ class SimConfig:
             raise SimConfigError(f"preset must be px4_sih, hummingbird or crazyflie, got {self.preset!r}")
         for name, hz in self.rates:
             if name not in DEFAULT_RATES or not hz >= 0:
-                raise SimConfigError(f"rates: unknown stream {name!r} or bad rate {hz!r} "
-                                     f"(streams: {', '.join(DEFAULT_RATES)})")
+                raise SimConfigError(
+                    f"rates: unknown stream {name!r} or bad rate {hz!r} (streams: {', '.join(DEFAULT_RATES)})"
+                )
 
     def stream_rates(self) -> dict[str, float]:
         out = dict(DEFAULT_RATES)
         out.update(dict(self.rates))
         return out
 
-    def replace(self, **kw) -> "SimConfig":
+    def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
 
 
@@ -279,13 +281,13 @@ def from_mapping(raw: dict, source: str = "<config>", base: SimConfig | None = N
                 raise SimConfigError(f"{where}: expected a mapping MESSAGE: Hz")
             kw["rates"] = tuple((str(n), _num(f"{where}.{n}", x)) for n, x in v.items())
         elif k == "noise":
-            kw["noise"] = _sub(where, NoiseConfig, v,
-                               lambda w, kk, x: bool(x) if kk == "enabled" else _num(w, x))
+            kw["noise"] = _sub(where, NoiseConfig, v, lambda w, kk, x: bool(x) if kk == "enabled" else _num(w, x))
         elif k == "faults":
             kw["faults"] = _sub(where, FaultConfig, v, _fault_value)
         elif k == "mismatch":
-            kw["mismatch"] = _sub(where, MismatchConfig, v,
-                                  lambda w, kk, x: int(_num(w, x)) if kk == "latency_steps" else _num(w, x))
+            kw["mismatch"] = _sub(
+                where, MismatchConfig, v, lambda w, kk, x: int(_num(w, x)) if kk == "latency_steps" else _num(w, x)
+            )
         elif k == "remote":
             kw["remote"] = parse_hostport(str(v), where)
         elif k in _TOP:

@@ -4,6 +4,7 @@ vehicle (estimator loss, position reset, loss of thrust authority).
 All random draws come from one ``numpy.random.Generator`` per direction, seeded from the vehicle's
 seed, so that a run is reproducible given the same traffic. Times are simulated seconds since boot.
 """
+
 from __future__ import annotations
 
 import numpy as np

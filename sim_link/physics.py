@@ -15,16 +15,16 @@ are reset.
 
 This is the only module of sim_link that imports JAX, so that the MAVLink side starts fast.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import os
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, NamedTuple
-
-import sys
 
 import numpy as np
 
@@ -42,8 +42,9 @@ from planner.policies import make_policy
 from sim_link import physics_out as po
 
 # A persistent compilation cache makes a second sim_link process start in a fraction of a second.
-_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"),
-                      "dynaware-groundstation", "jax")
+_CACHE = os.path.join(
+    os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "dynaware-groundstation", "jax"
+)
 try:  # the option names are stable since jax 0.4.2x; a failure only costs start-up time
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
@@ -91,10 +92,15 @@ class Mismatch:
 def true_params(nominal: qparams.QuadParams, mm: Mismatch) -> qparams.QuadParams:
     """The simulated vehicle: nominal parameters with the mismatch applied (same motors)."""
     return dataclasses.replace(
-        nominal, name=f"{nominal.name}*", mass=nominal.mass * mm.mass_scale,
-        drag=nominal.drag * mm.drag_scale, tau_thrust=nominal.tau_thrust * mm.lag_scale,
+        nominal,
+        name=f"{nominal.name}*",
+        mass=nominal.mass * mm.mass_scale,
+        drag=nominal.drag * mm.drag_scale,
+        tau_thrust=nominal.tau_thrust * mm.lag_scale,
         tau_rate=nominal.tau_rate * mm.lag_scale,
-        c_min=nominal.c_min / mm.mass_scale, c_max=nominal.c_max / mm.mass_scale)
+        c_min=nominal.c_min / mm.mass_scale,
+        c_max=nominal.c_max / mm.mass_scale,
+    )
 
 
 @dataclass(frozen=True)
@@ -148,8 +154,7 @@ def control_step(spec: PhysicsSpec, carry: Carry, r, p_offset, thrust_scale, idl
         x = quad.step(spec.true, x, u_true, h)
         x, c_i = _contact(spec.true, spec.floor_z, x)
         contact = contact | c_i
-    out = jnp.concatenate([x.p, x.v, x.R.reshape(-1), x.c[None], x.w, u,
-                           contact.astype(x.p.dtype)[None]])
+    out = jnp.concatenate([x.p, x.v, x.R.reshape(-1), x.c[None], x.w, u, contact.astype(x.p.dtype)[None]])
     return Carry(x=x, cstate=cs, ubuf=ubuf), out
 
 
@@ -164,27 +169,44 @@ def compiled(spec: PhysicsSpec):
     """The jitted, ahead-of-time compiled control step for spec (cached per spec)."""
     carry = initial_carry(spec)
     fn = jax.jit(lambda c, r, off, ts, idle: control_step(spec, c, r, off, ts, idle))
-    args = (carry, jnp.zeros(14, jnp.float32), jnp.zeros(3, jnp.float32),
-            jnp.asarray(1.0, jnp.float32), jnp.asarray(True))
+    args = (
+        carry,
+        jnp.zeros(14, jnp.float32),
+        jnp.zeros(3, jnp.float32),
+        jnp.asarray(1.0, jnp.float32),
+        jnp.asarray(True),
+    )
     return fn.lower(*args).compile()
 
 
-def build_spec(policy_name: str, nominal: qparams.QuadParams, px4: qparams.PX4CascadeParams,
-               mismatch: Mismatch = Mismatch(), dt: float = 0.01, physics_hz: float = 500.0,
-               floor_z: float = 0.0) -> PhysicsSpec:
+def build_spec(
+    policy_name: str,
+    nominal: qparams.QuadParams,
+    px4: qparams.PX4CascadeParams,
+    mismatch: Mismatch = Mismatch(),
+    dt: float = 0.01,
+    physics_hz: float = 500.0,
+    floor_z: float = 0.0,
+) -> PhysicsSpec:
     substeps = max(1, int(math.ceil(physics_hz * dt - 1e-9)))
-    return PhysicsSpec(policy=make_policy(policy_name, nominal, px4=px4, dt=dt),
-                       true=true_params(nominal, mismatch),
-                       thrust_cmd_scale=1.0 / mismatch.mass_scale, dt=dt, substeps=substeps,
-                       latency_steps=mismatch.latency_steps, floor_z=floor_z)
+    return PhysicsSpec(
+        policy=make_policy(policy_name, nominal, px4=px4, dt=dt),
+        true=true_params(nominal, mismatch),
+        thrust_cmd_scale=1.0 / mismatch.mass_scale,
+        dt=dt,
+        substeps=substeps,
+        latency_steps=mismatch.latency_steps,
+        floor_z=floor_z,
+    )
 
 
 def preset(name: str) -> qparams.QuadParams:
     try:
         return qparams.PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown vehicle preset {name!r} (choose from "
-                         f"{', '.join(sorted(qparams.PRESETS))})") from None
+        raise ValueError(
+            f"unknown vehicle preset {name!r} (choose from {', '.join(sorted(qparams.PRESETS))})"
+        ) from None
 
 
 class Physics:
@@ -208,8 +230,11 @@ class Physics:
         old = self.carry
         cs = spec.policy.init(old.x)
         same = jax.tree_util.tree_structure(cs) == jax.tree_util.tree_structure(old.cstate)
-        ubuf = old.ubuf if old.ubuf.shape[0] == spec.latency_steps + 1 else jnp.zeros(
-            (spec.latency_steps + 1, 4), jnp.float32)
+        ubuf = (
+            old.ubuf
+            if old.ubuf.shape[0] == spec.latency_steps + 1
+            else jnp.zeros((spec.latency_steps + 1, 4), jnp.float32)
+        )
         self.carry = Carry(x=old.x, cstate=old.cstate if same else cs, ubuf=ubuf)
         self.spec, self._fn = spec, fn
 
@@ -217,7 +242,12 @@ class Physics:
         if not np.array_equal(p_offset, self._off_host):
             self._off_host = np.array(p_offset, dtype=float)
             self._off_dev = jnp.asarray(self._off_host, jnp.float32)
-        self.carry, out = self._fn(self.carry, jnp.asarray(r, jnp.float32), self._off_dev,
-                                   jnp.asarray(thrust_scale, jnp.float32), jnp.asarray(bool(idle)))
+        self.carry, out = self._fn(
+            self.carry,
+            jnp.asarray(r, jnp.float32),
+            self._off_dev,
+            jnp.asarray(thrust_scale, jnp.float32),
+            jnp.asarray(bool(idle)),
+        )
         self.out = np.asarray(out, dtype=float)
         return self.out

@@ -13,6 +13,7 @@ PARAM_VALUEs and STATUSTEXTs. Incoming datagrams are handled as they arrive (tim
 simulated clock). Like PX4's onboard link, the vehicle sends to ``remote`` (if given) until a peer
 talks to it, then locks onto that first peer.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -28,23 +29,30 @@ from groundstation.wire import PX4Mode, Result
 from sim_link import physics_out as po
 from sim_link.config import SimConfig
 from sim_link.faults import LinkFaults, VehicleFaults
-from sim_link.params import HASH_CHECK, CONTROLLER_NAMES, ParamStoreError, ParamStore
-from sim_link.stats import (CommandRecord, FailsafeRecord, ModeTransition, Stats, StatsSnapshot,
-                            classify, write_json_atomic)
+from sim_link.params import CONTROLLER_NAMES, HASH_CHECK, ParamStore, ParamStoreError
+from sim_link.stats import (
+    CommandRecord,
+    FailsafeRecord,
+    ModeTransition,
+    Stats,
+    StatsSnapshot,
+    classify,
+    write_json_atomic,
+)
 from sim_link.telemetry import Battery, Streams, TelemetryBuilder, make_estimate
 from sim_link.vehicle import Setpoint, Vehicle, validate_setpoint
 
 DT = 0.01
-STATUSTEXT_QUEUE = 8          # PX4's uORB queue of mavlink_log messages
-PARAMS_PER_TICK = 10          # PARAM_REQUEST_LIST streamed at ~1000/s (PX4: 905 in 0.94 s)
-JERK_PAIR_WINDOW = 0.05       # a jerk message pairs with a setpoint received within 50 ms
-INT32_MAX_F = float(2 ** 31 - 1)
-BOOT_PARAMS_T = 1.43          # unsolicited PARAM_VALUEs of a first boot (PX4 SITL: 1.43 s)
+STATUSTEXT_QUEUE = 8  # PX4's uORB queue of mavlink_log messages
+PARAMS_PER_TICK = 10  # PARAM_REQUEST_LIST streamed at ~1000/s (PX4: 905 in 0.94 s)
+JERK_PAIR_WINDOW = 0.05  # a jerk message pairs with a setpoint received within 50 ms
+INT32_MAX_F = float(2**31 - 1)
+BOOT_PARAMS_T = 1.43  # unsolicited PARAM_VALUEs of a first boot (PX4 SITL: 1.43 s)
 BOOT_PARAMS = ("MAV_SYS_ID", "SYS_AUTOSTART")
 
 
 class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "SimVehicle"):
+    def __init__(self, owner: SimVehicle):
         self.owner = owner
 
     def datagram_received(self, data, addr):
@@ -57,7 +65,7 @@ class _Protocol(asyncio.DatagramProtocol):
 class _ControlProtocol(asyncio.DatagramProtocol):
     """Text control hook: ``rc_mode MODE`` (a pilot's RC mode switch), ``rc_loss``."""
 
-    def __init__(self, owner: "SimVehicle"):
+    def __init__(self, owner: SimVehicle):
         self.owner = owner
         self.transport = None
 
@@ -161,7 +169,7 @@ class SimVehicle:
         self.vehicle.rc_lost(self.clock())
         self._drain_vehicle()
 
-    async def __aenter__(self) -> "SimVehicle":
+    async def __aenter__(self) -> SimVehicle:
         await self.start()
         return self
 
@@ -171,6 +179,7 @@ class SimVehicle:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         from sim_link import physics  # JAX only from here on
+
         self._physics_mod = physics
         self._nominal = physics.preset(self.cfg.preset)
         mm = self.cfg.mismatch
@@ -182,10 +191,12 @@ class SimVehicle:
         self.vehicle.observe(self._physics.out, self.p_offset)
         self.telemetry = TelemetryBuilder(self.codec, self.cfg, self.vehicle, self.battery, self)
         self.transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Protocol(self), local_addr=(self.cfg.bind, self.cfg.port))
+            lambda: _Protocol(self), local_addr=(self.cfg.bind, self.cfg.port)
+        )
         if self.cfg.control_port is not None:
             self.control_transport, _ = await loop.create_datagram_endpoint(
-                lambda: _ControlProtocol(self), local_addr=(self.cfg.bind, self.cfg.control_port))
+                lambda: _ControlProtocol(self), local_addr=(self.cfg.bind, self.cfg.control_port)
+            )
             self.control_port = self.control_transport.get_extra_info("sockname")[1]
         self.peer = self.cfg.remote
         self._t0 = time.monotonic()
@@ -208,8 +219,9 @@ class SimVehicle:
 
     # ----------------------------------------------------------------------------- physics
     def _make_spec(self):
-        return self._physics_mod.build_spec(self.cfg.policy, self._nominal, self.params.cascade(),
-                                            self._mismatch, DT, self.cfg.physics_rate)
+        return self._physics_mod.build_spec(
+            self.cfg.policy, self._nominal, self.params.cascade(), self._mismatch, DT, self.cfg.physics_rate
+        )
 
     def _rebuild_controller(self) -> None:
         """A controller parameter changed: compile the new step off the hot path, then swap."""
@@ -288,8 +300,7 @@ class SimVehicle:
 
         if t + 1e-9 >= self.cfg.stream_start:
             valid = not self.veh_faults.estimator_lost(t)
-            self.telemetry.est = make_estimate(veh.p, veh.v, veh.R, out[po.W], a, self.cfg.noise,
-                                               self.rng, valid)
+            self.telemetry.est = make_estimate(veh.p, veh.v, veh.R, out[po.W], a, self.cfg.noise, self.rng, valid)
             for name in self.streams.due(t):
                 try:
                     msg = self.telemetry.build(name, t)
@@ -381,8 +392,9 @@ class SimVehicle:
 
     def _send_param(self, name: str, addr=None) -> None:
         if name == HASH_CHECK:
-            msg = self.codec.param_value_encode(HASH_CHECK.encode(), self.params.hash_wire_value(),
-                                                wire.MAV_PARAM_TYPE_UINT32, self.params.count, 65535)
+            msg = self.codec.param_value_encode(
+                HASH_CHECK.encode(), self.params.hash_wire_value(), wire.MAV_PARAM_TYPE_UINT32, self.params.count, 65535
+            )
         else:
             val, ptype, idx = self.params.wire_value(name)
             msg = self.codec.param_value_encode(name.encode(), val, ptype, self.params.count, idx)
@@ -466,8 +478,7 @@ class SimVehicle:
             except Exception as e:  # never crash on input
                 st.bad["handler_error"] += 1
                 if st.bad["handler_error"] <= 3:
-                    print(f"sim_link: error handling {m.get_type()}: {type(e).__name__}: {e}",
-                          file=sys.stderr)
+                    print(f"sim_link: error handling {m.get_type()}: {type(e).__name__}: {e}", file=sys.stderr)
         self._drain_vehicle()
 
     def _addressed_to_me(self, m) -> bool:
@@ -546,8 +557,7 @@ class SimVehicle:
         self._command(m.command, p, src, addr, t)
 
     def _on_command_int(self, m, src, addr, t) -> None:
-        p = [float(m.param1), float(m.param2), float(m.param3), float(m.param4),
-             m.x * 1e-7, m.y * 1e-7, float(m.z)]
+        p = [float(m.param1), float(m.param2), float(m.param3), float(m.param4), m.x * 1e-7, m.y * 1e-7, float(m.z)]
         self._command(m.command, p, src, addr, t)
 
     def _command(self, cmd: int, p: list, src, addr, t) -> None:
@@ -565,9 +575,9 @@ class SimVehicle:
                 ack(r)
         elif cmd == wire.CMD_DO_SET_MODE:
             res = veh.cmd_set_mode(t, p)
-            ack(res[0])             # the receiver forwards it: ACCEPTED
+            ack(res[0])  # the receiver forwards it: ACCEPTED
             self._drain_vehicle()
-            ack(res[1])             # the commander's real result
+            ack(res[1])  # the commander's real result
         elif cmd == wire.CMD_NAV_TAKEOFF:
             for r in veh.cmd_takeoff(t, p, self.cfg.home_alt):
                 ack(r)
@@ -630,12 +640,15 @@ class SimVehicle:
             pos = np.where(np.isnan(pos), nan, here + wire.body_ned_to_local_ned(np.nan_to_num(pos), yaw_ned))
             vel = np.where(np.isnan(vel), nan, wire.body_ned_to_local_ned(np.nan_to_num(vel), yaw_ned))
             acc = np.where(np.isnan(acc), nan, wire.body_ned_to_local_ned(np.nan_to_num(acc), yaw_ned))
-        used = [pos[i] for i in range(3) if not tm & (1 << i)] + \
-               [vel[i] for i in range(3) if not tm & (8 << i)] + \
-               [acc[i] for i in range(3) if not tm & (64 << i)]
+        used = (
+            [pos[i] for i in range(3) if not tm & (1 << i)]
+            + [vel[i] for i in range(3) if not tm & (8 << i)]
+            + [acc[i] for i in range(3) if not tm & (64 << i)]
+        )
         # Finite, and within sane bounds (a float32 controller must not be driven to inf/NaN).
-        bounds = [1e5] * sum(1 for i in range(3) if not tm & (1 << i)) + \
-                 [1e3] * (len(used) - sum(1 for i in range(3) if not tm & (1 << i)))
+        bounds = [1e5] * sum(1 for i in range(3) if not tm & (1 << i)) + [1e3] * (
+            len(used) - sum(1 for i in range(3) if not tm & (1 << i))
+        )
         usable = all(math.isfinite(x) and abs(x) <= b for x, b in zip(used, bounds))
         r = wire.setpoint_ned_to_enu(*pos, *vel, *acc, yaw, yaw_rate)
         sp = Setpoint(t=t, r=r, usable=usable, time_boot_ms=int(m.time_boot_ms))
@@ -660,11 +673,21 @@ class SimVehicle:
         """The private jerk message: feed-forward for the setpoint of the same seq / timestamp.
         It pairs with the last setpoint if that came within 50 ms (same time_boot_ms, or the same
         GS_SETPOINT_SEQ seq), else with the next one carrying its time_boot_ms."""
-        j = {"t": t, "time_boot_ms": int(m.time_boot_ms), "seq": int(m.seq),
-             "jx": float(m.jx), "jy": float(m.jy), "jz": float(m.jz)}
+        j = {
+            "t": t,
+            "time_boot_ms": int(m.time_boot_ms),
+            "seq": int(m.seq),
+            "jx": float(m.jx),
+            "jy": float(m.jy),
+            "jz": float(m.jz),
+        }
         sp = self.vehicle.last_sp
-        if (sp is not None and not sp.jerk and t - sp.t <= JERK_PAIR_WINDOW
-                and (sp.time_boot_ms == j["time_boot_ms"] or sp.seq == j["seq"])):
+        if (
+            sp is not None
+            and not sp.jerk
+            and t - sp.t <= JERK_PAIR_WINDOW
+            and (sp.time_boot_ms == j["time_boot_ms"] or sp.seq == j["seq"])
+        ):
             self._apply_jerk(sp, j)
             return
         if self._pending_jerk is not None:

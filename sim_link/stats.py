@@ -12,6 +12,7 @@ Incoming traffic is split into
 - bad: garbage bytes, bad CRC, truncated packets, messages addressed to another system (counted
   and dropped; the vehicle never crashes on input).
 """
+
 from __future__ import annotations
 
 import json
@@ -24,18 +25,48 @@ from typing import Any
 
 # COMMAND ids that only request information.
 READ_ONLY_COMMANDS = frozenset({511, 512, 519, 520, 521, 2504, 2505})
-READ_ONLY_MESSAGES = frozenset({
-    "HEARTBEAT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_EXT_REQUEST_READ",
-    "PARAM_EXT_REQUEST_LIST", "TIMESYNC", "PING", "SYSTEM_TIME", "MISSION_REQUEST_LIST",
-    "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "REQUEST_DATA_STREAM",
-    "FILE_TRANSFER_PROTOCOL", "LOG_REQUEST_LIST", "STATUSTEXT", "COMMAND_ACK",
-})
-STATE_CHANGING_MESSAGES = frozenset({
-    "PARAM_SET", "PARAM_EXT_SET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-    "SET_ATTITUDE_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_MODE", "MISSION_COUNT",
-    "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
-    "SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN", "GS_SETPOINT_JERK", "GS_SETPOINT_SEQ",
-})
+READ_ONLY_MESSAGES = frozenset(
+    {
+        "HEARTBEAT",
+        "PARAM_REQUEST_READ",
+        "PARAM_REQUEST_LIST",
+        "PARAM_EXT_REQUEST_READ",
+        "PARAM_EXT_REQUEST_LIST",
+        "TIMESYNC",
+        "PING",
+        "SYSTEM_TIME",
+        "MISSION_REQUEST_LIST",
+        "MISSION_REQUEST_INT",
+        "MISSION_REQUEST",
+        "MISSION_ACK",
+        "REQUEST_DATA_STREAM",
+        "FILE_TRANSFER_PROTOCOL",
+        "LOG_REQUEST_LIST",
+        "STATUSTEXT",
+        "COMMAND_ACK",
+    }
+)
+STATE_CHANGING_MESSAGES = frozenset(
+    {
+        "PARAM_SET",
+        "PARAM_EXT_SET",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "SET_POSITION_TARGET_GLOBAL_INT",
+        "SET_ATTITUDE_TARGET",
+        "MANUAL_CONTROL",
+        "RC_CHANNELS_OVERRIDE",
+        "SET_MODE",
+        "MISSION_COUNT",
+        "MISSION_ITEM_INT",
+        "MISSION_ITEM",
+        "MISSION_CLEAR_ALL",
+        "MISSION_SET_CURRENT",
+        "SET_HOME_POSITION",
+        "SET_GPS_GLOBAL_ORIGIN",
+        "GS_SETPOINT_JERK",
+        "GS_SETPOINT_SEQ",
+    }
+)
 
 
 def classify(msg_type: str, command: int | None = None) -> str:
@@ -52,12 +83,12 @@ class FailsafeRecord:
     """One failsafe: which, when (sim time, s) and, for an offboard loss, the delay from the last
     valid setpoint to the failsafe on the vehicle's clock."""
 
-    kind: str            # "offboard_loss", "rc_loss"
+    kind: str  # "offboard_loss", "rc_loss"
     t: float
     last_setpoint_t: float | None
     delay_s: float | None
-    action: str          # e.g. "POSCTL (descend, no RC)", "AUTO.LAND"
-    mode: str            # mode label entered
+    action: str  # e.g. "POSCTL (descend, no RC)", "AUTO.LAND"
+    mode: str  # mode label entered
 
 
 @dataclass(frozen=True)
@@ -65,7 +96,7 @@ class ModeTransition:
     t: float
     from_mode: str
     to_mode: str
-    reason: str          # "command", "rc", "failsafe", "takeoff_done", "disarm", ...
+    reason: str  # "command", "rc", "failsafe", "takeoff_done", "disarm", ...
 
 
 @dataclass(frozen=True)
@@ -109,13 +140,13 @@ class StatsSnapshot:
     statustexts: tuple[tuple[float, int, str], ...]
     params_set: tuple[tuple[float, str, float], ...]
     control_ticks: int
-    late_ticks: int          # control steps that started more than one period late
-    max_lateness_s: float    # worst start delay of a control step behind its deadline (host load)
-    max_tick_s: float        # longest control step itself (state machine + physics + telemetry)
-    max_rx_s: float          # longest handling of one incoming datagram
+    late_ticks: int  # control steps that started more than one period late
+    max_lateness_s: float  # worst start delay of a control step behind its deadline (host load)
+    max_tick_s: float  # longest control step itself (state machine + physics + telemetry)
+    max_rx_s: float  # longest handling of one incoming datagram
     position_resets: int
     gcs_seen: bool
-    process_cpu_s: float     # CPU time of the whole process so far (user + system), s
+    process_cpu_s: float  # CPU time of the whole process so far (user + system), s
 
     @property
     def failsafe_delays(self) -> tuple[float, ...]:
@@ -154,7 +185,7 @@ class Stats:
     setpoints_skipped: int = 0
     jerk_matched: int = 0
     jerk_unmatched: int = 0
-    setpoints_per_second: list = field(default_factory=list)   # index = whole sim second
+    setpoints_per_second: list = field(default_factory=list)  # index = whole sim second
     commands: list = field(default_factory=list)
     failsafes: list = field(default_factory=list)
     mode_transitions: list = field(default_factory=list)
@@ -190,26 +221,43 @@ class Stats:
 
     def snapshot(self, sim_time: float, wall_time: float) -> StatsSnapshot:
         return StatsSnapshot(
-            sim_time=sim_time, wall_time=wall_time,
-            rx_datagrams=self.rx_datagrams, rx_bytes=self.rx_bytes,
-            rx_messages=sum(self.rx_by_type.values()), rx_by_type=dict(self.rx_by_type),
-            read_only=dict(self.read_only), read_only_total=sum(self.read_only.values()),
+            sim_time=sim_time,
+            wall_time=wall_time,
+            rx_datagrams=self.rx_datagrams,
+            rx_bytes=self.rx_bytes,
+            rx_messages=sum(self.rx_by_type.values()),
+            rx_by_type=dict(self.rx_by_type),
+            read_only=dict(self.read_only),
+            read_only_total=sum(self.read_only.values()),
             state_changing=dict(self.state_changing),
             state_changing_total=sum(self.state_changing.values()),
-            bad=dict(self.bad), bad_total=sum(self.bad.values()),
-            tx_messages=sum(self.tx_by_type.values()), tx_by_type=dict(self.tx_by_type),
-            tx_dropped_by_fault=self.tx_dropped_by_fault, rx_dropped_by_fault=self.rx_dropped_by_fault,
-            setpoints_valid=self.setpoints_valid, setpoints_invalid=self.setpoints_invalid,
-            setpoints_skipped=self.setpoints_skipped, setpoints_jerk_matched=self.jerk_matched,
+            bad=dict(self.bad),
+            bad_total=sum(self.bad.values()),
+            tx_messages=sum(self.tx_by_type.values()),
+            tx_by_type=dict(self.tx_by_type),
+            tx_dropped_by_fault=self.tx_dropped_by_fault,
+            rx_dropped_by_fault=self.rx_dropped_by_fault,
+            setpoints_valid=self.setpoints_valid,
+            setpoints_invalid=self.setpoints_invalid,
+            setpoints_skipped=self.setpoints_skipped,
+            setpoints_jerk_matched=self.jerk_matched,
             setpoints_jerk_unmatched=self.jerk_unmatched,
             setpoints_per_second=tuple(self.setpoints_per_second),
-            commands=tuple(self.commands), failsafes=tuple(self.failsafes),
-            mode_transitions=tuple(self.mode_transitions), arm_events=tuple(self.arm_events),
-            statustexts=tuple(self.statustexts), params_set=tuple(self.params_set),
-            control_ticks=self.control_ticks, late_ticks=self.late_ticks,
-            max_lateness_s=self.max_lateness_s, max_tick_s=self.max_tick_s, max_rx_s=self.max_rx_s,
+            commands=tuple(self.commands),
+            failsafes=tuple(self.failsafes),
+            mode_transitions=tuple(self.mode_transitions),
+            arm_events=tuple(self.arm_events),
+            statustexts=tuple(self.statustexts),
+            params_set=tuple(self.params_set),
+            control_ticks=self.control_ticks,
+            late_ticks=self.late_ticks,
+            max_lateness_s=self.max_lateness_s,
+            max_tick_s=self.max_tick_s,
+            max_rx_s=self.max_rx_s,
             position_resets=self.position_resets,
-            gcs_seen=self.gcs_seen, process_cpu_s=time.process_time())
+            gcs_seen=self.gcs_seen,
+            process_cpu_s=time.process_time(),
+        )
 
 
 def write_json_atomic(path: str, text: str) -> None:

@@ -5,6 +5,7 @@ are scheduled on the simulated clock (``Streams``: interval per message, SET_MES
 honoured). The estimate is the true state plus the estimator's position offset plus seeded
 Gaussian sensor noise (``NoiseConfig``), drawn once per control period.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,8 +23,7 @@ FLIGHT_SW_VERSION = 0x011000FF
 OS_SW_VERSION = 0x6122CFF
 
 # SYS_STATUS sensor bits PX4 SITL reports (MAV_SYS_STATUS_SENSOR_*).
-_SENSORS = (0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
-            | 0x200000 | 0x2000000)
+_SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000 | 0x200000 | 0x2000000
 _POS_BITS = 0x2000 | 0x4000
 _PREARM = 0x10000000
 _RC = 0x10000
@@ -32,8 +32,7 @@ _RC = 0x10000
 _EST_OK = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
 
 # CURRENT_MODE.standard_mode (MAV_STANDARD_MODE) for PX4's modes, as captured.
-_STANDARD_MODE = {"POSCTL": 1, "ALTCTL": 4, "AUTO.RTL": 5, "AUTO.MISSION": 6, "AUTO.LAND": 7,
-                  "AUTO.TAKEOFF": 8}
+_STANDARD_MODE = {"POSCTL": 1, "ALTCTL": 4, "AUTO.RTL": 5, "AUTO.MISSION": 6, "AUTO.LAND": 7, "AUTO.TAKEOFF": 8}
 
 # ODOMETRY covariances (upper triangles, 21 values; never mutated) and the magnetic field.
 _POSE_VAR = {0: 1e-4, 6: 1e-4, 11: 1e-4, 15: 1e-5, 18: 1e-5, 20: 1e-5}
@@ -47,7 +46,7 @@ def _rodrigues(phi: np.ndarray) -> np.ndarray:
     K = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
     if th < 1e-9:
         return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * (K @ K)
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * (K @ K)
 
 
 class Battery:
@@ -101,10 +100,16 @@ def make_estimate(p_enu, v_enu, R_enu_flu, w_flu, a_enu, noise: NoiseConfig, rng
     R_ned = wire.rotation_flu_enu_to_frd_ned(R)
     # Specific force measured by the accelerometer: R^T (a - g), body FLU -> FRD.
     f_flu = R.T @ (np.asarray(a_enu, float) + np.array([0.0, 0.0, GRAVITY]))
-    return Estimate(p=wire.enu_to_ned(p_enu), v=wire.enu_to_ned(v_enu),
-                    q=wire.matrix_to_quat_wxyz(R_ned), R=R_ned,
-                    rates=wire.body_rates_flu_to_frd(w), euler=wire.euler_zyx_from_matrix(R_ned),
-                    acc_frd=wire.body_rates_flu_to_frd(f_flu), valid=valid)
+    return Estimate(
+        p=wire.enu_to_ned(p_enu),
+        v=wire.enu_to_ned(v_enu),
+        q=wire.matrix_to_quat_wxyz(R_ned),
+        R=R_ned,
+        rates=wire.body_rates_flu_to_frd(w),
+        euler=wire.euler_zyx_from_matrix(R_ned),
+        acc_frd=wire.body_rates_flu_to_frd(f_flu),
+        valid=valid,
+    )
 
 
 class Streams:
@@ -172,7 +177,7 @@ class TelemetryBuilder:
         self.reset_counter = 0
         self.ping_seq = 0
         self.home_geo = (cfg.home_lat, cfg.home_lon, cfg.home_alt)
-        self._builders: dict = {}   # message name -> bound m_* method (or None), looked up once
+        self._builders: dict = {}  # message name -> bound m_* method (or None), looked up once
 
     def _boot_ms(self, t: float) -> int:
         return int(t * 1000.0) & 0xFFFFFFFF
@@ -192,8 +197,9 @@ class TelemetryBuilder:
     # --- identity / status ---------------------------------------------------------------
     def m_heartbeat(self, t):
         v = self.veh
-        return self.codec.heartbeat_encode(wire.MAV_TYPE_QUADROTOR, wire.MAV_AUTOPILOT_PX4,
-                                           v.base_mode, v.custom_mode, v.system_status(t), 3)
+        return self.codec.heartbeat_encode(
+            wire.MAV_TYPE_QUADROTOR, wire.MAV_AUTOPILOT_PX4, v.base_mode, v.custom_mode, v.system_status(t), 3
+        )
 
     def m_sys_status(self, t):
         v = self.veh
@@ -206,24 +212,37 @@ class TelemetryBuilder:
         if v.ready(t) and v.mode_can_run(v.mode, t):
             health |= _PREARM
         b = self.bat
-        return self.codec.sys_status_encode(present, present, health, 250, int(b.voltage * 1000),
-                                            int(b.current_a * 100), int(round(b.remaining * 100)),
-                                            0, 0, 0, 0, 0, 0)
+        return self.codec.sys_status_encode(
+            present,
+            present,
+            health,
+            250,
+            int(b.voltage * 1000),
+            int(b.current_a * 100),
+            int(round(b.remaining * 100)),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
 
     def m_extended_sys_state(self, t):
         return self.codec.extended_sys_state_encode(0, int(self.veh.landed_state()))
 
     def m_current_mode(self, t):
         v = self.veh
-        return self.codec.current_mode_encode(_STANDARD_MODE.get(v.mode.label, 0), v.custom_mode,
-                                              v.user_mode.custom_mode)
+        return self.codec.current_mode_encode(
+            _STANDARD_MODE.get(v.mode.label, 0), v.custom_mode, v.user_mode.custom_mode
+        )
 
     def m_battery_status(self, t):
         b = self.bat
         cells = [int(b.cell_v * 1000)] * b.cells + [65535] * (10 - b.cells)
-        return self.codec.battery_status_encode(0, 1, 1, 32767, cells, int(b.current_a * 100),
-                                                int(b.used_mah), -1, int(round(b.remaining * 100)),
-                                                0, 1)
+        return self.codec.battery_status_encode(
+            0, 1, 1, 32767, cells, int(b.current_a * 100), int(b.used_mah), -1, int(round(b.remaining * 100)), 0, 1
+        )
 
     def m_system_time(self, t):
         return self.codec.system_time_encode(int(time.time() * 1e6), self._boot_ms(t))
@@ -237,15 +256,26 @@ class TelemetryBuilder:
 
     def m_estimator_status(self, t):
         ok = self.est is None or self.est.valid
-        return self.codec.estimator_status_encode(int(t * 1e6), _EST_OK if ok else 1, 0.1, 0.1,
-                                                  0.1, 0.1, 0.0, 0.0, 0.5, 0.8)
+        return self.codec.estimator_status_encode(
+            int(t * 1e6), _EST_OK if ok else 1, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8
+        )
 
     def m_autopilot_version(self, t):
         sysid = self.cfg.sysid
         return self.codec.autopilot_version_encode(
-            CAPABILITIES, FLIGHT_SW_VERSION, FLIGHT_SW_VERSION, OS_SW_VERSION, 1,
-            [0x00, 0x00, 0x00, 0x57, 0x91, 0x53, 0xA3, 0x6E], [0] * 8, [0] * 8, 0, 0,
-            0x5151_0000_0000_0000 | sysid, [sysid] + [0] * 17)
+            CAPABILITIES,
+            FLIGHT_SW_VERSION,
+            FLIGHT_SW_VERSION,
+            OS_SW_VERSION,
+            1,
+            [0x00, 0x00, 0x00, 0x57, 0x91, 0x53, 0xA3, 0x6E],
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            0x5151_0000_0000_0000 | sysid,
+            [sysid] + [0] * 17,
+        )
 
     def m_protocol_version(self, t):
         return self.codec.protocol_version_encode(200, 100, 200, [0] * 8, [0] * 8)
@@ -253,10 +283,19 @@ class TelemetryBuilder:
     def m_home_position(self, t):
         hn = wire.enu_to_ned(self.veh.home)
         lat, lon, alt = wire.ned_to_geodetic(hn, *self.home_geo)
-        return self.codec.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                               int(round(alt * 1000)), float(hn[0]), float(hn[1]),
-                                               float(hn[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                               int(t * 1e6))
+        return self.codec.home_position_encode(
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000)),
+            float(hn[0]),
+            float(hn[1]),
+            float(hn[2]),
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            int(t * 1e6),
+        )
 
     # --- state estimate --------------------------------------------------------------------
     def m_attitude(self, t):
@@ -266,8 +305,9 @@ class TelemetryBuilder:
 
     def m_attitude_quaternion(self, t):
         e = self.est
-        return self.codec.attitude_quaternion_encode(self._boot_ms(t), *map(float, e.q),
-                                                     *map(float, e.rates), [0.0, 0.0, 0.0, 0.0])
+        return self.codec.attitude_quaternion_encode(
+            self._boot_ms(t), *map(float, e.q), *map(float, e.rates), [0.0, 0.0, 0.0, 0.0]
+        )
 
     def m_local_position_ned(self, t):
         e = self.est
@@ -279,11 +319,20 @@ class TelemetryBuilder:
         e = self.est
         if not e.valid:
             return None
-        return self.codec.odometry_encode(int(t * 1e6), wire.MAV_FRAME_LOCAL_NED,
-                                          wire.MAV_FRAME_LOCAL_NED, *map(float, e.p),
-                                          [float(x) for x in e.q], *map(float, e.v),
-                                          *map(float, e.rates), _ODOM_POSE_COV, _ODOM_VEL_COV,
-                                          self.reset_counter & 0xFF, 0, 100)
+        return self.codec.odometry_encode(
+            int(t * 1e6),
+            wire.MAV_FRAME_LOCAL_NED,
+            wire.MAV_FRAME_LOCAL_NED,
+            *map(float, e.p),
+            [float(x) for x in e.q],
+            *map(float, e.v),
+            *map(float, e.rates),
+            _ODOM_POSE_COV,
+            _ODOM_VEL_COV,
+            self.reset_counter & 0xFF,
+            0,
+            100,
+        )
 
     def _geo(self):
         e = self.est
@@ -296,18 +345,25 @@ class TelemetryBuilder:
         lat, lon, alt = self._geo()
         hdg = int(round(math.degrees(e.euler[2]) * 100)) % 36000
         return self.codec.global_position_int_encode(
-            self._boot_ms(t), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(-e.p[2] * 1000)), int(round(e.v[0] * 100)), int(round(e.v[1] * 100)),
-            int(round(e.v[2] * 100)), hdg)
+            self._boot_ms(t),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000)),
+            int(round(-e.p[2] * 1000)),
+            int(round(e.v[0] * 100)),
+            int(round(e.v[1] * 100)),
+            int(round(e.v[2] * 100)),
+            hdg,
+        )
 
     def m_gps_raw_int(self, t):
         e = self.est
         lat, lon, alt = self._geo()
         vel = int(round(math.hypot(e.v[0], e.v[1]) * 100))
         cog = int(round(math.degrees(math.atan2(e.v[1], e.v[0])) * 100)) % 36000
-        return self.codec.gps_raw_int_encode(int(t * 1e6), 3, int(round(lat * 1e7)),
-                                             int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120,
-                                             vel, cog, 10)
+        return self.codec.gps_raw_int_encode(
+            int(t * 1e6), 3, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120, vel, cog, 10
+        )
 
     def m_vfr_hud(self, t):
         e = self.est
@@ -319,16 +375,27 @@ class TelemetryBuilder:
     def m_altitude(self, t):
         e = self.est
         alt = float(self.home_geo[2] - e.p[2])
-        return self.codec.altitude_encode(int(t * 1e6), alt, alt, float(-e.p[2]), float(-e.p[2]),
-                                          float("nan"), float(-e.p[2]))
+        return self.codec.altitude_encode(
+            int(t * 1e6), alt, alt, float(-e.p[2]), float(-e.p[2]), float("nan"), float(-e.p[2])
+        )
 
     def m_highres_imu(self, t):
         e = self.est
         mag = e.R.T @ _MAG_NED  # NED -> FRD
         alt = float(self.home_geo[2] - e.p[2])
         press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
-        return self.codec.highres_imu_encode(int(t * 1e6), *map(float, e.acc_frd), *map(float, e.rates),
-                                             *map(float, mag), press, 0.0, alt, 35.0, 0x1FFF, 0)
+        return self.codec.highres_imu_encode(
+            int(t * 1e6),
+            *map(float, e.acc_frd),
+            *map(float, e.rates),
+            *map(float, mag),
+            press,
+            0.0,
+            alt,
+            35.0,
+            0x1FFF,
+            0,
+        )
 
     # --- controller ---------------------------------------------------------------------------
     def m_attitude_target(self, t):
@@ -338,21 +405,61 @@ class TelemetryBuilder:
         v = self.veh
         rates = wire.body_rates_flu_to_frd(v.u[1:4])
         q = self.est.q if self.est is not None else [1.0, 0.0, 0.0, 0.0]
-        return self.codec.attitude_target_encode(self._boot_ms(t), 128, [float(x) for x in q],
-                                                 *map(float, rates), float(self.thrust_frac()))
+        return self.codec.attitude_target_encode(
+            self._boot_ms(t), 128, [float(x) for x in q], *map(float, rates), float(self.thrust_frac())
+        )
 
     def m_position_target_local_ned(self, t):
         v = self.veh
         nan = float("nan")
         if v.target_kind == "idle":
             return self.codec.position_target_local_ned_encode(
-                self._boot_ms(t), wire.MAV_FRAME_LOCAL_NED, 63, nan, nan, nan, nan, nan, nan,
-                0.0, 0.0, 100.0, float(wire.yaw_enu_to_ned(v.yaw)), 0.0)
+                self._boot_ms(t),
+                wire.MAV_FRAME_LOCAL_NED,
+                63,
+                nan,
+                nan,
+                nan,
+                nan,
+                nan,
+                nan,
+                0.0,
+                0.0,
+                100.0,
+                float(wire.yaw_enu_to_ned(v.yaw)),
+                0.0,
+            )
         s = wire.setpoint_enu_to_ned(v.r)
         if v.target_kind == "descend":
             return self.codec.position_target_local_ned_encode(
-                self._boot_ms(t), wire.MAV_FRAME_LOCAL_NED, 31, nan, nan, nan, nan, nan, s["vz"],
-                s["afx"], s["afy"], s["afz"], s["yaw"], s["yaw_rate"])
+                self._boot_ms(t),
+                wire.MAV_FRAME_LOCAL_NED,
+                31,
+                nan,
+                nan,
+                nan,
+                nan,
+                nan,
+                s["vz"],
+                s["afx"],
+                s["afy"],
+                s["afz"],
+                s["yaw"],
+                s["yaw_rate"],
+            )
         return self.codec.position_target_local_ned_encode(
-            self._boot_ms(t), wire.MAV_FRAME_LOCAL_NED, 0, s["x"], s["y"], s["z"], s["vx"], s["vy"],
-            s["vz"], s["afx"], s["afy"], s["afz"], s["yaw"], s["yaw_rate"])
+            self._boot_ms(t),
+            wire.MAV_FRAME_LOCAL_NED,
+            0,
+            s["x"],
+            s["y"],
+            s["z"],
+            s["vx"],
+            s["vy"],
+            s["vz"],
+            s["afx"],
+            s["afy"],
+            s["afz"],
+            s["yaw"],
+            s["yaw_rate"],
+        )

@@ -16,6 +16,7 @@ at the MAVLink boundary. Behaviour follows px4-facts.md and the PX4 v1.16 captur
 - OFFBOARD: zero-order hold of the last valid setpoint, loss after COM_OF_LOSS_T (+ PX4's observed
   detection margin) -> COM_OBL_RC_ACT; take-off with spool-up and the climb-rate ramp.
 """
+
 from __future__ import annotations
 
 import math
@@ -42,21 +43,28 @@ OFFBOARD_LOSS_MARGIN = 0.15
 # ground-contact -> maybe-landed -> landed stages; observed ~3.5 s from touchdown to "Landing
 # detected").
 LAND_DETECT_TRIG_FACTOR = 3.0
-INVALID_SETPOINT_HOLD = 0.2        # an unusable setpoint keeps the last valid one for 200 ms
-TAKEOFF_ACCEPT = 0.15              # AUTO.TAKEOFF done within this of the target altitude, m
-WANT_CLIMB_DZ = 0.3                # OFFBOARD setpoint this far above (m) ... counts as "take off"
-WANT_CLIMB_VZ = 0.3                # ... or this upward speed, m/s
+INVALID_SETPOINT_HOLD = 0.2  # an unusable setpoint keeps the last valid one for 200 ms
+TAKEOFF_ACCEPT = 0.15  # AUTO.TAKEOFF done within this of the target altitude, m
+WANT_CLIMB_DZ = 0.3  # OFFBOARD setpoint this far above (m) ... counts as "take off"
+WANT_CLIMB_VZ = 0.3  # ... or this upward speed, m/s
 
 ARMING_DENIED = "Arming denied: Resolve system health failures first"
 
 RC_MODES = (PX4Mode.POSCTL, PX4Mode.ALTCTL, PX4Mode.STABILIZED, PX4Mode.MANUAL, PX4Mode.ACRO)
-SETTABLE = (PX4Mode.OFFBOARD, PX4Mode.AUTO_LOITER, PX4Mode.AUTO_LAND, PX4Mode.AUTO_RTL,
-            PX4Mode.AUTO_TAKEOFF) + RC_MODES
+SETTABLE = (PX4Mode.OFFBOARD, PX4Mode.AUTO_LOITER, PX4Mode.AUTO_LAND, PX4Mode.AUTO_RTL, PX4Mode.AUTO_TAKEOFF) + RC_MODES
 AUTO_TERMINAL = (PX4Mode.AUTO_LAND, PX4Mode.AUTO_TAKEOFF, PX4Mode.AUTO_RTL)
 
 # COM_OBL_RC_ACT -> mode entered (RC absent: the manual modes cannot run and PX4 descends).
-OBL_ACTIONS = {0: PX4Mode.POSCTL, 1: PX4Mode.ALTCTL, 2: PX4Mode.STABILIZED, 3: PX4Mode.AUTO_RTL,
-               4: PX4Mode.AUTO_LAND, 5: PX4Mode.AUTO_LOITER, 6: None, 7: None}
+OBL_ACTIONS = {
+    0: PX4Mode.POSCTL,
+    1: PX4Mode.ALTCTL,
+    2: PX4Mode.STABILIZED,
+    3: PX4Mode.AUTO_RTL,
+    4: PX4Mode.AUTO_LAND,
+    5: PX4Mode.AUTO_LOITER,
+    6: None,
+    7: None,
+}
 # NAV_RCL_ACT (RC loss) -> mode entered: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm.
 RCL_ACTIONS = {1: PX4Mode.AUTO_LOITER, 2: PX4Mode.AUTO_RTL, 3: PX4Mode.AUTO_LAND, 5: None, 6: None}
 
@@ -65,11 +73,11 @@ RCL_ACTIONS = {1: PX4Mode.AUTO_LOITER, 2: PX4Mode.AUTO_RTL, 3: PX4Mode.AUTO_LAND
 class Setpoint:
     """A received SET_POSITION_TARGET_LOCAL_NED, converted to ENU (NaN = field ignored)."""
 
-    t: float                 # sim time of reception, s
-    r: np.ndarray            # (14,) ENU reference with NaNs for ignored fields
-    usable: bool             # every non-ignored field finite
-    seq: int | None = None   # GS_SETPOINT_SEQ sequence number, if any
-    time_boot_ms: int = 0    # sender's timestamp (pairs the private jerk message)
+    t: float  # sim time of reception, s
+    r: np.ndarray  # (14,) ENU reference with NaNs for ignored fields
+    usable: bool  # every non-ignored field finite
+    seq: int | None = None  # GS_SETPOINT_SEQ sequence number, if any
+    time_boot_ms: int = 0  # sender's timestamp (pairs the private jerk message)
     jerk: bool = False
 
 
@@ -88,8 +96,7 @@ def validate_setpoint(frame: int, type_mask: int) -> tuple[bool, str | None]:
 class Vehicle:
     """The state machine. ``t`` arguments are simulated seconds since boot."""
 
-    def __init__(self, params: ParamStore, *, ready_time: float = 4.0, rc_present: bool = False,
-                 home_z: float = 0.0):
+    def __init__(self, params: ParamStore, *, ready_time: float = 4.0, rc_present: bool = False, home_z: float = 0.0):
         self.params = params
         self.ready_time = ready_time
         self.rc_present = rc_present
@@ -100,17 +107,17 @@ class Vehicle:
         self.arm_time = -1.0
         self.failsafe: str | None = None
         self.landed = True
-        self.landing_t: float | None = None       # when landing was detected
+        self.landing_t: float | None = None  # when landing was detected
         self.contact_since: float | None = None
-        self.ramp_start: float | None = None      # take-off ramp start (None: not taking off)
+        self.ramp_start: float | None = None  # take-off ramp start (None: not taking off)
         self.took_off_since_arm = False
         self.takeoff_target_z = 0.0
-        self.last_sp: Setpoint | None = None       # last valid setpoint (proof of life)
-        self.last_usable: Setpoint | None = None   # last setpoint the controller can fly
-        self.unusable_since: float | None = None   # first unusable setpoint after a usable one
+        self.last_sp: Setpoint | None = None  # last valid setpoint (proof of life)
+        self.last_usable: Setpoint | None = None  # last setpoint the controller can fly
+        self.unusable_since: float | None = None  # first unusable setpoint after a usable one
         self.hold_p = np.zeros(3)
         self.hold_yaw = 0.0
-        self.yaw_hold = 0.0                       # heading held when a setpoint's yaw is NaN
+        self.yaw_hold = 0.0  # heading held when a setpoint's yaw is NaN
         self.rtl_phase = 0
         # Estimated state (ENU; what the estimator reports: true + position offset)
         self.p = np.zeros(3)
@@ -352,13 +359,21 @@ class Vehicle:
 
         # Auto-disarm before take-off.
         prflt = float(prm["COM_DISARM_PRFLT"])
-        if (self.armed and self.landed and not self.took_off_since_arm and prflt > 0
-                and self.ramp_start is None and t - self.arm_time > prflt):
+        if (
+            self.armed
+            and self.landed
+            and not self.took_off_since_arm
+            and prflt > 0
+            and self.ramp_start is None
+            and t - self.arm_time > prflt
+        ):
             self._disarm(t, "auto preflight disarming")
 
         # Landing detection and auto-disarm after landing.
         if not self.landed and self.ramp_start is None:
-            slow = abs(self.v[2]) < float(prm["LNDMC_Z_VEL_MAX"]) and np.hypot(*self.v[:2]) < float(prm["LNDMC_XY_VEL_MAX"])
+            slow = abs(self.v[2]) < float(prm["LNDMC_Z_VEL_MAX"]) and np.hypot(*self.v[:2]) < float(
+                prm["LNDMC_XY_VEL_MAX"]
+            )
             if self.contact and slow:
                 if self.contact_since is None:
                     self.contact_since = t

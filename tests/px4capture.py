@@ -25,11 +25,11 @@ def tlog_records(rel: str):
     data = capture_path(rel).read_bytes()
     i = 0
     while i < len(data):
-        (t_us,) = struct.unpack(">Q", data[i:i + 8])
+        (t_us,) = struct.unpack(">Q", data[i : i + 8])
         i += 8
         length, incompat = data[i + 1], data[i + 2]
         size = 12 + length + (13 if incompat & 1 else 0)
-        yield t_us * 1e-6, data[i:i + size]
+        yield t_us * 1e-6, data[i : i + size]
         i += size
 
 

@@ -22,15 +22,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from test_logdata import simulate, synthetic_flight, window_truth
 
 from groundstation.exit_codes import ExitCode
-from groundstation.postflight import analysis
-from groundstation.postflight import flight_log
-from groundstation.postflight import plots
-from groundstation.postflight import report
-from groundstation.postflight import review
-
-from test_logdata import simulate, synthetic_flight, window_truth
+from groundstation.postflight import analysis, flight_log, plots, report, review
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -54,9 +49,14 @@ def _mission_file(tmp: Path) -> Path:
 def rehearsal(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("rehearsal")
     mission = _mission_file(tmp)
-    out = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet",
-                          "--sim-arg=--no-noise"], cwd=REPO, capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", "--sim-arg=--no-noise"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
     assert m, out.stdout
@@ -86,8 +86,10 @@ def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
     # the rollout is planner.rollout of the same 100 Hz reference from the logged x_0
     assert w["rollout_g"] is not None
     rel = abs(w["g"] - w["rollout_g"]) / w["rollout_g"]
-    print(f"\nrehearsal (noise and latency off): measured g {w['g']:.4g}, rollout g {w['rollout_g']:.4g}, "
-          f"discrepancy {rel * 100:.2f} %")
+    print(
+        f"\nrehearsal (noise and latency off): measured g {w['g']:.4g}, rollout g {w['rollout_g']:.4g}, "
+        f"discrepancy {rel * 100:.2f} %"
+    )
     assert rel < 0.05
     assert abs(w["E"] - w["rollout_E"]) / w["rollout_E"] < 0.05
     # a lagging vehicle: PX4's cascade on the draggy SIH trails the reference

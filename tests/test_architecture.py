@@ -24,11 +24,14 @@ def _imported_after(statement: str) -> set[str]:
     return set(out.stdout.split())
 
 
-@pytest.mark.parametrize("statement", [
-    "import groundstation.cli",
-    "from groundstation import wire",
-    "import groundstation.vehicle.link, groundstation.recording.recorder",
-])
+@pytest.mark.parametrize(
+    "statement",
+    [
+        "import groundstation.cli",
+        "from groundstation import wire",
+        "import groundstation.vehicle.link, groundstation.recording.recorder",
+    ],
+)
 def test_import_pulls_nothing_heavy(statement):
     loaded = _imported_after(statement)
     assert not loaded & set(HEAVY), f"{statement} imports {sorted(loaded & set(HEAVY))}"

@@ -19,17 +19,20 @@ def _one_line(text: str) -> bool:
     return len(text.strip().splitlines()) == 1 and "Traceback" not in text
 
 
-@pytest.mark.parametrize("argv", [
-    [],
-    ["bogus"],
-    ["plan"],
-    ["fly", str(DEFAULT)],                                   # --url is required
-    ["fly", str(DEFAULT), "--url", "tcp://1.2.3.4:5"],
-    ["check", "udp://127.0.0.1"],
-    ["check", "udp://127.0.0.1:0", "--timeout", "-1"],
-    ["check", "udp://127.0.0.1:0", "--backend", "grpc"],
-    ["rehearse", str(DEFAULT), "--no-such-flag"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["bogus"],
+        ["plan"],
+        ["fly", str(DEFAULT)],  # --url is required
+        ["fly", str(DEFAULT), "--url", "tcp://1.2.3.4:5"],
+        ["check", "udp://127.0.0.1"],
+        ["check", "udp://127.0.0.1:0", "--timeout", "-1"],
+        ["check", "udp://127.0.0.1:0", "--backend", "grpc"],
+        ["rehearse", str(DEFAULT), "--no-such-flag"],
+    ],
+)
 def test_bad_arguments_give_one_line_and_exit_2(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err

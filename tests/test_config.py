@@ -1,5 +1,6 @@
 """groundstation.flight.mission_config: every ready mission loads; every bad file gets a one-line ConfigError
 that names the file, the key and the reason."""
+
 from __future__ import annotations
 
 import copy
@@ -39,8 +40,7 @@ def test_ready_mission_loads_and_round_trips(path, tmp_path):
         assert win[0].t == pytest.approx(k * T) and win[-1].t == pytest.approx((k + 1) * T)
         if k:
             prev = m.trajectory.windows[k - 1][-1]
-            assert (prev.x, prev.y, prev.z, prev.yaw_deg) == (win[0].x, win[0].y, win[0].z,
-                                                              win[0].yaw_deg)
+            assert (prev.x, prev.y, prev.z, prev.yaw_deg) == (win[0].x, win[0].y, win[0].z, win[0].yaw_deg)
     # frozen, all the way down: no dicts or lists anywhere in the tree
     with pytest.raises(dataclasses.FrozenInstanceError):
         m.name = "x"  # type: ignore[misc]
@@ -68,8 +68,7 @@ def test_px4_sitl_uses_px4_default_offboard_port_and_pins_failsafes():
     assert (m.link.scheme, m.link.host, m.link.port) == ("udp", "127.0.0.1", 14540)
     assert m.link.target_sysid == 1 and m.link.target_compid == 1
     assert (m.link.gcs_sysid, m.link.gcs_compid) != (255, 190)
-    assert dict(m.failsafe.px4_params()) == {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4,
-                                             "NAV_RCL_ACT": 3}
+    assert dict(m.failsafe.px4_params()) == {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4, "NAV_RCL_ACT": 3}
 
 
 def test_default_is_a_short_px4_flight():
@@ -133,69 +132,88 @@ _DELETE = object()
 BAD = [
     ("unknown_top_key", [("colour", "red")], "colour", "unknown key"),
     ("unknown_nested_key", [("frame.takeoff_height", 1.0)], "frame.takeoff_height", "unknown key"),
-    ("missing_required", [("frame.takeoff_height_m", _DELETE)], "frame.takeoff_height_m",
-     "missing required key"),
+    ("missing_required", [("frame.takeoff_height_m", _DELETE)], "frame.takeoff_height_m", "missing required key"),
     ("missing_section", [("geofence", _DELETE)], "geofence", "missing required key"),
-    ("wrong_type_number", [("frame.takeoff_height_m", "high")], "frame.takeoff_height_m",
-     "expected a number"),
-    ("unit_in_value", [("frame.takeoff_height_m", "1.5 m")], "frame.takeoff_height_m",
-     "unit is in the key name"),
+    ("wrong_type_number", [("frame.takeoff_height_m", "high")], "frame.takeoff_height_m", "expected a number"),
+    ("unit_in_value", [("frame.takeoff_height_m", "1.5 m")], "frame.takeoff_height_m", "unit is in the key name"),
     ("bool_is_not_number", [("stream.rate_hz", True)], "stream.rate_hz", "expected a number"),
     ("yaml_1e2_is_text", [("stream.rate_hz", "1e2")], "stream.rate_hz", "write 1.0e+3"),
     ("wrong_type_int", [("link.target_sysid", 1.5)], "link.target_sysid", "expected an integer"),
     ("wrong_type_bool", [("logging.rerun", "yes")], "logging.rerun", "expected true or false"),
-    ("times_not_increasing", [("trajectory.waypoints.2.t", 1.5)], "trajectory.waypoints[2].t",
-     "times must increase"),
-    ("time_off_grid", [("trajectory.waypoints.1.t", 1.505)], "trajectory.waypoints[1].t",
-     "multiple of dt_s"),
-    ("partial_window", [("trajectory.waypoints.2.t", 2.5)], "trajectory.waypoints[2].t",
-     "whole number of windows"),
-    ("waypoint_outside_fence", [("trajectory.waypoints.1.x", 2.5)], "trajectory.waypoints[1]",
-     "outside the geofence"),
-    ("waypoint_above_fence", [("trajectory.waypoints.1.z", 2.0)], "trajectory.waypoints[1]",
-     "outside the geofence"),
-    ("radio_57600_at_100hz", [("link.url", "serial:///dev/ttyUSB0?baud=57600")], "stream.rate_hz",
-     "cannot carry 100 Hz"),
-    ("polynomial_planner", [("trajectory.planner", "polynomial")], "trajectory.planner",
-     "not continuous"),
-    ("unknown_planner", [("trajectory.planner", "ilqr")], "trajectory.planner",
-     "expected one of min_jerk, dynamics_aware"),
-    ("negative_takeoff_height", [("frame.takeoff_height_m", -1.0)], "frame.takeoff_height_m",
-     "must be > 0"),
-    ("takeoff_above_fence", [("frame.takeoff_height_m", 3.5)], "frame.takeoff_height_m",
-     "above the geofence"),
-    ("bad_preset", [("vehicle.preset", "iris")], "vehicle.preset",
-     "expected one of hummingbird, crazyflie, px4_sih"),
+    ("times_not_increasing", [("trajectory.waypoints.2.t", 1.5)], "trajectory.waypoints[2].t", "times must increase"),
+    ("time_off_grid", [("trajectory.waypoints.1.t", 1.505)], "trajectory.waypoints[1].t", "multiple of dt_s"),
+    ("partial_window", [("trajectory.waypoints.2.t", 2.5)], "trajectory.waypoints[2].t", "whole number of windows"),
+    ("waypoint_outside_fence", [("trajectory.waypoints.1.x", 2.5)], "trajectory.waypoints[1]", "outside the geofence"),
+    ("waypoint_above_fence", [("trajectory.waypoints.1.z", 2.0)], "trajectory.waypoints[1]", "outside the geofence"),
+    (
+        "radio_57600_at_100hz",
+        [("link.url", "serial:///dev/ttyUSB0?baud=57600")],
+        "stream.rate_hz",
+        "cannot carry 100 Hz",
+    ),
+    ("polynomial_planner", [("trajectory.planner", "polynomial")], "trajectory.planner", "not continuous"),
+    (
+        "unknown_planner",
+        [("trajectory.planner", "ilqr")],
+        "trajectory.planner",
+        "expected one of min_jerk, dynamics_aware",
+    ),
+    ("negative_takeoff_height", [("frame.takeoff_height_m", -1.0)], "frame.takeoff_height_m", "must be > 0"),
+    ("takeoff_above_fence", [("frame.takeoff_height_m", 3.5)], "frame.takeoff_height_m", "above the geofence"),
+    ("bad_preset", [("vehicle.preset", "iris")], "vehicle.preset", "expected one of hummingbird, crazyflie, px4_sih"),
     ("bad_policy", [("vehicle.policy", "pid")], "vehicle.policy", "expected one of se3"),
     ("bad_url", [("link.url", "tcp://127.0.0.1:5760")], "link.url", "expected udp://HOST:PORT"),
     ("bad_port", [("link.url", "udp://127.0.0.1:70000")], "link.url", "port must be 1-65535"),
-    ("bad_baud", [("link.url", "serial:///dev/ttyUSB0?baud=12345")], "link.url",
-     "not a standard rate"),
+    ("bad_baud", [("link.url", "serial:///dev/ttyUSB0?baud=12345")], "link.url", "not a standard rate"),
     ("qgc_identity", [("link.gcs_sysid", 255)], "link.gcs_sysid", "QGroundControl"),
     ("mavsdk_identity", [("link.gcs_sysid", 245)], "link.gcs_sysid", "MAVSDK"),
     ("prestream_too_short", [("timing.prestream_s", 0.5)], "timing.prestream_s", "must be >= 1"),
-    ("heartbeat_timeout_too_short", [("safety.heartbeat_timeout_s", 1.0)],
-     "safety.heartbeat_timeout_s", "must be >= 2"),
-    ("failsafe_needs_rc", [("failsafe.offboard_loss_action", "position")],
-     "failsafe.offboard_loss_action", "needs RC"),
-    ("failsafe_unknown", [("failsafe.rc_loss_action", "panic")], "failsafe.rc_loss_action",
-     "expected one of"),
-    ("dynamics_aware_without_checkpoint", [("trajectory.planner", "dynamics_aware")],
-     "penalty.checkpoint", "needs a learned penalty checkpoint"),
-    ("both_trajectory_kinds",
-     [("trajectory.lissajous", {"amplitudes": {"x_m": 0.1, "y_m": 0.1, "z_m": 0.1, "yaw_deg": 0}})],
-     "trajectory", "exactly one of waypoints, lissajous"),
+    (
+        "heartbeat_timeout_too_short",
+        [("safety.heartbeat_timeout_s", 1.0)],
+        "safety.heartbeat_timeout_s",
+        "must be >= 2",
+    ),
+    ("failsafe_needs_rc", [("failsafe.offboard_loss_action", "position")], "failsafe.offboard_loss_action", "needs RC"),
+    ("failsafe_unknown", [("failsafe.rc_loss_action", "panic")], "failsafe.rc_loss_action", "expected one of"),
+    (
+        "dynamics_aware_without_checkpoint",
+        [("trajectory.planner", "dynamics_aware")],
+        "penalty.checkpoint",
+        "needs a learned penalty checkpoint",
+    ),
+    (
+        "both_trajectory_kinds",
+        [("trajectory.lissajous", {"amplitudes": {"x_m": 0.1, "y_m": 0.1, "z_m": 0.1, "yaw_deg": 0}})],
+        "trajectory",
+        "exactly one of waypoints, lissajous",
+    ),
     ("zero_rho", [("penalty.rho", 0)], "penalty.rho", "must be > 0"),
-    ("box_without_origin",
-     [("geofence", {"shape": "box", "x_min_m": 0.5, "x_max_m": 2, "y_min_m": -1, "y_max_m": 1,
-                    "max_altitude_m": 3})], "geofence.x_min_m", "must contain the origin"),
-    ("override_unknown_field", [("vehicle.overrides", {"wingspan": 1.0})],
-     "vehicle.overrides.wingspan", "unknown QuadParams field"),
-    ("override_invalid_value", [("vehicle.overrides", {"c_max": 5.0})], "vehicle.overrides.c_max",
-     "invalid vehicle parameters"),
+    (
+        "box_without_origin",
+        [
+            (
+                "geofence",
+                {"shape": "box", "x_min_m": 0.5, "x_max_m": 2, "y_min_m": -1, "y_max_m": 1, "max_altitude_m": 3},
+            )
+        ],
+        "geofence.x_min_m",
+        "must contain the origin",
+    ),
+    (
+        "override_unknown_field",
+        [("vehicle.overrides", {"wingspan": 1.0})],
+        "vehicle.overrides.wingspan",
+        "unknown QuadParams field",
+    ),
+    (
+        "override_invalid_value",
+        [("vehicle.overrides", {"c_max": 5.0})],
+        "vehicle.overrides.c_max",
+        "invalid vehicle parameters",
+    ),
     ("bad_name", [("name", "my mission!")], "name", "names the log folder"),
-    ("thrust_max_below_g", [("limits.thrust_max_m_s2", 9.0)], "limits.thrust_max_m_s2",
-     "must exceed gravity"),
+    ("thrust_max_below_g", [("limits.thrust_max_m_s2", 9.0)], "limits.thrust_max_m_s2", "must exceed gravity"),
 ]
 
 
@@ -247,8 +265,9 @@ def test_duplicate_key_invalid_yaml_missing_and_empty_file(tmp_path):
 
 
 def test_link_budget_figures():
-    radio = parse_mission({**copy.deepcopy(BASE), "link": {
-        "url": "serial:///dev/ttyUSB0?baud=921600", "sim_link_dialect": "off"}}, "s").link
+    radio = parse_mission(
+        {**copy.deepcopy(BASE), "link": {"url": "serial:///dev/ttyUSB0?baud=921600", "sim_link_dialect": "off"}}, "s"
+    ).link
     b100 = link_budget(radio, 100.0)
     # 100 Hz x (53 + 12) bytes of setpoints alone
     assert dict(b100.items)["SET_POSITION_TARGET_LOCAL_NED 100 Hz"] == 6500.0
@@ -258,9 +277,14 @@ def test_link_budget_figures():
     assert not link_budget(slow, 100.0, 6.7).ok
     # a 57600 radio does carry a 25 Hz stream with ODOMETRY at 6.7 Hz, not with PX4's 30 Hz
     assert link_budget(slow, 25.0, 6.7).ok and not link_budget(slow, 25.0, 30.0).ok
-    ok = parse_mission({**copy.deepcopy(BASE), "stream": {"rate_hz": 25},
-                        "link": {"url": "serial:///dev/ttyUSB0?baud=57600",
-                                 "sim_link_dialect": "off"}}, "s")
+    ok = parse_mission(
+        {
+            **copy.deepcopy(BASE),
+            "stream": {"rate_hz": 25},
+            "link": {"url": "serial:///dev/ttyUSB0?baud=57600", "sim_link_dialect": "off"},
+        },
+        "s",
+    )
     assert ok.link.baud == 57600
     udp = parse_mission(copy.deepcopy(BASE), "u").link
     assert link_budget(udp, 250.0).ok and link_budget(udp, 250.0).capacity_bytes_s is None
@@ -269,11 +293,9 @@ def test_link_budget_figures():
 def test_yaml_on_off_for_the_dialect_and_explicit_origin(tmp_path):
     f = tmp_path / "m.yaml"
     data = copy.deepcopy(BASE)
-    data["frame"] = {"takeoff_height_m": 1.0, "origin": {"x_m": 2.0, "y_m": -1.0, "z_m": 0.0},
-                     "heading_deg": 90.0}
+    data["frame"] = {"takeoff_height_m": 1.0, "origin": {"x_m": 2.0, "y_m": -1.0, "z_m": 0.0}, "heading_deg": 90.0}
     f.write_text(yaml.safe_dump(data) + "")
-    text = f.read_text().replace("url: udp://127.0.0.1:14999",
-                                 "url: udp://127.0.0.1:14999\n  sim_link_dialect: off")
+    text = f.read_text().replace("url: udp://127.0.0.1:14999", "url: udp://127.0.0.1:14999\n  sim_link_dialect: off")
     f.write_text(text)
     m = load_mission(f)
     assert m.link.sim_link_dialect == "off"

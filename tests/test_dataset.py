@@ -1,4 +1,5 @@
 """planner.dataset: reproducible, labelled by real closed-loop rollouts, saved with its config."""
+
 from __future__ import annotations
 
 import jax
@@ -26,8 +27,13 @@ def ds():
 
 def test_same_seed_same_data_other_seed_other_data(ds):
     again = dsm.generate(_cfg(), seed=5)
-    for a, b in ((ds.E, again.E), (ds.U, again.U), (ds.coefficients, again.coefficients),
-                 (ds.flown, again.flown), (ds.x0["p"], again.x0["p"])):
+    for a, b in (
+        (ds.E, again.E),
+        (ds.U, again.U),
+        (ds.coefficients, again.coefficients),
+        (ds.flown, again.flown),
+        (ds.x0["p"], again.x0["p"]),
+    ):
         assert np.array_equal(a, b)
     other = dsm.generate(_cfg(), seed=6)
     assert not np.allclose(ds.E, other.E)

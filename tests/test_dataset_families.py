@@ -1,11 +1,13 @@
 """planner.dataset's opt-in families: "wide" null-space references, the line to the exact-bound
 optimum, and the line to a learned planner's optimum (data aggregation); and the trust radius that
 a checkpoint carries (planner.dynamics_aware.trust_radius_for)."""
+
 from __future__ import annotations
 
 import dataclasses
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -16,12 +18,20 @@ from planner import lissajous as liss
 from planner import penalty as pen
 from planner import polynomials as poly
 
-import jax
-
 
 def _cfg(**kw):
-    base = dict(n_sets=3, refs_per_set=5, chunk=16, p_time_scale=0.0, p_jitter=0.0, p_coef_noise=0.0,
-                p_offset=0.0, exact_maxiter=8, exact_batch=2, exact_beta=(0.7, 1.2))
+    base = dict(
+        n_sets=3,
+        refs_per_set=5,
+        chunk=16,
+        p_time_scale=0.0,
+        p_jitter=0.0,
+        p_coef_noise=0.0,
+        p_offset=0.0,
+        exact_maxiter=8,
+        exact_batch=2,
+        exact_beta=(0.7, 1.2),
+    )
     base.update(kw)
     return dsm.DatasetConfig(**base)
 

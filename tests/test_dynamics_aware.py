@@ -1,5 +1,6 @@
 """Dynamics-aware planning (planner.dynamics_aware, planner.objectives, planner.solvers): the true
 closed-loop cost of its plans, exact waypoints, continuity, the Plan interface."""
+
 from __future__ import annotations
 
 import jax
@@ -44,10 +45,13 @@ def tiny_penalty():
     """A tiny rho-free penalty fitted in the test (16 rollouts, 20 steps): the learned path's
     plumbing, not its quality."""
     cfg = dsm.DatasetConfig(n_sets=4, refs_per_set=4, chunk=16)
-    out = tr.fit_penalty(dsm.generate(cfg, seed=21), dsm.generate(cfg, seed=22),
-                         tr.PenaltySpec(hidden=(16,), flown_hidden=(8,)),
-                         tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
-                         code_version="test")
+    out = tr.fit_penalty(
+        dsm.generate(cfg, seed=21),
+        dsm.generate(cfg, seed=22),
+        tr.PenaltySpec(hidden=(16,), flown_hidden=(8,)),
+        tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
+        code_version="test",
+    )
     return out.penalty
 
 
@@ -116,8 +120,7 @@ def test_learned_penalty_plan_holds_waypoints_and_reports_its_domain(tiny_penalt
     dev = np.asarray(plan.segments[0].poly.coefficients).reshape(4, -1) - window.c_p64
     assert np.all(np.linalg.norm(dev, axis=1) <= da.trust_radius_for(cfg, tiny_penalty.meta) * (1 + 1e-6))
     # the flown-path objective with the learned head: reference waypoints free, start held
-    fcfg = da.DynamicsAwareConfig(objective="flown_path", penalty="learned", rho=RHO,
-                                  solver=SolverConfig(maxiter=10))
+    fcfg = da.DynamicsAwareConfig(objective="flown_path", penalty="learned", rho=RHO, solver=SolverConfig(maxiter=10))
     fplan = pm.plan_dynamics_aware(w, X0, fcfg, penalty=tiny_penalty)
     np.testing.assert_allclose(fplan.setpoint(0.0)[:3], np.asarray(w.p)[0], atol=1e-6)
     assert fz.check(fplan, fz.VehicleLimits()).ok
@@ -127,14 +130,20 @@ def test_flown_path_exact_cancels_the_lag():
     """Exact flown-path objective: the flown path gets closer to the intended (minimum-jerk) path
     than when flying the minimum-jerk reference itself."""
     w = liss.lissajous_waypoints(jnp.array([0.5, 0.4, 0.3, 0.5]))
-    cfg = da.DynamicsAwareConfig(objective="flown_path", penalty="exact", rho=RHO,
-                                 solver=SolverConfig(maxiter=20))
+    cfg = da.DynamicsAwareConfig(objective="flown_path", penalty="exact", rho=RHO, solver=SolverConfig(maxiter=20))
     window = da.build_window(w, cfg)
     sol = da.solve_window(window, X0, cfg, system=SYSTEM, policy=POLICY)
     ref_mj = da.host_reference(window, window.c_p64)
     p_int = ref_mj[:, :3]
-    err = lambda ref: float(np.sqrt(np.mean(np.sum(
-        (np.asarray(rollout_jit(SYSTEM, POLICY, X0, jnp.asarray(ref, jnp.float32)).xs.p) - p_int) ** 2, -1))))
+    err = lambda ref: float(
+        np.sqrt(
+            np.mean(
+                np.sum(
+                    (np.asarray(rollout_jit(SYSTEM, POLICY, X0, jnp.asarray(ref, jnp.float32)).xs.p) - p_int) ** 2, -1
+                )
+            )
+        )
+    )
     assert err(sol.ref) < 0.7 * err(ref_mj)
     assert sol.after.penalty < sol.before.penalty
 
@@ -152,7 +161,9 @@ def test_soft_form_frees_the_waypoints_but_keeps_start_and_continuity():
         c = da.host_coefficients(win, xi)
         p = poly.PiecewisePoly(breaks=win.breaks, coefficients=c.reshape(4, 4, 6))
         seg = planmod.PlanSegment("mission[0]", 0.0, 3.0, p, "dynamics_aware")
-        plan = planmod.Plan.from_segments([seg], planmod.PlanDiagnostics("dynamics_aware", 0, planmod.ObjectiveTerms(0, 0), 0, True))
+        plan = planmod.Plan.from_segments(
+            [seg], planmod.PlanDiagnostics("dynamics_aware", 0, planmod.ObjectiveTerms(0, 0), 0, True)
+        )
         assert fz.check(plan, fz.VehicleLimits()).ok
         r = plan.evaluate(np.asarray(HARD.t))
         np.testing.assert_allclose(r[0, :3], np.asarray(HARD.p)[0], atol=1e-9)
@@ -164,10 +175,10 @@ def test_soft_form_frees_the_waypoints_but_keeps_start_and_continuity():
 
 def test_solvers_reach_the_same_minimum():
     target = jnp.array([1.0, -2.0, 0.5])
-    f = lambda x: jnp.sum((x - target) ** 2) + 0.1 * jnp.sum(x ** 4)
+    f = lambda x: jnp.sum((x - target) ** 2) + 0.1 * jnp.sum(x**4)
     xs = {}
     for name in ("lbfgs", "lbfgsb"):
-        res = jax.jit(lambda x0: minimise(f, x0, SolverConfig(name=name, maxiter=100, tol=1e-6)))(jnp.zeros(3))
+        res = jax.jit(lambda x0: minimise(f, x0, SolverConfig(name=name, maxiter=100, tol=1e-6)))(jnp.zeros(3))  # noqa: B023 - called within this iteration
         assert bool(res.converged)
         xs[name] = np.asarray(res.x)
     np.testing.assert_allclose(xs["lbfgs"], xs["lbfgsb"], atol=1e-4)
@@ -175,8 +186,7 @@ def test_solvers_reach_the_same_minimum():
     lo = jnp.array([0.0, -jnp.inf, -jnp.inf])
     hi = jnp.array([0.0, jnp.inf, jnp.inf])
     proj = lambda x, hp: jnp.clip(x, hp[0], hp[1])
-    res = minimise(f, jnp.zeros(3), SolverConfig(name="pgd", maxiter=50), projection=proj,
-                   hyperparams_proj=(lo, hi))
+    res = minimise(f, jnp.zeros(3), SolverConfig(name="pgd", maxiter=50), projection=proj, hyperparams_proj=(lo, hi))
     assert float(res.x[0]) == 0.0
     np.testing.assert_allclose(np.asarray(res.x)[1:], xs["lbfgs"][1:], atol=1e-2)
     with pytest.raises(ValueError, match="projection"):

@@ -1,6 +1,7 @@
 """`groundstation evaluate` end to end on a tiny problem: the real planners, the shipped penalty,
 true closed-loop scoring, and the files the issue names (results JSON, README with the targets,
 figures)."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,24 @@ KEYS = {"J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m"}
 
 def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
     out = tmp_path / "res"
-    rc = cli.main(["evaluate", "--out", str(out), "--sets", "2", "--rhos", "10", "--policies", "se3",
-                   "--replan-windows", "2", "--skip-unicycle", "--maxiter", "10"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sets",
+            "2",
+            "--rhos",
+            "10",
+            "--policies",
+            "se3",
+            "--replan-windows",
+            "2",
+            "--skip-unicycle",
+            "--maxiter",
+            "10",
+        ]
+    )
     assert rc == ExitCode.OK
     q = json.loads((out / "quadrotor.json").read_text())
     assert q["default_rho"] == 10.0
@@ -50,9 +67,25 @@ def test_evaluate_writes_results_json_readme_and_figures(tmp_path):
 
 def test_evaluate_refuses_the_checkpoints_own_seed(tmp_path, capsys):
     from groundstation.storage import penalty_io as pio
+
     meta = pio.load_shipped("quadrotor", "se3", "hummingbird").meta
-    rc = cli.main(["evaluate", "--out", str(tmp_path), "--sets", "2", "--rhos", "10", "--policies", "se3",
-                   "--skip-replan", "--skip-unicycle", "--seed", str(meta.dataset_seed)])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(tmp_path),
+            "--sets",
+            "2",
+            "--rhos",
+            "10",
+            "--policies",
+            "se3",
+            "--skip-replan",
+            "--skip-unicycle",
+            "--seed",
+            str(meta.dataset_seed),
+        ]
+    )
     assert rc == ExitCode.USAGE
     assert "seed" in capsys.readouterr().err
 
@@ -61,15 +94,32 @@ def test_trust_measures_each_radius_by_true_cost_and_writes_the_choice(tmp_path)
     """`groundstation trust` on a copy of the shipped SE(3) checkpoint: the chosen radius is the
     measured best among the flyable ones, and it is what the planner then uses."""
     import math
-    from groundstation.storage import penalty_io as pio
+
     from groundstation.research import trust as tc
+    from groundstation.storage import penalty_io as pio
     from planner import dynamics_aware as da
 
     stem = tmp_path / "ck"
     pio.save_penalty(pio.load_shipped("quadrotor", "se3", "hummingbird"), stem)
     report = tmp_path / "trust.json"
-    rc = cli.main(["trust", "--policy", "se3", "--checkpoint", str(stem), "--sets", "2", "--radii", "0.25", "1",
-                   "--maxiter", "8", "--report", str(report)])
+    rc = cli.main(
+        [
+            "trust",
+            "--policy",
+            "se3",
+            "--checkpoint",
+            str(stem),
+            "--sets",
+            "2",
+            "--radii",
+            "0.25",
+            "1",
+            "--maxiter",
+            "8",
+            "--report",
+            str(report),
+        ]
+    )
     res = json.loads(report.read_text())
     if rc == ExitCode.INFEASIBLE:  # a legitimate outcome, and then nothing is written
         assert pio.load_penalty(stem).meta.trust_radius == 0.0
@@ -99,11 +149,16 @@ def test_trust_refuses_bad_arguments(capsys):
 
 
 def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
+    import argparse
+
     from groundstation.research import trust as tc
     from planner import dynamics_aware as da
-    import argparse
+
     assert scoring.MISSION_MAXITER == da.DynamicsAwareConfig().solver.maxiter
     p = argparse.ArgumentParser()
     command.add_evaluate_arguments(p)
     assert p.parse_args([]).maxiter == scoring.MISSION_MAXITER
-    assert tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter == scoring.MISSION_MAXITER
+    assert (
+        tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter
+        == scoring.MISSION_MAXITER
+    )

@@ -1,5 +1,6 @@
 """planner.feasibility and groundstation.flight.planning: limits from PX4 / the vehicle model, the
 flatness check, continuity, and every ready mission planned and checked."""
+
 from __future__ import annotations
 
 import copy
@@ -42,9 +43,17 @@ from planner.plan import (
 ROOT = Path(__file__).resolve().parents[1]
 READY = sorted((ROOT / "flight_configs").glob("*.yaml"))
 DIAG = PlanDiagnostics("test", 0, ObjectiveTerms(0.0, 0.0), 0.0, True)
-ROOMY = VehicleLimits(max_speed_xy=5, max_speed_up=3, max_speed_down=3, max_accel=10,
-                      max_tilt=math.radians(45), max_body_rate=math.radians(400),
-                      max_yaw_rate=math.radians(400), thrust_min=1.0, thrust_max=20.0)
+ROOMY = VehicleLimits(
+    max_speed_xy=5,
+    max_speed_up=3,
+    max_speed_down=3,
+    max_accel=10,
+    max_tilt=math.radians(45),
+    max_body_rate=math.radians(400),
+    max_yaw_rate=math.radians(400),
+    thrust_min=1.0,
+    thrust_max=20.0,
+)
 
 
 def _windows(amps):
@@ -67,10 +76,19 @@ def test_limits_from_px4_params_defaults_and_values():
     assert d.thrust_max == pytest.approx(GRAVITY * 1.0 / 0.5)
     assert d.thrust_min == pytest.approx(GRAVITY * 0.12 / 0.5)
     assert d.max_accel == pytest.approx(min(GRAVITY, GRAVITY * math.tan(math.radians(45))))
-    v = VehicleLimits.from_px4_params({"MPC_XY_VEL_MAX": 5.0, "MPC_Z_VEL_MAX_UP": 2.0,
-                                       "MPC_Z_VEL_MAX_DN": 1.0, "MPC_TILTMAX_AIR": 30.0,
-                                       "MC_YAWRATE_MAX": 90.0, "MC_ROLLRATE_MAX": 150.0,
-                                       "MPC_THR_HOVER": 0.4, "MPC_THR_MAX": 0.9, "OTHER": 1})
+    v = VehicleLimits.from_px4_params(
+        {
+            "MPC_XY_VEL_MAX": 5.0,
+            "MPC_Z_VEL_MAX_UP": 2.0,
+            "MPC_Z_VEL_MAX_DN": 1.0,
+            "MPC_TILTMAX_AIR": 30.0,
+            "MC_YAWRATE_MAX": 90.0,
+            "MC_ROLLRATE_MAX": 150.0,
+            "MPC_THR_HOVER": 0.4,
+            "MPC_THR_MAX": 0.9,
+            "OTHER": 1,
+        }
+    )
     assert (v.max_speed_xy, v.max_speed_up, v.max_speed_down) == (5.0, 2.0, 1.0)
     assert v.max_tilt == pytest.approx(math.radians(30))
     assert v.max_yaw_rate == pytest.approx(math.radians(90))
@@ -86,17 +104,16 @@ def test_limits_from_quad_params_and_intersection():
     assert q.max_body_rate == pytest.approx(6 * math.pi)
     assert q.max_tilt == pytest.approx(math.acos(GRAVITY / 20.0))
     both = q.intersect(VehicleLimits.from_px4_params({}))
-    assert both.thrust_max == pytest.approx(19.62) and both.max_body_rate == pytest.approx(
-        math.radians(220))
+    assert both.thrust_max == pytest.approx(19.62) and both.max_body_rate == pytest.approx(math.radians(220))
     assert both.max_speed_xy == 12.0
 
 
 def test_flatness_quantities_of_known_states():
     theta = math.radians(20)
     r = np.zeros((3, 14))
-    r[1, 6] = GRAVITY * math.tan(theta)          # level acceleration at tilt theta
-    r[2, 8] = 2.0                                # climbing acceleration
-    r[2, 9] = 3.0                                # with a horizontal jerk: body rate 3 / c
+    r[1, 6] = GRAVITY * math.tan(theta)  # level acceleration at tilt theta
+    r[2, 8] = 2.0  # climbing acceleration
+    r[2, 9] = 3.0  # with a horizontal jerk: body rate 3 / c
     r[2, 13] = -0.5
     q = flatness_quantities(r)
     np.testing.assert_allclose(q.thrust, [GRAVITY, GRAVITY / math.cos(theta), GRAVITY + 2])
@@ -112,20 +129,39 @@ def test_a_gentle_plan_passes(gentle):
     assert s.name == "mission[0]" and 0 < s.peak_speed_xy < 1.0 and 0 < s.peak_tilt_deg < 15
 
 
-@pytest.mark.parametrize("field,value,quantity", [
-    ("max_speed_xy", 0.2, "horizontal speed"),
-    ("max_speed_up", 0.05, "climb speed"),
-    ("max_speed_down", 0.05, "descent speed"),
-    ("max_accel", 0.3, "acceleration"),
-    ("max_tilt", math.radians(1.0), "tilt"),
-    ("max_body_rate", math.radians(5.0), "body rate"),
-    ("max_yaw_rate", 0.1, "yaw rate"),
-    ("thrust_max", 9.9, "thrust"),
-])
+@pytest.mark.parametrize(
+    "field,value,quantity",
+    [
+        ("max_speed_xy", 0.2, "horizontal speed"),
+        ("max_speed_up", 0.05, "climb speed"),
+        ("max_speed_down", 0.05, "descent speed"),
+        ("max_accel", 0.3, "acceleration"),
+        ("max_tilt", math.radians(1.0), "tilt"),
+        ("max_body_rate", math.radians(5.0), "body rate"),
+        ("max_yaw_rate", 0.1, "yaw rate"),
+        ("thrust_max", 9.9, "thrust"),
+    ],
+)
 def test_a_plan_over_a_limit_is_refused_and_the_limit_named(gentle, field, value, quantity):
-    lim = VehicleLimits(**{**{f: getattr(ROOMY, f) for f in (
-        "max_speed_xy", "max_speed_up", "max_speed_down", "max_accel", "max_tilt",
-        "max_body_rate", "max_yaw_rate", "thrust_min", "thrust_max")}, field: value})
+    lim = VehicleLimits(
+        **{
+            **{
+                f: getattr(ROOMY, f)
+                for f in (
+                    "max_speed_xy",
+                    "max_speed_up",
+                    "max_speed_down",
+                    "max_accel",
+                    "max_tilt",
+                    "max_body_rate",
+                    "max_yaw_rate",
+                    "thrust_min",
+                    "thrust_max",
+                )
+            },
+            field: value,
+        }
+    )
     rep = check(gentle, lim)
     assert not rep.ok
     v = [x for x in rep.violations if x.quantity == quantity]
@@ -157,8 +193,7 @@ def test_geofence_is_checked_per_segment(gentle):
     assert check(gentle, ROOMY.with_geofence(big)).ok
     rep = check(gentle, ROOMY.with_geofence(small))
     assert not rep.ok and "geofence horizontal excess" in rep.first_violation()
-    low = Geofence(shape="box", x_min=-1, x_max=1, y_min=-1, y_max=1, z_min=-1.0, z_max=0.05,
-                   z_ground=-1.5)
+    low = Geofence(shape="box", x_min=-1, x_max=1, y_min=-1, y_max=1, z_min=-1.0, z_max=0.05, z_ground=-1.5)
     assert "above z_max" in check(gentle, ROOMY.with_geofence(low)).first_violation()
 
 
@@ -214,8 +249,7 @@ def test_every_ready_mission_plans_and_passes(path):
 
 def test_an_aggressive_mission_is_refused_with_the_reason(tmp_path):
     data = yaml.safe_load((ROOT / "flight_configs" / "default.yaml").read_text())
-    data["trajectory"]["lissajous"]["amplitudes"] = {"x_m": 1.2, "y_m": 1.0, "z_m": 0.3,
-                                                     "yaw_deg": 30.0}
+    data["trajectory"]["lissajous"]["amplitudes"] = {"x_m": 1.2, "y_m": 1.0, "z_m": 0.3, "yaw_deg": 30.0}
     f = tmp_path / "aggressive.yaml"
     f.write_text(yaml.safe_dump(data))
     m = load_mission(f)
@@ -231,9 +265,9 @@ def test_an_aggressive_mission_is_refused_with_the_reason(tmp_path):
 def test_mission_limits_are_the_tightest_of_mission_vehicle_and_px4():
     m = load_mission(ROOT / "flight_configs" / "default.yaml")
     lim = mission_limits(m)
-    assert lim.max_speed_xy == 3.0                                 # the mission's
-    assert lim.thrust_max == pytest.approx(19.62)                  # PX4's THR_MAX / THR_HOVER
-    assert lim.max_body_rate == pytest.approx(math.radians(180))   # the mission's (PX4: 220)
+    assert lim.max_speed_xy == 3.0  # the mission's
+    assert lim.thrust_max == pytest.approx(19.62)  # PX4's THR_MAX / THR_HOVER
+    assert lim.max_body_rate == pytest.approx(math.radians(180))  # the mission's (PX4: 220)
     g = lim.geofence
     assert (g.z_ground, g.z_min, g.z_max) == (-1.5, -1.0, 1.5) and g.max_radius == 3.0
 
@@ -258,8 +292,7 @@ def test_start_off_the_origin_and_the_frame(tmp_path):
     np.testing.assert_allclose(fr.position_to_mission(loc[0:3]), [1.0, 0.0, 0.0], atol=1e-12)
     # an explicit origin and heading ignore where the vehicle stands
     data = yaml.safe_load((ROOT / "flight_configs" / "hover_box.yaml").read_text())
-    data["frame"] = {"origin": {"x_m": 1.0, "y_m": 2.0, "z_m": 0.0}, "takeoff_height_m": 1.0,
-                     "heading_deg": 180.0}
+    data["frame"] = {"origin": {"x_m": 1.0, "y_m": 2.0, "z_m": 0.0}, "takeoff_height_m": 1.0, "heading_deg": 180.0}
     m2 = parse_mission(copy.deepcopy(data), "x")
     fr2 = mission_frame(m2, takeoff_position_enu=[9.0, 9.0, 0.0], takeoff_yaw=0.3)
     assert fr2.origin == (1.0, 2.0, 1.0) and fr2.heading == pytest.approx(math.pi)
@@ -279,8 +312,7 @@ def test_a_window_planner_plugs_in_and_the_polynomial_one_is_refused():
     assert not rep.ok
     assert "jump" in rep.first_violation()
     # the take-off ends at rest but the polynomial window starts moving: a velocity jump there
-    assert any(v.segment == "takeoff->mission[0]" and v.quantity == "velocity jump"
-               for v in rep.joins)
+    assert any(v.segment == "takeoff->mission[0]" and v.quantity == "velocity jump" for v in rep.joins)
     with pytest.raises(Exception, match="not a Plan"):
         plan_mission(m, window_planner=lambda mission, w: 42)
 
@@ -288,9 +320,9 @@ def test_a_window_planner_plugs_in_and_the_polynomial_one_is_refused():
 def test_ground_under_the_vehicle_is_known_to_a_few_centimetres():
     m = load_mission(ROOT / "flight_configs" / "hover_box.yaml")
     h = m.frame.takeoff_height_m
-    _, rep = plan_mission(m, start=[0.0, 0.0, -h - 0.05])   # estimator says 5 cm below ground
+    _, rep = plan_mission(m, start=[0.0, 0.0, -h - 0.05])  # estimator says 5 cm below ground
     assert rep.ok, rep.first_violation()
-    _, rep = plan_mission(m, start=[0.0, 0.0, -h - 0.3])    # 30 cm below: not the ground
+    _, rep = plan_mission(m, start=[0.0, 0.0, -h - 0.3])  # 30 cm below: not the ground
     assert not rep.ok and "below z" in rep.first_violation()
-    _, rep = plan_mission(m, start=[5.0, 0.0, -h])          # outside the fence
+    _, rep = plan_mission(m, start=[5.0, 0.0, -h])  # outside the fence
     assert not rep.ok and rep.first_violation().startswith("takeoff at t=0.00 s: geofence")

@@ -41,11 +41,10 @@ import pytest
 import yaml
 
 from groundstation import cli, wire
-from groundstation.postflight import flight_log
-from groundstation.recording import mcap_file
-from groundstation.storage import penalty_io
-from groundstation.recording import rrd_file
 from groundstation.flight.mission_config import load_mission
+from groundstation.postflight import flight_log
+from groundstation.recording import mcap_file, rrd_file
+from groundstation.storage import penalty_io
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "flight_configs" / "default.yaml"
@@ -79,9 +78,14 @@ def flight(tmp_path_factory):
     assert "odometry_max_age_s: 0.3" in text
     mission = tmp / "default.yaml"
     mission.write_text(text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 2.0"))
-    out = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet",
-                          "--log-root", str(tmp / "logs")], cwd=REPO, capture_output=True, text=True,
-                         timeout=300, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", "--log-root", str(tmp / "logs")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     folders = list((tmp / "logs").iterdir())
     assert len(folders) == 1, folders
@@ -95,7 +99,7 @@ def flight(tmp_path_factory):
 
 
 def _per_type(counts: dict, prefix: str) -> dict:
-    return {k[len(prefix):]: n for k, n in counts.items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: n for k, n in counts.items() if k.startswith(prefix)}
 
 
 def test_every_mavlink_message_received_or_sent_is_one_record(flight):
@@ -157,7 +161,7 @@ def test_odometry_records_equal_odometry_received(flight):
     # Tracking errors: at every odometry sample from the first setpoint on.
     track = by_topic[mcap_file.TOPIC_TRACKING]
     assert 0 < len(track) < len(odo)
-    assert [r["t"] for r in track] == [r["t"] for r in odo[len(odo) - len(track):]]
+    assert [r["t"] for r in track] == [r["t"] for r in odo[len(odo) - len(track) :]]
     assert track[0]["setpoint_seq"] == 0 or track[0]["t"] - by_topic[mcap_file.TOPIC_SETPOINT][0]["t"] < 0.1
 
 
@@ -246,13 +250,15 @@ def test_checkpoint_json_holds_the_shipped_checkpoints_metadata_and_path(tmp_pat
     assert Path(ck["path"]) == jp.resolve() and Path(ck["weights_path"]) == mp.resolve()
     assert ck["source"] == "shipped" and ck["penalty"] == stem.name
     import hashlib
+
     assert ck["weights_sha256"] == hashlib.sha256(mp.read_bytes()).hexdigest()
     # The analysis loads it from the folder (its own loader, its own compatibility check).
     log = flight_log.load_flight(folder)
     assert log.checkpoint == ck
     system, policy, qp = analysis.system_and_policy(mission, {"MPC_THR_HOVER": 0.5})
-    pen, info = analysis.load_checkpoint(log, system, policy, qp, mission.penalty.rho,
-                                         mission.trajectory.window_steps, mission.trajectory.dt_s)
+    pen, info = analysis.load_checkpoint(
+        log, system, policy, qp, mission.penalty.rho, mission.trajectory.window_steps, mission.trajectory.dt_s
+    )
     assert info["available"] is True, info
     assert pen.meta.policy == "px4_cascade" and pen.meta.vehicle == "px4_sih"
 
@@ -287,8 +293,7 @@ def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(t
     from groundstation.flight.phases import Phase
     from groundstation.flight.rehearsal import rehearse
 
-    path = _mission_file(tmp_path, "monitor_fault", logging={"rerun": False},
-                         safety={"odometry_max_age_s": 1.0})
+    path = _mission_file(tmp_path, "monitor_fault", logging={"rerun": False}, safety={"odometry_max_age_s": 1.0})
     mission = load_mission(path)
     stats_file = tmp_path / "vehicle_stats.json"
     box = {}
@@ -297,17 +302,24 @@ def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(t
         box["runner"] = runner
         real = runner._to_mission
 
-        def to_mission(p):                # called by the monitor's fence check, 20 times a second
+        def to_mission(p):  # called by the monitor's fence check, 20 times a second
             if runner.phase == Phase.MISSION:
                 raise RuntimeError("injected fault in the safety monitor")
             return real(p)
+
         runner._to_mission = to_mission
 
     switch = sys.getswitchinterval()
     try:
         with pytest.raises(BaseExceptionGroup) as info:
-            rehearse(mission, log_root=str(tmp_path / "logs"), stats_file=str(stats_file), quiet=True,
-                     fly=cli._fly, on_started=on_started)
+            rehearse(
+                mission,
+                log_root=str(tmp_path / "logs"),
+                stats_file=str(stats_file),
+                quiet=True,
+                fly=cli._fly,
+                on_started=on_started,
+            )
     finally:
         sys.setswitchinterval(switch)
         gc.unfreeze()
@@ -320,7 +332,7 @@ def test_a_failing_safety_monitor_ends_the_flight_landing_with_the_logs_closed(t
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["exit_status"] == 1 and summary["writer_errors"] == 0
     assert not (folder / "flight.rrd").exists()
-    counts, _ = mcap_file.read_summary(folder / "flight.mcap")      # finished: has its summary
+    counts, _ = mcap_file.read_summary(folder / "flight.mcap")  # finished: has its summary
     assert counts[mcap_file.TOPIC_SETPOINT] == summary["streamer"]["sent"]
     stats = json.loads(stats_file.read_text())
     modes = [m["to_mode"] for m in stats["mode_transitions"]]

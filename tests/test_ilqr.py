@@ -1,4 +1,5 @@
 """planner.ilqr (generic iLQR) and the unicycle's constrained problem for easy references."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +17,9 @@ Q_DI, R_DI, QF_DI = np.diag([1.0, 0.1]), np.array([[0.05]]), np.diag([50.0, 5.0]
 def _lqr_problem():
     f = lambda x, u, t: jnp.asarray(A_DI, jnp.float32) @ x + jnp.asarray(B_DI, jnp.float32) @ u
     target = jnp.array([1.0, 0.0])
-    l = lambda x, u, t: (x - target) @ jnp.asarray(Q_DI, jnp.float32) @ (x - target) \
-        + u @ jnp.asarray(R_DI, jnp.float32) @ u
+    l = lambda x, u, t: (
+        (x - target) @ jnp.asarray(Q_DI, jnp.float32) @ (x - target) + u @ jnp.asarray(R_DI, jnp.float32) @ u
+    )
     lf = lambda x: (x - target) @ jnp.asarray(QF_DI, jnp.float32) @ (x - target)
     return f, l, lf, target
 
@@ -44,8 +46,7 @@ def test_ilqr_solves_an_lqr_problem_exactly():
     n, x0 = 30, jnp.array([0.0, 0.5])
     res = jax.jit(lambda x0: ilqr(f, l, lf, x0, jnp.zeros((n, 1))))(x0)
     assert bool(res.converged) and int(res.iterations) <= 3  # one Newton step, then a check
-    np.testing.assert_allclose(res.us[:, 0], _lqr_exact(np.asarray(x0, float), np.asarray(target), n),
-                               atol=2e-3)
+    np.testing.assert_allclose(res.us[:, 0], _lqr_exact(np.asarray(x0, float), np.asarray(target), n), atol=2e-3)
     np.testing.assert_allclose(res.xs, rollout(f, x0, res.us), atol=1e-6)
     assert float(res.cost) == pytest.approx(float(total_cost(l, lf, res.xs, res.us)), rel=1e-6)
 

@@ -2,6 +2,7 @@
 with the host-side feasibility check (planner.feasibility, numpy, written separately) on every
 limit, and a dynamics-aware solve with it respects a limit that the same solve without it
 breaks."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,14 +34,33 @@ def ref():
 
 def _peaks(r):
     q = fz.flatness_quantities(r)
-    return {"max_speed_xy": np.hypot(r[:, 3], r[:, 4]).max(), "max_speed_up": max(r[:, 5].max(), 1e-3),
-            "max_speed_down": max((-r[:, 5]).max(), 1e-3), "max_accel": np.linalg.norm(r[:, 6:9], axis=1).max(),
-            "max_tilt": q.tilt.max(), "max_body_rate": q.body_rate.max(), "max_yaw_rate": q.yaw_rate.max(),
-            "thrust_max": q.thrust.max(), "thrust_min": q.thrust.min()}
+    return {
+        "max_speed_xy": np.hypot(r[:, 3], r[:, 4]).max(),
+        "max_speed_up": max(r[:, 5].max(), 1e-3),
+        "max_speed_down": max((-r[:, 5]).max(), 1e-3),
+        "max_accel": np.linalg.norm(r[:, 6:9], axis=1).max(),
+        "max_tilt": q.tilt.max(),
+        "max_body_rate": q.body_rate.max(),
+        "max_yaw_rate": q.yaw_rate.max(),
+        "thrust_max": q.thrust.max(),
+        "thrust_min": q.thrust.min(),
+    }
 
 
-@pytest.mark.parametrize("field", ["max_speed_xy", "max_speed_up", "max_speed_down", "max_accel", "max_tilt",
-                                   "max_body_rate", "max_yaw_rate", "thrust_max", "thrust_min"])
+@pytest.mark.parametrize(
+    "field",
+    [
+        "max_speed_xy",
+        "max_speed_up",
+        "max_speed_down",
+        "max_accel",
+        "max_tilt",
+        "max_body_rate",
+        "max_yaw_rate",
+        "thrust_max",
+        "thrust_min",
+    ],
+)
 def test_limit_term_is_zero_exactly_when_the_check_passes(ref, field):
     peak = _peaks(ref)[field]
     for factor in (0.9, 1.1):  # a limit just under, then just over, the reference's peak
@@ -58,8 +78,16 @@ def test_geofence_excess_matches_the_fence(ref):
         fence = fz.Geofence(shape="cylinder", max_radius=radius, z_min=-1.0, z_max=2.0, z_ground=-1.0)
         b = obj.LimitBounds.from_limits(fz.VehicleLimits(geofence=fence), 1.0, fence_inset_m=0.0)
         assert (float(obj.limit_excess(jnp.asarray(ref, jnp.float32), b)) > 0) == outside
-    box = fz.Geofence(shape="box", x_min=-5, x_max=5, y_min=-5, y_max=5, z_min=-1.0,
-                      z_max=float(ref[:, 2].max()) - 0.05, z_ground=-1.0)
+    box = fz.Geofence(
+        shape="box",
+        x_min=-5,
+        x_max=5,
+        y_min=-5,
+        y_max=5,
+        z_min=-1.0,
+        z_max=float(ref[:, 2].max()) - 0.05,
+        z_ground=-1.0,
+    )
     b = obj.LimitBounds.from_limits(fz.VehicleLimits(geofence=box), 1.0, fence_inset_m=0.0)
     assert float(obj.limit_excess(jnp.asarray(ref, jnp.float32), b)) > 0
 
@@ -87,8 +115,9 @@ def test_a_solve_with_the_limit_term_keeps_a_limit_the_unlimited_solve_breaks():
     assert peak_free > 1.1 * peak_mj, "the unlimited optimum must ask for more body rate than minimum jerk"
     limits = fz.VehicleLimits(max_body_rate=float(peak_mj + 0.5 * (peak_free - peak_mj)))
     assert not fz.within_limits(r_free, limits)
-    held = pm.plan_with("dynamics_aware", HARD, x0=x0, config=dataclasses.replace(cfg, limits=limits),
-                        system=system, policy=policy)
+    held = pm.plan_with(
+        "dynamics_aware", HARD, x0=x0, config=dataclasses.replace(cfg, limits=limits), system=system, policy=policy
+    )
     _, r_held = held.sample(0.01)
     report = fz.check(held, limits)
     assert report.ok, report.first_violation()

@@ -9,38 +9,43 @@ import socket
 import time
 
 import pytest
+from px4capture import tlog_packets
 
 from groundstation import wire
+from groundstation.flight.rehearsal import SimLinkProcess
 from groundstation.vehicle.commands import Commands, ParamError
 from groundstation.vehicle.link import GCSIdentity, Link, LinkError, LinkURL, parse_url
-
-from px4capture import tlog_packets
-from groundstation.flight.rehearsal import SimLinkProcess
 
 
 # ---------------------------------------------------------------------------------------------
 # URLs and identity
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("url, want", [
-    ("udp://127.0.0.1:14540", LinkURL("udpin", "127.0.0.1", 14540)),
-    ("udpin://:14541", LinkURL("udpin", "0.0.0.0", 14541)),
-    ("udpout://10.0.0.2:14550", LinkURL("udpout", "10.0.0.2", 14550)),
-    ("serial:///dev/ttyUSB0:921600", LinkURL("serial", device="/dev/ttyUSB0", baud=921600)),
-    ("serial:///dev/ttyACM0?baud=115200", LinkURL("serial", device="/dev/ttyACM0", baud=115200)),
-    ("serial:///dev/ttyS1", LinkURL("serial", device="/dev/ttyS1", baud=57600)),
-])
+@pytest.mark.parametrize(
+    "url, want",
+    [
+        ("udp://127.0.0.1:14540", LinkURL("udpin", "127.0.0.1", 14540)),
+        ("udpin://:14541", LinkURL("udpin", "0.0.0.0", 14541)),
+        ("udpout://10.0.0.2:14550", LinkURL("udpout", "10.0.0.2", 14550)),
+        ("serial:///dev/ttyUSB0:921600", LinkURL("serial", device="/dev/ttyUSB0", baud=921600)),
+        ("serial:///dev/ttyACM0?baud=115200", LinkURL("serial", device="/dev/ttyACM0", baud=115200)),
+        ("serial:///dev/ttyS1", LinkURL("serial", device="/dev/ttyS1", baud=57600)),
+    ],
+)
 def test_parse_url(url, want):
     assert parse_url(url) == want
 
 
-@pytest.mark.parametrize("url, words", [
-    ("", "empty"),
-    ("tcp://1.2.3.4:5760", "expected"),
-    ("udp://127.0.0.1", "expected"),
-    ("udp://127.0.0.1:70000", "out of range"),
-    ("udpout://:14550", "needs a host"),
-    ("serial:///dev/ttyUSB0:12345", "unsupported baud"),
-])
+@pytest.mark.parametrize(
+    "url, words",
+    [
+        ("", "empty"),
+        ("tcp://1.2.3.4:5760", "expected"),
+        ("udp://127.0.0.1", "expected"),
+        ("udp://127.0.0.1:70000", "out of range"),
+        ("udpout://:14550", "needs a host"),
+        ("serial:///dev/ttyUSB0:12345", "unsupported baud"),
+    ],
+)
 def test_bad_urls_get_one_line_errors(url, words):
     with pytest.raises(LinkError) as e:
         parse_url(url)
@@ -70,11 +75,13 @@ async def test_port_in_use_is_a_link_error():
 # ---------------------------------------------------------------------------------------------
 async def test_real_px4_traffic_updates_state_and_is_filtered():
     seen = {"COMMAND_LONG": 0, "acks": 0, "types": set()}
-    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:   # the capture's GCS identity
+    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:  # the capture's GCS identity
+
         def sub(msg, t):
             seen["types"].add(msg.get_type())
             if msg.get_type() == "COMMAND_LONG":
                 seen["COMMAND_LONG"] += 1
+
         link.subscribe(sub)
         modes = set()
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -108,7 +115,7 @@ async def test_real_px4_traffic_updates_state_and_is_filtered():
         # Chunks joined, PX4's TAB removed.
         assert "SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported" in texts
         assert "Disarmed by landing" in texts
-        assert [a.command for a in st.acks].count(wire.CMD_DO_SET_MODE) == 4   # two ACKs per mode command
+        assert [a.command for a in st.acks].count(wire.CMD_DO_SET_MODE) == 4  # two ACKs per mode command
         assert st.odometry is not None and st.home is not None
         assert st.landed_state == wire.LandedState.ON_GROUND
         # Every datagram arrived; what came before PX4's first HEARTBEAT (streams start ~1 s
@@ -126,8 +133,9 @@ async def test_serial_link_over_a_pty():
     vehicle = wire.make_codec(3, 1)
     try:
         async with Link(f"serial://{os.ttyname(slave)}:115200", GCSIdentity(217, 190)) as link:
-            hb = vehicle.heartbeat_encode(wire.MAV_TYPE_QUADROTOR, wire.MAV_AUTOPILOT_PX4, 29,
-                                          wire.PX4Mode.AUTO_LOITER.custom_mode, 3)
+            hb = vehicle.heartbeat_encode(
+                wire.MAV_TYPE_QUADROTOR, wire.MAV_AUTOPILOT_PX4, 29, wire.PX4Mode.AUTO_LOITER.custom_mode, 3
+            )
             buf = hb.pack(vehicle)
             # A byte stream: split the packet across two writes.
             os.write(master, buf[:7])
@@ -198,9 +206,13 @@ async def test_param_bytewise_round_trip(sim):
     if True:
         async with Link(sim.url_released, GCSIdentity(217, 190)) as link:
             assert await link.wait_heartbeat(10.0)
-            link.subscribe(lambda m, t: raw_values.append((wire.param_id_str(m.param_id), m.param_value,
-                                                           m.param_type))
-                           if m.get_type() == "PARAM_VALUE" else None)
+            link.subscribe(
+                lambda m, t: (
+                    raw_values.append((wire.param_id_str(m.param_id), m.param_value, m.param_type))
+                    if m.get_type() == "PARAM_VALUE"
+                    else None
+                )
+            )
             cmd = Commands(link)
             p = await cmd.read_param("NAV_RCL_ACT")
             assert p.param_type == wire.MAV_PARAM_TYPE_INT32 and isinstance(p.value, int)
@@ -214,4 +226,4 @@ async def test_param_bytewise_round_trip(sim):
     # On the wire the integer travels bytewise: 3 is the float with bit pattern 03 00 00 00.
     ints = [v for n, v, t in raw_values if n == "NAV_RCL_ACT" and t == wire.MAV_PARAM_TYPE_INT32]
     assert wire.encode_param_value(new, wire.MAV_PARAM_TYPE_INT32) in ints
-    assert all(v < 1e-30 for v in ints)      # denormal floats, never 3.0
+    assert all(v < 1e-30 for v in ints)  # denormal floats, never 3.0

@@ -17,21 +17,18 @@ import pytest
 import yaml
 
 from groundstation import wire
-from groundstation.postflight import analysis
-from groundstation.postflight import flight_log
-from groundstation.postflight import report
-from groundstation.postflight import timealign
-from groundstation.research import flight_data
 from groundstation.flight.mission_config import parse_mission
 from groundstation.flight.planning import MissionFrame, plan_mission
+from groundstation.postflight import analysis, flight_log, report, timealign
 from groundstation.recording.recorder import Recorder, RecorderConfig
+from groundstation.research import flight_data
 
 REPO = Path(__file__).resolve().parents[1]
-THETA = 1234.5678          # vehicle clock minus ground clock [s]
+THETA = 1234.5678  # vehicle clock minus ground clock [s]
 UP, DOWN = 0.0015, 0.0025  # one-way TIMESYNC delays [s]: the midpoint estimate is off by (UP - DOWN) / 2
-ODOM_LATENCY = 0.004       # odometry receive time minus its vehicle stamp (in ground time) [s]
-HOVER = 0.45               # MPC_THR_HOVER the vehicle reports
-T0 = 5000.0                # ground monotonic time at the recorder start (flight time 0) [s]
+ODOM_LATENCY = 0.004  # odometry receive time minus its vehicle stamp (in ground time) [s]
+HOVER = 0.45  # MPC_THR_HOVER the vehicle reports
+T0 = 5000.0  # ground monotonic time at the recorder start (flight time 0) [s]
 
 
 def mission_for(policy: str, windows: int = 2):
@@ -59,12 +56,13 @@ class Truth:
     c: np.ndarray
     w: np.ndarray
     u: np.ndarray
-    E_steps: np.ndarray     # |p - p_ref|^2 + wrap(yaw - yaw_ref)^2 per step
-    q_steps: np.ndarray     # (u - u_hover)^T D (u - u_hover) per step
+    E_steps: np.ndarray  # |p - p_ref|^2 + wrap(yaw - yaw_ref)^2 per step
+    q_steps: np.ndarray  # (u - u_hover)^T D (u - u_hover) per step
 
 
 def simulate(policy: str) -> Truth:
     import jax.numpy as jnp
+
     from planner.cost import CostWeights
     from planner.geometry import yaw_of
     from planner.rollout import rollout_jit
@@ -82,10 +80,21 @@ def simulate(policy: str) -> Truth:
     yaw = np.array([float(yaw_of(jnp.asarray(r))) for r in R])
     u = np.vstack([np.asarray(ro.us, float), np.asarray(ro.us[-1:], float)])
     du = u - np.array([qp.gravity, 0, 0, 0])
-    return Truth(mission=m, plan=plan, frame=frame, tp=tp, refs=refs, p=p, v=v, R=R,
-                 c=np.asarray(ro.xs.c, float), w=np.asarray(ro.xs.w, float), u=u,
-                 E_steps=np.sum((p - refs[:, 0:3]) ** 2, axis=1) + wire.wrap_pi(yaw - refs[:, 12]) ** 2,
-                 q_steps=np.sum(1e-3 * du * du, axis=1))
+    return Truth(
+        mission=m,
+        plan=plan,
+        frame=frame,
+        tp=tp,
+        refs=refs,
+        p=p,
+        v=v,
+        R=R,
+        c=np.asarray(ro.xs.c, float),
+        w=np.asarray(ro.xs.w, float),
+        u=u,
+        E_steps=np.sum((p - refs[:, 0:3]) ** 2, axis=1) + wire.wrap_pi(yaw - refs[:, 12]) ** 2,
+        q_steps=np.sum(1e-3 * du * du, axis=1),
+    )
 
 
 class _Clock:
@@ -102,8 +111,15 @@ def _msg(codec, rx, name, *args):
     return wire.parse_datagram(rx, m.pack(codec))[0]
 
 
-def synthetic_flight(root: Path, truth: Truth, *, timesync: bool = True, attitude_target: bool = True,
-                     params: bool = True, rerun: bool = False) -> Path:
+def synthetic_flight(
+    root: Path,
+    truth: Truth,
+    *,
+    timesync: bool = True,
+    attitude_target: bool = True,
+    params: bool = True,
+    rerun: bool = False,
+) -> Path:
     """Record ``truth`` as a flight with the real Recorder: setpoints at 100 Hz, ODOMETRY at 25 Hz,
     ATTITUDE_TARGET at 100 Hz (thrust normalised with HOVER), TIMESYNC both ways at 1 Hz, the
     mission's transitions, plan and windows, the frame event. Returns the flight folder."""
@@ -114,43 +130,77 @@ def synthetic_flight(root: Path, truth: Truth, *, timesync: bool = True, attitud
     clock = _Clock(T0)
     rec = Recorder(root, m.name, clock=clock, config=RecorderConfig(rerun=rerun), mission_yaml=m.to_yaml())
     rec.start()
-    t_fly = T0 + 3.0                    # ground time of plan time t_start (OFFBOARD accepted)
+    t_fly = T0 + 3.0  # ground time of plan time t_start (OFFBOARD accepted)
     tg = t_fly + (truth.tp - truth.tp[0])
     seg = [(s.name, s.t0, s.t1) for s in truth.plan.segments]
     if params:
-        for name, value in (("MPC_THR_HOVER", HOVER), ("MPC_THR_MIN", 0.12), ("MPC_THR_MAX", 1.0),
-                            ("MPC_TILTMAX_AIR", 45.0)):
+        for name, value in (
+            ("MPC_THR_HOVER", HOVER),
+            ("MPC_THR_MIN", 0.12),
+            ("MPC_THR_MAX", 1.0),
+            ("MPC_TILTMAX_AIR", 45.0),
+        ):
             rec.record_mavlink_in(_msg(veh, rx, "param_value", name.encode(), value, 9, 100, 1), T0 + 0.5)
     times, refs = truth.plan.sample(0.05)
     rec.record_plan(T0 + 1.0, times, refs, kind="plan", name="plan", method="min_jerk")
     for s in truth.plan.segments:
         if s.waypoints is not None:
             ts = times[(times >= s.t0) & (times <= s.t1)]
-            rec.record_plan(T0 + 1.0, ts, truth.plan.evaluate(ts), kind="window", name=s.name,
-                            method=s.method, waypoints=s.waypoints)
-    rec.record_event("info", "frame", source="mission", t=T0 + 1.0,
-                     data={"origin": list(truth.frame.origin), "heading": truth.frame.heading})
+            rec.record_plan(
+                T0 + 1.0,
+                ts,
+                truth.plan.evaluate(ts),
+                kind="window",
+                name=s.name,
+                method=s.method,
+                waypoints=s.waypoints,
+            )
+    rec.record_event(
+        "info",
+        "frame",
+        source="mission",
+        t=T0 + 1.0,
+        data={"origin": list(truth.frame.origin), "heading": truth.frame.heading},
+    )
     prev = "offboard"
     for name, a, _ in seg:
         to = "takeoff" if name == "takeoff" else "land" if name == "land" else "mission"
-        rec.record_event("transition", f"{prev} -> {to}", source="mission", t=t_fly + a - truth.tp[0],
-                         data={"from": prev, "to": to, "detail": name})
+        rec.record_event(
+            "transition",
+            f"{prev} -> {to}",
+            source="mission",
+            t=t_fly + a - truth.tp[0],
+            data={"from": prev, "to": to, "detail": name},
+        )
         prev = to
-    rec.record_event("transition", "land -> done", source="mission", t=tg[-1] + 0.5,
-                     data={"from": "land", "to": "done"})
+    rec.record_event(
+        "transition", "land -> done", source="mission", t=tg[-1] + 0.5, data={"from": "land", "to": "done"}
+    )
     for k in range(len(tg)):
         rec.record_setpoint(tg[k], float(truth.tp[k]), truth.refs[k].copy(), seq=k, lateness=0.0)
         tv = tg[k] + THETA
         if k % 4 == 0:
             q = wire.matrix_to_quat_wxyz(truth.R[k])
             yaw = math.atan2(truth.R[k][1, 0], truth.R[k][0, 0])
-            rec.record_odometry(tg[k] + ODOM_LATENCY, tv, truth.p[k].copy(), truth.v[k].copy(), yaw,
-                                q_wxyz=q, w_body=truth.w[k].copy())
+            rec.record_odometry(
+                tg[k] + ODOM_LATENCY, tv, truth.p[k].copy(), truth.v[k].copy(), yaw, q_wxyz=q, w_body=truth.w[k].copy()
+            )
         if attitude_target:
-            thr = truth.u[k, 0] * HOVER / 9.81       # PX4's normalised thrust: c = g thr / hover
+            thr = truth.u[k, 0] * HOVER / 9.81  # PX4's normalised thrust: c = g thr / hover
             frd = wire.body_rates_flu_to_frd(truth.u[k, 1:4])
-            rec.record_mavlink_in(_msg(veh, rx, "attitude_target", int(tv * 1000) & 0xFFFFFFFF, 128,
-                                       [1.0, 0.0, 0.0, 0.0], *map(float, frd), float(thr)), tg[k] + ODOM_LATENCY)
+            rec.record_mavlink_in(
+                _msg(
+                    veh,
+                    rx,
+                    "attitude_target",
+                    int(tv * 1000) & 0xFFFFFFFF,
+                    128,
+                    [1.0, 0.0, 0.0, 0.0],
+                    *map(float, frd),
+                    float(thr),
+                ),
+                tg[k] + ODOM_LATENCY,
+            )
     if timesync:
         t = T0 + 0.2
         while t < tg[-1]:
@@ -172,10 +222,11 @@ def window_truth(truth: Truth, name: str) -> tuple[float, float, int]:
     s = next(s for s in truth.plan.segments if s.name == name)
     N = truth.mission.trajectory.window_steps
     i0 = int(round((s.t0 - truth.tp[0]) / truth.mission.trajectory.dt_s))
-    return float(truth.E_steps[i0:i0 + N + 1].sum()), float(truth.q_steps[i0:i0 + N].sum()), i0
+    return float(truth.E_steps[i0 : i0 + N + 1].sum()), float(truth.q_steps[i0 : i0 + N].sum()), i0
 
 
 # --------------------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def truth_px4():
@@ -196,13 +247,14 @@ def flight_px4(truth_px4, tmp_path_factory):
 # Time alignment
 # --------------------------------------------------------------------------------------------
 
+
 def test_timealign_recovers_a_known_offset_from_synthetic_timesync():
     rt, ow = timealign.synthetic_exchange(-73.25, 120, up_s=0.002, down_s=0.002, jitter_s=0.004, seed=3)
     al = timealign.estimate(rt, ow)
     assert al.model == "line"
     assert abs(al.theta(rt.s[60]) - (-73.25)) < 3e-4
     assert abs(al.rtt_min_s - 0.004) < 1e-3 and al.latency_s == pytest.approx(al.rtt_min_s / 2)
-    assert al.rtt_median_s > al.rtt_min_s          # the jitter is there, the filter ignored it
+    assert al.rtt_median_s > al.rtt_min_s  # the jitter is there, the filter ignored it
     assert al.one_way_violation_s == 0.0
     # vehicle stamps map back onto the ground clock
     tv = rt.c[10:20]
@@ -221,7 +273,7 @@ def test_timealign_follows_drift_and_refuses_without_round_trips():
 def test_timealign_a_stepping_clock_is_followed_piecewise():
     rt, _ = timealign.synthetic_exchange(1.0, 80, seed=5)
     c = rt.c.copy()
-    c[40:] += 0.05                                  # the vehicle clock fell 50 ms behind, once
+    c[40:] += 0.05  # the vehicle clock fell 50 ms behind, once
     al = timealign.estimate(timealign.RoundTrips(rt.s, c, rt.r))
     assert al.model == "piecewise"
     assert abs(al.theta(rt.s[10]) - 1.0) < 1e-3 and abs(al.theta(rt.s[70]) - 1.05) < 1e-3
@@ -230,6 +282,7 @@ def test_timealign_a_stepping_clock_is_followed_piecewise():
 # --------------------------------------------------------------------------------------------
 # Reading and analysing a synthetic real-file flight
 # --------------------------------------------------------------------------------------------
+
 
 def test_load_flight_reads_what_the_recorder_wrote(flight_px4, truth_px4):
     log = flight_log.load_flight(flight_px4)
@@ -255,10 +308,10 @@ def test_analysis_reproduces_the_true_cost_of_the_flight(flight_px4, truth_px4):
         E, U, _ = window_truth(truth_px4, w.name)
         # the 0.5 ms alignment error and the 25 Hz odometry interpolation stay far below 1 %
         assert w.E == pytest.approx(E, rel=1e-2)
-        assert w.U == pytest.approx(U, rel=1e-3)          # 100 Hz ATTITUDE_TARGET: exact up to float32
+        assert w.U == pytest.approx(U, rel=1e-3)  # 100 Hz ATTITUDE_TARGET: exact up to float32
         assert w.g == pytest.approx(10.0 * E + U, rel=1e-2)
         assert w.U_samples == 300
-        assert w.lag_s is not None and 0.0 < w.lag_s < 1.0   # the cascade lags on the draggy SIH
+        assert w.lag_s is not None and 0.0 < w.lag_s < 1.0  # the cascade lags on the draggy SIH
     assert a.overall["g"] == pytest.approx(sum(a.rho * w.E + w.U for w in a.windows))
     assert a.setpoint_timing["gaps"] == 0 and a.setpoint_timing["skipped"] == 0
 
@@ -289,12 +342,12 @@ def test_a_truncated_mcap_is_recovered_and_said_so(flight_px4, tmp_path):
     shutil.copytree(flight_px4, folder)
     mc = folder / "flight.mcap"
     data = mc.read_bytes()
-    mc.write_bytes(data[: int(len(data) * 0.7)])      # what a SIGKILL leaves behind
+    mc.write_bytes(data[: int(len(data) * 0.7)])  # what a SIGKILL leaves behind
     log = flight_log.load_flight(folder)
     assert log.recovery is not None and log.recovery.truncated
     assert log.mcap_path.name == flight_log.RECOVERED_NAME
     assert any("truncated" in n for n in log.notes)
-    assert mc.read_bytes() == data[: int(len(data) * 0.7)]   # the original is left as it was
+    assert mc.read_bytes() == data[: int(len(data) * 0.7)]  # the original is left as it was
     assert 0 < len(log.setpoints.t)
 
 
@@ -320,6 +373,7 @@ def test_missing_or_corrupt_flight_files_are_clear_errors(tmp_path, flight_px4):
 # --------------------------------------------------------------------------------------------
 # Training data
 # --------------------------------------------------------------------------------------------
+
 
 def test_dataset_of_flights_is_in_planner_layout_and_mission_frame(flight_px4, truth_px4, tmp_path):
     from groundstation.storage import penalty_io
@@ -357,6 +411,7 @@ def test_dataset_refuses_to_mix_policies(flight_px4, truth_se3, tmp_path):
         out = str(tmp_path / "mixed.npz")
         flown_stride = 15
         skip_e_only = False
+
     assert flight_data.run_dataset(Args) == 2
     Args.folders = [str(se3)]
     assert flight_data.run_dataset(Args) == 0

@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
-from groundstation.vehicle.mavsdk_check import mavsdk_url
 from groundstation.flight.rehearsal import SimLinkProcess
+from groundstation.vehicle.mavsdk_check import mavsdk_url
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,8 +22,13 @@ def test_url_mapping_to_mavsdk():
 
 
 def _check(url: str, backend: str) -> tuple[int, dict]:
-    r = subprocess.run([sys.executable, "-m", "groundstation", "check", url, "--backend", backend,
-                        "--timeout", "20", "--json"], cwd=REPO, capture_output=True, text=True, timeout=90)
+    r = subprocess.run(
+        [sys.executable, "-m", "groundstation", "check", url, "--backend", backend, "--timeout", "20", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
     assert lines, r.stdout + r.stderr
     return r.returncode, json.loads(lines[-1])
@@ -55,7 +60,21 @@ def test_mavsdk_check_without_a_vehicle_is_not_ready(tmp_path):
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
-    r = subprocess.run([sys.executable, "-m", "groundstation", "check", f"udp://127.0.0.1:{port}",
-                        "--backend", "mavsdk", "--timeout", "2"], cwd=REPO, capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "check",
+            f"udp://127.0.0.1:{port}",
+            "--backend",
+            "mavsdk",
+            "--timeout",
+            "2",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 5 and "no autopilot" in r.stdout

@@ -44,8 +44,7 @@ with Recorder({root!r}, "crash test", mission_yaml="name: crash test\n") as rec:
 
 def _start_child(root: Path, mode: str):
     code = CHILD.format(tests=str(TESTS), mode=mode, root=str(root))
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     if not line.startswith("READY"):
         proc.kill()
@@ -84,7 +83,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     epoch_ns = int(float(meta["epoch_start"]) * 1e9)
     t0 = float(meta["t0_monotonic"])
     t_last = t0 + (report.last_log_time_ns - epoch_ns) * 1e-9  # on the child's (system) monotonic clock
-    assert -0.05 < t_kill - t_last < 1.5, (t_kill - t_last)
+    assert -0.05 < t_kill - t_last < 1.5, t_kill - t_last
     assert counts["/mavlink/in/ATTITUDE"] > 100 and counts["/setpoint"] > 100
 
     # the .rrd has no footer but reads, and also reaches the last ~second
@@ -95,8 +94,10 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
         t, _ = rrd_column(folder / "flight.rrd", rrd_file.ENT_SERIES_REF["x"])
     assert t_kill - (t0 + t.max()) < 1.5
     # rerun rrd verify rejects the footer-less file; recover_rrd (rerun rrd merge) repairs it
-    assert subprocess.run([RERUN, "rrd", "verify", str(folder / "flight.rrd")], capture_output=True,
-                          timeout=60).returncode == 1
+    assert (
+        subprocess.run([RERUN, "rrd", "verify", str(folder / "flight.rrd")], capture_output=True, timeout=60).returncode
+        == 1
+    )
     fixed = recover_rrd(folder / "flight.rrd", tmp_path / "recovered.rrd")
     assert subprocess.run([RERUN, "rrd", "verify", str(fixed)], capture_output=True, timeout=60).returncode == 0
     assert rrd_rows(fixed)[rrd_file.ENT_SERIES_REF["x"]] == rows[rrd_file.ENT_SERIES_REF["x"]]
@@ -104,8 +105,9 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
 
 # SIGTERM: the app's handler raises SystemExit(143); SIGINT: Python's KeyboardInterrupt, which after
 # the with-block has closed the files ends the process by SIGINT (Python >= 3.8).
-@pytest.mark.parametrize("mode,sig,status,rc_expected", [("term", signal.SIGTERM, 143, 143),
-                                                         ("int", signal.SIGINT, 130, -signal.SIGINT)])
+@pytest.mark.parametrize(
+    "mode,sig,status,rc_expected", [("term", signal.SIGTERM, 143, 143), ("int", signal.SIGINT, 130, -signal.SIGINT)]
+)
 def test_sigterm_sigint_close_cleanly(tmp_path, mode, sig, status, rc_expected):
     rc, folder, t_signal, stderr = _interrupt(tmp_path, mode, sig, after_s=2.0)
     assert rc == rc_expected, (rc, stderr[-1000:])
@@ -117,8 +119,9 @@ def test_sigterm_sigint_close_cleanly(tmp_path, mode, sig, status, rc_expected):
     summary = read_json(folder / "summary.json")
     assert summary["exit_status"] == status
     assert summary["mcap_counts"] == counts
-    verify = subprocess.run([RERUN, "rrd", "verify", str(folder / "flight.rrd")], capture_output=True,
-                            text=True, timeout=60)
+    verify = subprocess.run(
+        [RERUN, "rrd", "verify", str(folder / "flight.rrd")], capture_output=True, text=True, timeout=60
+    )
     assert verify.returncode == 0, verify.stderr[-500:]
     report = recover_mcap(folder / "flight.mcap", tmp_path / "copy.mcap")
     assert not report.truncated and report.error is None and report.messages == n
@@ -127,8 +130,11 @@ def test_sigterm_sigint_close_cleanly(tmp_path, mode, sig, status, rc_expected):
 def test_corrupt_and_missing_files(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(np.random.default_rng(1).bytes(100_000))
-    for call in (lambda: list(read_messages(junk)), lambda: read_summary(junk),
-                 lambda: recover_mcap(junk, tmp_path / "out.mcap")):
+    for call in (
+        lambda: list(read_messages(junk)),
+        lambda: read_summary(junk),
+        lambda: recover_mcap(junk, tmp_path / "out.mcap"),
+    ):
         with pytest.raises(McapFileError) as info:
             call()
         msg = str(info.value)

@@ -18,10 +18,9 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation.flight import planning as mp
 from groundstation.flight import live_plan as rpl
+from groundstation.flight import planning as mp
 from groundstation.flight.mission_config import load_mission
-from planner import feasibility as fz
 from planner.plan import Plan, PlanSegment, plan_min_jerk
 from planner.polynomials import PiecewisePoly
 
@@ -69,8 +68,9 @@ def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_pa
         d = seg.diagnostics
         assert d.iterations > 0 and d.penalty_in_domain is True and d.solve_time_s > 0
         assert seg.method == d.method and "model check" in d.note
-        learned, mj = (float(x) for x in re.search(r"objective (\S+) \(learned\) vs (\S+) \(minimum jerk\)",
-                                                   d.note).groups())
+        learned, mj = (
+            float(x) for x in re.search(r"objective (\S+) \(learned\) vs (\S+) \(minimum jerk\)", d.note).groups()
+        )
         if seg.method == "dynamics_aware":
             assert d.note.endswith(": kept") and learned <= mj
             assert math.isfinite(d.objective.penalty)
@@ -79,8 +79,7 @@ def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_pa
             assert seg.method == "min_jerk" and d.note.endswith("replaced by minimum jerk")
             assert d.objective.penalty is None
     lines = mp.plan_diagnostics_lines(plan)
-    assert len(lines) == 2 and all("iterations" in s and "in domain yes" in s and "model check" in s
-                                   for s in lines)
+    assert len(lines) == 2 and all("iterations" in s and "in domain yes" in s and "model check" in s for s in lines)
     # feasible, and continuous in p, v, a at every join (the feasibility report's joins) ...
     assert report.ok, report.first_violation()
     assert report.joins == ()
@@ -119,7 +118,9 @@ def test_a_checkpoint_for_another_policy_is_refused_in_one_line(tmp_path, capsys
         mp.plan_mission(load_mission(_two_windows(tmp_path, "rho7", **{"penalty.rho": 7.0})))
     # a missing file is a bad file (exit 8), not a mismatch
     with pytest.raises(mp.PenaltyFileError, match="not found"):
-        mp.plan_mission(load_mission(_two_windows(tmp_path, "missing", **{"penalty.checkpoint": str(tmp_path / "nope")})))
+        mp.plan_mission(
+            load_mission(_two_windows(tmp_path, "missing", **{"penalty.checkpoint": str(tmp_path / "nope")}))
+        )
     # the CLI: exit 3 (the mission file names the wrong checkpoint), one line, no traceback
     capsys.readouterr()
     assert main(["plan", str(path)]) == 3
@@ -130,14 +131,17 @@ def test_a_checkpoint_for_another_policy_is_refused_in_one_line(tmp_path, capsys
 def test_a_plan_outside_the_penalty_training_domain_is_refused_with_the_reason(tmp_path):
     # a figure with a 100 deg yaw swing: the vehicle enters window 2 yawing faster than any
     # training start (the shipped PX4 penalty's starts reach |w0| ~ 1.5 rad/s)
-    path = _mission_file(tmp_path, "brisk", **{"trajectory.lissajous.amplitudes":
-                                                {"x_m": 0.35, "y_m": 0.3, "z_m": 0.2, "yaw_deg": 100.0}})
+    path = _mission_file(
+        tmp_path,
+        "brisk",
+        **{"trajectory.lissajous.amplitudes": {"x_m": 0.35, "y_m": 0.3, "z_m": 0.2, "yaw_deg": 100.0}},
+    )
     with pytest.raises(mp.PenaltyOutOfDomain) as ei:
         mp.plan_mission(load_mission(path))
     msg = str(ei.value)
     assert ei.value.exit_code == 4 and "\n" not in msg
     assert "mission[2]" in msg and "outside the training domain" in msg and "rate_offset" in msg
-    assert "mission[0]" not in msg            # window 0 starts from hover: inside
+    assert "mission[0]" not in msg  # window 0 starts from hover: inside
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,11 +163,17 @@ def _to_mission(r_local: np.ndarray, origin, heading: float) -> np.ndarray:
 def test_rehearsal_replans_windows_in_flight_and_splices_them_or_says_why(tmp_path):
     # odometry bound loosened as in test_mission_e2e (a shared 2-core machine stalls sim_link);
     # shorter hovers keep the flight short
-    path = _two_windows(tmp_path, **{"safety.odometry_max_age_s": 1.0, "timing.hover_before_s": 1.0,
-                                     "timing.hover_after_s": 1.0})
-    out = subprocess.run([sys.executable, "-m", "groundstation", "rehearse", str(path),
-                          "--log-root", str(tmp_path / "logs")], cwd=REPO, capture_output=True,
-                         text=True, timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    path = _two_windows(
+        tmp_path, **{"safety.odometry_max_age_s": 1.0, "timing.hover_before_s": 1.0, "timing.hover_after_s": 1.0}
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(path), "--log-root", str(tmp_path / "logs")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     text = out.stdout + out.stderr
     assert out.returncode == 0, text[-4000:]
     folder = Path(re.search(r"^log folder: (.+)$", out.stdout, re.M).group(1))
@@ -194,14 +204,15 @@ def check_replanning_log(folder: Path, stdout: str) -> None:
             assert e.message.startswith(f"replan mission[{k}]: spliced")
             assert e.data["prediction_steps"] > 0 and e.data["in_domain"] is True
             assert max(e.data["jumps"].values()) < 1e-6
-        else:           # never silent: the reason, and what happened instead
+        else:  # never silent: the reason, and what happened instead
             assert e.message.endswith("kept the pre-planned window") and e.data["reason"], e.message
     assert "replan mission[0]" in stdout and "replan mission[1]" in stdout
 
     # every re-solved window is in the log as a window record; a spliced one is what was streamed
     recs = [m.data for m in mcap_file.read_messages(log.mcap_path, topics=[mcap_file.TOPIC_PLAN])]
-    replanned = {r["name"]: r for r in recs if r.get("kind") == "window"
-                 and (r.get("diagnostics") or {}).get("replanned")}
+    replanned = {
+        r["name"]: r for r in recs if r.get("kind") == "window" and (r.get("diagnostics") or {}).get("replanned")
+    }
     sp = log.setpoints
     r_mission = _to_mission(sp.r, log.frame.origin, log.frame.heading)
     n_checked = 0
@@ -213,12 +224,11 @@ def check_replanning_log(folder: Path, stdout: str) -> None:
         # the learned window, or minimum jerk where the model check turned it down (and said so)
         assert d["spliced"] is True and d["iterations"] > 0
         assert d["method"] == "dynamics_aware" or (d["method"] == "min_jerk" and "minimum jerk" in e.message)
-        poly = PiecewisePoly(breaks=np.asarray(d["poly"]["breaks"]),
-                             coefficients=np.asarray(d["poly"]["coefficients"]))
+        poly = PiecewisePoly(breaks=np.asarray(d["poly"]["breaks"]), coefficients=np.asarray(d["poly"]["coefficients"]))
         seg = PlanSegment(f"mission[{k}]", float(poly.breaks[0]), float(poly.breaks[-1]), poly, "dynamics_aware")
         window = Plan.from_segments([seg], rpl._DIAG)
         inside = (sp.t_plan > seg.t0 + 0.02) & (sp.t_plan < seg.t1 - 0.02)
-        assert inside.sum() > 250            # ~300 setpoints at 100 Hz
+        assert inside.sum() > 250  # ~300 setpoints at 100 Hz
         ref = window.evaluate(sp.t_plan[inside])
         np.testing.assert_allclose(r_mission[inside][:, 0:9], ref[:, 0:9], atol=1e-6)
         n_checked += 1

@@ -10,7 +10,6 @@ import re
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -30,8 +29,14 @@ class GS:
 
     def __init__(self, *args: str, cwd: Path):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=cwd,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "groundstation", *args],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
         self.lines: list[str] = []
         self._cv = threading.Condition()
         threading.Thread(target=self._read, daemon=True).start()
@@ -102,8 +107,20 @@ def test_rehearse_default_mission_from_ground_to_ground(tmp_path):
     rc = gs.wait(180)
     out = gs.output()
     assert rc == 0, out
-    for phase in ("connect", "check", "plan", "pin_params", "prestream", "arm", "offboard", "takeoff",
-                  "mission", "land", "landing", "done"):
+    for phase in (
+        "connect",
+        "check",
+        "plan",
+        "pin_params",
+        "prestream",
+        "arm",
+        "offboard",
+        "takeoff",
+        "mission",
+        "land",
+        "landing",
+        "done",
+    ):
         assert re.search(rf"^\[\s*{phase}\]", out, re.M), f"phase {phase} not shown:\n{out}"
     folder = gs.log_folder()
     for name in ("flight.mcap", "flight.rrd", "mission.yaml", "summary.json", "vehicle_stats.json"):
@@ -135,7 +152,7 @@ def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):
         out = gs.output()
         assert rc == 4, out
         assert "MPC_XY_VEL_MAX" in out or "speed" in out
-        time.sleep(1.2)                     # one more stats period
+        time.sleep(1.2)  # one more stats period
         stats = sim.stats()
     assert stats["state_changing_total"] == 0, stats["state_changing"]
     # It did talk to the vehicle: heartbeats, parameter reads, information requests.
@@ -146,7 +163,7 @@ def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):
 def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
     gs = GS("rehearse", str(_mission(tmp_path)), "--log-root", str(tmp_path / "logs"), cwd=REPO)
     gs.wait_line(r"^\[\s*takeoff\]", 120)
-    gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)       # climbing
+    gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)  # climbing
     gs.proc.send_signal(signal.SIGINT)
     rc = gs.wait(90)
     out = gs.output()
@@ -170,7 +187,7 @@ def test_pilot_mode_switch_ends_the_mission(tmp_path):
         assert sim.rc_mode("POSCTL") == "ok"
         rc = gs.wait(30)
         out = gs.output()
-        time.sleep(2.5)                       # the vehicle keeps flying; let the stats catch up
+        time.sleep(2.5)  # the vehicle keeps flying; let the stats catch up
         stats = sim.stats()
     assert rc == 7, out
     assert re.search(r"^\[\s*ended_by_pilot\]", out, re.M), out
@@ -180,7 +197,7 @@ def test_pilot_mode_switch_ends_the_mission(tmp_path):
     # Never asked for OFFBOARD (or any mode) again, and stopped streaming.
     assert [c for c in stats["commands"] if c["command"] == 176 and c["t"] > t_rc] == []
     per_s = stats["setpoints_per_second"]
-    assert sum(per_s[int(t_rc) + 2:]) == 0, per_s
+    assert sum(per_s[int(t_rc) + 2 :]) == 0, per_s
     assert [m["to_mode"] for m in stats["mode_transitions"]][-1] == "POSCTL"
 
 
@@ -240,8 +257,24 @@ def _state_with(msgs_at):
 
 
 def _odometry(codec, p_ned=(0.0, 0.0, -1.5), reset=0):
-    return codec.odometry_encode(1000, 1, 1, *p_ned, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                                 [float("nan")] * 21, [float("nan")] * 21, reset, 0, 100)
+    return codec.odometry_encode(
+        1000,
+        1,
+        1,
+        *p_ned,
+        [1.0, 0.0, 0.0, 0.0],
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        [float("nan")] * 21,
+        [float("nan")] * 21,
+        reset,
+        0,
+        100,
+    )
 
 
 def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
@@ -261,8 +294,7 @@ def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
         q = frame.position_to_mission(p)
         return q, float(q[2]) + m.frame.takeoff_height_m
 
-    mon = SafetyMonitor(st, SafetyLimits(3.0, 0.3), fence=m.geofence, to_mission=to_mission,
-                        on_trip=trips.append)
+    mon = SafetyMonitor(st, SafetyLimits(3.0, 0.3), fence=m.geofence, to_mission=to_mission, on_trip=trips.append)
     mon.watch_link = mon.watch_fence = True
     mon.reset_at_check = 3
     mon.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})

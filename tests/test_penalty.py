@@ -1,5 +1,6 @@
 """The learned tracking penalty: input layout, checkpoint format, compatibility and domain checks,
 and the shipped checkpoints (planner.features, planner.penalty, groundstation.storage.penalty_io)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,8 +37,9 @@ def tiny():
     train = dsm.generate(_cfg(), seed=11)
     test = dsm.generate(_cfg(), seed=12)
     spec = tr.PenaltySpec(hidden=(16,), flown_hidden=(8,))
-    out = tr.fit_penalty(train, test, spec, tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
-                         code_version="test")
+    out = tr.fit_penalty(
+        train, test, spec, tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2), code_version="test"
+    )
     return out.penalty, train
 
 
@@ -53,19 +55,35 @@ def _mj_ref(amplitudes=(0.5, 0.4, 0.3, 1.0)):
 
 # ------------------------------------------------------------------------------ features
 
+
 def test_relative_layout_is_translation_and_yaw_invariant():
     layout = ft.FeatureLayout()
     ref = _mj_ref()
-    x0 = quad.QuadState(p=ref[0, :3] + jnp.array([0.03, -0.02, 0.01]), v=jnp.array([0.1, 0.0, -0.05]),
-                        R=geo.rot_z(jnp.float32(0.05)), c=jnp.float32(9.81), w=jnp.zeros(3))
+    x0 = quad.QuadState(
+        p=ref[0, :3] + jnp.array([0.03, -0.02, 0.01]),
+        v=jnp.array([0.1, 0.0, -0.05]),
+        R=geo.rot_z(jnp.float32(0.05)),
+        c=jnp.float32(9.81),
+        w=jnp.zeros(3),
+    )
     mu = featurize(layout, x0, ref)
     assert mu.shape == (layout.size,) == (864,)
     # Move and turn the whole problem about z: same closed loop, same input.
     psi, shift = 0.7, jnp.array([3.0, -2.0, 1.5])
     Rz = geo.rot_z(jnp.float32(psi))
     rot = lambda a: a @ Rz.T
-    ref2 = ref.at[:, 0:3].set(rot(ref[:, 0:3]) + shift).at[:, 3:6].set(rot(ref[:, 3:6])) \
-        .at[:, 6:9].set(rot(ref[:, 6:9])).at[:, 9:12].set(rot(ref[:, 9:12])).at[:, 12].add(psi)
+    ref2 = (
+        ref.at[:, 0:3]
+        .set(rot(ref[:, 0:3]) + shift)
+        .at[:, 3:6]
+        .set(rot(ref[:, 3:6]))
+        .at[:, 6:9]
+        .set(rot(ref[:, 6:9]))
+        .at[:, 9:12]
+        .set(rot(ref[:, 9:12]))
+        .at[:, 12]
+        .add(psi)
+    )
     x02 = quad.QuadState(p=Rz @ x0.p + shift, v=Rz @ x0.v, R=Rz @ x0.R, c=x0.c, w=x0.w)
     np.testing.assert_allclose(featurize(layout, x02, ref2), mu, atol=2e-5)
     # ... whereas the paper's raw layout changes.
@@ -82,6 +100,7 @@ def test_featurize_rejects_wrong_horizon():
 
 
 # ------------------------------------------------------------------------------ checkpoints
+
 
 def test_checkpoint_round_trips_bit_exactly(tiny, tmp_path):
     p, train = tiny
@@ -114,8 +133,15 @@ def test_rho_free_penalty_is_rho_E_plus_U(tiny):
 def test_mismatched_checkpoint_is_refused_with_the_field(tiny, tmp_path):
     p, _ = tiny
     pio.save_penalty(p, tmp_path / "ck")
-    ok = pio.load_penalty(tmp_path / "ck", system="quadrotor", policy=SE3Policy(params=HUMMINGBIRD),
-                          vehicle=HUMMINGBIRD, rho=10.0, N=300, dt=0.01)
+    ok = pio.load_penalty(
+        tmp_path / "ck",
+        system="quadrotor",
+        policy=SE3Policy(params=HUMMINGBIRD),
+        vehicle=HUMMINGBIRD,
+        rho=10.0,
+        N=300,
+        dt=0.01,
+    )
     assert ok.meta.policy == "se3"
     cases = [
         (dict(vehicle=CRAZYFLIE), "vehicle"),
@@ -137,8 +163,7 @@ def test_mismatched_checkpoint_is_refused_with_the_field(tiny, tmp_path):
 def test_per_rho_penalty_refuses_an_untrained_rho(tiny):
     p, _ = tiny
     meta = dataclasses.replace(p.meta, mode="per_rho", rhos=(1.0, 10.0))
-    q = pen.LearnedPenalty(meta=meta, cost_params=(p.cost_params[0], p.cost_params[0]),
-                           flown_params=p.flown_params)
+    q = pen.LearnedPenalty(meta=meta, cost_params=(p.cost_params[0], p.cost_params[0]), flown_params=p.flown_params)
     with pytest.raises(pen.PenaltyMismatch, match="rho"):
         pen.check_compatible(q.meta, rho=3.0)
     assert pen.check_rho(q.meta, 10.0) == 1
@@ -160,6 +185,7 @@ def test_missing_or_corrupt_checkpoint_is_a_checkpoint_error(tiny, tmp_path):
 
 # ------------------------------------------------------------------------------ domain
 
+
 def test_out_of_domain_input_is_flagged_with_the_feature(tiny):
     p, train = tiny
     x0, ref = _sample(train, 0)
@@ -177,8 +203,10 @@ def test_out_of_domain_input_is_flagged_with_the_feature(tiny):
 
 # ------------------------------------------------------------------------------ shipped checkpoints
 
-SHIPPED = [("se3", SE3Policy(params=HUMMINGBIRD), HUMMINGBIRD),
-           ("px4_cascade", PX4CascadePolicy(params=PX4_SIH), PX4_SIH)]
+SHIPPED = [
+    ("se3", SE3Policy(params=HUMMINGBIRD), HUMMINGBIRD),
+    ("px4_cascade", PX4CascadePolicy(params=PX4_SIH), PX4_SIH),
+]
 
 
 @pytest.mark.parametrize("name,policy,vehicle", SHIPPED, ids=[s[0] for s in SHIPPED])
@@ -206,6 +234,7 @@ def test_gradient_points_towards_easier_references(name, policy, vehicle):
     cascade a blend with the polynomial's leading velocity feed-forward is easier than minimum
     jerk (the cascade lags), and the penalty must say so too."""
     from planner import rollout as ro
+
     system, pol, _ = dsm.make_system_policy("quadrotor", name, vehicle.name)
     p = pio.load_shipped("quadrotor", policy, vehicle)
     g = lambda x0, mj, pl, al: p.g_hat(x0, (1 - al) * mj + al * pl, 10.0)

@@ -1,4 +1,5 @@
 """planner.plan: the Plan interface, its host-side evaluation and the take-off / landing joins."""
+
 from __future__ import annotations
 
 import math
@@ -20,8 +21,7 @@ from planner.plan import (
     with_takeoff_and_landing,
 )
 
-AMPS = np.array([[0.4, 0.4, 0.25, math.radians(30.0)],
-                 [-0.3, 0.5, -0.2, math.radians(-60.0)]])
+AMPS = np.array([[0.4, 0.4, 0.25, math.radians(30.0)], [-0.3, 0.5, -0.2, math.radians(-60.0)]])
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +37,16 @@ def mj(windows):
 
 @pytest.fixture(scope="module")
 def flight(mj):
-    return with_takeoff_and_landing(mj, start_p=[0.2, -0.1, -1.5], start_yaw=3.0,
-                                    takeoff_duration=3.0, land_p=[0.0, 0.0, -1.5],
-                                    land_duration=3.5, hover_before=1.0, hover_after=1.5)
+    return with_takeoff_and_landing(
+        mj,
+        start_p=[0.2, -0.1, -1.5],
+        start_yaw=3.0,
+        takeoff_duration=3.0,
+        land_p=[0.0, 0.0, -1.5],
+        land_duration=3.5,
+        hover_before=1.0,
+        hover_after=1.5,
+    )
 
 
 def _jumps(plan: Plan, t: float, eps: float = 1e-7) -> np.ndarray:
@@ -75,8 +82,7 @@ def test_min_jerk_windows_pass_their_waypoints_and_start_and_end_at_rest(mj, win
 def test_host_setpoint_matches_the_jax_evaluation(mj, windows):
     rng = np.random.default_rng(0)
     for k in range(2):
-        w = P.Waypoints(t=np.asarray(windows.t[k]), p=np.asarray(windows.p[k]),
-                        yaw=np.asarray(windows.yaw[k]))
+        w = P.Waypoints(t=np.asarray(windows.t[k]), p=np.asarray(windows.p[k]), yaw=np.asarray(windows.yaw[k]))
         with jax.enable_x64(True):
             poly = jax.jit(P.min_jerk)(w)
             ts = np.sort(rng.uniform(3.0 * k + 0.01, 3.0 * (k + 1) - 0.01, 50))
@@ -103,9 +109,9 @@ def test_setpoint_is_numpy_and_holds_outside_the_plan(flight):
 def test_whole_flight_segments_and_continuity(flight, mj):
     assert flight.names == ("takeoff", "mission[0]", "mission[1]", "land")
     to, m0, m1, land = flight.segments
-    assert (to.t0, to.t1) == (0.0, 4.0)          # 3 s climb + 1 s hover
+    assert (to.t0, to.t1) == (0.0, 4.0)  # 3 s climb + 1 s hover
     assert m0.t0 == 4.0 and m1.t1 == 10.0
-    assert land.t1 == pytest.approx(15.0)       # 1.5 s hover + 3.5 s descent
+    assert land.t1 == pytest.approx(15.0)  # 1.5 s hover + 3.5 s descent
     # take-off: at rest on the ground, ends at rest at the first mission point
     r0 = flight.setpoint(0.0)
     np.testing.assert_allclose(r0[0:3], [0.2, -0.1, -1.5], atol=1e-12)
@@ -122,8 +128,8 @@ def test_whole_flight_segments_and_continuity(flight, mj):
     assert refs.shape == (len(times), 14) and times[0] == 0.0 and times[-1] == flight.t_end
     # sampled steps bounded by the next derivative (mean value theorem): no hidden jumps
     for lo in (0, 3, 6):
-        step = np.max(np.abs(np.diff(refs[:, lo:lo + 3], axis=0)))
-        bound = np.max(np.abs(refs[:, lo + 3:lo + 6])) * 0.01
+        step = np.max(np.abs(np.diff(refs[:, lo : lo + 3], axis=0)))
+        bound = np.max(np.abs(refs[:, lo + 3 : lo + 6])) * 0.01
         assert step <= bound * 1.0001 + 1e-12, (lo, step, bound)
     # yaw goes the short way from 3.0 rad to the mission's 0 (no 2 pi jump anywhere)
     assert np.max(np.abs(np.diff(refs[:, 12]))) < 0.05
@@ -150,16 +156,14 @@ def test_diagnostics_of_min_jerk(mj):
     expect = 0.0
     for s in mj.segments:
         with jax.enable_x64(True):
-            poly = P.PiecewisePoly(breaks=np.asarray(s.poly.breaks),
-                                   coefficients=np.asarray(s.poly.coefficients))
+            poly = P.PiecewisePoly(breaks=np.asarray(s.poly.breaks), coefficients=np.asarray(s.poly.coefficients))
             expect += float(P.jerk_cost(poly, dims=(0, 1, 2)))
         assert s.diagnostics.objective.jerk_integral > 0
     assert d.objective.jerk_integral == pytest.approx(expect, rel=1e-9)
 
 
 def test_rest_to_rest_duration_respects_the_limits():
-    lim = dict(max_speed_xy=2.0, max_speed_up=1.0, max_speed_down=0.5, max_accel=3.0,
-               max_yaw_rate=1.0)
+    lim = dict(max_speed_xy=2.0, max_speed_up=1.0, max_speed_down=0.5, max_accel=3.0, max_yaw_rate=1.0)
     for p1, yaw1 in (([0, 0, 1.5], 0.0), ([0, 0, -1.5], 0.0), ([3, 1, 0], 0.0), ([0, 0, 0.1], 3.0)):
         T = rest_to_rest_duration([0, 0, 0], p1, 0.0, yaw1, margin=0.5, min_duration=0.5, **lim)
         seg = rest_to_rest_segment("s", 0.0, [0, 0, 0], 0.0, p1, yaw1, T)
@@ -170,9 +174,13 @@ def test_rest_to_rest_duration_respects_the_limits():
         assert np.max(np.linalg.norm(r[:, 6:9], axis=1)) <= 0.5 * 3.0 + 1e-9
         assert np.max(np.abs(r[:, 13])) <= 0.5 * 1.0 + 1e-9
         # and it is not needlessly slow: some limit is within 5 % of binding (or the minimum)
-        ratios = [np.max(np.hypot(r[:, 3], r[:, 4])) / 1.0, np.max(r[:, 5]) / 0.5,
-                  np.max(-r[:, 5]) / 0.25, np.max(np.linalg.norm(r[:, 6:9], axis=1)) / 1.5,
-                  np.max(np.abs(r[:, 13])) / 0.5]
+        ratios = [
+            np.max(np.hypot(r[:, 3], r[:, 4])) / 1.0,
+            np.max(r[:, 5]) / 0.5,
+            np.max(-r[:, 5]) / 0.25,
+            np.max(np.linalg.norm(r[:, 6:9], axis=1)) / 1.5,
+            np.max(np.abs(r[:, 13])) / 0.5,
+        ]
         assert max(ratios) > 0.95 or T == 0.5
 
 
@@ -183,14 +191,11 @@ def plan_min_jerk_diag():
 
 
 def test_bad_inputs_are_refused(windows):
-    w0 = P.Waypoints(t=np.asarray(windows.t[0]), p=np.asarray(windows.p[0]),
-                     yaw=np.asarray(windows.yaw[0]))
-    late = P.Waypoints(t=np.asarray(windows.t[1]) + 0.5, p=np.asarray(windows.p[1]),
-                       yaw=np.asarray(windows.yaw[1]))
+    w0 = P.Waypoints(t=np.asarray(windows.t[0]), p=np.asarray(windows.p[0]), yaw=np.asarray(windows.yaw[0]))
+    late = P.Waypoints(t=np.asarray(windows.t[1]) + 0.5, p=np.asarray(windows.p[1]), yaw=np.asarray(windows.yaw[1]))
     with pytest.raises(PlanError, match="window 1 starts at 3.5 s but window 0 ends at 3 s"):
         plan_min_jerk([w0, late])
-    moved = P.Waypoints(t=np.asarray(windows.t[1]), p=np.asarray(windows.p[1]) + 0.1,
-                        yaw=np.asarray(windows.yaw[1]))
+    moved = P.Waypoints(t=np.asarray(windows.t[1]), p=np.asarray(windows.p[1]) + 0.1, yaw=np.asarray(windows.yaw[1]))
     with pytest.raises(PlanError, match="windows must meet"):
         plan_min_jerk([w0, moved])
     a = rest_to_rest_segment("a", 0.0, [0, 0, 0], 0.0, [0, 0, 1], 0.0, 2.0)
@@ -209,5 +214,4 @@ def test_shifted_plan_is_the_same_reference_later(mj):
     for t in (0.1, 1.3, 3.7, 5.5):
         np.testing.assert_allclose(later.setpoint(t + 2.5), mj.setpoint(t), atol=1e-12)
     assert isinstance(later.segments[0], PlanSegment)
-    np.testing.assert_allclose(np.asarray(later.segments[1].waypoints.t),
-                               np.asarray(mj.segments[1].waypoints.t) + 2.5)
+    np.testing.assert_allclose(np.asarray(later.segments[1].waypoints.t), np.asarray(mj.segments[1].waypoints.t) + 2.5)

@@ -1,12 +1,14 @@
 """planner.polynomials and planner.lissajous: minimum-jerk, piecewise-linear, sampling and
 constraint maps, Lissajous waypoint sets."""
+
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planner import lissajous as lj
 from planner import polynomials as pp
@@ -45,7 +47,7 @@ def _bound(poly, d):
     """An upper bound on |d-th derivative|: for float32 tolerances."""
     c = np.abs(np.asarray(poly.coefficients, np.float64)).max()
     h = np.diff(np.asarray(poly.breaks, np.float64)).min()
-    return max(1.0, c * 6 * math.perm(5, min(d, 5)) / h ** d)
+    return max(1.0, c * 6 * math.perm(5, min(d, 5)) / h**d)
 
 
 _min_jerk = jax.jit(pp.min_jerk)
@@ -83,8 +85,9 @@ def test_min_jerk_interpolates_rests_and_is_c4(w):
     # Continuity of p, v, a (imposed) and of jerk and snap (optimality, not imposed).
     for d in range(5):
         ends = _ends(poly, d)
-        np.testing.assert_allclose(ends[:, :-1, 1], ends[:, 1:, 0], atol=1e-5 * _bound(poly, d),
-                                   err_msg=f"derivative {d}")
+        np.testing.assert_allclose(
+            ends[:, :-1, 1], ends[:, 1:, 0], atol=1e-5 * _bound(poly, d), err_msg=f"derivative {d}"
+        )
     # The crackle (5th derivative) is not continuous in general: the check above can fail.
     if w.n_segments > 1:
         ends = _ends(poly, 5)
@@ -103,7 +106,7 @@ def test_min_jerk_has_least_jerk_among_interpolants(w, seed):
     A, b = _constraints(w, continuity=2, rest_ends=True)
     for scale in (1e-2, 1.0):
         xi = jnp.asarray(scale * rng.standard_normal((4, Z.shape[1])), jnp.float32)
-        coef = (c_p.reshape(4, -1) + xi @ Z.T)
+        coef = c_p.reshape(4, -1) + xi @ Z.T
         np.testing.assert_allclose(coef @ A.T, b, atol=1e-3 * (1 + float(jnp.abs(coef).max())))
         other = pp.PiecewisePoly(w.t, coef.reshape(c_p.shape))
         assert float(_jerk_cost(other)) >= j_min * (1 - 1e-4)
@@ -113,8 +116,7 @@ def test_min_jerk_has_least_jerk_among_interpolants(w, seed):
 
 
 def test_jerk_cost_matrix_matches_quadrature():
-    w = pp.Waypoints(t=[0.0, 0.4, 1.5, 2.0], p=[[0, 0, 0], [1, -1, 0.5], [0.3, 2, -1], [0, 0, 1]],
-                     yaw=[0, 1, -1, 0.5])
+    w = pp.Waypoints(t=[0.0, 0.4, 1.5, 2.0], p=[[0, 0, 0], [1, -1, 0.5], [0.3, 2, -1], [0, 0, 1]], yaw=[0, 1, -1, 0.5])
     poly = pp.min_jerk(w)
     t = np.linspace(0.0, 2.0, 40001)
     r = np.asarray(pp.evaluate(poly, jnp.asarray(t, jnp.float32)), np.float64)
@@ -123,9 +125,11 @@ def test_jerk_cost_matrix_matches_quadrature():
 
 
 def test_evaluate_derivatives_are_exact():
-    w = pp.Waypoints(t=[0.0, 0.75, 1.5, 2.25, 3.0],
-                     p=[[0, 0, 0], [0.6, 0.5, -0.4], [1.2, 0, 0], [0.6, -0.5, 0.4], [0, 0, 0]],
-                     yaw=[0, 1.5, 0, -1.5, 0])
+    w = pp.Waypoints(
+        t=[0.0, 0.75, 1.5, 2.25, 3.0],
+        p=[[0, 0, 0], [0.6, 0.5, -0.4], [1.2, 0, 0], [0.6, -0.5, 0.4], [0, 0, 0]],
+        yaw=[0, 1.5, 0, -1.5, 0],
+    )
     poly = pp.min_jerk(w)
     t = jnp.linspace(0.01, 2.99, 37)
     r = pp.evaluate(poly, t)

@@ -1,4 +1,5 @@
 """The PX4 v1.16 OFFBOARD cascade emulation (planner.px4_cascade)."""
+
 import dataclasses
 import math
 
@@ -6,16 +7,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from jax import enable_x64
 from scipy.spatial.transform import Rotation
 
 from planner import geometry as geo
 from planner import reference as ref
 from planner.params import HUMMINGBIRD, PX4_SIH, PX4CascadeParams
-from planner.px4_cascade import (PX4CascadePolicy, attitude_p, attitude_p_reference, cascade_step,
-                                 constrain_xy)
-from planner.quadrotor import QuadState, Quadrotor, hover_state, u_hover
+from planner.px4_cascade import PX4CascadePolicy, attitude_p, attitude_p_reference, cascade_step, constrain_xy
+from planner.quadrotor import Quadrotor, QuadState, hover_state, u_hover
 from planner.rollout import rollout_jit
 
 PX4 = PX4CascadeParams()
@@ -42,11 +43,13 @@ def constrain_xy_literal(v0, v1, vmax):
 
 def test_constrain_xy_matches_px4_on_every_branch():
     rng = np.random.default_rng(0)
-    cases = [([1.0, 0.0], [0.5, 0.0], 2.0),      # fits
-             ([3.0, 1.0], [1.0, 1.0], 2.0),      # P part alone too large
-             ([1.0, 1.0], [1.0, 1.0], 1.0),      # equal vectors
-             ([0.0, 0.0], [3.0, 4.0], 2.0),      # zero P part
-             ([1.0, 0.0], [0.0, 5.0], 2.0)]      # general: keep P, fill with feed-forward
+    cases = [
+        ([1.0, 0.0], [0.5, 0.0], 2.0),  # fits
+        ([3.0, 1.0], [1.0, 1.0], 2.0),  # P part alone too large
+        ([1.0, 1.0], [1.0, 1.0], 1.0),  # equal vectors
+        ([0.0, 0.0], [3.0, 4.0], 2.0),  # zero P part
+        ([1.0, 0.0], [0.0, 5.0], 2.0),
+    ]  # general: keep P, fill with feed-forward
     cases += [(rng.normal(size=2) * 3, rng.normal(size=2) * 3, 2.5) for _ in range(50)]
     with enable_x64():
         for v0, v1, vmax in cases:
@@ -60,8 +63,7 @@ def test_attitude_closed_form_equals_literal_quaternion_law():
     fa = jax.jit(attitude_p, static_argnums=0)
     fb = jax.jit(attitude_p_reference, static_argnums=0)
     with enable_x64():
-        for lim in (PX4, dataclasses.replace(PX4, MC_ROLLRATE_MAX=1e4, MC_PITCHRATE_MAX=1e4,
-                                              MC_YAWRATE_MAX=1e4)):
+        for lim in (PX4, dataclasses.replace(PX4, MC_ROLLRATE_MAX=1e4, MC_PITCHRATE_MAX=1e4, MC_YAWRATE_MAX=1e4)):
             for _ in range(40):
                 R = Rotation.random(random_state=rng).as_matrix()
                 R_sp = R @ Rotation.from_rotvec(rng.normal(size=3) * 0.8).as_matrix()
@@ -105,18 +107,26 @@ _vec = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3)
 
 
 @settings(max_examples=60, deadline=None)
-@given(pos_err=st.lists(st.floats(-200.0, 200.0), min_size=3, max_size=3),
-       vel=st.lists(st.floats(-15.0, 15.0), min_size=3, max_size=3),
-       v_ff=st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3),
-       a_ff=st.lists(st.floats(-30.0, 30.0), min_size=3, max_size=3),
-       integ=st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3),
-       rotvec=_vec, yaw=st.floats(-math.pi, math.pi))
+@given(
+    pos_err=st.lists(st.floats(-200.0, 200.0), min_size=3, max_size=3),
+    vel=st.lists(st.floats(-15.0, 15.0), min_size=3, max_size=3),
+    v_ff=st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3),
+    a_ff=st.lists(st.floats(-30.0, 30.0), min_size=3, max_size=3),
+    integ=st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3),
+    rotvec=_vec,
+    yaw=st.floats(-math.pi, math.pi),
+)
 def test_limits_hold_for_large_errors(pos_err, vel, v_ff, a_ff, integ, rotvec, yaw):
     R = jnp.asarray(Rotation.from_rotvec(np.asarray(rotvec) * 0.8).as_matrix(), jnp.float32)
-    x = QuadState(p=jnp.zeros(3), v=jnp.asarray(vel, jnp.float32), R=R, c=jnp.float32(9.81),
-                  w=jnp.zeros(3))
-    r = ref.pack(jnp.asarray(pos_err, jnp.float32), jnp.asarray(v_ff, jnp.float32),
-                 jnp.asarray(a_ff, jnp.float32), jnp.zeros(3), jnp.float32(yaw), jnp.float32(0.3))
+    x = QuadState(p=jnp.zeros(3), v=jnp.asarray(vel, jnp.float32), R=R, c=jnp.float32(9.81), w=jnp.zeros(3))
+    r = ref.pack(
+        jnp.asarray(pos_err, jnp.float32),
+        jnp.asarray(v_ff, jnp.float32),
+        jnp.asarray(a_ff, jnp.float32),
+        jnp.zeros(3),
+        jnp.float32(yaw),
+        jnp.float32(0.3),
+    )
     pol = PX4CascadePolicy(PX4_SIH)
     cs = pol.init(x)._replace(vel_int=jnp.asarray(integ, jnp.float32))
     t, cs2 = _step(cs, x, r)

@@ -1,25 +1,26 @@
 """The quadrotor model f_q (planner.quadrotor), its parameters and the rotation helpers."""
+
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import enable_x64
+from px4capture import SHARED
 from scipy.spatial.transform import Rotation
 
 from planner import geometry as geo
 from planner.params import CRAZYFLIE, HUMMINGBIRD, PX4_SIH, PX4CascadeParams, QuadParams
 from planner.quadrotor import QuadState, hover_state, n_substeps, step, u_hover
-from px4capture import SHARED
 
 PARAM_LIST = SHARED / "px4-capture" / "main" / "param_list.json"
 
 
 # ------------------------------------------------------------------ parameters
+
 
 def test_presets_copy_rotorpy_and_sih_numbers():
     from rotorpy.vehicles.crazyflie_params import quad_params as cf
@@ -51,14 +52,17 @@ def test_params_are_hashable_static_jit_arguments():
     np.testing.assert_allclose(out.p, x.p, atol=1e-6)
 
 
-@pytest.mark.parametrize("kw, match", [
-    ({"mass": -1.0}, "mass"),
-    ({"tau_rate": -0.1}, "lag"),
-    ({"c_max": 5.0}, "thrust limits"),
-    ({"rate_max": (1.0, 2.0)}, "rate_max"),
-    ({"drag": float("nan")}, "drag"),
-    ({"mass": "heavy"}, "mass"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"mass": -1.0}, "mass"),
+        ({"tau_rate": -0.1}, "lag"),
+        ({"c_max": 5.0}, "thrust limits"),
+        ({"rate_max": (1.0, 2.0)}, "rate_max"),
+        ({"drag": float("nan")}, "drag"),
+        ({"mass": "heavy"}, "mass"),
+    ],
+)
 def test_bad_quad_params_raise_one_line_errors(kw, match):
     with pytest.raises(ValueError, match=match):
         QuadParams(**kw)
@@ -90,6 +94,7 @@ def test_px4_params_from_vehicle_mapping():
 
 # ------------------------------------------------------------------ geometry
 
+
 def test_quaternion_and_rotation_helpers_match_scipy():
     rng = np.random.default_rng(1)
     with enable_x64():
@@ -106,13 +111,15 @@ def test_quaternion_and_rotation_helpers_match_scipy():
             prod = geo.quat_to_rot(geo.quat_mul(q, jnp.array([w2, x2, y2, z2])))
             np.testing.assert_allclose(prod, R @ r2.as_matrix(), atol=1e-12)
             phi = rng.normal(size=3)
-            np.testing.assert_allclose(geo.expm_so3(jnp.asarray(phi)),
-                                       Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
+            np.testing.assert_allclose(
+                geo.expm_so3(jnp.asarray(phi)), Rotation.from_rotvec(phi).as_matrix(), atol=1e-12
+            )
             a, b = rng.normal(size=3), rng.normal(size=3)
             np.testing.assert_allclose(geo.hat(jnp.asarray(a)) @ b, np.cross(a, b), atol=1e-12)
             np.testing.assert_allclose(geo.vee(geo.hat(jnp.asarray(a))), a, atol=1e-12)
-            np.testing.assert_allclose(geo.mul_hat(jnp.asarray(R), jnp.asarray(a)),
-                                       R @ geo.hat(jnp.asarray(a)), atol=1e-12)
+            np.testing.assert_allclose(
+                geo.mul_hat(jnp.asarray(R), jnp.asarray(a)), R @ geo.hat(jnp.asarray(a)), atol=1e-12
+            )
             psi = rng.uniform(-3, 3)
             assert float(geo.yaw_of(geo.rot_z(jnp.asarray(psi)))) == pytest.approx(psi, abs=1e-12)
     assert float(geo.wrap_angle(jnp.float32(3 * math.pi / 2))) == pytest.approx(-math.pi / 2, abs=1e-6)
@@ -123,13 +130,15 @@ def test_geometry_runs_on_trailing_batches():
     Rs = Rotation.random(5, random_state=rng).as_matrix().astype(np.float32)
     ws = rng.normal(size=(5, 3)).astype(np.float32)
     soa = geo.matvec(jnp.moveaxis(Rs, 0, -1), jnp.moveaxis(ws, 0, -1))
-    np.testing.assert_allclose(np.moveaxis(np.asarray(soa), -1, 0), np.einsum("bij,bj->bi", Rs, ws),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.moveaxis(np.asarray(soa), -1, 0), np.einsum("bij,bj->bi", Rs, ws), rtol=1e-5, atol=1e-6
+    )
     orth = geo.orthonormalize(jnp.moveaxis(Rs * 1.01, 0, -1))
     np.testing.assert_allclose(np.moveaxis(np.asarray(orth), -1, 0), Rs, atol=1e-5)
 
 
 # ------------------------------------------------------------------ dynamics
+
 
 @pytest.mark.parametrize("params", [HUMMINGBIRD, CRAZYFLIE, PX4_SIH, PX4_SIH.ideal()])
 def test_hover_is_an_equilibrium(params):
@@ -171,8 +180,7 @@ def test_rk4_matches_closed_form_solutions():
     with enable_x64():
         p = dataclasses.replace(PX4_SIH.ideal(), drag=0.5)
         R0 = jnp.asarray(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix())
-        x = QuadState(p=jnp.zeros(3), v=jnp.array([1.0, -2.0, 0.5]), R=R0,
-                      c=jnp.asarray(0.0), w=jnp.zeros(3))
+        x = QuadState(p=jnp.zeros(3), v=jnp.array([1.0, -2.0, 0.5]), R=R0, c=jnp.asarray(0.0), w=jnp.zeros(3))
         w = jnp.array([0.4, -1.1, 2.0])
         u = jnp.concatenate([jnp.zeros(1), w])
         xs = jax.lax.fori_loop(0, 100, lambda i, x: step(p, x, u, 0.01), x)

@@ -23,13 +23,23 @@ from groundstation.recording.recorder import Recorder, RecorderConfig
 
 # PX4 v1.16 default rates on the offboard link (px4-facts.md), about 340 messages/s in all.
 PX4_RATES = {
-    "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0, "GLOBAL_POSITION_INT": 50.0,
-    "LOCAL_POSITION_NED": 30.0, "ODOMETRY": 30.0, "TIMESYNC": 10.0, "SYS_STATUS": 5.0,
-    "EXTENDED_SYS_STATE": 5.0, "VFR_HUD": 4.0, "HEARTBEAT": 1.0, "SYSTEM_TIME": 1.0,
-    "ESTIMATOR_STATUS": 1.0, "BATTERY_STATUS": 0.5,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "HIGHRES_IMU": 50.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ODOMETRY": 30.0,
+    "TIMESYNC": 10.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "VFR_HUD": 4.0,
+    "HEARTBEAT": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "ESTIMATOR_STATUS": 1.0,
+    "BATTERY_STATUS": 0.5,
 }
 SETPOINT_RATE = 100.0
-BOOT_S = 12.5          # vehicle time since boot at the recorder's t0
+BOOT_S = 12.5  # vehicle time since boot at the recorder's t0
 OFFBOARD = wire.encode_custom_mode(6)
 AUTO_LOITER = wire.encode_custom_mode(4, 3)
 AUTO_LAND = wire.encode_custom_mode(4, 6)
@@ -50,7 +60,7 @@ def reference(t: float) -> np.ndarray:
     r[0:3] = (c, s, 2.0)
     r[3:6] = (-w * s, w * c, 0.0)
     r[6:9] = (-w * w * c, -w * w * s, 0.0)
-    r[9:12] = (w ** 3 * s, -w ** 3 * c, 0.0)
+    r[9:12] = (w**3 * s, -(w**3) * c, 0.0)
     r[12] = wire.wrap_pi(w * t + math.pi / 2)
     r[13] = w
     return r
@@ -90,19 +100,42 @@ def _message(d, name: str, t: float, mode: int, armed: bool):
     if name == "ATTITUDE":
         return _build(d, name, time_boot_ms=ms, roll=0.01, pitch=-0.02, yaw=yaw_ned, yawspeed=0.1)
     if name == "ATTITUDE_QUATERNION":
-        return _build(d, name, time_boot_ms=ms, q1=q_ned[0], q2=q_ned[1], q3=q_ned[2], q4=q_ned[3],
-                      repr_offset_q=[0.0] * 4)
+        return _build(
+            d, name, time_boot_ms=ms, q1=q_ned[0], q2=q_ned[1], q3=q_ned[2], q4=q_ned[3], repr_offset_q=[0.0] * 4
+        )
     if name == "HIGHRES_IMU":
         return _build(d, name, time_usec=us, zacc=-9.81, temperature=25.0)
     if name == "GLOBAL_POSITION_INT":
-        return _build(d, name, time_boot_ms=ms, lat=473977420, lon=85455940, alt=int(500e3 + 1e3 * p[2]),
-                      relative_alt=int(1e3 * p[2]), hdg=65535)
+        return _build(
+            d,
+            name,
+            time_boot_ms=ms,
+            lat=473977420,
+            lon=85455940,
+            alt=int(500e3 + 1e3 * p[2]),
+            relative_alt=int(1e3 * p[2]),
+            hdg=65535,
+        )
     if name == "LOCAL_POSITION_NED":
         return _build(d, name, time_boot_ms=ms, x=pn[0], y=pn[1], z=pn[2], vx=vn[0], vy=vn[1], vz=vn[2])
     if name == "ODOMETRY":
-        return _build(d, name, time_usec=us, frame_id=1, child_frame_id=1, x=pn[0], y=pn[1], z=pn[2],
-                      q=list(q_ned), vx=vn[0], vy=vn[1], vz=vn[2], pose_covariance=[nan] * 21,
-                      velocity_covariance=[nan] * 21, quality=-1)
+        return _build(
+            d,
+            name,
+            time_usec=us,
+            frame_id=1,
+            child_frame_id=1,
+            x=pn[0],
+            y=pn[1],
+            z=pn[2],
+            q=list(q_ned),
+            vx=vn[0],
+            vy=vn[1],
+            vz=vn[2],
+            pose_covariance=[nan] * 21,
+            velocity_covariance=[nan] * 21,
+            quality=-1,
+        )
     if name == "TIMESYNC":
         return _build(d, name, tc1=0, ts1=us * 1000)
     if name == "SYS_STATUS":
@@ -113,15 +146,22 @@ def _message(d, name: str, t: float, mode: int, armed: bool):
         return _build(d, name, alt=float(p[2]), groundspeed=float(np.linalg.norm(v[:2])), throttle=50)
     if name == "HEARTBEAT":
         base = wire.base_mode_for(mode, armed)
-        return _build(d, name, type=2, autopilot=12, base_mode=base, custom_mode=mode,
-                      system_status=4 if armed else 3, mavlink_version=3)
+        return _build(
+            d,
+            name,
+            type=2,
+            autopilot=12,
+            base_mode=base,
+            custom_mode=mode,
+            system_status=4 if armed else 3,
+            mavlink_version=3,
+        )
     if name == "SYSTEM_TIME":
         return _build(d, name, time_unix_usec=1_797_124_279_000_000 + us, time_boot_ms=ms)
     if name == "ESTIMATOR_STATUS":
         return _build(d, name, time_usec=us, flags=831)
     if name == "BATTERY_STATUS":
-        return _build(d, name, voltages=[4050] * 10, current_battery=-1, battery_remaining=90,
-                      voltages_ext=[0] * 4)
+        return _build(d, name, voltages=[4050] * 10, current_battery=-1, battery_remaining=90, voltages_ext=[0] * 4)
     raise KeyError(name)
 
 
@@ -129,8 +169,8 @@ def _message(d, name: str, t: float, mode: int, armed: bool):
 class Flight:
     """A schedule of what the link, streamer and mission would hand the recorder, by time."""
 
-    items: list          # (t, kind, payload) sorted by t; t from the flight start [s]
-    counts: dict         # expected MCAP messages per topic
+    items: list  # (t, kind, payload) sorted by t; t from the flight start [s]
+    counts: dict  # expected MCAP messages per topic
 
 
 def px4_flight(duration: float, rates: dict = PX4_RATES, setpoint_rate: float = SETPOINT_RATE) -> Flight:
@@ -155,35 +195,69 @@ def px4_flight(duration: float, rates: dict = PX4_RATES, setpoint_rate: float = 
             msg = _message(d, name, t, *mode_at(t))
             items.append((t, "in", msg))
     # STATUSTEXT (with PX4's trailing tab) and COMMAND_ACKs, as PX4 answers a mode switch.
-    for t, sev, text in ((0.2 * duration, 6, "Armed by external command\t"),
-                         (0.5 * duration, 4, "Preflight Fail: high accelerometer bias\t")):
+    for t, sev, text in (
+        (0.2 * duration, 6, "Armed by external command\t"),
+        (0.5 * duration, 4, "Preflight Fail: high accelerometer bias\t"),
+    ):
         items.append((t, "in", _build(d, "STATUSTEXT", severity=sev, text=text.encode())))
     for t, result in ((0.24 * duration, 0), (0.241 * duration, 0), (0.79 * duration, 1)):
-        items.append((t, "in", _build(d, "COMMAND_ACK", command=176, result=result, target_system=42,
-                                      target_component=191)))
+        items.append(
+            (t, "in", _build(d, "COMMAND_ACK", command=176, result=result, target_system=42, target_component=191))
+        )
     # Mission side.
     times = np.arange(0.0, duration + 1e-9, 0.05)
     refs = np.stack([reference(t) for t in times])
     wp_t = np.linspace(0.0, duration, 5)
     wps = Waypts(wp_t, np.stack([reference(t)[0:3] for t in wp_t]), np.array([reference(t)[12] for t in wp_t]))
-    items.append((0.0, "plan", dict(kind="plan", name="plan", method="min_jerk", times=times, refs=refs,
-                                    waypoints=wps, diagnostics={"iterations": 0, "converged": True,
-                                                                "objective": float("nan")})))
+    items.append(
+        (
+            0.0,
+            "plan",
+            dict(
+                kind="plan",
+                name="plan",
+                method="min_jerk",
+                times=times,
+                refs=refs,
+                waypoints=wps,
+                diagnostics={"iterations": 0, "converged": True, "objective": float("nan")},
+            ),
+        )
+    )
     for k, t in enumerate((0.3 * duration, 0.6 * duration)):
         sel = (times >= t) & (times <= t + 3.0)
-        items.append((t, "plan", dict(kind="window", name=f"mission[{k}]", method="dynamics_aware",
-                                      times=times[sel], refs=refs[sel], waypoints=None,
-                                      diagnostics={"iterations": 17 + k, "solve_time_s": 0.8})))
-    for t, kind, level, message in ((0.1 * duration, "transition", "info", "IDLE -> PREFLIGHT"),
-                                    (0.3 * duration, "operator", "info", "operator: start mission"),
-                                    (0.7 * duration, "fault", "error", "odometry gap 0.3 s")):
+        items.append(
+            (
+                t,
+                "plan",
+                dict(
+                    kind="window",
+                    name=f"mission[{k}]",
+                    method="dynamics_aware",
+                    times=times[sel],
+                    refs=refs[sel],
+                    waypoints=None,
+                    diagnostics={"iterations": 17 + k, "solve_time_s": 0.8},
+                ),
+            )
+        )
+    for t, kind, level, message in (
+        (0.1 * duration, "transition", "info", "IDLE -> PREFLIGHT"),
+        (0.3 * duration, "operator", "info", "operator: start mission"),
+        (0.7 * duration, "fault", "error", "odometry gap 0.3 s"),
+    ):
         items.append((t, "event", dict(kind=kind, level=level, message=message, source="mission")))
     n_sp = int(math.floor(duration * setpoint_rate))
     for k in range(n_sp):
         t = k / setpoint_rate
         r = reference(t)
-        items.append((t, "setpoint", dict(t_plan=t, r=r, ned=wire.setpoint_enu_to_ned(r), seq=k,
-                                          lateness=2e-4 * (k % 7), type_mask=0)))
+        items.append(
+            (
+                t,
+                "setpoint",
+                dict(t_plan=t, r=r, ned=wire.setpoint_enu_to_ned(r), seq=k, lateness=2e-4 * (k % 7), type_mask=0),
+            )
+        )
     items.sort(key=lambda it: it[0])
     # Decode every MAVLink message through the real parser (gives header, sysid, compid).
     decoded = []
@@ -245,11 +319,20 @@ def feed(rec: Recorder, item, t0: float) -> None:
             yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
             rec.record_odometry(ts, p.time_usec * 1e-6, pe, ve, yaw, q_wxyz=q)
     elif kind == "setpoint":
-        rec.record_setpoint(ts, p["t_plan"], p["r"], p["ned"], seq=p["seq"], lateness=p["lateness"],
-                            type_mask=p["type_mask"])
+        rec.record_setpoint(
+            ts, p["t_plan"], p["r"], p["ned"], seq=p["seq"], lateness=p["lateness"], type_mask=p["type_mask"]
+        )
     elif kind == "plan":
-        rec.record_plan(ts, p["times"], p["refs"], kind=p["kind"], name=p["name"], method=p["method"],
-                        waypoints=p["waypoints"], diagnostics=p["diagnostics"])
+        rec.record_plan(
+            ts,
+            p["times"],
+            p["refs"],
+            kind=p["kind"],
+            name=p["name"],
+            method=p["method"],
+            waypoints=p["waypoints"],
+            diagnostics=p["diagnostics"],
+        )
     elif kind == "event":
         rec.record_event(p["kind"], p["message"], level=p["level"], source=p["source"], t=ts)
 
@@ -268,8 +351,14 @@ def record_flight(root: Path, duration: float = 10.0, **kw):
     """Run ``px4_flight(duration)`` through a Recorder as fast as possible; returns (flight, rec, summary)."""
     flight = px4_flight(duration)
     clock = StepClock()
-    rec = Recorder(root, "circle test", clock=clock, mission_yaml="name: circle test\nrate: 100\n",
-                   checkpoint={"path": "penalty.msgpack", "sha256": "ab" * 32, "rho": 10.0}, **kw)
+    rec = Recorder(
+        root,
+        "circle test",
+        clock=clock,
+        mission_yaml="name: circle test\nrate: 100\n",
+        checkpoint={"path": "penalty.msgpack", "sha256": "ab" * 32, "rho": 10.0},
+        **kw,
+    )
     rec.start()
     t0 = rec.t0
     for item in flight.items:
@@ -288,6 +377,7 @@ def recorded(tmp_path_factory):
 def _strict_json(data: bytes):
     def no_constant(name):
         raise AssertionError(f"non-standard JSON constant {name} written")
+
     return json.loads(data, parse_constant=no_constant)
 
 
@@ -296,8 +386,7 @@ def test_folder_layout_and_side_files(recorded):
     folder = rec.folder.path
     assert folder.parent.name.startswith("logs")
     assert folder.name.endswith("_circle-test") and len(folder.name.split("_")[0]) == 16
-    for name in ("flight.mcap", "flight.rrd", "mission.yaml", "checkpoint.json", "version.json",
-                 "summary.json"):
+    for name in ("flight.mcap", "flight.rrd", "mission.yaml", "checkpoint.json", "version.json", "summary.json"):
         assert (folder / name).is_file(), name
     assert (folder / "mission.yaml").read_text() == "name: circle test\nrate: 100\n"
     assert read_json(folder / "checkpoint.json")["rho"] == 10.0
@@ -361,7 +450,7 @@ def test_no_nan_in_json_and_raw_nan_is_null(recorded):
     from mcap.reader import make_reader
 
     with open(rec.folder.mcap, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        for _schema, channel, message in make_reader(f).iter_messages():
             if channel.message_encoding == "json":
                 _strict_json(message.data)
     odom = next(iter(read_messages(rec.folder.mcap, topics=["/mavlink/in/ODOMETRY"]))).data
@@ -428,8 +517,7 @@ def test_events_derived_from_telemetry(recorded):
     kinds = [e["kind"] for e in events]
     assert kinds.count("statustext") == 2 and kinds.count("command_ack") == 3
     modes = [e["message"] for e in events if e["kind"] == "mode"]
-    assert modes == ["vehicle 1: AUTO.LOITER, disarmed", "vehicle 1: OFFBOARD, armed",
-                     "vehicle 1: AUTO.LAND, armed"]
+    assert modes == ["vehicle 1: AUTO.LOITER, disarmed", "vehicle 1: OFFBOARD, armed", "vehicle 1: AUTO.LAND, armed"]
     st = next(e for e in events if e["kind"] == "statustext")
     assert st["message"] == "Armed by external command"  # PX4's trailing tab stripped
     rejected = [e for e in events if e["kind"] == "command_ack" and e["level"] == "warning"]
@@ -456,7 +544,7 @@ def test_context_manager_records_exception_status(tmp_path):
     rec = Recorder(tmp_path, "boom")
     with pytest.raises(ZeroDivisionError):
         with rec:
-            1 / 0
+            raise ZeroDivisionError("division by zero")
     summary = read_json(rec.folder.summary_json)
     assert summary["exit_status"] == 1 and "ZeroDivisionError" in summary["reason"]
 
@@ -492,8 +580,7 @@ def test_missing_mcap_is_one_line_error(tmp_path):
 
 def test_full_queue_drops_and_counts(tmp_path):
     """Beyond max_queue records are dropped, never silently: summary.json counts them."""
-    rec = Recorder(tmp_path, "full", config=RecorderConfig(max_queue=10, drain_period_s=30.0,
-                                                           flush_period_s=30.0))
+    rec = Recorder(tmp_path, "full", config=RecorderConfig(max_queue=10, drain_period_s=30.0, flush_period_s=30.0))
     rec.start()  # enqueues "recording started": 9 places left until the writer's first drain (30 s)
     for k in range(100):
         rec.record_event("info", f"event {k}")
@@ -505,8 +592,7 @@ def test_full_queue_drops_and_counts(tmp_path):
 def test_mavlink_out_and_unknown_fields(tmp_path):
     d = wire.dialect()
     gcs, vehicle = wire.make_codec(42, 191), wire.make_codec(1, 1)
-    cmd = _build(d, "COMMAND_LONG", target_system=1, target_component=1, command=400, param1=1.0,
-                 param7=float("nan"))
+    cmd = _build(d, "COMMAND_LONG", target_system=1, target_component=1, command=400, param1=1.0, param7=float("nan"))
     (sent,) = wire.parse_datagram(vehicle, cmd.pack(gcs))
     with Recorder(tmp_path, "out") as rec:
         rec.record_mavlink_out(sent, rec.clock())
@@ -524,7 +610,7 @@ def test_folder_names_and_version_outside_git(tmp_path):
 
     from groundstation.recording import log_folder
 
-    start = dt.datetime(2026, 12, 13, 2, 3, 4, tzinfo=dt.timezone.utc)
+    start = dt.datetime(2026, 12, 13, 2, 3, 4, tzinfo=dt.UTC)
     a = log_folder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
     b = log_folder.create_flight_folder(tmp_path / "logs", "lissajous/fig 8", start)
     assert a.path.name == "20261213T020304Z_lissajous-fig-8"

@@ -1,5 +1,6 @@
 """Receding-horizon replanning (planner.replan): exact splices, solving ahead in a worker, the
 Plan of a long mission."""
+
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -28,10 +29,13 @@ WINDOWS = liss.lissajous_windows(AMPS)
 @pytest.fixture(scope="module")
 def tiny_penalty():
     cfg = dsm.DatasetConfig(n_sets=4, refs_per_set=4, chunk=16)
-    out = tr.fit_penalty(dsm.generate(cfg, seed=31), dsm.generate(cfg, seed=32),
-                         tr.PenaltySpec(hidden=(16,), flown_hidden=(8,)),
-                         tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
-                         code_version="test")
+    out = tr.fit_penalty(
+        dsm.generate(cfg, seed=31),
+        dsm.generate(cfg, seed=32),
+        tr.PenaltySpec(hidden=(16,), flown_hidden=(8,)),
+        tr.TrainConfig(batch=8, max_steps=20, eval_every=10, warmup=2),
+        code_version="test",
+    )
     return out.penalty
 
 
@@ -39,6 +43,7 @@ def _jumps(plan, t):
     """Largest |left - right| of p, v, a at a splice time t, from the two segments' own polynomials."""
     a, b = plan.segment_at(t - 1e-3), plan.segment_at(t + 1e-3)
     from planner.plan import Plan
+
     ra = Plan.from_segments([a], plan.diagnostics).setpoint(t)
     rb = Plan.from_segments([b], plan.diagnostics).setpoint(t)
     return np.abs(ra[:9] - rb[:9])
@@ -113,8 +118,7 @@ def test_the_model_check_flies_minimum_jerk_where_the_learned_window_is_worse(ti
     spliced plan stays continuous."""
     from planner import objectives as obj
 
-    cfg = da.DynamicsAwareConfig(penalty="learned", rho=10.0, solver=SolverConfig(maxiter=10),
-                                 trust_radius=2.0)
+    cfg = da.DynamicsAwareConfig(penalty="learned", rho=10.0, solver=SolverConfig(maxiter=10), trust_radius=2.0)
     with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, system=SYSTEM, policy=POLICY, end=end) as planner:
         assert planner.screen
         x, sols, x0s = X0, [], []
@@ -142,8 +146,7 @@ def test_the_model_check_flies_minimum_jerk_where_the_learned_window_is_worse(ti
     for t in (3.0, 6.0):
         assert np.max(_jumps(plan, t)) < 1e-9
     # without the check the learned proposal is flown as it is
-    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, system=SYSTEM, policy=POLICY,
-                      screen=False) as planner:
+    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, system=SYSTEM, policy=POLICY, screen=False) as planner:
         planner.submit(0, X0)
         assert planner.result(0, timeout=300).screen is None
     with pytest.raises(rp.WindowPlanError):

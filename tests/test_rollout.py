@@ -1,4 +1,5 @@
 """Closed-loop rollouts and the tracking cost g = rho E + U (planner.rollout, planner.cost)."""
+
 from dataclasses import dataclass
 
 import jax
@@ -7,14 +8,11 @@ import numpy as np
 import pytest
 from jax import enable_x64
 
-from planner import geometry as geo
-from planner import reference as ref
-from planner.cost import CostWeights, input_cost, tracking_error
-from planner.params import HUMMINGBIRD, PX4_SIH
+from planner.cost import CostWeights, input_cost
+from planner.params import PX4_SIH
 from planner.px4_cascade import PX4CascadePolicy
 from planner.quadrotor import Quadrotor, hover_state
-from planner.rollout import (rollout, rollout_batch_jit, rollout_cost, rollout_cost_batch_jit,
-                             rollout_jit)
+from planner.rollout import rollout, rollout_batch_jit, rollout_cost, rollout_cost_batch_jit, rollout_jit
 from planner.se3 import SE3Policy
 
 N = 300
@@ -30,17 +28,19 @@ def min_jerk_rest_to_rest(p0, p1, yaw0, yaw1, T=3.0, dt=0.01):
         cc = c.copy()
         for _ in range(k):
             cc = np.array([i * cc[i] for i in range(1, len(cc))])
-        return np.polyval(cc[::-1], s) / T ** k
+        return np.polyval(cc[::-1], s) / T**k
 
     dp = np.asarray(p1, float) - np.asarray(p0, float)
     parts = [np.asarray(p0, float) + d(0)[:, None] * dp] + [d(k)[:, None] * dp for k in (1, 2, 3)]
-    return np.concatenate(parts + [(yaw0 + d(0) * (yaw1 - yaw0))[:, None],
-                                   (d(1) * (yaw1 - yaw0))[:, None]], axis=1).astype(np.float32)
+    return np.concatenate(
+        parts + [(yaw0 + d(0) * (yaw1 - yaw0))[:, None], (d(1) * (yaw1 - yaw0))[:, None]], axis=1
+    ).astype(np.float32)
 
 
 def lissajous_refs(n, seed=0):
     from planner.lissajous import lissajous_waypoints, sample_amplitudes
     from planner.polynomials import min_jerk, sample
+
     amps = sample_amplitudes(jax.random.PRNGKey(seed), n)
     make = jax.jit(jax.vmap(lambda a: sample(min_jerk(lissajous_waypoints(a)), 0.01, N).r))
     return make(amps).astype(jnp.float32)
@@ -64,7 +64,7 @@ def test_rollout_shapes_and_costs_recomputed(veh, pol):
     p, R, us, rr = (np.asarray(a, np.float64) for a in (ro.xs.p, ro.xs.R, ro.us, r))
     yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
     dyaw = (yaw - rr[:, 12] + np.pi) % (2 * np.pi) - np.pi
-    E = np.sum((p - rr[:, :3]) ** 2) + np.sum(dyaw ** 2)
+    E = np.sum((p - rr[:, :3]) ** 2) + np.sum(dyaw**2)
     U = np.sum(1e-3 * (us - np.array([veh.gravity, 0, 0, 0])) ** 2)
     assert float(ro.E) == pytest.approx(E, rel=1e-4)
     assert float(ro.U) == pytest.approx(U, rel=1e-4)
@@ -82,9 +82,9 @@ def test_batched_paths_agree_with_single_rollouts(veh, pol):
     refs = lissajous_refs(5, seed=1)
     x0s = x0_of(veh, refs)
     sys_ = Quadrotor(veh)
-    single = [rollout_jit(sys_, pol, jax.tree_util.tree_map(lambda a: a[i], x0s), refs[i]) for i in range(5)]
-    full = rollout_batch_jit(sys_, pol, x0s, refs, chunk=None)   # structure of arrays, one scan
-    chunked = rollout_batch_jit(sys_, pol, x0s, refs, chunk=2)   # 3 chunks, one padded
+    single = [rollout_jit(sys_, pol, jax.tree_util.tree_map(lambda a: a[i], x0s), refs[i]) for i in range(5)]  # noqa: B023 - called within this iteration
+    full = rollout_batch_jit(sys_, pol, x0s, refs, chunk=None)  # structure of arrays, one scan
+    chunked = rollout_batch_jit(sys_, pol, x0s, refs, chunk=2)  # 3 chunks, one padded
     E, U = rollout_cost_batch_jit(sys_, pol, x0s, refs, chunk=2)
     for i, s in enumerate(single):
         for b in (full, chunked):
@@ -174,8 +174,9 @@ def test_rollout_is_generic_over_system_and_policy():
     ro = rollout_batch_jit(PointMass(), PD(), x0s, refs, CostWeights(D=(1e-3,) * 3))
     assert ro.us.shape == (3, 100, 3)
     np.testing.assert_allclose(ro.xs[0][:, -1], refs[:, -1, :2], atol=1e-2)
-    one = rollout_jit(PointMass(), PD(), (jnp.zeros(2), jnp.zeros(2), jnp.zeros(())), refs[1],
-                      CostWeights(D=(1e-3,) * 3))
+    one = rollout_jit(
+        PointMass(), PD(), (jnp.zeros(2), jnp.zeros(2), jnp.zeros(())), refs[1], CostWeights(D=(1e-3,) * 3)
+    )
     assert float(one.E) == pytest.approx(float(ro.E[1]), rel=1e-5)
     assert float(one.U) == pytest.approx(float(input_cost(one.us, jnp.zeros(3), CostWeights((1e-3,) * 3))), rel=1e-6)
 

@@ -33,12 +33,17 @@ def test_entities_and_row_counts(recorded):
     n_sp = _count(flight, "setpoint")
     n_odom = _count(flight, "in", "ODOMETRY")
     n_events = flight.counts["/events"]
-    expected = {**{e: n_sp for e in rrd_file.ENT_SERIES_REF.values()},
-                **{e: n_odom for e in rrd_file.ENT_SERIES_ODOM.values()},
-                rrd_file.ENT_VEHICLE: n_odom, rrd_file.ENT_TIMING: n_sp,
-                rrd_file.ENT_TRACK_POS: flight.counts["/tracking/error"],
-                rrd_file.ENT_TRACK_YAW: flight.counts["/tracking/error"],
-                rrd_file.ENT_EVENTS: n_events, rrd_file.ENT_PLAN: 1, rrd_file.ENT_WINDOWS: 2}
+    expected = {
+        **{e: n_sp for e in rrd_file.ENT_SERIES_REF.values()},
+        **{e: n_odom for e in rrd_file.ENT_SERIES_ODOM.values()},
+        rrd_file.ENT_VEHICLE: n_odom,
+        rrd_file.ENT_TIMING: n_sp,
+        rrd_file.ENT_TRACK_POS: flight.counts["/tracking/error"],
+        rrd_file.ENT_TRACK_YAW: flight.counts["/tracking/error"],
+        rrd_file.ENT_EVENTS: n_events,
+        rrd_file.ENT_PLAN: 1,
+        rrd_file.ENT_WINDOWS: 2,
+    }
     for entity, n in expected.items():
         assert rows.get(entity) == n, entity
     assert rows.get(rrd_file.ENT_FLOWN, 0) >= 1
@@ -101,11 +106,9 @@ def test_blueprint_and_cli(recorded):
 
     reader = rrc.RrdReader(str(rec.folder.rrd))
     assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
-    verify = subprocess.run([RERUN, "rrd", "verify", str(rec.folder.rrd)], capture_output=True, text=True,
-                            timeout=60)
+    verify = subprocess.run([RERUN, "rrd", "verify", str(rec.folder.rrd)], capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr[-500:]
-    stats = subprocess.run([RERUN, "rrd", "stats", str(rec.folder.rrd)], capture_output=True, text=True,
-                           timeout=60)
+    stats = subprocess.run([RERUN, "rrd", "stats", str(rec.folder.rrd)], capture_output=True, text=True, timeout=60)
     assert stats.returncode == 0
     for entity in ("/world/vehicle", "/series/x/reference", "/tracking/position", "/events", "/timing"):
         assert entity in stats.stdout
@@ -124,9 +127,16 @@ def test_default_blueprint_views():
 
     found = list(views(rrd_file.default_blueprint().root_container))
     kinds = {str(v.origin): type(v).__name__ for v in found}
-    assert kinds == {"/world": "Spatial3DView", "/series/x": "TimeSeriesView", "/series/y": "TimeSeriesView",
-                     "/series/z": "TimeSeriesView", "/series/yaw": "TimeSeriesView",
-                     "/tracking": "TimeSeriesView", "/timing": "TimeSeriesView", "/events": "TextLogView"}
+    assert kinds == {
+        "/world": "Spatial3DView",
+        "/series/x": "TimeSeriesView",
+        "/series/y": "TimeSeriesView",
+        "/series/z": "TimeSeriesView",
+        "/series/yaw": "TimeSeriesView",
+        "/tracking": "TimeSeriesView",
+        "/timing": "TimeSeriesView",
+        "/events": "TextLogView",
+    }
 
 
 def test_missing_rrd_is_one_line_error(tmp_path):

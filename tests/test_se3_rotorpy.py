@@ -1,6 +1,7 @@
 """Cross-checks of the SE(3) policy and the quadrotor model against RotorPy (test-only dependency).
 
 RotorPy quaternions are scalar-last [i, j, k, w]; ours scalar-first. Comparisons in float64."""
+
 import dataclasses
 import math
 
@@ -8,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from jax import enable_x64
 from rotorpy.controllers.quadrotor_control import SE3Control
 from rotorpy.vehicles.hummingbird_params import quad_params as HB
@@ -17,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from planner import geometry as geo
 from planner import reference as ref
 from planner.params import HUMMINGBIRD, SE3Gains
-from planner.quadrotor import QuadState, Quadrotor, derivatives, hover_state
+from planner.quadrotor import Quadrotor, QuadState, derivatives, hover_state
 from planner.rollout import rollout_jit
 from planner.se3 import SE3Policy, se3_terms
 
@@ -32,7 +35,7 @@ def min_jerk_rest_to_rest(p0, p1, yaw0, yaw1, T=3.0, dt=0.01):
         cc = c.copy()
         for _ in range(k):
             cc = np.array([i * cc[i] for i in range(1, len(cc))])
-        return np.polyval(cc[::-1], s) / T ** k
+        return np.polyval(cc[::-1], s) / T**k
 
     dp = np.asarray(p1, float) - np.asarray(p0, float)
     parts = [np.asarray(p0, float) + d(0)[:, None] * dp] + [d(k)[:, None] * dp for k in (1, 2, 3)]
@@ -42,14 +45,27 @@ def min_jerk_rest_to_rest(p0, p1, yaw0, yaw1, T=3.0, dt=0.01):
 
 
 def _flat(r):
-    return {"x": r[0:3], "x_dot": r[3:6], "x_ddot": r[6:9], "x_dddot": r[9:12],
-            "x_ddddot": np.zeros(3), "yaw": r[12], "yaw_dot": r[13]}
+    return {
+        "x": r[0:3],
+        "x_dot": r[3:6],
+        "x_ddot": r[6:9],
+        "x_dddot": r[9:12],
+        "x_ddddot": np.zeros(3),
+        "yaw": r[12],
+        "yaw_dot": r[13],
+    }
 
 
 def _state(x):
     R = np.asarray(x.R)
-    return {"x": np.asarray(x.p), "v": np.asarray(x.v), "q": Rotation.from_matrix(R).as_quat(),
-            "w": np.asarray(x.w), "wind": np.zeros(3), "rotor_speeds": np.zeros(4)}
+    return {
+        "x": np.asarray(x.p),
+        "v": np.asarray(x.v),
+        "q": Rotation.from_matrix(R).as_quat(),
+        "w": np.asarray(x.w),
+        "wind": np.zeros(3),
+        "rotor_speeds": np.zeros(4),
+    }
 
 
 def test_se3_thrust_and_desired_attitude_equal_rotorpy():
@@ -59,10 +75,23 @@ def test_se3_thrust_and_desired_attitude_equal_rotorpy():
     with enable_x64():
         for _ in range(30):
             R = Rotation.from_rotvec(rng.normal(size=3) * 0.5).as_matrix()
-            x = QuadState(p=jnp.asarray(rng.normal(size=3)), v=jnp.asarray(rng.normal(size=3)),
-                          R=jnp.asarray(R), c=jnp.asarray(9.81), w=jnp.asarray(rng.normal(size=3)))
-            r = np.concatenate([rng.normal(size=3), rng.normal(size=3), rng.normal(size=3) * 2,
-                                rng.normal(size=3), [rng.uniform(-3, 3)], [rng.normal()]])
+            x = QuadState(
+                p=jnp.asarray(rng.normal(size=3)),
+                v=jnp.asarray(rng.normal(size=3)),
+                R=jnp.asarray(R),
+                c=jnp.asarray(9.81),
+                w=jnp.asarray(rng.normal(size=3)),
+            )
+            r = np.concatenate(
+                [
+                    rng.normal(size=3),
+                    rng.normal(size=3),
+                    rng.normal(size=3) * 2,
+                    rng.normal(size=3),
+                    [rng.uniform(-3, 3)],
+                    [rng.normal()],
+                ]
+            )
             out = ctl.update(0.0, _state(x), _flat(r))
             t = se3_terms(HUMMINGBIRD, gains, x, jnp.asarray(r))
             # Thrust: RotorPy's u1 = F_des . R e3 in N; ours is mass-normalised.
@@ -86,11 +115,22 @@ def test_translational_dynamics_and_attitude_kinematics_equal_rotorpy():
             v = rng.normal(size=3)
             thrust = rng.uniform(1.0, 15.0)  # N, shared equally: no moment
             speed = math.sqrt(thrust / 4 / HB["k_eta"])
-            st = {"x": rng.normal(size=3), "v": v, "q": rot.as_quat(), "w": w,
-                  "wind": np.zeros(3), "rotor_speeds": np.full(4, speed)}
+            st = {
+                "x": rng.normal(size=3),
+                "v": v,
+                "q": rot.as_quat(),
+                "w": w,
+                "wind": np.zeros(3),
+                "rotor_speeds": np.full(4, speed),
+            }
             sd = veh.statedot(st, {"cmd_motor_speeds": np.full(4, speed)}, 0.01)
-            x = QuadState(p=jnp.asarray(st["x"]), v=jnp.asarray(v), R=jnp.asarray(rot.as_matrix()),
-                          c=jnp.asarray(0.0), w=jnp.asarray(w))
+            x = QuadState(
+                p=jnp.asarray(st["x"]),
+                v=jnp.asarray(v),
+                R=jnp.asarray(rot.as_matrix()),
+                c=jnp.asarray(0.0),
+                w=jnp.asarray(w),
+            )
             u = jnp.concatenate([jnp.asarray([thrust / HB["mass"]]), jnp.asarray(w)])
             dp, dv, dR = derivatives(HUMMINGBIRD, x, u)
             np.testing.assert_allclose(dp, v, atol=1e-12)
@@ -98,6 +138,7 @@ def test_translational_dynamics_and_attitude_kinematics_equal_rotorpy():
             # Attitude: RotorPy integrates q' = quat_dot(q, w); map it to R' through the
             # derivative of our (scalar-first) quaternion -> rotation map.
             from rotorpy.vehicles.multirotor import quat_dot
+
             qd = quat_dot(st["q"], w)
             q_sf = jnp.asarray(np.r_[st["q"][3], st["q"][:3]])
             qd_sf = jnp.asarray(np.r_[qd[3], qd[:3]])
@@ -107,8 +148,14 @@ def test_translational_dynamics_and_attitude_kinematics_equal_rotorpy():
 
 def _rotorpy_closed_loop(r_all, dt):
     w0 = math.sqrt(HB["mass"] * 9.81 / 4 / HB["k_eta"])
-    st = {"x": r_all[0, 0:3].copy(), "v": np.zeros(3), "q": np.array([0, 0, 0, 1.0]),
-          "w": np.zeros(3), "wind": np.zeros(3), "rotor_speeds": np.full(4, w0)}
+    st = {
+        "x": r_all[0, 0:3].copy(),
+        "v": np.zeros(3),
+        "q": np.array([0, 0, 0, 1.0]),
+        "w": np.zeros(3),
+        "wind": np.zeros(3),
+        "rotor_speeds": np.full(4, w0),
+    }
     veh = Multirotor(HB, st, control_abstraction="cmd_motor_speeds", aero=False)
     ctl = SE3Control(HB)
     ps, yaws = [st["x"].copy()], [0.0]
@@ -144,8 +191,6 @@ def test_closed_loop_agrees_with_rotorpy_on_min_jerk_reference():
     yaw = np.asarray(geo.yaw_of(jnp.moveaxis(ro.xs.R, 0, -1)))
     assert np.max(np.abs(yaw - yaw_rp)) < 0.05
 
-
-from hypothesis import given, settings, strategies as st  # noqa: E402
 
 _act = jax.jit(lambda x, r: SE3Policy(HUMMINGBIRD).act((), x, r)[0])
 

@@ -1,5 +1,6 @@
 """sim_link as a separate process: the CLI, the READY line, the JSON stats file across the process
 boundary (read-only vs state-changing traffic), the control hook, clean exit on SIGTERM/SIGINT."""
+
 from __future__ import annotations
 
 import asyncio
@@ -17,8 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "sim_link", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "sim_link", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_help_and_bad_arguments_get_one_line_errors(tmp_path):
@@ -40,9 +42,26 @@ def test_help_and_bad_arguments_get_one_line_errors(tmp_path):
 
 def _start(tmp_path, *extra):
     stats = tmp_path / "stats.json"
-    proc = subprocess.Popen([sys.executable, "-m", "sim_link", "--port", "0", "--stats-file", str(stats),
-                             "--control-port", "0", "--ready-time", "1", *extra],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_link",
+            "--port",
+            "0",
+            "--stats-file",
+            str(stats),
+            "--control-port",
+            "0",
+            "--ready-time",
+            "1",
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     assert line.startswith("SIM_LINK_READY "), (line, proc.stderr.read() if proc.poll() is not None else "")
     fields = dict(kv.split("=") for kv in line.split()[1:])

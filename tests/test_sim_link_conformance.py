@@ -18,6 +18,7 @@ vehicle is 0.3 m lower when the failsafe descent starts: PX4's EKF read the grou
 it touches down earlier); STATUSTEXT texts, severities and chunk counts identical in order; the
 offboard loss "Failsafe activated" within 0.2 s of COM_OF_LOSS_T plus PX4's observed margin.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -25,27 +26,53 @@ import functools
 import struct
 
 import pytest
+from px4capture import load_json, tlog_records
 
 from groundstation import wire
 from sim_link.client import MavClient
 from sim_link.config import SimConfig
 from sim_link.server import SimVehicle
 
-from px4capture import load_json, tlog_records
-
 SPEED = 1.0
 
-DEFAULT_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "GLOBAL_POSITION_INT",
-                   "LOCAL_POSITION_NED", "ODOMETRY", "TIMESYNC", "ATTITUDE_TARGET",
-                   "POSITION_TARGET_LOCAL_NED", "VFR_HUD", "ALTITUDE", "GPS_RAW_INT", "SYS_STATUS",
-                   "EXTENDED_SYS_STATE")
-SLOW_STREAMS = ("HEARTBEAT", "SYSTEM_TIME", "ESTIMATOR_STATUS", "PING", "BATTERY_STATUS",
-                "HOME_POSITION", "CURRENT_MODE")
+DEFAULT_STREAMS = (
+    "ATTITUDE",
+    "ATTITUDE_QUATERNION",
+    "HIGHRES_IMU",
+    "GLOBAL_POSITION_INT",
+    "LOCAL_POSITION_NED",
+    "ODOMETRY",
+    "TIMESYNC",
+    "ATTITUDE_TARGET",
+    "POSITION_TARGET_LOCAL_NED",
+    "VFR_HUD",
+    "ALTITUDE",
+    "GPS_RAW_INT",
+    "SYS_STATUS",
+    "EXTENDED_SYS_STATE",
+)
+SLOW_STREAMS = (
+    "HEARTBEAT",
+    "SYSTEM_TIME",
+    "ESTIMATOR_STATUS",
+    "PING",
+    "BATTERY_STATUS",
+    "HOME_POSITION",
+    "CURRENT_MODE",
+)
 # What PX4 sends on this link and sim_link does not (no sensor/actuator/remote-ID emulation,
 # no global position target; the events interface ids 410/411/8/380 are not in the dialect).
-KNOWN_OMITTED = {"SERVO_OUTPUT_RAW", "DISTANCE_SENSOR", "MISSION_CURRENT", "OPEN_DRONE_ID_LOCATION",
-                 "OPEN_DRONE_ID_SYSTEM", "SCALED_PRESSURE", "GPS_GLOBAL_ORIGIN", "VIBRATION",
-                 "POSITION_TARGET_GLOBAL_INT"}
+KNOWN_OMITTED = {
+    "SERVO_OUTPUT_RAW",
+    "DISTANCE_SENSOR",
+    "MISSION_CURRENT",
+    "OPEN_DRONE_ID_LOCATION",
+    "OPEN_DRONE_ID_SYSTEM",
+    "SCALED_PRESSURE",
+    "GPS_GLOBAL_ORIGIN",
+    "VIBRATION",
+    "POSITION_TARGET_GLOBAL_INT",
+}
 
 
 @functools.lru_cache(maxsize=2)
@@ -177,8 +204,7 @@ def test_ack_sequences_per_command_match_px4(run, request):
     # No further ACK came: every one was attributed.
     n_acks = sum(1 for _, m in ours if m.get_type() == "COMMAND_ACK")
     assert n_acks == sum(len(r) for r in got)
-    assert all(a.target_system == 42 and a.target_component == 191
-               for _, a in ours if a.get_type() == "COMMAND_ACK")
+    assert all(a.target_system == 42 and a.target_component == 191 for _, a in ours if a.get_type() == "COMMAND_ACK")
 
 
 @pytest.mark.parametrize("run", ["early", "main"])
@@ -205,7 +231,7 @@ def test_heartbeat_mode_and_status_transitions_match_px4(run, request):
     cmd_t = [t for t, m in sent if m is not None and m.get_type() == "COMMAND_LONG"]
     hb_t = [t for t, m in ours if m.get_type() == "HEARTBEAT"]
     races = set()
-    for i, (t, k) in enumerate(got[:-1]):
+    for i, (t, _key) in enumerate(got[:-1]):
         n_beats = sum(1 for h in hb_t if t <= h < got[i + 1][0])
         if n_beats == 1 and any(0.0 <= c - t <= 0.15 or 0.0 <= t - c <= 0.15 for c in cmd_t):
             races.add(i)
@@ -224,7 +250,7 @@ def test_landed_state_transitions_match_px4(main_run):
     px4 = _landed(_px4_side("main", actions["t0_epoch"]))
     got = _landed(ours)
     assert [s for _, s in got] == [s for _, s in px4] == [1, 2, 4, 1]
-    tols = [1.0, 0.5, 0.5, 3.5]   # first: streams start; landing detection: see module docstring
+    tols = [1.0, 0.5, 0.5, 3.5]  # first: streams start; landing detection: see module docstring
     for (tp, s), (to, _), tol in zip(px4, got, tols):
         assert abs(tp - to) <= tol, f"landed_state {s} at {to:.2f} s, PX4 at {tp:.2f} s"
 
@@ -271,21 +297,28 @@ def test_replies_to_requests_and_parameters_match_px4(main_run):
     av = [m for _, m in ours if m.get_type() == "AUTOPILOT_VERSION"]
     assert len(av) == 2 and all(m.capabilities == 0xE8FF and m.flight_sw_version == 0x011000FF for m in av)
     assert [m.get_type() for _, m in ours if m.get_type() in ("AUTOPILOT_VERSION", "COMMAND_ACK")][:2] == [
-        "AUTOPILOT_VERSION", "COMMAND_ACK"]
+        "AUTOPILOT_VERSION",
+        "COMMAND_ACK",
+    ]
     pv = {}
     for _, m in ours:
         if m.get_type() == "PARAM_VALUE":
             pv.setdefault(wire.param_id_str(m.param_id), m)
     summary = load_json("main/summary.json")
-    for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_RCL_ACT", "MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX",
-                 "MC_YAWRATE_MAX"):
+    for name in (
+        "COM_OF_LOSS_T",
+        "COM_OBL_RC_ACT",
+        "NAV_RCL_ACT",
+        "MIS_TAKEOFF_ALT",
+        "MPC_XY_VEL_MAX",
+        "MC_YAWRATE_MAX",
+    ):
         want = summary["param_request_read"][name]
         m = pv[name]
         assert m.param_type == want["param_type"], name
         assert struct.pack("<f", m.param_value).hex() == want["value_bytes_le"], name
     assert "NO_SUCH_PARAM" not in pv
-    first = [m for _, m in ours if m.get_type() == "PARAM_VALUE"
-             and wire.param_id_str(m.param_id) == "_HASH_CHECK"]
+    first = [m for _, m in ours if m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == "_HASH_CHECK"]
     assert first and first[0].param_type == 5 and first[0].param_index == 65535
 
 
@@ -294,8 +327,11 @@ def test_vehicle_own_gimbal_commands_on_land_and_boot_params_like_px4(main_run):
     px4 = _px4_side("main", actions["t0_epoch"])
 
     def cmds(msgs):
-        return [(m.command, m.confirmation, m.target_system, m.target_component)
-                for _, m in msgs if m.get_type() == "COMMAND_LONG"]
+        return [
+            (m.command, m.confirmation, m.target_system, m.target_component)
+            for _, m in msgs
+            if m.get_type() == "COMMAND_LONG"
+        ]
 
     assert cmds(ours) == cmds(px4) and all(c[2:] == (8, 0) for c in cmds(ours))
     t_land_px4 = [t for t, m in px4 if m.get_type() == "COMMAND_LONG"][0]

@@ -1,6 +1,7 @@
 """An independent client flies sim_link: MAVSDK 4.1 (the native C++ library through its asyncio
 binding) connects, reads telemetry, is refused arming before the health checks pass, arms, takes
 off, starts offboard with its own setpoints, stops it, lands and sees the disarm."""
+
 from __future__ import annotations
 
 import asyncio
@@ -98,8 +99,7 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_lands_and_sees_disa
     for key in ("COMMAND_LONG:400", "COMMAND_LONG:22", "COMMAND_LONG:176", "COMMAND_LONG:21"):
         assert st.state_changing.get(key, 0) >= 1, key
     assert [why for _, armed, why in st.arm_events] == ["external command", "landing"]
-    assert [m.to_mode for m in st.mode_transitions][:4] == ["AUTO.TAKEOFF", "AUTO.LOITER", "OFFBOARD",
-                                                             "AUTO.LOITER"]
+    assert [m.to_mode for m in st.mode_transitions][:4] == ["AUTO.TAKEOFF", "AUTO.LOITER", "OFFBOARD", "AUTO.LOITER"]
     assert st.bad.get("wrong_target", 0) == 0 and st.bad.get("handler_error", 0) == 0
 
 

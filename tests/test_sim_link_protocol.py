@@ -5,6 +5,7 @@ DO_SET_MODE, arming refusal before the health checks pass, STATUSTEXT gating, th
 failsafe on sim_link's own clock, NaN params, bad bytes counted and dropped, the parameter
 protocol, requests, setpoint frames, faults.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -32,8 +33,7 @@ def cfg(**kw) -> SimConfig:
 
 
 async def connect(v: SimVehicle, sysid: int = 42, compid: int = 191) -> MavClient:
-    c = await MavClient(sysid, compid, target=(v.cfg.sysid, v.cfg.compid), clock=v.clock).open(
-        ("127.0.0.1", v.port))
+    c = await MavClient(sysid, compid, target=(v.cfg.sysid, v.cfg.compid), clock=v.clock).open(("127.0.0.1", v.port))
     c.heartbeat()
     return c
 
@@ -103,16 +103,30 @@ async def test_boot_identity_streams_before_heartbeat_and_standby():
         c.send(c.codec.ping_encode(0, 1, 0, 0))
         hb = await c.wait_type("HEARTBEAT", 5.0)
         assert (hb.type, hb.autopilot, hb.base_mode, hb.custom_mode, hb.system_status) == (
-            2, 12, 29, PX4Mode.AUTO_LOITER.custom_mode, wire.SystemStatus.UNINIT)
+            2,
+            12,
+            29,
+            PX4Mode.AUTO_LOITER.custom_mode,
+            wire.SystemStatus.UNINIT,
+        )
         assert hb.custom_mode == 0x03040000
         first_t = c.msgs[0][0]
         hb_t = c.timed("HEARTBEAT")[0][0]
         assert first_t < hb_t and c.msgs[0][1].get_type() != "HEARTBEAT"
         await c.wait_type("HEARTBEAT", 6.0, cond=lambda m: m.system_status == wire.SystemStatus.STANDBY)
         assert v.clock() >= v.cfg.ready_time
-        assert {"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT",
-                "SYS_STATUS", "EXTENDED_SYS_STATE", "TIMESYNC", "ATTITUDE_TARGET",
-                "POSITION_TARGET_LOCAL_NED"} <= {m.get_type() for _, m in c.msgs}
+        assert {
+            "ATTITUDE",
+            "ATTITUDE_QUATERNION",
+            "LOCAL_POSITION_NED",
+            "ODOMETRY",
+            "GLOBAL_POSITION_INT",
+            "SYS_STATUS",
+            "EXTENDED_SYS_STATE",
+            "TIMESYNC",
+            "ATTITUDE_TARGET",
+            "POSITION_TARGET_LOCAL_NED",
+        } <= {m.get_type() for _, m in c.msgs}
         od = c.of_type("ODOMETRY")[-1]
         assert od.frame_id == od.child_frame_id == wire.MAV_FRAME_LOCAL_NED
         assert abs(od.q[0] ** 2 + od.q[1] ** 2 + od.q[2] ** 2 + od.q[3] ** 2 - 1) < 1e-5
@@ -131,9 +145,9 @@ async def test_arming_refused_before_ready_statustext_gated_then_burst():
         # Force magic does not bypass preflight checks.
         acks = await c.command(400, [1, wire.ARM_FORCE_MAGIC])
         assert [a.result for a in acks] == [Result.TEMPORARILY_REJECTED]
-        assert v.clock() < 2.5 and texts(c) == []   # gated: no GCS heartbeat accepted yet
+        assert v.clock() < 2.5 and texts(c) == []  # gated: no GCS heartbeat accepted yet
         await sim_sleep(v, 2.6 - v.clock())
-        c.heartbeat()                                # now a GCS is seen: queued texts burst out
+        c.heartbeat()  # now a GCS is seen: queued texts burst out
         await until(lambda: len(texts(c)) >= 2, 2.0)
         assert texts(c)[:2] == [(2, "Arming denied: Resolve system health failures first\t", 2)] * 2
         await sim_sleep(v, max(0.0, v.cfg.ready_time - v.clock() + 0.05))
@@ -143,11 +157,12 @@ async def test_arming_refused_before_ready_statustext_gated_then_burst():
         acks = await c.command(400, [0])
         assert [a.result for a in acks] == [Result.ACCEPTED]
         await c.wait_type("HEARTBEAT", 3.0, cond=lambda m: m.base_mode == 29 and m.system_status == 3)
-        assert [t for _, t, _ in texts(c)][2:] == ["Armed by external command\t",
-                                                   "Disarmed by external command\t"]
+        assert [t for _, t, _ in texts(c)][2:] == ["Armed by external command\t", "Disarmed by external command\t"]
         st = v.stats()
-        assert [(arm, why) for _, arm, why in st.arm_events] == [(True, "external command"),
-                                                                 (False, "external command")]
+        assert [(arm, why) for _, arm, why in st.arm_events] == [
+            (True, "external command"),
+            (False, "external command"),
+        ]
         assert st.state_changing["COMMAND_LONG:400"] == 4
         c.close()
 
@@ -160,20 +175,20 @@ async def test_set_mode_double_ack_offboard_needs_a_stream_posctl_needs_rc():
         c.heartbeat()
         acks = await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.TEMPORARILY_REJECTED]
-        acks = await c.command(176, [1, 3, 0], n_acks=2)         # POSCTL without RC
+        acks = await c.command(176, [1, 3, 0], n_acks=2)  # POSCTL without RC
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.TEMPORARILY_REJECTED]
-        acks = await c.command(176, [1, 4, 6], n_acks=2)         # AUTO.LAND
+        acks = await c.command(176, [1, 4, 6], n_acks=2)  # AUTO.LAND
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.ACCEPTED]
         hb = await c.wait_type("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 0x06040000)
         assert hb.base_mode == 29
-        acks = await c.command(176, [1, 4, 3], n_acks=2)         # AUTO.LOITER
+        acks = await c.command(176, [1, 4, 3], n_acks=2)  # AUTO.LOITER
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.ACCEPTED]
-        acks = await c.command(176, [1, 42, 0], n_acks=2)        # no such mode
+        acks = await c.command(176, [1, 42, 0], n_acks=2)  # no such mode
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.DENIED]
-        acks = await c.command(31337, [0])                       # unknown command
+        acks = await c.command(31337, [0])  # unknown command
         assert [a.result for a in acks] == [Result.UNSUPPORTED]
         await sim_sleep(v, 0.3)
-        assert texts(c) == []                                     # no STATUSTEXT for rejections
+        assert texts(c) == []  # no STATUSTEXT for rejections
         # A setpoint stream makes OFFBOARD available (even disarmed: STANDBY then).
         s = Streamer(c, v)
         s.start()
@@ -184,8 +199,9 @@ async def test_set_mode_double_ack_offboard_needs_a_stream_posctl_needs_rc():
         assert hb.base_mode == 17 and hb.system_status == wire.SystemStatus.STANDBY
         await s.stop()
         # Without the stream the disarmed vehicle's OFFBOARD cannot run: UNINIT.
-        await c.wait_type("HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == 0x00060000
-                          and m.system_status == wire.SystemStatus.UNINIT)
+        await c.wait_type(
+            "HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == 0x00060000 and m.system_status == wire.SystemStatus.UNINIT
+        )
         c.close()
 
 
@@ -200,7 +216,7 @@ async def test_offboard_takeoff_loss_failsafe_timing_then_land_and_disarm():
         s.start()
         await sim_sleep(v, 1.2)
         assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
-        await sim_sleep(v, 1.5)                   # past COM_SPOOLUP_TIME, as in the capture
+        await sim_sleep(v, 1.5)  # past COM_SPOOLUP_TIME, as in the capture
         acks = await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.ACCEPTED]
         t_switch = v.stats().mode_transitions[-1].t
@@ -244,8 +260,12 @@ async def test_offboard_takeoff_loss_failsafe_timing_then_land_and_disarm():
         hb = await c.wait_type("HEARTBEAT", 3.0, cond=lambda m: not m.base_mode & 128)
         assert (hb.base_mode, hb.custom_mode, hb.system_status) == (17, 0x00060000, 0)
         body = [t for _, t, _ in texts(c)]
-        assert body[-4:] == ["Failsafe activated\t", "Landing at current position\t",
-                             "Landing detected\t", "Disarmed by landing\t"]
+        assert body[-4:] == [
+            "Failsafe activated\t",
+            "Landing at current position\t",
+            "Landing detected\t",
+            "Disarmed by landing\t",
+        ]
         st = v.stats()
         assert [m.to_mode for m in st.mode_transitions] == ["OFFBOARD", "POSCTL", "AUTO.LAND", "OFFBOARD"]
         assert [m.reason for m in st.mode_transitions] == ["command", "failsafe", "command", "disarm"]
@@ -275,9 +295,9 @@ async def test_offboard_loss_action_is_taken_from_com_obl_rc_act(action, mode):
         await sim_sleep(v, 1.5)
         z1 = c.of_type("LOCAL_POSITION_NED")[-1].z
         if mode == "AUTO.LOITER":
-            assert abs(z1 - z0) < 0.15                 # holds position
+            assert abs(z1 - z0) < 0.15  # holds position
         else:
-            assert z1 - z0 > 0.5                       # descends (NED z grows)
+            assert z1 - z0 > 0.5  # descends (NED z grows)
         c.close()
 
 
@@ -287,14 +307,14 @@ async def test_bad_bytes_are_counted_and_dropped_and_nan_params_accepted():
         await c.wait_type("HEARTBEAT", 5.0)
         c.send_raw(b"\x00\x13garbage that is not mavlink at all" * 3)
         good = c.command_long_msg(512, [148, NAN, NAN, NAN, NAN, NAN, NAN]).pack(c.codec)
-        c.send_raw(good[:-5])                                    # truncated
+        c.send_raw(good[:-5])  # truncated
         bad_crc = bytearray(good)
         bad_crc[-1] ^= 0xFF
         bad_crc[-2] ^= 0xFF
-        c.send_raw(bytes(bad_crc))                               # bad CRC
+        c.send_raw(bytes(bad_crc))  # bad CRC
         c.codec.seq += 1
-        c.send(c.codec.command_long_encode(99, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))   # other system
-        c.send(c.codec.command_long_encode(1, 77, 400, 0, 1, 0, 0, 0, 0, 0, 0))   # other component
+        c.send(c.codec.command_long_encode(99, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))  # other system
+        c.send(c.codec.command_long_encode(1, 77, 400, 0, 1, 0, 0, 0, 0, 0, 0))  # other component
         c.send(c.codec.set_position_target_local_ned_encode(0, 99, 1, 1, 0, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0))
         await sim_sleep(v, 0.2)
         # Still alive and answering: REQUEST_MESSAGE(AUTOPILOT_VERSION) with NaN params 2-7.
@@ -314,7 +334,7 @@ async def test_bad_bytes_are_counted_and_dropped_and_nan_params_accepted():
         st = v.stats()
         assert st.bad["garbage"] >= 1 and st.bad["truncated"] == 1 and st.bad["bad_crc"] == 1
         assert st.bad["wrong_target"] == 3
-        assert "COMMAND_LONG:400" not in st.state_changing   # wrongly addressed: never acted on
+        assert "COMMAND_LONG:400" not in st.state_changing  # wrongly addressed: never acted on
         assert st.setpoints_valid == 0 and not st.arm_events
         assert st.read_only["COMMAND_LONG:512"] == 2 and st.read_only["COMMAND_LONG:520"] == 1
         c.close()
@@ -350,9 +370,19 @@ async def test_parameters_bytewise_hash_first_unknown_silent_set_takes_effect():
         assert all(m.param_count == v.params.count for m in lst)
         names = {wire.param_id_str(m.param_id) for m in rest}
         from planner.params import PX4CascadeParams
+
         assert set(PX4CascadeParams.names()) <= names
-        assert {"COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_RCL_ACT", "MIS_TAKEOFF_ALT", "COM_DISARM_LAND",
-                "COM_DISARM_PRFLT", "MPC_LAND_SPEED", "MPC_TKO_RAMP_T", "COM_SPOOLUP_TIME"} <= names
+        assert {
+            "COM_OF_LOSS_T",
+            "COM_OBL_RC_ACT",
+            "NAV_RCL_ACT",
+            "MIS_TAKEOFF_ALT",
+            "COM_DISARM_LAND",
+            "COM_DISARM_PRFLT",
+            "MPC_LAND_SPEED",
+            "MPC_TKO_RAMP_T",
+            "COM_SPOOLUP_TIME",
+        } <= names
         # PARAM_SET: an integer bytewise, a controller float that rebuilds the onboard controller.
         c.send(c.codec.param_set_encode(1, 1, b"COM_OBL_RC_ACT", wire.encode_param_value(4, 6), 6))
         pv = await c.wait_type("PARAM_VALUE", 3.0, cond=lambda m: wire.param_id_str(m.param_id) == "COM_OBL_RC_ACT")
@@ -384,7 +414,7 @@ async def test_controller_parameter_changes_the_flight():
         s.ned = (30.0, 0.0, -1.5)
         await sim_sleep(v, 6.0)
         speeds = [math.hypot(m.vx, m.vy) for m in c.of_type("LOCAL_POSITION_NED")[-40:]]
-        assert 1.5 < max(speeds) < 2.5           # capped at ~2 m/s (it would reach ~8 m/s at 12)
+        assert 1.5 < max(speeds) < 2.5  # capped at ~2 m/s (it would reach ~8 m/s at 12)
         await s.stop()
         c.close()
 
@@ -397,7 +427,7 @@ async def test_timesync_ping_message_interval_and_requests():
         ts = await c.wait_type("TIMESYNC", 3.0, cond=lambda m: m.ts1 == 123456789)
         assert ts.tc1 > 0 and abs(ts.tc1 * 1e-9 - v.clock()) < 0.1
         own = [m for m in c.of_type("TIMESYNC") if m.tc1 == 0]
-        assert own and all(m.ts1 > 0 for m in own)           # PX4-initiated requests
+        assert own and all(m.ts1 > 0 for m in own)  # PX4-initiated requests
         c.send(c.codec.ping_encode(777, 5, 0, 0))
         pg = await c.wait_type("PING", 3.0, cond=lambda m: m.target_system == 42)
         assert (pg.time_usec, pg.seq, pg.target_component) == (777, 5, 191)
@@ -425,19 +455,27 @@ async def test_setpoint_frames_force_bit_nan_fields_and_private_jerk():
         await sim_sleep(v, 0.1)
         c.send(c.setpoint_msg(frame=wire.MAV_FRAME_LOCAL_ENU))
         c.send(c.setpoint_msg(type_mask=wire.TM_FORCE))
-        c.send(c.setpoint_msg(type_mask=wire.TM_POS | wire.TM_VEL | wire.TM_ACC))   # nothing to fly
+        c.send(c.setpoint_msg(type_mask=wire.TM_POS | wire.TM_VEL | wire.TM_ACC))  # nothing to fly
         await until(lambda: len(texts(c)) >= 2, 2.0)
-        assert texts(c) == [(2, "SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported\t", 2),
-                            (2, "SET_POSITION_TARGET_LOCAL_NED force not supported\t", 1)]
+        assert texts(c) == [
+            (2, "SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported\t", 2),
+            (2, "SET_POSITION_TARGET_LOCAL_NED force not supported\t", 1),
+        ]
         st = v.stats()
         assert st.setpoints_invalid == 3 and st.setpoints_valid == 0
         # Invalid setpoints are no stream: OFFBOARD is refused.
         acks = await c.command(176, [1, 6, 0], n_acks=2)
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.TEMPORARILY_REJECTED]
         # Valid ones: velocity only (position ignored), NaN yaw; with the private jerk + seq.
-        for k in (0, 1, 2, 5):                       # seq 3, 4 skipped
-            c.send(c.setpoint_msg(ned_pos=(NAN, NAN, NAN), type_mask=wire.TM_POS | wire.TM_YAW,
-                                  vel=(0.5, 0.0, 0.0), time_boot_ms=1000 + k))
+        for k in (0, 1, 2, 5):  # seq 3, 4 skipped
+            c.send(
+                c.setpoint_msg(
+                    ned_pos=(NAN, NAN, NAN),
+                    type_mask=wire.TM_POS | wire.TM_YAW,
+                    vel=(0.5, 0.0, 0.0),
+                    time_boot_ms=1000 + k,
+                )
+            )
             c.send(c.codec.gs_setpoint_jerk_encode(1000 + k, k, 0.01 * k, 0.1, 0.2, 0.3, 1, 1))
             c.send(c.codec.gs_setpoint_seq_encode(1000 + k, k, 0.01 * k, 1, 1))
             await sim_sleep(v, 0.02)
@@ -447,7 +485,7 @@ async def test_setpoint_frames_force_bit_nan_fields_and_private_jerk():
         sp = v.vehicle.last_sp
         assert np.allclose(sp.r[9:12], wire.ned_to_enu([0.1, 0.2, 0.3]), atol=1e-6)
         assert np.isnan(sp.r[0:3]).all() and np.isnan(sp.r[12])
-        assert np.allclose(sp.r[3:6], [0.0, 0.5, 0.0])      # 0.5 m/s north = +y in ENU
+        assert np.allclose(sp.r[3:6], [0.0, 0.5, 0.0])  # 0.5 m/s north = +y in ENU
         acks = await c.command(176, [1, 6, 0], n_acks=2)
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.ACCEPTED]
         c.close()
@@ -466,7 +504,7 @@ async def test_rc_mode_switch_takes_the_mode_and_preflight_auto_disarm():
         assert 2.0 <= disarm[0] - arm[0] <= 2.1
         assert v.trigger_rc_mode_switch("POSCTL")
         hb = await c.wait_type("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 0x00030000)
-        assert hb.system_status == wire.SystemStatus.STANDBY     # RC present now: POSCTL can run
+        assert hb.system_status == wire.SystemStatus.STANDBY  # RC present now: POSCTL can run
         st = v.stats()
         assert st.mode_transitions[-1].reason == "rc" and st.mode_transitions[-1].to_mode == "POSCTL"
         c.close()
@@ -489,8 +527,9 @@ async def test_takeoff_command_climbs_to_mis_takeoff_alt_then_loiter():
 
 
 async def test_faults_link_loss_position_reset_estimator_loss_are_seeded_and_visible():
-    faults = FaultConfig(loss_tx=0.3, position_reset=(PositionReset(1.0, (2.0, 0.0, 0.0)),),
-                         estimator_loss=((2.0, 2.5),))
+    faults = FaultConfig(
+        loss_tx=0.3, position_reset=(PositionReset(1.0, (2.0, 0.0, 0.0)),), estimator_loss=((2.0, 2.5),)
+    )
     async with SimVehicle(cfg(speed=2.0, faults=faults, seed=7)) as v:
         c = await connect(v)
         await sim_sleep(v, 3.0)
@@ -501,12 +540,13 @@ async def test_faults_link_loss_position_reset_estimator_loss_are_seeded_and_vis
         before = [m for m in od if m.reset_counter == 0]
         after = [m for m in od if m.reset_counter == 1]
         assert before and after and st.position_resets == 1
-        assert abs(after[-1].y - before[-1].y - 2.0) < 0.01     # +2 m east = NED y
+        assert abs(after[-1].y - before[-1].y - 2.0) < 0.01  # +2 m east = NED y
         # estimator loss: no position messages for 0.5 s of sim time
         tl = [m.time_boot_ms / 1000 for m in c.of_type("LOCAL_POSITION_NED")]
         assert not any(2.05 < t < 2.45 for t in tl) and any(t > 2.6 for t in tl)
         c.close()
     from sim_link.faults import LinkFaults
+
     a, b = LinkFaults(faults, 7), LinkFaults(faults, 7)
     assert [a.drop("tx", 0.0) for _ in range(200)] == [b.drop("tx", 0.0) for _ in range(200)]
 

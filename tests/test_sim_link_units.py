@@ -1,13 +1,14 @@
 """sim_link's pieces without the network: configuration, parameter store, setpoint validation,
 the physics (ground contact, model mismatch, thrust loss, latency) and the take-off ramp."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from groundstation import wire
-from sim_link.config import SimConfigError, SimConfig, load_yaml
-from sim_link.params import ParamStoreError, ParamStore
+from sim_link.config import SimConfig, SimConfigError, load_yaml
+from sim_link.params import ParamStore, ParamStoreError
 from sim_link.vehicle import validate_setpoint
 
 
@@ -35,10 +36,14 @@ faults:
     assert c.mismatch.mass_scale == 1.2 and c.mismatch.latency_steps == 2
     assert c.stream_rates()["ATTITUDE"] == 50 and c.stream_rates()["ODOMETRY"] == 25
     assert c.faults.link_cut == ((5.0, 6.0),) and c.faults.position_reset[0].offset == (1.0, 0.0, 0.0)
-    for text, words in (("speeed: 2", "speeed: unknown key"), ("faults: {loss_tx: 2}", "loss_tx"),
-                        ("faults: {latency: 0.01, jitter: 0.02}", "jitter"),
-                        ("rates: {NOPE: 3}", "NOPE"), ("policy: pid", "policy"),
-                        ("home: {lat: north}", "home.lat")):
+    for text, words in (
+        ("speeed: 2", "speeed: unknown key"),
+        ("faults: {loss_tx: 2}", "loss_tx"),
+        ("faults: {latency: 0.01, jitter: 0.02}", "jitter"),
+        ("rates: {NOPE: 3}", "NOPE"),
+        ("policy: pid", "policy"),
+        ("home: {lat: north}", "home.lat"),
+    ):
         f.write_text(text)
         with pytest.raises(SimConfigError, match=words) as e:
             load_yaml(f)
@@ -59,21 +64,24 @@ def test_param_store_types_wire_encoding_and_validation():
     with pytest.raises(ParamStoreError, match="integer"):
         ps.set("COM_OBL_RC_ACT", 1.5)
     with pytest.raises(ParamStoreError, match="MPC_THR_HOVER"):
-        ps.set("MPC_THR_HOVER", 1.5)          # the controller's own range check
+        ps.set("MPC_THR_HOVER", 1.5)  # the controller's own range check
     with pytest.raises(ParamStoreError, match="unknown"):
         ps.set("NO_SUCH", 1)
     ps.set("MPC_XY_VEL_MAX", 3.0)
     assert ps.cascade().MPC_XY_VEL_MAX == 3.0
 
 
-@pytest.mark.parametrize("frame, mask, valid, text", [
-    (1, 0, True, None),
-    (8, wire.TM_POS, True, None),
-    (4, 0, False, "coordinate frame 4 unsupported"),
-    (1, wire.TM_FORCE, False, "force not supported"),
-    (1, wire.TM_FORCE | wire.TM_ACC, True, None),
-    (1, wire.TM_POS | wire.TM_VEL | wire.TM_ACC, False, None),
-])
+@pytest.mark.parametrize(
+    "frame, mask, valid, text",
+    [
+        (1, 0, True, None),
+        (8, wire.TM_POS, True, None),
+        (4, 0, False, "coordinate frame 4 unsupported"),
+        (1, wire.TM_FORCE, False, "force not supported"),
+        (1, wire.TM_FORCE | wire.TM_ACC, True, None),
+        (1, wire.TM_POS | wire.TM_VEL | wire.TM_ACC, False, None),
+    ],
+)
 def test_setpoint_validation_follows_px4(frame, mask, valid, text):
     ok, msg = validate_setpoint(frame, mask)
     assert ok == valid and (msg is None if text is None else text in msg)
@@ -81,7 +89,8 @@ def test_setpoint_validation_follows_px4(frame, mask, valid, text):
 
 def test_physics_ground_contact_mismatch_thrust_loss_and_latency():
     from planner.params import PX4_SIH, PX4CascadeParams
-    from sim_link import physics, physics_out as po
+    from sim_link import physics
+    from sim_link import physics_out as po
 
     nominal = physics.build_spec("px4_cascade", PX4_SIH, PX4CascadeParams())
     assert nominal.substeps == 5 and nominal.dt / nominal.substeps == pytest.approx(0.002)  # 500 Hz
@@ -117,9 +126,9 @@ def test_physics_ground_contact_mismatch_thrust_loss_and_latency():
     for _ in range(3):
         ph.step(hover, zero, 1.0, False)
     buf = np.asarray(ph.carry.ubuf)
-    assert buf.shape == (4, 4) and buf[0, 0] == 0.0 and buf[1, 0] > 5.0   # u_1 not applied yet
+    assert buf.shape == (4, 4) and buf[0, 0] == 0.0 and buf[1, 0] > 5.0  # u_1 not applied yet
     ph.step(hover, zero, 1.0, False)
-    assert np.asarray(ph.carry.ubuf)[0, 0] > 5.0                          # now it is
+    assert np.asarray(ph.carry.ubuf)[0, 0] > 5.0  # now it is
 
 
 def test_takeoff_ramp_limits_the_climb_rate_like_px4():
@@ -128,7 +137,7 @@ def test_takeoff_ramp_limits_the_climb_rate_like_px4():
     veh = Vehicle(ParamStore(), ready_time=0.0)
     veh.ramp_start = 0.0
     r = np.zeros(14)
-    r[2] = 5.0                         # 5 m above: the P loop alone would ask 3 m/s up
+    r[2] = 5.0  # 5 m above: the P loop alone would ask 3 m/s up
     out = veh._ramp(0.0, r)
     assert out[5] == pytest.approx(-9.81 / 4.0) and out[2] == veh.p[2]
     mid = veh._ramp(1.5, r)
@@ -137,8 +146,8 @@ def test_takeoff_ramp_limits_the_climb_rate_like_px4():
 
 
 def _flying_vehicle(rc: bool, **params):
-    from sim_link.vehicle import Setpoint, Vehicle
     from groundstation.wire import PX4Mode
+    from sim_link.vehicle import Setpoint, Vehicle
 
     veh = Vehicle(ParamStore(params), ready_time=0.0, rc_present=rc)
     veh.armed, veh.landed, veh.took_off_since_arm, veh.contact = True, False, True, False
@@ -150,13 +159,16 @@ def _flying_vehicle(rc: bool, **params):
     return veh
 
 
-@pytest.mark.parametrize("rc, act, mode, kind", [
-    (False, 0, "POSCTL", "descend"),     # PX4 SITL without RC: Descend task
-    (True, 0, "POSCTL", "hold"),         # with RC (sticks centred): position hold
-    (False, 3, "AUTO.RTL", "rtl"),
-    (False, 4, "AUTO.LAND", "land"),
-    (False, 5, "AUTO.LOITER", "hold"),
-])
+@pytest.mark.parametrize(
+    "rc, act, mode, kind",
+    [
+        (False, 0, "POSCTL", "descend"),  # PX4 SITL without RC: Descend task
+        (True, 0, "POSCTL", "hold"),  # with RC (sticks centred): position hold
+        (False, 3, "AUTO.RTL", "rtl"),
+        (False, 4, "AUTO.LAND", "land"),
+        (False, 5, "AUTO.LOITER", "hold"),
+    ],
+)
 def test_offboard_loss_actions_with_and_without_rc(rc, act, mode, kind):
     veh = _flying_vehicle(rc, COM_OBL_RC_ACT=act)
     t = 0.0

@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from groundstation import wire
-from groundstation.vehicle.link import GCSIdentity, Link
 from groundstation.flight.streamer import LoopHealth, Streamer, StreamerConfig, encode_setpoint
+from groundstation.vehicle.link import GCSIdentity, Link
 
 RATE = 100.0
 
@@ -48,12 +48,14 @@ async def _collect(sock, codec, seconds):
 
 def _ramp_program(t0):
     """r(t): x east = t_plan, so that the receiver can read the plan time from the position."""
+
     def program(now):
         t_plan = now - t0
         r = np.zeros(14)
         r[0] = t_plan
         r[3] = 1.0
         return t_plan, r
+
     return program
 
 
@@ -91,7 +93,7 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
     plan_times = np.array([p for _, _, p in seqs])
     gaps = np.diff(plan_times)
     i_stall = int(np.argmax(gaps))
-    assert gaps[i_stall] > 0.25                    # the jump in plan time: the setpoint for NOW
+    assert gaps[i_stall] > 0.25  # the jump in plan time: the setpoint for NOW
     # Absolute deadlines: each send belongs to its own deadline index k = floor(t_plan * rate)
     # (t_plan = send time - t0), the indices strictly increase, and sent + skipped covers every
     # deadline from 0 to the last one exactly once.
@@ -101,9 +103,9 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
     assert np.all(np.diff(k) >= 1)
     # No burst: after the stall the sends keep one per deadline; a burst of the ~30 missed
     # setpoints would put many sends on the same few deadline indices.
-    after = k[i_stall + 1:i_stall + 11]
+    after = k[i_stall + 1 : i_stall + 11]
     assert len(set(after.tolist())) == len(after)
-    recv_after = np.array([t for t, _, _ in seqs[i_stall + 1:]])
+    recv_after = np.array([t for t, _, _ in seqs[i_stall + 1 :]])
     within_50ms = int(np.sum(recv_after < recv_after[0] + 0.05))
     assert within_50ms <= 8, f"{within_50ms} setpoints within 50 ms after the stall: a burst"
 
@@ -172,10 +174,10 @@ def test_message_84_is_type_mask_0_local_ned_in_ned():
     sp, jerk, seq = back
     assert sp.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
     assert sp.type_mask == 0 and sp.coordinate_frame == wire.MAV_FRAME_LOCAL_NED
-    assert (sp.x, sp.y, sp.z) == (2.0, 1.0, -3.0)                  # north = ENU y, down = -z
+    assert (sp.x, sp.y, sp.z) == (2.0, 1.0, -3.0)  # north = ENU y, down = -z
     np.testing.assert_allclose([sp.vx, sp.vy, sp.vz], [0.2, 0.1, -0.3], rtol=1e-6)
     np.testing.assert_allclose([sp.afx, sp.afy, sp.afz], [0.02, 0.01, -0.03], rtol=1e-6)
-    np.testing.assert_allclose(sp.yaw, np.pi / 2, rtol=1e-6)       # ENU heading 0 (east) = NED +90 deg
+    np.testing.assert_allclose(sp.yaw, np.pi / 2, rtol=1e-6)  # ENU heading 0 (east) = NED +90 deg
     np.testing.assert_allclose(sp.yaw_rate, -0.5, rtol=1e-6)
     assert jerk.get_type() == "GS_SETPOINT_JERK" and (jerk.jx, jerk.jy, jerk.jz) == (5.0, 4.0, -6.0)
     assert seq.seq == 7 and abs(seq.plan_time - 2.5) < 1e-6

@@ -1,4 +1,5 @@
 """planner.training: SGD with momentum reduces the loss; metrics; the `train` command end to end."""
+
 from __future__ import annotations
 
 import argparse
@@ -7,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from groundstation.storage import penalty_io as pio
 from groundstation.research import train
+from groundstation.storage import penalty_io as pio
 from planner import training as tr
 
 
@@ -55,10 +56,35 @@ def test_spearman_and_r2():
 
 def test_train_command_writes_checkpoint_dataset_and_report(tmp_path):
     parser = train.add_train_arguments(argparse.ArgumentParser())
-    args = parser.parse_args([
-        "--policy", "se3", "--seed", "7", "--n-sets", "4", "--test-sets", "4", "--refs-per-set", "4",
-        "--hidden", "8", "--flown-hidden", "8", "--max-steps", "16", "--batch", "8", "--out", str(tmp_path / "ck"),
-        "--dataset-dir", str(tmp_path / "data"), "--report-dir", str(tmp_path / "rep"), "--no-progress"])
+    args = parser.parse_args(
+        [
+            "--policy",
+            "se3",
+            "--seed",
+            "7",
+            "--n-sets",
+            "4",
+            "--test-sets",
+            "4",
+            "--refs-per-set",
+            "4",
+            "--hidden",
+            "8",
+            "--flown-hidden",
+            "8",
+            "--max-steps",
+            "16",
+            "--batch",
+            "8",
+            "--out",
+            str(tmp_path / "ck"),
+            "--dataset-dir",
+            str(tmp_path / "data"),
+            "--report-dir",
+            str(tmp_path / "rep"),
+            "--no-progress",
+        ]
+    )
     assert train.run_train(args) == 0
     p = pio.load_penalty(tmp_path / "ck", system="quadrotor", policy="se3", vehicle="hummingbird")
     assert p.meta.dataset_seed == 7 and p.meta.test_seed == 1007 and p.meta.dataset_size == 16

@@ -1,5 +1,6 @@
 """planner.unicycle: the vehicle, the policy pi_uni (stable sign), the closed loop f_{pi,uni},
 and the paper's task recipe."""
+
 import dataclasses
 
 import jax
@@ -37,11 +38,14 @@ def test_pseudo_inverse_is_the_transpose():
     np.testing.assert_allclose(np.linalg.pinv(np.asarray(uni.g_matrix(x))), uni.g_matrix(x).T, atol=1e-6)
 
 
-@pytest.mark.parametrize("x0, r", [
-    ((0.0, 0.0, np.pi / 4), (1.0, 1.0, np.pi / 4)),  # offset along the heading
-    ((1.0, 2.0, 0.5), (1.0, 2.0, -0.7)),  # heading offset only
-    ((0.0, 0.0, 3.0), (0.0, 0.0, -3.0)),  # heading offset across +-pi: wrapping turns 0.28 rad
-])
+@pytest.mark.parametrize(
+    "x0, r",
+    [
+        ((0.0, 0.0, np.pi / 4), (1.0, 1.0, np.pi / 4)),  # offset along the heading
+        ((1.0, 2.0, 0.5), (1.0, 2.0, -0.7)),  # heading offset only
+        ((0.0, 0.0, 3.0), (0.0, 0.0, -3.0)),  # heading offset across +-pi: wrapping turns 0.28 rad
+    ],
+)
 def test_stable_sign_converges_to_a_constant_reference(x0, r):
     ro = _rollout(SYSTEM, POLICY, jnp.asarray(x0, jnp.float32), _constant_ref(r))
     err = np.asarray(jax.vmap(uni.state_error)(ro.xs, _constant_ref(r)))
@@ -64,6 +68,7 @@ def test_heading_offset_with_lateral_error_stays_bounded():
 @dataclasses.dataclass(frozen=True)
 class PrintedSignPolicy:
     """The sign the paper prints: g^dagger (r_dot + K_p (x - r))."""
+
     dt: float = uni.DT
 
     def init(self, x0):
@@ -83,7 +88,7 @@ def test_printed_sign_diverges():
 def test_feasible_reference_is_tracked_exactly_and_cost_reads_out():
     # A reference that is the vehicle's own motion under (v, omega) from x0: zero error, and U is
     # the input cost of the feed-forward.
-    v, w, dt = 0.8, 0.5, uni.DT
+    v, w = 0.8, 0.5
     xs = [jnp.array([0.3, 0.2, 0.1])]
     for _ in range(uni.N):
         xs.append(SYSTEM.step(xs[-1], jnp.array([v, w])))

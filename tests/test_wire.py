@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from px4capture import tlog_packets
 
 from groundstation import wire
-from px4capture import tlog_packets
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
 vec3 = st.tuples(finite, finite, finite)
@@ -78,8 +78,7 @@ def test_rotation_maps_same_physical_vectors(seed):
     np.testing.assert_allclose(wire.quat_wxyz_to_matrix(q), R_ned, atol=1e-9)
     q_enu = wire.quat_frd_ned_to_flu_enu(q)
     np.testing.assert_allclose(wire.quat_wxyz_to_matrix(q_enu), R_enu, atol=1e-9)
-    np.testing.assert_allclose(wire.quat_wxyz_to_matrix(wire.quat_flu_enu_to_frd_ned(q_enu)), R_ned,
-                               atol=1e-9)
+    np.testing.assert_allclose(wire.quat_wxyz_to_matrix(wire.quat_flu_enu_to_frd_ned(q_enu)), R_ned, atol=1e-9)
 
 
 @given(st.lists(finite, min_size=14, max_size=14))
@@ -87,9 +86,22 @@ def test_setpoint_round_trip(r):
     r = np.array(r)
     r[12] = wire.wrap_pi(r[12])
     f = wire.setpoint_enu_to_ned(r)
-    back = wire.setpoint_ned_to_enu(f["x"], f["y"], f["z"], f["vx"], f["vy"], f["vz"], f["afx"],
-                                    f["afy"], f["afz"], f["yaw"], f["yaw_rate"], f["jx"], f["jy"],
-                                    f["jz"])
+    back = wire.setpoint_ned_to_enu(
+        f["x"],
+        f["y"],
+        f["z"],
+        f["vx"],
+        f["vy"],
+        f["vz"],
+        f["afx"],
+        f["afy"],
+        f["afz"],
+        f["yaw"],
+        f["yaw_rate"],
+        f["jx"],
+        f["jy"],
+        f["jz"],
+    )
     np.testing.assert_allclose(back[:12], r[:12])
     assert abs(wire.wrap_pi(back[12] - r[12])) < 1e-9
     assert back[13] == pytest.approx(r[13])
@@ -136,8 +148,7 @@ def test_capture_param_values_decode():
     for pkt in tlog_packets("main/px4_to_gcs.tlog"):
         for m in wire.parse_datagram(codec, pkt):
             if m.get_type() == "PARAM_VALUE":
-                got[wire.param_id_str(m.param_id)] = wire.decode_param_value(m.param_value,
-                                                                             m.param_type)
+                got[wire.param_id_str(m.param_id)] = wire.decode_param_value(m.param_value, m.param_type)
     assert got["NAV_RCL_ACT"] == 2 and isinstance(got["NAV_RCL_ACT"], int)
     assert got["COM_OBL_RC_ACT"] == 0
     assert got["COM_OF_LOSS_T"] == pytest.approx(1.0)

@@ -32,14 +32,15 @@ Every re-solved window is recorded (``recorder.record_plan(kind="window", ...)``
 never waits: the streamer's program reads ``LivePlan.plan`` (one attribute read) and a swap only
 ever replaces a segment that starts at least ``guard_s`` in the future.
 """
+
 from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -90,6 +91,7 @@ class ReplanConfig:
 # The plan the streamer reads
 # --------------------------------------------------------------------------------------------
 
+
 class LivePlan:
     """The Plan being flown, swapped atomically. Readers (the streamer's 100 Hz program) read
     ``live.plan`` once per setpoint: one attribute read, so they see the old or the new Plan,
@@ -122,8 +124,10 @@ def replace_segment(plan, segment):
 
     old = plan.segment(segment.name)
     if abs(old.t0 - segment.t0) > 1e-9 or abs(old.t1 - segment.t1) > 1e-9:
-        raise ReplanError(f"{segment.name}: replacement spans [{segment.t0:g}, {segment.t1:g}] s, "
-                          f"the plan's [{old.t0:g}, {old.t1:g}] s")
+        raise ReplanError(
+            f"{segment.name}: replacement spans [{segment.t0:g}, {segment.t1:g}] s, "
+            f"the plan's [{old.t0:g}, {old.t1:g}] s"
+        )
     segs = [segment if s.name == segment.name else s for s in plan.segments]
     return Plan.from_segments(segs, plan.diagnostics)
 
@@ -161,6 +165,7 @@ def join_jumps(plan, name: str) -> dict:
 # --------------------------------------------------------------------------------------------
 # The vehicle state as the planner sees it
 # --------------------------------------------------------------------------------------------
+
 
 def planner_state(odometry, frame, a_ref, gravity: float):
     """planner.quadrotor.QuadState (float32, mission coordinates) from an ODOMETRY (local ENU,
@@ -202,8 +207,7 @@ def _rollout_jit():
     return _ROLLOUT_JIT["f"]
 
 
-def predict_at(system, policy, x_meas, plan, t_meas: float, t_target: float, n_steps: int,
-               dt: float):
+def predict_at(system, policy, x_meas, plan, t_meas: float, t_target: float, n_steps: int, dt: float):
     """The state at plan time t_target predicted from x_meas (measured at t_meas) by the
     planner's closed loop along ``plan``'s reference: planner.replan.predict_state over the
     remaining reference r(t_meas .. t_target). Rolled as one fixed program of n_steps steps
@@ -227,13 +231,14 @@ def predict_at(system, policy, x_meas, plan, t_meas: float, t_target: float, n_s
 # The flight replanner
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class WindowOutcome:
     """What happened to the in-flight re-solve of window k (times are plan times, s)."""
 
     k: int
     spliced: bool
-    reason: str                  # "spliced" or why the pre-planned window was kept
+    reason: str  # "spliced" or why the pre-planned window was kept
     t_measured: float | None = None
     t_submitted: float | None = None
     t_decided: float | None = None
@@ -243,16 +248,17 @@ class WindowOutcome:
     converged: bool | None = None
     in_domain: bool | None = None
     jumps: dict | None = None
-    method: str | None = None    # of the spliced window: dynamics_aware, or min_jerk when the
-                                 # model check (planner.replan) turned the learned one down
+    method: str | None = None  # of the spliced window: dynamics_aware, or min_jerk when the
+    # model check (planner.replan) turned the learned one down
 
     def message(self) -> str:
         if self.spliced:
-            what = " minimum jerk (the model check found the learned window worse)" \
-                if self.method == "min_jerk" else ""
-            return (f"replan mission[{self.k}]: spliced{what} (solve {self.solve_time_s:.3f} s, "
-                    f"{self.iterations} iterations, x_0 from odometry at t={self.t_measured:.2f} s "
-                    f"+ {self.prediction_steps} predicted steps)")
+            what = " minimum jerk (the model check found the learned window worse)" if self.method == "min_jerk" else ""
+            return (
+                f"replan mission[{self.k}]: spliced{what} (solve {self.solve_time_s:.3f} s, "
+                f"{self.iterations} iterations, x_0 from odometry at t={self.t_measured:.2f} s "
+                f"+ {self.prediction_steps} predicted steps)"
+            )
         return f"replan mission[{self.k}] {self.reason}: kept the pre-planned window"
 
 
@@ -266,9 +272,20 @@ class FlightReplanner:
     plan time now; odometry_fn(): the latest Odometry; recorder: the flight recorder;
     notify(text): a thread-safe one-line report of each outcome (console)."""
 
-    def __init__(self, mission, setup, live: LivePlan, *, frame, limits, t_plan_fn, odometry_fn,
-                 recorder=None, notify: Optional[Callable[[str], None]] = None,
-                 config: ReplanConfig = ReplanConfig()):
+    def __init__(
+        self,
+        mission,
+        setup,
+        live: LivePlan,
+        *,
+        frame,
+        limits,
+        t_plan_fn,
+        odometry_fn,
+        recorder=None,
+        notify: Callable[[str], None] | None = None,
+        config: ReplanConfig = ReplanConfig(),
+    ):
         from groundstation.flight.planning import mission_windows
         from planner import replan as rp
 
@@ -289,9 +306,15 @@ class FlightReplanner:
         self.shift = self.t_splice[0] - float(np.asarray(windows[0].t)[0])
         # The solves run in a worker of our own (so that close() never waits for one).
         self._solver = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan-solve")
-        self.replanner = rp.Replanner(windows, setup.config, penalty=setup.penalty,
-                                      system=setup.system, policy=setup.policy, end="anchored",
-                                      executor=self._solver)
+        self.replanner = rp.Replanner(
+            windows,
+            setup.config,
+            penalty=setup.penalty,
+            system=setup.system,
+            policy=setup.policy,
+            end="anchored",
+            executor=self._solver,
+        )
         self._jobs = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan-flight")
         self._next = 0
         self._stopped = False
@@ -311,11 +334,18 @@ class FlightReplanner:
 
         t0 = time.perf_counter()
         x = self.setup.hover_state(np.zeros(3), 0.0)
-        xk, _ = predict_at(self.setup.system, self.setup.policy, x, self.live.plan,
-                           self.t_splice[0] - self.config.lead_s, self.t_splice[0], self.n_steps, self.dt)
+        xk, _ = predict_at(
+            self.setup.system,
+            self.setup.policy,
+            x,
+            self.live.plan,
+            self.t_splice[0] - self.config.lead_s,
+            self.t_splice[0],
+            self.n_steps,
+            self.dt,
+        )
         jax.block_until_ready(xk)
-        self.setup.penalty.domain_report(x, _window_ref(self.live.plan, self.t_splice[0],
-                                                        self.n_steps, self.dt))
+        self.setup.penalty.domain_report(x, _window_ref(self.live.plan, self.t_splice[0], self.n_steps, self.dt))
         return time.perf_counter() - t0
 
     # -- in flight (event loop) ----------------------------------------------------------------
@@ -347,9 +377,12 @@ class FlightReplanner:
     def _job(self, k: int, odo, t_submit: float) -> None:
         try:
             self._solve_and_splice(k, odo, t_submit)
-        except Exception as exc:  # noqa: BLE001 - reported, and the pre-planned window stays
-            self._finish(WindowOutcome(k, False, f"failed ({type(exc).__name__}: {exc})",
-                                       t_submitted=t_submit, t_decided=self._now()))
+        except Exception as exc:
+            self._finish(
+                WindowOutcome(
+                    k, False, f"failed ({type(exc).__name__}: {exc})", t_submitted=t_submit, t_decided=self._now()
+                )
+            )
 
     def _now(self) -> float:
         return float(self.t_plan_fn())
@@ -358,9 +391,10 @@ class FlightReplanner:
         cfg, s = self.config, self.setup
         t_k = self.t_splice[k]
         if odo is None:
-            self._finish(WindowOutcome(k, False, "impossible (no odometry)", t_submitted=t_submit,
-                                       t_decided=self._now()))
-            self._stopped = True        # later windows need this one submitted first
+            self._finish(
+                WindowOutcome(k, False, "impossible (no odometry)", t_submitted=t_submit, t_decided=self._now())
+            )
+            self._stopped = True  # later windows need this one submitted first
             return
         t_meas = self._t_meas(odo, self._now())
         plan = self.live.plan
@@ -373,14 +407,22 @@ class FlightReplanner:
         try:
             sol = fut.result(timeout=max(wait, 0.0))
         except cf.TimeoutError:
-            self._finish(WindowOutcome(k, False, f"late (not solved {cfg.guard_s:g} s before the "
-                                       f"splice at t={t_k:.2f} s)", t_decided=self._now(), **base))
+            self._finish(
+                WindowOutcome(
+                    k,
+                    False,
+                    f"late (not solved {cfg.guard_s:g} s before the splice at t={t_k:.2f} s)",
+                    t_decided=self._now(),
+                    **base,
+                )
+            )
             fut.add_done_callback(lambda f, k=k: self._record_late(k, f))
             return
         seg = self.replanner.segment(k).shifted(self.shift)
         d = seg.diagnostics
-        base.update(solve_time_s=sol.solve_time_s, iterations=sol.iterations, converged=sol.converged,
-                    method=seg.method)
+        base.update(
+            solve_time_s=sol.solve_time_s, iterations=sol.iterations, converged=sol.converged, method=seg.method
+        )
         report = s.penalty.domain_report(x0, _window_ref_from(sol.ref))
         base["in_domain"] = bool(report.in_domain)
         reason = None
@@ -390,8 +432,10 @@ class FlightReplanner:
         jumps = join_jumps(cand, seg.name)
         base["jumps"] = jumps
         if reason is None and (jumps["p"] > cfg.tol_p or jumps["v"] > cfg.tol_v or jumps["a"] > cfg.tol_a):
-            reason = (f"infeasible (does not splice: jumps p {jumps['p']:.2e} m, v {jumps['v']:.2e} "
-                      f"m/s, a {jumps['a']:.2e} m/s^2)")
+            reason = (
+                f"infeasible (does not splice: jumps p {jumps['p']:.2e} m, v {jumps['v']:.2e} "
+                f"m/s, a {jumps['a']:.2e} m/s^2)"
+            )
         if reason is None:
             from planner.feasibility import check
 
@@ -400,13 +444,17 @@ class FlightReplanner:
                 reason = f"infeasible ({rep.first_violation()})"
         spliced = False
         if reason is None:
+
             def in_time() -> bool:
                 return not self._stopped and self._now() < t_k - 0.5 * cfg.guard_s
 
             spliced = self.live.swap(lambda current: replace_segment(current, seg), in_time)
             if not spliced:
-                reason = "late (checked after the swap deadline)" if not self._stopped else \
-                    "late (the mission left its nominal flight)"
+                reason = (
+                    "late (checked after the swap deadline)"
+                    if not self._stopped
+                    else "late (the mission left its nominal flight)"
+                )
         out = WindowOutcome(k, spliced, "spliced" if spliced else reason, t_decided=self._now(), **base)
         self._record(seg, d, out)
         self._finish(out)
@@ -422,14 +470,29 @@ class FlightReplanner:
         refs = Plan.from_segments([seg], diag).evaluate(times)
         info = dataclasses.asdict(diag) if diag is not None else {}
         # The polynomial itself: the log then says exactly what was (or would have been) flown.
-        info.update(replanned=True, spliced=out.spliced, reason=out.reason,
-                    t_measured=out.t_measured, prediction_steps=out.prediction_steps,
-                    poly={"breaks": np.asarray(seg.poly.breaks, float).tolist(),
-                          "coefficients": np.asarray(seg.poly.coefficients, float).tolist()})
+        info.update(
+            replanned=True,
+            spliced=out.spliced,
+            reason=out.reason,
+            t_measured=out.t_measured,
+            prediction_steps=out.prediction_steps,
+            poly={
+                "breaks": np.asarray(seg.poly.breaks, float).tolist(),
+                "coefficients": np.asarray(seg.poly.coefficients, float).tolist(),
+            },
+        )
         try:
-            self.rec.record_plan(time.monotonic(), times, refs, kind="window", name=seg.name,
-                                 method=seg.method, waypoints=seg.waypoints, diagnostics=info)
-        except Exception:  # noqa: BLE001 - the recorder counts its own errors; never stop a flight
+            self.rec.record_plan(
+                time.monotonic(),
+                times,
+                refs,
+                kind="window",
+                name=seg.name,
+                method=seg.method,
+                waypoints=seg.waypoints,
+                diagnostics=info,
+            )
+        except Exception:
             pass
 
     def _record_late(self, k: int, fut) -> None:
@@ -438,7 +501,7 @@ class FlightReplanner:
             return
         try:
             seg = self.replanner.segment(k).shifted(self.shift)
-        except Exception:  # noqa: BLE001
+        except Exception:
             return
         self._record(seg, seg.diagnostics, WindowOutcome(k, False, "late"))
 
@@ -448,22 +511,26 @@ class FlightReplanner:
         if self.rec is not None:
             data = {k: v for k, v in dataclasses.asdict(out).items() if v is not None}
             try:
-                self.rec.record_event("info", out.message(), level="info" if out.spliced else "warning",
-                                      source="replan", data=data)
-            except Exception:  # noqa: BLE001
+                self.rec.record_event(
+                    "info", out.message(), level="info" if out.spliced else "warning", source="replan", data=data
+                )
+            except Exception:
                 pass
         if self.notify is not None:
             try:
                 self.notify(out.message())
-            except Exception:  # noqa: BLE001
+            except Exception:
                 pass
 
     def summary(self) -> dict:
         """{"windows": n, "spliced": [k...], "kept": {k: reason}} for the flight summary."""
         with self._lock:
             outs = list(self.outcomes)
-        return {"windows": self.n_windows, "spliced": [o.k for o in outs if o.spliced],
-                "kept": {str(o.k): o.reason for o in outs if not o.spliced}}
+        return {
+            "windows": self.n_windows,
+            "spliced": [o.k for o in outs if o.spliced],
+            "kept": {str(o.k): o.reason for o in outs if not o.spliced},
+        }
 
 
 def _window_ref(plan, t0: float, n_steps: int, dt: float):

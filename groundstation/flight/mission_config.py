@@ -85,9 +85,10 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml
@@ -157,14 +158,25 @@ DEFAULT_GCS_COMPID = 190
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STANDARD_BAUDS = (
-    9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000, 1500000,
-    2000000, 3000000,
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    460800,
+    500000,
+    921600,
+    1000000,
+    1500000,
+    2000000,
+    3000000,
 )
 
 # MAVLink 2 sizes (bytes): payload + 12 of framing (10 header + 2 CRC, unsigned).
 _MAVLINK2_FRAMING = 12
-_SETPOINT_84_PAYLOAD = 53            # SET_POSITION_TARGET_LOCAL_NED
-_GS_SETPOINT_JERK_PAYLOAD = 26       # groundstation/dialect/gs_px4.xml, message 52500
+_SETPOINT_84_PAYLOAD = 53  # SET_POSITION_TARGET_LOCAL_NED
+_GS_SETPOINT_JERK_PAYLOAD = 26  # groundstation/dialect/gs_px4.xml, message 52500
 _HEARTBEAT_PAYLOAD = 9
 #: The downlink telemetry the ground station needs in flight besides ODOMETRY, as (name, payload
 #: bytes, rate Hz). ODOMETRY (232 bytes, full size counted: no truncation) is the bulk; its rate
@@ -314,9 +326,9 @@ class FrameConfig:
     """Where the mission sits in PX4's local frame (module docstring)."""
 
     takeoff_height_m: float
-    origin: str = "takeoff_point"              # "takeoff_point" | "local"
+    origin: str = "takeoff_point"  # "takeoff_point" | "local"
     origin_enu_m: tuple[float, float, float] | None = None
-    heading: str = "keep"                      # "keep" | "explicit"
+    heading: str = "keep"  # "keep" | "explicit"
     heading_deg: float | None = None
 
 
@@ -369,7 +381,7 @@ class StreamConfig:
 class SafetyConfig:
     heartbeat_timeout_s: float = 3.0
     odometry_max_age_s: float = 0.3
-    abort_action: str = "land"                 # "land" (AUTO.LAND) | "hold" (AUTO.LOITER)
+    abort_action: str = "land"  # "land" (AUTO.LAND) | "hold" (AUTO.LOITER)
 
 
 @dataclass(frozen=True)
@@ -391,8 +403,8 @@ class LinkBudget:
     """Bytes per second a link must carry in flight versus what it can carry."""
 
     needed_bytes_s: float
-    capacity_bytes_s: float | None             # None: a network link, not limited here
-    items: tuple[tuple[str, float], ...]       # (what, bytes/s)
+    capacity_bytes_s: float | None  # None: a network link, not limited here
+    items: tuple[tuple[str, float], ...]  # (what, bytes/s)
 
     @property
     def ok(self) -> bool:
@@ -442,8 +454,7 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bo
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
         if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r}", key_node.start_mark)
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen[key] = True
     return loader.construct_mapping(node, deep=deep)
 
@@ -456,8 +467,14 @@ _REQUIRED = object()
 def _typename(v: Any) -> str:
     if v is None:
         return "null"
-    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-            list: "a list", dict: "a mapping"}.get(type(v), type(v).__name__)
+    return {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        dict: "a mapping",
+    }.get(type(v), type(v).__name__)
 
 
 class _Section:
@@ -467,8 +484,7 @@ class _Section:
         self.source = source
         self.path = path
         if not isinstance(data, dict):
-            raise ConfigError(source, path or "(top level)",
-                              f"expected a mapping, got {_typename(data)}")
+            raise ConfigError(source, path or "(top level)", f"expected a mapping, got {_typename(data)}")
         for k in data:
             if not isinstance(k, str):
                 raise ConfigError(source, path or "(top level)", f"keys must be strings, got {k!r}")
@@ -492,15 +508,23 @@ class _Section:
             return default
         return self.data[k]
 
-    def section(self, k: str, required: bool = True) -> "_Section":
+    def section(self, k: str, required: bool = True) -> _Section:
         if not required and k not in self.data:
             self.taken.add(k)
             return _Section(self.source, self.key(k), {})
         return _Section(self.source, self.key(k), self.raw(k))
 
-    def number(self, k: str, default: Any = _REQUIRED, *, lo: float | None = None,
-               hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
-               allow_none: bool = False) -> float | None:
+    def number(
+        self,
+        k: str,
+        default: Any = _REQUIRED,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
+        hi_open: bool = False,
+        allow_none: bool = False,
+    ) -> float | None:
         v = self.raw(k, default)
         if v is None and allow_none:
             return None
@@ -520,8 +544,15 @@ class _Section:
             raise self.error(k, f"must be {'<' if hi_open else '<='} {hi:g}, got {v:g}")
         return v
 
-    def integer(self, k: str, default: Any = _REQUIRED, *, lo: int | None = None,
-                hi: int | None = None, allow_none: bool = False) -> int | None:
+    def integer(
+        self,
+        k: str,
+        default: Any = _REQUIRED,
+        *,
+        lo: int | None = None,
+        hi: int | None = None,
+        allow_none: bool = False,
+    ) -> int | None:
         v = self.raw(k, default)
         if v is None and allow_none:
             return None
@@ -541,8 +572,9 @@ class _Section:
             raise self.error(k, f"expected a string, got {_typename(v)} {v!r}")
         return v
 
-    def choice(self, k: str, options: tuple[str, ...], default: Any = _REQUIRED,
-               refused: Mapping[str, str] | None = None) -> str:
+    def choice(
+        self, k: str, options: tuple[str, ...], default: Any = _REQUIRED, refused: Mapping[str, str] | None = None
+    ) -> str:
         v = self.raw(k, default)
         if not isinstance(v, str):
             raise self.error(k, f"expected one of {', '.join(options)}; got {_typename(v)} {v!r}")
@@ -594,8 +626,11 @@ def _parse_vehicle(s: _Section) -> VehicleConfig:
                     raise o.error(k, f"unknown QuadParams field (fields: {', '.join(sorted(known))})")
                 if isinstance(known[k], tuple):
                     v = o.raw(k)
-                    if (not isinstance(v, list) or len(v) != 3 or any(
-                            isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)):
+                    if (
+                        not isinstance(v, list)
+                        or len(v) != 3
+                        or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)
+                    ):
                         raise o.error(k, f"expected a list of 3 numbers, got {v!r}")
                     overrides.append((k, tuple(float(x) for x in v)))
                 else:
@@ -605,8 +640,9 @@ def _parse_vehicle(s: _Section) -> VehicleConfig:
 
                 _dc.replace(base, **dict(overrides))
             except ValueError as e:
-                raise o.error(overrides[0][0] if len(overrides) == 1 else "(together)",
-                              f"invalid vehicle parameters: {e}") from None
+                raise o.error(
+                    overrides[0][0] if len(overrides) == 1 else "(together)", f"invalid vehicle parameters: {e}"
+                ) from None
         o.done()
     s.done()
     return VehicleConfig(preset=preset, policy=policy, overrides=tuple(overrides))
@@ -617,29 +653,33 @@ def _parse_limits(s: _Section) -> LimitsConfig:
     lim = LimitsConfig(
         max_speed_xy_m_s=s.number("max_speed_xy_m_s", d.max_speed_xy_m_s, lo=0, lo_open=True, hi=30),
         max_speed_up_m_s=s.number("max_speed_up_m_s", d.max_speed_up_m_s, lo=0, lo_open=True, hi=10),
-        max_speed_down_m_s=s.number("max_speed_down_m_s", d.max_speed_down_m_s, lo=0, lo_open=True,
-                                    hi=10),
+        max_speed_down_m_s=s.number("max_speed_down_m_s", d.max_speed_down_m_s, lo=0, lo_open=True, hi=10),
         max_accel_m_s2=s.number("max_accel_m_s2", d.max_accel_m_s2, lo=0, lo_open=True, hi=50),
         max_tilt_deg=s.number("max_tilt_deg", d.max_tilt_deg, lo=0, lo_open=True, hi=89),
-        max_body_rate_deg_s=s.number("max_body_rate_deg_s", d.max_body_rate_deg_s, lo=0,
-                                     lo_open=True, hi=2000),
-        max_yaw_rate_deg_s=s.number("max_yaw_rate_deg_s", d.max_yaw_rate_deg_s, lo=0,
-                                    lo_open=True, hi=2000),
+        max_body_rate_deg_s=s.number("max_body_rate_deg_s", d.max_body_rate_deg_s, lo=0, lo_open=True, hi=2000),
+        max_yaw_rate_deg_s=s.number("max_yaw_rate_deg_s", d.max_yaw_rate_deg_s, lo=0, lo_open=True, hi=2000),
         thrust_min_m_s2=s.number("thrust_min_m_s2", None, lo=0, allow_none=True),
         thrust_max_m_s2=s.number("thrust_max_m_s2", None, lo=0, lo_open=True, allow_none=True),
     )
     from planner.params import GRAVITY
 
     if lim.thrust_max_m_s2 is not None and lim.thrust_max_m_s2 <= GRAVITY:
-        raise s.error("thrust_max_m_s2",
-                      f"must exceed gravity {GRAVITY:g} m/s^2 (mass-normalised), got {lim.thrust_max_m_s2:g}")
-    if (lim.thrust_min_m_s2 is not None and lim.thrust_max_m_s2 is not None
-            and lim.thrust_min_m_s2 >= lim.thrust_max_m_s2):
-        raise s.error("thrust_min_m_s2", f"must be below thrust_max_m_s2 "
-                      f"({lim.thrust_min_m_s2:g} >= {lim.thrust_max_m_s2:g})")
+        raise s.error(
+            "thrust_max_m_s2", f"must exceed gravity {GRAVITY:g} m/s^2 (mass-normalised), got {lim.thrust_max_m_s2:g}"
+        )
+    if (
+        lim.thrust_min_m_s2 is not None
+        and lim.thrust_max_m_s2 is not None
+        and lim.thrust_min_m_s2 >= lim.thrust_max_m_s2
+    ):
+        raise s.error(
+            "thrust_min_m_s2", f"must be below thrust_max_m_s2 ({lim.thrust_min_m_s2:g} >= {lim.thrust_max_m_s2:g})"
+        )
     if lim.thrust_min_m_s2 is not None and lim.thrust_min_m_s2 >= GRAVITY:
-        raise s.error("thrust_min_m_s2", f"must be below gravity {GRAVITY:g} m/s^2 or the vehicle cannot "
-                      f"descend, got {lim.thrust_min_m_s2:g}")
+        raise s.error(
+            "thrust_min_m_s2",
+            f"must be below gravity {GRAVITY:g} m/s^2 or the vehicle cannot descend, got {lim.thrust_min_m_s2:g}",
+        )
     s.done()
     return lim
 
@@ -660,20 +700,19 @@ def _parse_link(s: _Section) -> LinkConfig:
     elif m := _SERIAL_RE.match(url):
         baud = int(m.group(2))
         if baud not in _STANDARD_BAUDS:
-            raise s.error("url", f"baud {baud} is not a standard rate "
-                          f"({', '.join(map(str, _STANDARD_BAUDS))})")
+            raise s.error("url", f"baud {baud} is not a standard rate ({', '.join(map(str, _STANDARD_BAUDS))})")
         kw = dict(scheme="serial", device=m.group(1), baud=baud)
     else:
-        raise s.error("url", f"expected udp://HOST:PORT, udpout://HOST:PORT or "
-                      f"serial:///dev/DEVICE?baud=RATE; got {url!r}")
+        raise s.error(
+            "url", f"expected udp://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEVICE?baud=RATE; got {url!r}"
+        )
     target_sysid = s.integer("target_sysid", 1, lo=1, hi=255)
     target_compid = s.integer("target_compid", 1, lo=1, hi=255)
     gcs_sysid = s.integer("gcs_sysid", DEFAULT_GCS_SYSID, lo=1, hi=255)
     gcs_compid = s.integer("gcs_compid", DEFAULT_GCS_COMPID, lo=1, hi=255)
     if (gcs_sysid, gcs_compid) in ((255, 190), (245, 190)):
         who = "QGroundControl's (MAVSDK treats it so)" if gcs_sysid == 255 else "MAVSDK's own"
-        raise s.error("gcs_sysid", f"{gcs_sysid}/{gcs_compid} is {who} identity; choose a stable "
-                      "unique one")
+        raise s.error("gcs_sysid", f"{gcs_sysid}/{gcs_compid} is {who} identity; choose a stable unique one")
     if gcs_sysid == target_sysid:
         raise s.error("gcs_sysid", f"must differ from target_sysid {target_sysid}")
     # YAML 1.1 reads bare on/off as booleans: accept them as the words they were meant to be.
@@ -683,8 +722,15 @@ def _parse_link(s: _Section) -> LinkConfig:
     if v not in ("auto", "on", "off"):
         raise s.error("sim_link_dialect", f"expected one of auto, on, off; got {v!r}")
     s.done()
-    return LinkConfig(url=url, target_sysid=target_sysid, target_compid=target_compid,
-                      gcs_sysid=gcs_sysid, gcs_compid=gcs_compid, sim_link_dialect=v, **kw)
+    return LinkConfig(
+        url=url,
+        target_sysid=target_sysid,
+        target_compid=target_compid,
+        gcs_sysid=gcs_sysid,
+        gcs_compid=gcs_compid,
+        sim_link_dialect=v,
+        **kw,
+    )
 
 
 def _parse_penalty(s: _Section, base_dir: Path | None) -> PenaltyConfig:
@@ -711,13 +757,19 @@ def _parse_waypoints(s: _Section, key: str, window_s: float, dt: float) -> tuple
     rows = s.raw(key)
     path = s.key(key)
     if not isinstance(rows, list) or not rows:
-        raise ConfigError(s.source, path, f"expected a non-empty list of {{t, x, y, z, yaw_deg}}, "
-                          f"got {_typename(rows)}")
+        raise ConfigError(
+            s.source, path, f"expected a non-empty list of {{t, x, y, z, yaw_deg}}, got {_typename(rows)}"
+        )
     wps: list[Waypoint] = []
     for i, row in enumerate(rows):
         r = _Section(s.source, f"{path}[{i}]", row)
-        w = Waypoint(t=r.number("t", lo=0), x=r.number("x"), y=r.number("y"), z=r.number("z"),
-                     yaw_deg=r.number("yaw_deg", lo=-720, hi=720))
+        w = Waypoint(
+            t=r.number("t", lo=0),
+            x=r.number("x"),
+            y=r.number("y"),
+            z=r.number("z"),
+            yaw_deg=r.number("yaw_deg", lo=-720, hi=720),
+        )
         r.done()
         if i == 0 and w.t != 0.0:
             raise r.error("t", f"the first waypoint must be at t = 0, got {w.t:g}")
@@ -730,16 +782,23 @@ def _parse_waypoints(s: _Section, key: str, window_s: float, dt: float) -> tuple
         raise ConfigError(s.source, path, "need at least two waypoints (both ends)")
     n_win = wps[-1].t / window_s
     if abs(n_win - round(n_win)) > 1e-6:
-        raise ConfigError(s.source, f"{path}[{len(wps) - 1}].t",
-                          f"the last time must be a whole number of windows of {window_s:g} s "
-                          f"(window_steps x dt_s), got {wps[-1].t:g}")
+        raise ConfigError(
+            s.source,
+            f"{path}[{len(wps) - 1}].t",
+            f"the last time must be a whole number of windows of {window_s:g} s "
+            f"(window_steps x dt_s), got {wps[-1].t:g}",
+        )
     # Every window boundary needs a waypoint: each window is planned on its own, from rest to rest.
     times = np.array([w.t for w in wps])
     for k in range(1, int(round(n_win))):
         tb = k * window_s
         if not np.any(np.abs(times - tb) < 1e-9):
-            raise ConfigError(s.source, path, f"no waypoint at the window boundary t = {tb:g} s "
-                              f"(every window of {window_s:g} s starts and ends on a waypoint)")
+            raise ConfigError(
+                s.source,
+                path,
+                f"no waypoint at the window boundary t = {tb:g} s "
+                f"(every window of {window_s:g} s starts and ends on a waypoint)",
+            )
     return tuple(wps)
 
 
@@ -764,20 +823,21 @@ def lissajous_windows(cfg: LissajousConfig) -> tuple[tuple[Waypoint, ...], ...]:
 
     from planner.lissajous import lissajous_windows as _windows
 
-    signed = np.array([cfg.amplitude_x_m, cfg.amplitude_y_m, cfg.amplitude_z_m,
-                       math.radians(cfg.amplitude_yaw_deg)])
+    signed = np.array([cfg.amplitude_x_m, cfg.amplitude_y_m, cfg.amplitude_z_m, math.radians(cfg.amplitude_yaw_deg)])
     # float64 here (the planner's default is float32): waypoints are data, and windows must
     # meet exactly at their shared end points.
     with jax.enable_x64(True):
         if cfg.draw == "uniform":
             b = np.abs(signed)
-            amps = np.asarray(jax.random.uniform(jax.random.PRNGKey(cfg.seed), (cfg.windows, 4),
-                                                 dtype=np.float64, minval=-b, maxval=b))
+            amps = np.asarray(
+                jax.random.uniform(
+                    jax.random.PRNGKey(cfg.seed), (cfg.windows, 4), dtype=np.float64, minval=-b, maxval=b
+                )
+            )
         else:
             amps = np.tile(signed, (cfg.windows, 1))
         # jit: one compiled program instead of dozens of eagerly dispatched ops (seconds)
-        w = jax.jit(_windows, static_argnums=(1, 2))(amps, float(cfg.period_s),
-                                                     int(cfg.waypoints_per_period))
+        w = jax.jit(_windows, static_argnums=(1, 2))(amps, float(cfg.period_s), int(cfg.waypoints_per_period))
         t, p = np.asarray(w.t, float), np.asarray(w.p, float)
         yaw = np.degrees(np.asarray(w.yaw, float))
 
@@ -786,50 +846,62 @@ def lissajous_windows(cfg: LissajousConfig) -> tuple[tuple[Waypoint, ...], ...]:
         return float(np.round(v, 9)) + 0.0  # + 0.0 turns -0.0 into 0.0
 
     return tuple(
-        tuple(Waypoint(t=r(t[k, i]), x=r(p[k, i, 0]), y=r(p[k, i, 1]), z=r(p[k, i, 2]),
-                       yaw_deg=r(yaw[k, i]))
-              for i in range(t.shape[1]))
-        for k in range(t.shape[0]))
+        tuple(
+            Waypoint(t=r(t[k, i]), x=r(p[k, i, 0]), y=r(p[k, i, 1]), z=r(p[k, i, 2]), yaw_deg=r(yaw[k, i]))
+            for i in range(t.shape[1])
+        )
+        for k in range(t.shape[0])
+    )
 
 
 def _parse_lissajous(s: _Section, window_s: float, dt: float) -> LissajousConfig:
     a = s.section("amplitudes")
-    amp = dict(amplitude_x_m=a.number("x_m", lo=-10, hi=10),
-               amplitude_y_m=a.number("y_m", lo=-10, hi=10),
-               amplitude_z_m=a.number("z_m", lo=-10, hi=10),
-               amplitude_yaw_deg=a.number("yaw_deg", lo=-360, hi=360))
+    amp = dict(
+        amplitude_x_m=a.number("x_m", lo=-10, hi=10),
+        amplitude_y_m=a.number("y_m", lo=-10, hi=10),
+        amplitude_z_m=a.number("z_m", lo=-10, hi=10),
+        amplitude_yaw_deg=a.number("yaw_deg", lo=-360, hi=360),
+    )
     a.done()
     draw = s.choice("draw", ("fixed", "uniform"), "fixed")
     seed = s.integer("seed", None, lo=0, allow_none=True)
     if draw == "uniform" and seed is None:
-        raise s.error("seed", "required with draw: uniform (every random draw comes from a "
-                      "recorded seed)")
+        raise s.error("seed", "required with draw: uniform (every random draw comes from a recorded seed)")
     if draw == "fixed" and seed is not None:
         raise s.error("seed", "only meaningful with draw: uniform")
     period = s.number("period_s", 3.0, lo=0, lo_open=True)
     if abs(period - window_s) > 1e-9:
-        raise s.error("period_s", f"must equal the window length window_steps x dt_s = "
-                      f"{window_s:g} s (one period per replanning window), got {period:g}")
+        raise s.error(
+            "period_s",
+            f"must equal the window length window_steps x dt_s = "
+            f"{window_s:g} s (one period per replanning window), got {period:g}",
+        )
     wpp = s.integer("waypoints_per_period", 5, lo=2)
     step = period / (wpp - 1)
     if not _on_grid(step, dt):
-        raise s.error("waypoints_per_period", f"waypoint spacing {step:g} s is not a multiple "
-                      f"of dt_s {dt:g} s")
+        raise s.error("waypoints_per_period", f"waypoint spacing {step:g} s is not a multiple of dt_s {dt:g} s")
     windows = s.integer("windows", 1, lo=1, hi=100)
     s.done()
-    return LissajousConfig(draw=draw, seed=seed, period_s=period, waypoints_per_period=wpp,
-                           windows=windows, **amp)
+    return LissajousConfig(draw=draw, seed=seed, period_s=period, waypoints_per_period=wpp, windows=windows, **amp)
 
 
 def _parse_trajectory(s: _Section) -> TrajectoryConfig:
-    planner = s.choice("planner", PLANNERS, "min_jerk", refused={
-        "polynomial": "the polynomial baseline is not continuous in velocity and acceleration "
-                      "(evaluation only, not flyable)"})
+    planner = s.choice(
+        "planner",
+        PLANNERS,
+        "min_jerk",
+        refused={
+            "polynomial": "the polynomial baseline is not continuous in velocity and acceleration "
+            "(evaluation only, not flyable)"
+        },
+    )
     window_steps = s.integer("window_steps", 300, lo=10, hi=100000)
     dt = s.number("dt_s", 0.01, lo=0.001, hi=0.1)
     if planner == "dynamics_aware" and (window_steps != 300 or abs(dt - 0.01) > 1e-12):
-        raise s.error("window_steps", "dynamics_aware needs the penalty's window: "
-                      f"window_steps 300 at dt_s 0.01 (got {window_steps} at {dt:g})")
+        raise s.error(
+            "window_steps",
+            f"dynamics_aware needs the penalty's window: window_steps 300 at dt_s 0.01 (got {window_steps} at {dt:g})",
+        )
     window_s = window_steps * dt
     has_w, has_l = s.has("waypoints"), s.has("lissajous")
     if has_w == has_l:
@@ -842,8 +914,9 @@ def _parse_trajectory(s: _Section) -> TrajectoryConfig:
         liss = _parse_lissajous(s.section("lissajous"), window_s, dt)
         windows = lissajous_windows(liss)
     s.done()
-    return TrajectoryConfig(planner=planner, window_steps=window_steps, dt_s=dt, waypoints=wps,
-                            lissajous=liss, windows=windows)
+    return TrajectoryConfig(
+        planner=planner, window_steps=window_steps, dt_s=dt, waypoints=wps, lissajous=liss, windows=windows
+    )
 
 
 def _parse_frame(s: _Section) -> FrameConfig:
@@ -855,8 +928,10 @@ def _parse_frame(s: _Section) -> FrameConfig:
         origin, origin_enu = "local", (o.number("x_m"), o.number("y_m"), o.number("z_m"))
         o.done()
     elif origin_raw != "takeoff_point":
-        raise s.error("origin", f"expected takeoff_point or a mapping {{x_m, y_m, z_m}} "
-                      f"(PX4 local frame, ENU), got {origin_raw!r}")
+        raise s.error(
+            "origin",
+            f"expected takeoff_point or a mapping {{x_m, y_m, z_m}} (PX4 local frame, ENU), got {origin_raw!r}",
+        )
     if s.has("heading") and s.has("heading_deg"):
         raise s.error("heading_deg", "give either heading: keep or heading_deg, not both")
     if s.has("heading_deg"):
@@ -864,8 +939,9 @@ def _parse_frame(s: _Section) -> FrameConfig:
     else:
         heading, heading_deg = s.choice("heading", ("keep",), "keep"), None
     s.done()
-    return FrameConfig(takeoff_height_m=h, origin=origin, origin_enu_m=origin_enu,
-                       heading=heading, heading_deg=heading_deg)
+    return FrameConfig(
+        takeoff_height_m=h, origin=origin, origin_enu_m=origin_enu, heading=heading, heading_deg=heading_deg
+    )
 
 
 def _parse_geofence(s: _Section) -> GeofenceConfig:
@@ -875,25 +951,39 @@ def _parse_geofence(s: _Section) -> GeofenceConfig:
     if min_alt >= max_alt:
         raise s.error("min_altitude_m", f"must be below max_altitude_m ({min_alt:g} >= {max_alt:g})")
     if shape == "cylinder":
-        g = GeofenceConfig(shape=shape, max_altitude_m=max_alt, min_altitude_m=min_alt,
-                           max_radius_m=s.number("max_radius_m", lo=0, lo_open=True))
+        g = GeofenceConfig(
+            shape=shape,
+            max_altitude_m=max_alt,
+            min_altitude_m=min_alt,
+            max_radius_m=s.number("max_radius_m", lo=0, lo_open=True),
+        )
     else:
-        g = GeofenceConfig(shape=shape, max_altitude_m=max_alt, min_altitude_m=min_alt,
-                           x_min_m=s.number("x_min_m"), x_max_m=s.number("x_max_m"),
-                           y_min_m=s.number("y_min_m"), y_max_m=s.number("y_max_m"))
+        g = GeofenceConfig(
+            shape=shape,
+            max_altitude_m=max_alt,
+            min_altitude_m=min_alt,
+            x_min_m=s.number("x_min_m"),
+            x_max_m=s.number("x_max_m"),
+            y_min_m=s.number("y_min_m"),
+            y_max_m=s.number("y_max_m"),
+        )
         for a in ("x", "y"):
             lo, hi = getattr(g, f"{a}_min_m"), getattr(g, f"{a}_max_m")
             if not lo < 0.0 < hi:
-                raise s.error(f"{a}_min_m", f"the box must contain the origin strictly: need "
-                              f"{a}_min_m < 0 < {a}_max_m, got [{lo:g}, {hi:g}]")
+                raise s.error(
+                    f"{a}_min_m",
+                    f"the box must contain the origin strictly: need {a}_min_m < 0 < {a}_max_m, got [{lo:g}, {hi:g}]",
+                )
     s.done()
     return g
 
 
 def _parse_failsafe(s: _Section) -> FailsafeConfig:
     t = s.number("offboard_loss_timeout_s", 1.0, lo=0.1, hi=60.0)
-    refused = {k: "needs RC: without RC PX4 descends without holding x/y (px4-facts.md); "
-               "choose land or hold" for k in _COM_OBL_RC_ACT_REFUSED}
+    refused = {
+        k: "needs RC: without RC PX4 descends without holding x/y (px4-facts.md); choose land or hold"
+        for k in _COM_OBL_RC_ACT_REFUSED
+    }
     obl = s.choice("offboard_loss_action", tuple(COM_OBL_RC_ACT), "land", refused=refused)
     rcl = s.choice("rc_loss_action", tuple(NAV_RCL_ACT), "land")
     s.done()
@@ -912,8 +1002,7 @@ def _parse_logging(s: _Section) -> LoggingConfig:
     root = s.string("root", "logs")
     if not root.strip():
         raise s.error("root", "empty path")
-    lg = LoggingConfig(root=Path(root).expanduser(), rerun=s.boolean("rerun", True),
-                       mcap=s.boolean("mcap", True))
+    lg = LoggingConfig(root=Path(root).expanduser(), rerun=s.boolean("rerun", True), mcap=s.boolean("mcap", True))
     s.done()
     return lg
 
@@ -940,15 +1029,12 @@ def link_budget(link: LinkConfig, rate_hz: float, odometry_hz: float = 30.0) -> 
     Counted: setpoints (message 84, and the private GS_SETPOINT_JERK unless the dialect is off)
     at ``rate_hz``, the GCS heartbeat, ODOMETRY at ``odometry_hz`` and the small status messages
     of ``_TELEMETRY_NEEDED``."""
-    items = [(f"SET_POSITION_TARGET_LOCAL_NED {rate_hz:g} Hz",
-              rate_hz * (_SETPOINT_84_PAYLOAD + _MAVLINK2_FRAMING))]
+    items = [(f"SET_POSITION_TARGET_LOCAL_NED {rate_hz:g} Hz", rate_hz * (_SETPOINT_84_PAYLOAD + _MAVLINK2_FRAMING))]
     if link.sim_link_dialect != "off":
         # auto counts it too: the worst case of what may be sent.
-        items.append((f"GS_SETPOINT_JERK {rate_hz:g} Hz",
-                      rate_hz * (_GS_SETPOINT_JERK_PAYLOAD + _MAVLINK2_FRAMING)))
+        items.append((f"GS_SETPOINT_JERK {rate_hz:g} Hz", rate_hz * (_GS_SETPOINT_JERK_PAYLOAD + _MAVLINK2_FRAMING)))
     items.append(("GCS HEARTBEAT 1 Hz", 1.0 * (_HEARTBEAT_PAYLOAD + _MAVLINK2_FRAMING)))
-    items.append((f"ODOMETRY {odometry_hz:.3g} Hz (downlink)",
-                  odometry_hz * (_ODOMETRY_PAYLOAD + _MAVLINK2_FRAMING)))
+    items.append((f"ODOMETRY {odometry_hz:.3g} Hz (downlink)", odometry_hz * (_ODOMETRY_PAYLOAD + _MAVLINK2_FRAMING)))
     for name, payload, hz in _TELEMETRY_NEEDED:
         items.append((f"{name} {hz:g} Hz (downlink)", hz * (payload + _MAVLINK2_FRAMING)))
     need = float(sum(b for _, b in items))
@@ -986,42 +1072,78 @@ def parse_mission(data: Any, source: str = "<string>", base_dir: Path | None = N
 
     # ---- cross-checks (each names the key that must change) --------------------------------
     if trajectory.planner == "dynamics_aware" and penalty.checkpoint is None and not penalty.shipped:
-        raise ConfigError(source, "penalty.checkpoint",
-                          "trajectory.planner dynamics_aware needs a learned penalty checkpoint "
-                          "(a path, or shipped)")
+        raise ConfigError(
+            source,
+            "penalty.checkpoint",
+            "trajectory.planner dynamics_aware needs a learned penalty checkpoint (a path, or shipped)",
+        )
     if frame.takeoff_height_m > geofence.max_altitude_m:
-        raise ConfigError(source, "frame.takeoff_height_m",
-                          f"take-off height {frame.takeoff_height_m:g} m is above the geofence's "
-                          f"max_altitude_m {geofence.max_altitude_m:g}")
+        raise ConfigError(
+            source,
+            "frame.takeoff_height_m",
+            f"take-off height {frame.takeoff_height_m:g} m is above the geofence's "
+            f"max_altitude_m {geofence.max_altitude_m:g}",
+        )
     if frame.takeoff_height_m < geofence.min_altitude_m:
-        raise ConfigError(source, "frame.takeoff_height_m",
-                          f"take-off height {frame.takeoff_height_m:g} m is below the geofence's "
-                          f"min_altitude_m {geofence.min_altitude_m:g}")
+        raise ConfigError(
+            source,
+            "frame.takeoff_height_m",
+            f"take-off height {frame.takeoff_height_m:g} m is below the geofence's "
+            f"min_altitude_m {geofence.min_altitude_m:g}",
+        )
     wkey = "trajectory.waypoints" if trajectory.waypoints is not None else "trajectory.lissajous"
-    flat = trajectory.waypoints if trajectory.waypoints is not None else tuple(
-        w for win in trajectory.windows for w in win)
+    flat = (
+        trajectory.waypoints
+        if trajectory.waypoints is not None
+        else tuple(w for win in trajectory.windows for w in win)
+    )
     for i, w in enumerate(flat):
         alt = frame.takeoff_height_m + w.z
         if not geofence.contains(w.x, w.y, alt):
-            key = f"{wkey}[{i}]" if trajectory.waypoints is not None else \
-                f"{wkey} (window {int(w.t // trajectory.window_duration_s + 1e-9)}, t {w.t:g} s)"
-            raise ConfigError(source, key, f"waypoint ({w.x:g}, {w.y:g}, {w.z:g}) m, altitude "
-                              f"{alt:g} m, is outside the geofence ({_fence_text(geofence)})")
+            key = (
+                f"{wkey}[{i}]"
+                if trajectory.waypoints is not None
+                else f"{wkey} (window {int(w.t // trajectory.window_duration_s + 1e-9)}, t {w.t:g} s)"
+            )
+            raise ConfigError(
+                source,
+                key,
+                f"waypoint ({w.x:g}, {w.y:g}, {w.z:g}) m, altitude "
+                f"{alt:g} m, is outside the geofence ({_fence_text(geofence)})",
+            )
     if failsafe.offboard_loss_timeout_s < 5.0 / stream.rate_hz:
-        raise ConfigError(source, "failsafe.offboard_loss_timeout_s",
-                          f"{failsafe.offboard_loss_timeout_s:g} s is under 5 setpoint periods at "
-                          f"{stream.rate_hz:g} Hz")
+        raise ConfigError(
+            source,
+            "failsafe.offboard_loss_timeout_s",
+            f"{failsafe.offboard_loss_timeout_s:g} s is under 5 setpoint periods at {stream.rate_hz:g} Hz",
+        )
     budget = link_budget(link, stream.rate_hz, odometry_rate_needed_hz(safety.odometry_max_age_s))
     if not budget.ok:
         detail = ", ".join(f"{what} {b:.0f}" for what, b in budget.items)
-        raise ConfigError(source, "stream.rate_hz",
-                          f"the link cannot carry {stream.rate_hz:g} Hz: needs "
-                          f"{budget.needed_bytes_s:.0f} B/s but {link.url} carries "
-                          f"{budget.capacity_bytes_s:.0f} B/s (baud/10 x "
-                          f"{_SERIAL_USABLE_FRACTION:g}); needs in B/s: {detail}")
-    return Mission(name=name, vehicle=vehicle, limits=limits, link=link, penalty=penalty,
-                   trajectory=trajectory, frame=frame, geofence=geofence, failsafe=failsafe,
-                   stream=stream, safety=safety, logging=logging_, timing=timing, source=source)
+        raise ConfigError(
+            source,
+            "stream.rate_hz",
+            f"the link cannot carry {stream.rate_hz:g} Hz: needs "
+            f"{budget.needed_bytes_s:.0f} B/s but {link.url} carries "
+            f"{budget.capacity_bytes_s:.0f} B/s (baud/10 x "
+            f"{_SERIAL_USABLE_FRACTION:g}); needs in B/s: {detail}",
+        )
+    return Mission(
+        name=name,
+        vehicle=vehicle,
+        limits=limits,
+        link=link,
+        penalty=penalty,
+        trajectory=trajectory,
+        frame=frame,
+        geofence=geofence,
+        failsafe=failsafe,
+        stream=stream,
+        safety=safety,
+        logging=logging_,
+        timing=timing,
+        source=source,
+    )
 
 
 def _fence_text(g: GeofenceConfig) -> str:
@@ -1044,7 +1166,7 @@ def load_mission(path: str | Path) -> Mission:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(source, "", f"cannot read: {e}") from None
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(yaml)"
@@ -1059,7 +1181,7 @@ def parse_mission_text(text: str, source: str, base_dir: Path | None = None) -> 
     """A mission from YAML text read elsewhere (a flight log's mission.yaml or the copy attached to
     its MCAP), with :func:`load_mission`'s checks. Raises :class:`ConfigError`, bad YAML included."""
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(yaml)"
@@ -1076,29 +1198,33 @@ def _mission_to_dict(m: Mission) -> dict:
     t = m.trajectory
     traj: dict = {"planner": t.planner, "window_steps": t.window_steps, "dt_s": t.dt_s}
     if t.waypoints is not None:
-        traj["waypoints"] = [{"t": w.t, "x": w.x, "y": w.y, "z": w.z, "yaw_deg": w.yaw_deg}
-                             for w in t.waypoints]
+        traj["waypoints"] = [{"t": w.t, "x": w.x, "y": w.y, "z": w.z, "yaw_deg": w.yaw_deg} for w in t.waypoints]
     else:
         lz = t.lissajous
-        liss: dict = {"amplitudes": {"x_m": lz.amplitude_x_m, "y_m": lz.amplitude_y_m,
-                                     "z_m": lz.amplitude_z_m, "yaw_deg": lz.amplitude_yaw_deg},
-                      "draw": lz.draw}
+        liss: dict = {
+            "amplitudes": {
+                "x_m": lz.amplitude_x_m,
+                "y_m": lz.amplitude_y_m,
+                "z_m": lz.amplitude_z_m,
+                "yaw_deg": lz.amplitude_yaw_deg,
+            },
+            "draw": lz.draw,
+        }
         if lz.seed is not None:
             liss["seed"] = lz.seed
-        liss.update(period_s=lz.period_s, waypoints_per_period=lz.waypoints_per_period,
-                    windows=lz.windows)
+        liss.update(period_s=lz.period_s, waypoints_per_period=lz.waypoints_per_period, windows=lz.windows)
         traj["lissajous"] = liss
     f = m.frame
-    frame: dict = {"origin": "takeoff_point" if f.origin == "takeoff_point" else
-                   dict(zip(("x_m", "y_m", "z_m"), f.origin_enu_m)),
-                   "takeoff_height_m": f.takeoff_height_m}
+    frame: dict = {
+        "origin": "takeoff_point" if f.origin == "takeoff_point" else dict(zip(("x_m", "y_m", "z_m"), f.origin_enu_m)),
+        "takeoff_height_m": f.takeoff_height_m,
+    }
     if f.heading == "keep":
         frame["heading"] = "keep"
     else:
         frame["heading_deg"] = f.heading_deg
     g = m.geofence
-    fence: dict = {"shape": g.shape, "min_altitude_m": g.min_altitude_m,
-                   "max_altitude_m": g.max_altitude_m}
+    fence: dict = {"shape": g.shape, "min_altitude_m": g.min_altitude_m, "max_altitude_m": g.max_altitude_m}
     if g.shape == "cylinder":
         fence["max_radius_m"] = g.max_radius_m
     else:
@@ -1106,16 +1232,28 @@ def _mission_to_dict(m: Mission) -> dict:
     lk = m.link
     return {
         "name": m.name,
-        "vehicle": {"preset": m.vehicle.preset, "policy": m.vehicle.policy,
-                    "overrides": {k: list(v) if isinstance(v, tuple) else v
-                                  for k, v in m.vehicle.overrides}},
+        "vehicle": {
+            "preset": m.vehicle.preset,
+            "policy": m.vehicle.policy,
+            "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in m.vehicle.overrides},
+        },
         "limits": {fl.name: getattr(m.limits, fl.name) for fl in fields(LimitsConfig)},
-        "link": {"url": lk.url, "target_sysid": lk.target_sysid, "target_compid": lk.target_compid,
-                 "gcs_sysid": lk.gcs_sysid, "gcs_compid": lk.gcs_compid,
-                 "sim_link_dialect": lk.sim_link_dialect},
-        "penalty": {"checkpoint": "shipped" if m.penalty.shipped else
-                    None if m.penalty.checkpoint is None else str(m.penalty.checkpoint),
-                    "rho": m.penalty.rho},
+        "link": {
+            "url": lk.url,
+            "target_sysid": lk.target_sysid,
+            "target_compid": lk.target_compid,
+            "gcs_sysid": lk.gcs_sysid,
+            "gcs_compid": lk.gcs_compid,
+            "sim_link_dialect": lk.sim_link_dialect,
+        },
+        "penalty": {
+            "checkpoint": "shipped"
+            if m.penalty.shipped
+            else None
+            if m.penalty.checkpoint is None
+            else str(m.penalty.checkpoint),
+            "rho": m.penalty.rho,
+        },
         "trajectory": traj,
         "frame": frame,
         "geofence": fence,

@@ -20,7 +20,7 @@ from groundstation.flight.console import Console
 from groundstation.storage import jsonio
 
 
-class Phase(str, enum.Enum):
+class Phase(str, enum.Enum):  # noqa: UP042 - a StrEnum would print "connect", not "Phase.CONNECT"
     CONNECT = "connect"
     CHECK = "check"
     PLAN = "plan"
@@ -32,7 +32,7 @@ class Phase(str, enum.Enum):
     TAKEOFF = "takeoff"
     MISSION = "mission"
     LAND = "land"
-    LANDING = "landing"          # AUTO.LAND, waiting for landed + disarmed
+    LANDING = "landing"  # AUTO.LAND, waiting for landed + disarmed
     DONE = "done"
     HOLD = "abort_hold"
     ABORT_LAND = "abort_land"
@@ -76,8 +76,13 @@ class Journal:
         self.phase = phase
         t = time.monotonic()
         self.result.transitions.append({"t": t, "from": prev.value, "to": phase.value, "detail": detail})
-        self.rec.record_event("transition", f"{prev.value} -> {phase.value}" + (f": {detail}" if detail else ""),
-                              source="mission", data={"from": prev.value, "to": phase.value, "detail": detail}, t=t)
+        self.rec.record_event(
+            "transition",
+            f"{prev.value} -> {phase.value}" + (f": {detail}" if detail else ""),
+            source="mission",
+            data={"from": prev.value, "to": phase.value, "detail": detail},
+            t=t,
+        )
         self.console.line(f"[{phase.value:>14}] {detail}".rstrip())
 
     def event(self, kind: str, payload: dict) -> None:

@@ -33,18 +33,21 @@ converts ENU to NED.
 
 Nothing here does I/O; a plan is built before any traffic to the vehicle.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
+from groundstation.exit_codes import ExitCode
 from groundstation.flight.mission_config import Mission
+from groundstation.flight.phases import MissionFailure
 from planner.feasibility import FeasibilityReport, Geofence, VehicleLimits, check
 from planner.plan import (
     Plan,
@@ -53,8 +56,6 @@ from planner.plan import (
     rest_to_rest_duration,
     with_takeoff_and_landing,
 )
-from groundstation.exit_codes import ExitCode
-from groundstation.flight.phases import MissionFailure
 
 __all__ = [
     "MissionFrame",
@@ -140,8 +141,9 @@ def mission_frame(mission: Mission, takeoff_position_enu, takeoff_yaw: float) ->
     origin, lifted by ``takeoff_height_m``; heading = the vehicle's (``heading: keep``) or the
     explicit one."""
     f = mission.frame
-    ground = np.asarray(takeoff_position_enu, float) if f.origin == "takeoff_point" else \
-        np.asarray(f.origin_enu_m, float)
+    ground = (
+        np.asarray(takeoff_position_enu, float) if f.origin == "takeoff_point" else np.asarray(f.origin_enu_m, float)
+    )
     heading = float(takeoff_yaw) if f.heading == "keep" else math.radians(f.heading_deg)
     o = ground + np.array([0.0, 0.0, f.takeoff_height_m])
     return MissionFrame(origin=(float(o[0]), float(o[1]), float(o[2])), heading=heading)
@@ -154,9 +156,13 @@ def mission_windows(mission: Mission) -> list:
 
     out = []
     for win in mission.trajectory.windows:
-        out.append(Waypoints(t=np.array([w.t for w in win], float),
-                             p=np.array([[w.x, w.y, w.z] for w in win], float),
-                             yaw=np.radians(np.array([w.yaw_deg for w in win], float))))
+        out.append(
+            Waypoints(
+                t=np.array([w.t for w in win], float),
+                p=np.array([[w.x, w.y, w.z] for w in win], float),
+                yaw=np.radians(np.array([w.yaw_deg for w in win], float)),
+            )
+        )
     return out
 
 
@@ -165,16 +171,23 @@ def vehicle_params(mission: Mission):
     from planner.params import PRESETS
 
     base = PRESETS[mission.vehicle.preset]
-    return dataclasses.replace(base, **dict(mission.vehicle.overrides)) if \
-        mission.vehicle.overrides else base
+    return dataclasses.replace(base, **dict(mission.vehicle.overrides)) if mission.vehicle.overrides else base
 
 
 def mission_geofence(mission: Mission) -> Geofence:
     """The mission's geofence in plan coordinates (z relative to the take-off height)."""
     g, h = mission.geofence, mission.frame.takeoff_height_m
-    return Geofence(shape=g.shape, z_max=g.max_altitude_m - h, z_min=g.min_altitude_m - h,
-                    z_ground=-h, max_radius=g.max_radius_m, x_min=g.x_min_m, x_max=g.x_max_m,
-                    y_min=g.y_min_m, y_max=g.y_max_m)
+    return Geofence(
+        shape=g.shape,
+        z_max=g.max_altitude_m - h,
+        z_min=g.min_altitude_m - h,
+        z_ground=-h,
+        max_radius=g.max_radius_m,
+        x_min=g.x_min_m,
+        x_max=g.x_max_m,
+        y_min=g.y_min_m,
+        y_max=g.y_max_m,
+    )
 
 
 def vehicle_limits(policy: str, params) -> VehicleLimits:
@@ -193,13 +206,17 @@ def mission_limits(mission: Mission) -> VehicleLimits:
     lim = mission.limits
     q = vehicle_params(mission)
     own = VehicleLimits(
-        max_speed_xy=lim.max_speed_xy_m_s, max_speed_up=lim.max_speed_up_m_s,
-        max_speed_down=lim.max_speed_down_m_s, max_accel=lim.max_accel_m_s2,
-        max_tilt=lim.max_tilt_rad, max_body_rate=lim.max_body_rate_rad_s,
+        max_speed_xy=lim.max_speed_xy_m_s,
+        max_speed_up=lim.max_speed_up_m_s,
+        max_speed_down=lim.max_speed_down_m_s,
+        max_accel=lim.max_accel_m_s2,
+        max_tilt=lim.max_tilt_rad,
+        max_body_rate=lim.max_body_rate_rad_s,
         max_yaw_rate=lim.max_yaw_rate_rad_s,
         thrust_min=lim.thrust_min_m_s2 if lim.thrust_min_m_s2 is not None else 0.0,
         thrust_max=lim.thrust_max_m_s2 if lim.thrust_max_m_s2 is not None else math.inf,
-        geofence=mission_geofence(mission))
+        geofence=mission_geofence(mission),
+    )
     return own.intersect(vehicle_limits(mission.vehicle.policy, q))
 
 
@@ -242,11 +259,11 @@ class DynamicsAwareSetup:
     closed loop (``system``, ``policy``: x_{t+1} = f(x_t, pi(x_t, r_t)), used to predict each
     window's x_0) and the vehicle parameters; ``checkpoint`` is the stem path it came from."""
 
-    config: object          # planner.dynamics_aware.DynamicsAwareConfig
-    penalty: object         # planner.penalty.LearnedPenalty
-    system: object          # planner.quadrotor.Quadrotor
-    policy: object          # planner.px4_cascade.PX4CascadePolicy | planner.se3.SE3Policy
-    vehicle: object         # planner.params.QuadParams
+    config: object  # planner.dynamics_aware.DynamicsAwareConfig
+    penalty: object  # planner.penalty.LearnedPenalty
+    system: object  # planner.quadrotor.Quadrotor
+    policy: object  # planner.px4_cascade.PX4CascadePolicy | planner.se3.SE3Policy
+    vehicle: object  # planner.params.QuadParams
     checkpoint: Path
 
     def hover_state(self, p, yaw: float):
@@ -277,8 +294,10 @@ def mission_penalty_path(mission: Mission) -> Path:
     if pc.shipped:
         return penalty_io.shipped_path("quadrotor", mission.vehicle.policy, mission.vehicle.preset)
     if pc.checkpoint is None:
-        raise PenaltyMismatchRefused(f"{mission.source}: penalty.checkpoint: trajectory.planner "
-                                     "dynamics_aware needs a learned penalty (a path or 'shipped')")
+        raise PenaltyMismatchRefused(
+            f"{mission.source}: penalty.checkpoint: trajectory.planner "
+            "dynamics_aware needs a learned penalty (a path or 'shipped')"
+        )
     return Path(pc.checkpoint)
 
 
@@ -292,8 +311,15 @@ def load_mission_penalty(mission: Mission, policy, vehicle):
     path = mission_penalty_path(mission)
     t = mission.trajectory
     try:
-        return penalty_io.load_penalty(path, system="quadrotor", policy=policy, vehicle=vehicle,
-                                       rho=mission.penalty.rho, N=t.window_steps, dt=t.dt_s)
+        return penalty_io.load_penalty(
+            path,
+            system="quadrotor",
+            policy=policy,
+            vehicle=vehicle,
+            rho=mission.penalty.rho,
+            N=t.window_steps,
+            dt=t.dt_s,
+        )
     except penalty_io.CheckpointError as exc:
         raise PenaltyFileError(f"{mission.source}: penalty.checkpoint: {exc}") from None
     except PenaltyMismatch as exc:
@@ -311,10 +337,17 @@ def _make_setup(mission: Mission) -> DynamicsAwareSetup:
     penalty = load_mission_penalty(mission, policy, q)
     # the mission's limits enter the objective (a smooth term) so that the shaped windows stay
     # flyable; the feasibility check of the whole plan still decides before flight
-    config = DynamicsAwareConfig(rho=float(mission.penalty.rho), dt=float(mission.trajectory.dt_s),
-                                 limits=mission_limits(mission))
-    return DynamicsAwareSetup(config=config, penalty=penalty, system=system, policy=policy,
-                              vehicle=q, checkpoint=mission_penalty_path(mission))
+    config = DynamicsAwareConfig(
+        rho=float(mission.penalty.rho), dt=float(mission.trajectory.dt_s), limits=mission_limits(mission)
+    )
+    return DynamicsAwareSetup(
+        config=config,
+        penalty=penalty,
+        system=system,
+        policy=policy,
+        vehicle=q,
+        checkpoint=mission_penalty_path(mission),
+    )
 
 
 def dynamics_aware_setup(mission: Mission) -> DynamicsAwareSetup:
@@ -323,13 +356,22 @@ def dynamics_aware_setup(mission: Mission) -> DynamicsAwareSetup:
     :func:`load_mission_penalty`."""
     path = mission_penalty_path(mission)
     try:
-        stamp = tuple(f.stat().st_mtime_ns for f in (path.with_name(path.name + ".json"),
-                                                     path.with_name(path.name + ".msgpack")))
+        stamp = tuple(
+            f.stat().st_mtime_ns for f in (path.with_name(path.name + ".json"), path.with_name(path.name + ".msgpack"))
+        )
     except OSError:
-        return _make_setup(mission)     # missing: load_mission_penalty says which file
-    key = (str(path.resolve()), stamp, mission.vehicle, float(mission.penalty.rho),
-           int(mission.trajectory.window_steps), float(mission.trajectory.dt_s), mission.limits,
-           mission.geofence, float(mission.frame.takeoff_height_m))
+        return _make_setup(mission)  # missing: load_mission_penalty says which file
+    key = (
+        str(path.resolve()),
+        stamp,
+        mission.vehicle,
+        float(mission.penalty.rho),
+        int(mission.trajectory.window_steps),
+        float(mission.trajectory.dt_s),
+        mission.limits,
+        mission.geofence,
+        float(mission.frame.takeoff_height_m),
+    )
     with _SETUPS_LOCK:
         if key not in _SETUPS:
             _SETUPS[key] = _make_setup(mission)
@@ -340,8 +382,7 @@ def _domain_refusal(mission: Mission, k: int, report) -> str:
     return f"mission[{k}]: {report.message()}"
 
 
-def plan_dynamics_aware_windows(mission: Mission, windows: list,
-                                setup: DynamicsAwareSetup | None = None) -> Plan:
+def plan_dynamics_aware_windows(mission: Mission, windows: list, setup: DynamicsAwareSetup | None = None) -> Plan:
     """Every window of the mission solved offline (``planner.replan.Replanner``, in order): the
     Plan of segments ``mission[k]`` on the windows' clock, each with its PlanDiagnostics
     (iterations, solve time, converged, penalty in domain).
@@ -361,8 +402,9 @@ def plan_dynamics_aware_windows(mission: Mission, windows: list,
     x = setup.hover_state(np.asarray(first.p)[0], float(np.asarray(first.yaw)[0]))
     refusals = []
     try:
-        with rp.Replanner(windows, setup.config, penalty=setup.penalty, system=setup.system,
-                          policy=setup.policy, end="anchored") as planner:
+        with rp.Replanner(
+            windows, setup.config, penalty=setup.penalty, system=setup.system, policy=setup.policy, end="anchored"
+        ) as planner:
             for k in range(planner.n_windows):
                 planner.submit(k, x)
                 sol = planner.result(k)
@@ -370,15 +412,15 @@ def plan_dynamics_aware_windows(mission: Mission, windows: list,
                 if not report.in_domain:
                     refusals.append(_domain_refusal(mission, k, report))
                 if k + 1 < planner.n_windows:
-                    x = rp.predict_state(setup.system, setup.policy, x,
-                                         jnp.asarray(sol.ref, jnp.float32))
+                    x = rp.predict_state(setup.system, setup.policy, x, jnp.asarray(sol.ref, jnp.float32))
             plan = planner.plan()
     except (DynamicsAwareError, rp.WindowPlanError) as exc:
         raise PlanError(f"{mission.source}: dynamics-aware planning: {exc}") from None
     if refusals:
-        raise PenaltyOutOfDomain(f"{mission.source}: plan refused, the learned penalty "
-                                 f"({setup.checkpoint.name}) is not trusted there: "
-                                 + "; ".join(refusals))
+        raise PenaltyOutOfDomain(
+            f"{mission.source}: plan refused, the learned penalty "
+            f"({setup.checkpoint.name}) is not trusted there: " + "; ".join(refusals)
+        )
     return plan
 
 
@@ -393,17 +435,22 @@ def plan_diagnostics_lines(plan: Plan) -> list[str]:
         o = d.objective
         dom = "-" if d.penalty_in_domain is None else ("yes" if d.penalty_in_domain else "NO")
         pen = "" if o.penalty is None else f", penalty {o.penalty:.4g}"
-        out.append(f"{s.name}: {d.method}, {d.iterations} iterations, solve {d.solve_time_s:.3f} s, "
-                   f"converged {d.converged}, penalty in domain {dom}, waypoint error "
-                   f"{o.waypoint_error:.3g}{pen}, jerk integral {o.jerk_integral:.3g}"
-                   + (f"; {d.note}" if d.note else ""))
+        out.append(
+            f"{s.name}: {d.method}, {d.iterations} iterations, solve {d.solve_time_s:.3f} s, "
+            f"converged {d.converged}, penalty in domain {dom}, waypoint error "
+            f"{o.waypoint_error:.3g}{pen}, jerk integral {o.jerk_integral:.3g}" + (f"; {d.note}" if d.note else "")
+        )
     return out
 
 
-def plan_mission(mission: Mission, *, start=None, start_yaw: float = 0.0,
-                 dt: float | None = None,
-                 window_planner: Callable[[Mission, list], Plan] | None = None,
-                 ) -> tuple[Plan, FeasibilityReport]:
+def plan_mission(
+    mission: Mission,
+    *,
+    start=None,
+    start_yaw: float = 0.0,
+    dt: float | None = None,
+    window_planner: Callable[[Mission, list], Plan] | None = None,
+) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan (mission coordinates, plan time 0 = start of take-off) and its
     feasibility report against :func:`mission_limits`.
 
@@ -433,12 +480,17 @@ def plan_mission(mission: Mission, *, start=None, start_yaw: float = 0.0,
     elif method == "dynamics_aware":
         mission_plan = plan_dynamics_aware_windows(mission, windows)
     else:
-        raise PlanError(f"{mission.source}: trajectory.planner {method!r} is not available in "
-                        "this build")
+        raise PlanError(f"{mission.source}: trajectory.planner {method!r} is not available in this build")
     limits = mission_limits(mission)
-    kw = dict(max_speed_xy=limits.max_speed_xy, max_speed_up=limits.max_speed_up,
-              max_speed_down=limits.max_speed_down, max_accel=limits.max_accel,
-              max_yaw_rate=limits.max_yaw_rate, margin=TAKEOFF_MARGIN, min_duration=MIN_TAKEOFF_S)
+    kw = dict(
+        max_speed_xy=limits.max_speed_xy,
+        max_speed_up=limits.max_speed_up,
+        max_speed_down=limits.max_speed_down,
+        max_accel=limits.max_accel,
+        max_yaw_rate=limits.max_yaw_rate,
+        margin=TAKEOFF_MARGIN,
+        min_duration=MIN_TAKEOFF_S,
+    )
     first = windows[0]
     last = windows[-1]
     p_first, yaw_first = np.asarray(first.p)[0], float(np.asarray(first.yaw)[0])
@@ -447,9 +499,15 @@ def plan_mission(mission: Mission, *, start=None, start_yaw: float = 0.0,
     takeoff_s = rest_to_rest_duration(start_p, p_first, start_yaw, yaw_first, **kw)
     land_s = rest_to_rest_duration(p_last, land_p, yaw_last, yaw_last, **kw)
     plan = with_takeoff_and_landing(
-        mission_plan, start_p=start_p, start_yaw=start_yaw, takeoff_duration=takeoff_s,
-        land_p=land_p, land_duration=land_s, hover_before=mission.timing.hover_before_s,
-        hover_after=mission.timing.hover_after_s)
+        mission_plan,
+        start_p=start_p,
+        start_yaw=start_yaw,
+        takeoff_duration=takeoff_s,
+        land_p=land_p,
+        land_duration=land_s,
+        hover_before=mission.timing.hover_before_s,
+        hover_after=mission.timing.hover_after_s,
+    )
     report = check(plan, limits, dt=mission.trajectory.dt_s if dt is None else dt)
     return plan, report
 
@@ -461,8 +519,9 @@ def require_feasible(mission: Mission, report: FeasibilityReport) -> None:
         raise InfeasiblePlan(report, mission.source)
 
 
-def plan_for_vehicle(mission: Mission, px4_params: dict, start=None,
-                     start_yaw: float = 0.0) -> tuple[Plan, FeasibilityReport]:
+def plan_for_vehicle(
+    mission: Mission, px4_params: dict, start=None, start_yaw: float = 0.0
+) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan, refused (``MissionFailure``, exit 4) unless feasible for the
     mission's limits AND for the limits PX4 itself enforces (its parameters as read from the
     vehicle; none given: the mission's only). Never clamped. A :class:`PenaltyRefused` keeps its
@@ -479,6 +538,7 @@ def plan_for_vehicle(mission: Mission, px4_params: dict, start=None,
     if px4_params:
         rep = check(plan, VehicleLimits.from_px4_params(px4_params), dt=mission.trajectory.dt_s)
         if not rep.ok:
-            raise MissionFailure(ExitCode.INFEASIBLE,
-                                 f"plan exceeds the vehicle's own limits (PX4 parameters): {rep.first_violation()}")
+            raise MissionFailure(
+                ExitCode.INFEASIBLE, f"plan exceeds the vehicle's own limits (PX4 parameters): {rep.first_violation()}"
+            )
     return plan, report

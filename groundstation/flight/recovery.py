@@ -65,8 +65,7 @@ class SafeState:
     (``attach``); before that there is nothing to stop or re-aim.
     """
 
-    def __init__(self, cmd: Commands, state: VehicleState, journal: Journal, *, hold_s: float,
-                 land_timeout_s: float):
+    def __init__(self, cmd: Commands, state: VehicleState, journal: Journal, *, hold_s: float, land_timeout_s: float):
         self.cmd = cmd
         self.state = state
         self.journal = journal
@@ -120,7 +119,7 @@ class SafeState:
         if self.safety is not None:
             self.safety.watch_fence = False
             self.safety.expected_modes = None
-            self.safety.expect_armed = False      # landing ends in a disarm
+            self.safety.expect_armed = False  # landing ends in a disarm
         accepted = False
         for _ in range(3):
             try:
@@ -205,8 +204,9 @@ class SafeState:
         self.journal.transition(Phase.PILOT, reason + "; streaming stopped, OFFBOARD will not be requested again")
 
     # ------------------------------------------------------------------------------------------
-    async def recover(self, kind: str, reason: str, *, tasks: FlightTasks, sigint_count: int,
-                      abort_action: str) -> None:
+    async def recover(
+        self, kind: str, reason: str, *, tasks: FlightTasks, sigint_count: int, abort_action: str
+    ) -> None:
         """Hold then land (safety trip, first Ctrl-C), land at once (second Ctrl-C), or hand over
         (pilot). The pilot may take over at any point of a recovery, and then it is theirs.
         ``abort_action`` is the mission's ``safety.abort_action`` ("land", or "hold" only)."""
@@ -219,16 +219,16 @@ class SafeState:
             self.journal.fault(reason)
         hold_only = kind != "sigint" and abort_action != "land"
         stage = "land" if (kind == "sigint" and sigint_count >= 2) else "hold"
-        task = tasks.spawn(self.hold(reason) if stage == "hold" else
-                           self.land_and_wait(Phase.ABORT_LAND, reason), f"recover-{stage}")
+        task = tasks.spawn(
+            self.hold(reason) if stage == "hold" else self.land_and_wait(Phase.ABORT_LAND, reason), f"recover-{stage}"
+        )
         while True:
             got = await tasks.until_interrupt(task)
             if got is None:
-                task.result()                 # MissionFailure propagates
+                task.result()  # MissionFailure propagates
                 if stage == "hold" and hold_only:
                     self.in_control = False
-                    self.journal.transition(Phase.DONE,
-                                            "holding in AUTO.LOITER (abort_action: hold); land it manually")
+                    self.journal.transition(Phase.DONE, "holding in AUTO.LOITER (abort_action: hold); land it manually")
                     return
                 if stage == "hold":
                     stage = "land"
@@ -246,6 +246,7 @@ class SafeState:
                 self.journal.transition(Phase.ABORT_LAND, f"{r}: landing at once")
                 task = tasks.spawn(self.land_and_wait(Phase.ABORT_LAND, r), "recover-land")
             elif k == "sigint":
-                self.journal.console.line("               already landing "
-                                          "(a forced disarm is `groundstation kill URL`)")
+                self.journal.console.line(
+                    "               already landing (a forced disarm is `groundstation kill URL`)"
+                )
             # other trips while recovering: the recovery in progress is the answer

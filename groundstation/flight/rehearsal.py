@@ -43,10 +43,19 @@ class SimLinkProcess:
     """One sim_link vehicle process (context manager). ``gcs_sock`` is the bound UDP socket the
     ground station adopts; ``url`` its address; ``rc_mode(MODE)`` a pilot's RC mode switch."""
 
-    def __init__(self, workdir: str | os.PathLike | None = None, *, sysid: int = 1,
-                 vehicle_config: str | None = None, extra_args=(), stats_file: str | None = None,
-                 ready_timeout_s: float = 120.0, remote_port: int | None = None,
-                 preset: str | None = None, policy: str | None = None):
+    def __init__(
+        self,
+        workdir: str | os.PathLike | None = None,
+        *,
+        sysid: int = 1,
+        vehicle_config: str | None = None,
+        extra_args=(),
+        stats_file: str | None = None,
+        ready_timeout_s: float = 120.0,
+        remote_port: int | None = None,
+        preset: str | None = None,
+        policy: str | None = None,
+    ):
         self._tmp = None
         if workdir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="sim_link_")
@@ -59,8 +68,8 @@ class SimLinkProcess:
         self.stats_file = Path(stats_file) if stats_file else self.workdir / "vehicle_stats.json"
         self.stderr_path = self.workdir / "sim_link.stderr"
         self.ready_timeout_s = ready_timeout_s
-        self.remote_port = remote_port      # send to this port instead of a socket of our own
-        self.preset = preset                # the vehicle model and onboard policy the mission names
+        self.remote_port = remote_port  # send to this port instead of a socket of our own
+        self.preset = preset  # the vehicle model and onboard policy the mission names
         self.policy = policy
         self.proc: subprocess.Popen | None = None
         self.port: int | None = None
@@ -89,9 +98,23 @@ class SimLinkProcess:
             gcs_port = self.gcs_sock.getsockname()[1]
         else:
             gcs_port = self.remote_port
-        cmd = [sys.executable, "-m", "sim_link", "--port", "0", "--bind", "127.0.0.1",
-               "--remote", f"127.0.0.1:{gcs_port}", "--sysid", str(self.sysid),
-               "--stats-file", str(self.stats_file), "--control-port", "0"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "sim_link",
+            "--port",
+            "0",
+            "--bind",
+            "127.0.0.1",
+            "--remote",
+            f"127.0.0.1:{gcs_port}",
+            "--sysid",
+            str(self.sysid),
+            "--stats-file",
+            str(self.stats_file),
+            "--control-port",
+            "0",
+        ]
         if self.vehicle_config:
             cmd += ["--config", str(self.vehicle_config)]
         if self.preset:
@@ -103,8 +126,9 @@ class SimLinkProcess:
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         try:
-            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
-                                         start_new_session=True, env=env)
+            self.proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True, start_new_session=True, env=env
+            )
         except OSError as exc:
             self._cleanup_sock()
             raise SimLinkError(f"cannot start sim_link: {exc}") from exc
@@ -131,11 +155,16 @@ class SimLinkProcess:
         if not box:
             rc = self.proc.poll()
             self.stop()
-            err = self.stderr_path.read_text(errors="replace").strip().splitlines()[-3:] \
-                if self.stderr_path.exists() else []
-            raise SimLinkError(f"sim_link did not become ready within {self.ready_timeout_s:g} s"
-                               + (f" (exit {rc})" if rc is not None else "")
-                               + (": " + " | ".join(err) if err else ""))
+            err = (
+                self.stderr_path.read_text(errors="replace").strip().splitlines()[-3:]
+                if self.stderr_path.exists()
+                else []
+            )
+            raise SimLinkError(
+                f"sim_link did not become ready within {self.ready_timeout_s:g} s"
+                + (f" (exit {rc})" if rc is not None else "")
+                + (": " + " | ".join(err) if err else "")
+            )
         return box[0]
 
     def _drain(self) -> None:
@@ -215,8 +244,9 @@ def vehicle_summary(stats: dict) -> dict:
     }
 
 
-def rehearse(mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_file=None,
-             quiet=False, fly, on_started=None) -> tuple[int, dict]:
+def rehearse(
+    mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_file=None, quiet=False, fly, on_started=None
+) -> tuple[int, dict]:
     """Start sim_link, fly ``mission`` against it with ``fly`` (``groundstation.cli._fly``), stop it.
 
     ``sim_link_dialect: auto`` resolves to ``on`` here: the vehicle is sim_link, started by us.
@@ -227,9 +257,14 @@ def rehearse(mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_
 
     # The rehearsal vehicle flies the mission's own vehicle model and onboard policy, so that the
     # log, the analysis and any training samples drawn from it are labelled truthfully.
-    sim = SimLinkProcess(vehicle_config=vehicle_config, extra_args=sim_args, stats_file=stats_file,
-                         sysid=mission.link.target_sysid, preset=mission.vehicle.preset,
-                         policy=mission.vehicle.policy)
+    sim = SimLinkProcess(
+        vehicle_config=vehicle_config,
+        extra_args=sim_args,
+        stats_file=stats_file,
+        sysid=mission.link.target_sysid,
+        preset=mission.vehicle.preset,
+        policy=mission.vehicle.policy,
+    )
     try:
         sim.start()
     except SimLinkError as exc:
@@ -240,8 +275,13 @@ def rehearse(mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_
         if not quiet:
             print(f"sim_link vehicle pid {sim.proc.pid} on 127.0.0.1:{sim.port}; ground station on {sim.url}")
         dialect = "on" if mission.link.sim_link_dialect == "auto" else mission.link.sim_link_dialect
-        options = FlightOptions(url=sim.url, identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
-                                target_sysid=mission.link.target_sysid, private_dialect=dialect, sock=sim.gcs_sock)
+        options = FlightOptions(
+            url=sim.url,
+            identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
+            target_sysid=mission.link.target_sysid,
+            private_dialect=dialect,
+            sock=sim.gcs_sock,
+        )
 
         async def started(runner):
             runner.sim = sim
@@ -258,7 +298,7 @@ def rehearse(mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_
             dest = Path(summary["log_folder"]) / "vehicle_stats.json"
             shutil.copyfile(sim.stats_file, dest)
             summary["vehicle_stats_file"] = str(dest)
-        except Exception as exc:      # the flight result stands; say what is missing
+        except Exception as exc:  # the flight result stands; say what is missing
             summary["vehicle_stats"] = {"error": str(exc)}
         summary["vehicle_exit_code"] = rc
     sim.cleanup()

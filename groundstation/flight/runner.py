@@ -65,16 +65,26 @@ from groundstation.vehicle.link import GCSIdentity, Link, LinkError
 from groundstation.vehicle.preflight import INFO_MESSAGES, readiness_reasons, vehicle_understands_private_dialect
 
 # PX4 parameters read (never written) for the feasibility check.
-PX4_LIMIT_PARAMS = ("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_TILTMAX_AIR",
-                    "MC_YAWRATE_MAX", "MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MPC_THR_MIN",
-                    "MPC_THR_MAX", "MPC_THR_HOVER")
+PX4_LIMIT_PARAMS = (
+    "MPC_XY_VEL_MAX",
+    "MPC_Z_VEL_MAX_UP",
+    "MPC_Z_VEL_MAX_DN",
+    "MPC_TILTMAX_AIR",
+    "MC_YAWRATE_MAX",
+    "MC_ROLLRATE_MAX",
+    "MC_PITCHRATE_MAX",
+    "MPC_THR_MIN",
+    "MPC_THR_MAX",
+    "MPC_THR_HOVER",
+)
 
-HOME_POSITION = 242            # the message id re-requested while CHECK waits for a home
+HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
 
 
 # --------------------------------------------------------------------------------------------
 # Options and what CHECK found
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class FlightOptions:
@@ -83,17 +93,17 @@ class FlightOptions:
     url: str
     identity: GCSIdentity = GCSIdentity()
     target_sysid: int | None = None
-    target_compid: int | None = None      # None: the mission's link.target_compid
+    target_compid: int | None = None  # None: the mission's link.target_compid
     connect_timeout_s: float = 20.0
-    ready_timeout_s: float = 30.0         # PX4: health checks pass ~4-5 s after boot
+    ready_timeout_s: float = 30.0  # PX4: health checks pass ~4-5 s after boot
     arm_deadline_s: float = 15.0
     offboard_deadline_s: float = 3.0
     land_timeout_s: float = 40.0
-    hold_s: float = 2.0                   # abort: hold this long before landing
-    private_dialect: str = "auto"         # auto | on | off
-    confirm: Callable[[str], bool] | None = None   # typed confirmation before arming (fly)
-    status_period_s: float = 0.5          # terminal status line at ~2 Hz
-    sock: object = None                   # an already bound UDP socket to adopt (rehearse)
+    hold_s: float = 2.0  # abort: hold this long before landing
+    private_dialect: str = "auto"  # auto | on | off
+    confirm: Callable[[str], bool] | None = None  # typed confirmation before arming (fly)
+    status_period_s: float = 0.5  # terminal status line at ~2 Hz
+    sock: object = None  # an already bound UDP socket to adopt (rehearse)
 
 
 @dataclass(frozen=True)
@@ -117,13 +127,13 @@ class _NoRecorder:
 # The runner
 # --------------------------------------------------------------------------------------------
 
+
 class MissionRunner:
     """Flies one mission over one link. ``plan_fn(mission, px4_params, start, start_yaw) -> (plan,
     report)`` must be pure and offline (it runs in a worker thread, the event loop stays free);
     default ``groundstation.flight.planning.plan_for_vehicle``."""
 
-    def __init__(self, mission, options: FlightOptions, *, plan_fn=None, recorder=None,
-                 console: Console | None = None):
+    def __init__(self, mission, options: FlightOptions, *, plan_fn=None, recorder=None, console: Console | None = None):
         if plan_fn is None:
             # Imported here: the planner's modules stay out of ``import groundstation.cli``.
             from groundstation.flight.planning import plan_for_vehicle as plan_fn
@@ -136,17 +146,17 @@ class MissionRunner:
         self.result: MissionResult = self.journal.result
         self.link: Link | None = None
         self.cmd: Commands | None = None
-        self.safe: SafeState | None = None          # from the link's opening on
+        self.safe: SafeState | None = None  # from the link's opening on
         self.streamer: Streamer | None = None
         self.safety: SafetyMonitor | None = None
         self.loop_health = LoopHealth()
         self.plan = None
         self.report = None
-        self.frame = None                           # groundstation.flight.planning.MissionFrame
-        self.replanner = None                       # groundstation.flight.live_plan.FlightReplanner
-        self.t_plan0: float | None = None           # monotonic time of plan time t_start
-        self._private = False                       # the vehicle reads the private setpoint dialect
-        self._segname: str | None = None            # the plan segment being flown
+        self.frame = None  # groundstation.flight.planning.MissionFrame
+        self.replanner = None  # groundstation.flight.live_plan.FlightReplanner
+        self.t_plan0: float | None = None  # monotonic time of plan time t_start
+        self._private = False  # the vehicle reads the private setpoint dialect
+        self._segname: str | None = None  # the plan segment being flown
         self._interrupt: asyncio.Queue = asyncio.Queue()
         self._sigint_count = 0
         self._track_sq = 0.0
@@ -179,14 +189,26 @@ class MissionRunner:
         try:
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
-                compid = self.opt.target_compid if self.opt.target_compid is not None else \
-                    self.mission.link.target_compid
-                async with Link(self.opt.url, self.opt.identity, target_system=self.opt.target_sysid,
-                                target_component=compid, sock=self.opt.sock, task_group=tg) as link:
+                compid = (
+                    self.opt.target_compid if self.opt.target_compid is not None else self.mission.link.target_compid
+                )
+                async with Link(
+                    self.opt.url,
+                    self.opt.identity,
+                    target_system=self.opt.target_sysid,
+                    target_component=compid,
+                    sock=self.opt.sock,
+                    task_group=tg,
+                ) as link:
                     self.link = link
                     self.cmd = Commands(link, on_event=self.journal.event)
-                    self.safe = SafeState(self.cmd, link.state, self.journal, hold_s=self.opt.hold_s,
-                                          land_timeout_s=self.opt.land_timeout_s)
+                    self.safe = SafeState(
+                        self.cmd,
+                        link.state,
+                        self.journal,
+                        hold_s=self.opt.hold_s,
+                        land_timeout_s=self.opt.land_timeout_s,
+                    )
                     # Every message the link counts (stats.rx_by_type) is recorded, one for one.
                     link.on_receive.append(self.rec.record_mavlink_in)
                     link.subscribe(self._on_message)
@@ -206,7 +228,7 @@ class MissionRunner:
                             if self.replanner is not None:
                                 self.replanner.close()
                             self._cancel_children()
-        except BaseException as exc:        # unwrapped below, the rest re-raised
+        except BaseException as exc:  # unwrapped below, the rest re-raised
             failure = _find_exception(exc, MissionFailure)
             link_error = _find_exception(exc, LinkError)
             if failure is not None:
@@ -225,18 +247,28 @@ class MissionRunner:
         if self.streamer is not None:
             res.streamer = self._streamer_summary()
         if self._track_n:
-            res.tracking = {"rms_m": math.sqrt(self._track_sq / self._track_n), "max_m": self._track_max,
-                            "samples": self._track_n}
+            res.tracking = {
+                "rms_m": math.sqrt(self._track_sq / self._track_n),
+                "max_m": self._track_max,
+                "samples": self._track_n,
+            }
         res.phase = self.phase
         return res
 
     def _streamer_summary(self) -> dict:
         s = self.streamer.stats
-        return {"sent": s.sent, "sent_by_type": dict(sorted(s.sent_by_type.items())),
-                "send_failed": s.send_failed, "skipped": s.skipped, "stalls": s.stalls,
-                "max_late_ms": round(s.max_late_s * 1e3, 3), "rate_hz": round(s.rate(), 2),
-                "stop_reason": s.stop_reason, "gc_max_pause_ms": round(self.gc_pauses.max_s * 1e3, 2),
-                "gc_collections": self.gc_pauses.count}
+        return {
+            "sent": s.sent,
+            "sent_by_type": dict(sorted(s.sent_by_type.items())),
+            "send_failed": s.send_failed,
+            "skipped": s.skipped,
+            "stalls": s.stalls,
+            "max_late_ms": round(s.max_late_s * 1e3, 3),
+            "rate_hz": round(s.rate(), 2),
+            "stop_reason": s.stop_reason,
+            "gc_max_pause_ms": round(self.gc_pauses.max_s * 1e3, 2),
+            "gc_collections": self.gc_pauses.count,
+        }
 
     # ------------------------------------------------------------------------------------------
     # Tasks: all children of the flight's TaskGroup
@@ -286,7 +318,7 @@ class MissionRunner:
         while True:
             got = await self._until_interrupt(fly)
             if got is None:
-                fly.result()          # re-raises MissionFailure
+                fly.result()  # re-raises MissionFailure
                 return
             kind, reason = got
             if kind == "sigint" and not self.safe.in_control:
@@ -294,10 +326,15 @@ class MissionRunner:
                 await self.safe.stop_streaming("operator Ctrl-C before flight")
                 raise MissionFailure(ExitCode.SIGINT, f"{reason}: stopped before take-off")
             if kind == "safety" and not self.safe.in_control:
-                continue              # the monitor only trips in flight; ignore strays
+                continue  # the monitor only trips in flight; ignore strays
             await self._cancel_and_wait(fly)
-            await self.safe.recover(kind, reason, tasks=self._tasks(), sigint_count=self._sigint_count,
-                                    abort_action=self.mission.safety.abort_action)
+            await self.safe.recover(
+                kind,
+                reason,
+                tasks=self._tasks(),
+                sigint_count=self._sigint_count,
+                abort_action=self.mission.safety.abort_action,
+            )
             return
 
     # ------------------------------------------------------------------------------------------
@@ -319,22 +356,31 @@ class MissionRunner:
     async def _phase_connect(self) -> None:
         """CONNECT: the vehicle's first heartbeat within ``connect_timeout_s``."""
         link = self.link
-        self.journal.transition(Phase.CONNECT,
-                                f"{link.url} as {self.opt.identity.sysid}/{self.opt.identity.compid}")
+        self.journal.transition(Phase.CONNECT, f"{link.url} as {self.opt.identity.sysid}/{self.opt.identity.compid}")
         if not await link.wait_heartbeat(self.opt.connect_timeout_s):
-            raise MissionFailure(ExitCode.VEHICLE_CHECK,
-                                 f"no heartbeat from the vehicle within {self.opt.connect_timeout_s:g} s on {link.url}")
+            raise MissionFailure(
+                ExitCode.VEHICLE_CHECK,
+                f"no heartbeat from the vehicle within {self.opt.connect_timeout_s:g} s on {link.url}",
+            )
         hb = link.state.heartbeat
-        self.journal.event("connected", {"sysid": link.target_system, "compid": link.target_component,
-                                         "mode": hb.mode_label, "system_status": hb.system_status})
+        self.journal.event(
+            "connected",
+            {
+                "sysid": link.target_system,
+                "compid": link.target_component,
+                "mode": hb.mode_label,
+                "system_status": hb.system_status,
+            },
+        )
 
     async def _phase_check(self) -> CheckedVehicle:
         """CHECK, read-only: ready for a take-off within ``ready_timeout_s``, then the failsafe
         parameters, PX4's limits and the dialect."""
         link, m = self.link, self.mission
         st = link.state
-        self.journal.transition(Phase.CHECK, f"vehicle {link.target_system}/{link.target_component}, "
-                                             f"mode {st.heartbeat.mode_label}")
+        self.journal.transition(
+            Phase.CHECK, f"vehicle {link.target_system}/{link.target_component}, mode {st.heartbeat.mode_label}"
+        )
         t_end = time.monotonic() + self.opt.ready_timeout_s
         # Information requests (read-only): AUTOPILOT_VERSION (dialect) and HOME_POSITION.
         for msg_id in INFO_MESSAGES:
@@ -369,8 +415,7 @@ class MissionRunner:
         from groundstation.flight.planning import mission_frame
 
         m, link = self.mission, self.link
-        self.journal.transition(Phase.PLAN,
-                                f"planning ({m.trajectory.planner}) against the mission's and PX4's limits")
+        self.journal.transition(Phase.PLAN, f"planning ({m.trajectory.planner}) against the mission's and PX4's limits")
         odo = link.state.odometry
         self.frame = mission_frame(m, odo.p, odo.yaw)
         start = self.frame.position_to_mission(odo.p)
@@ -379,16 +424,18 @@ class MissionRunner:
         self._record_plan()
         if m.trajectory.planner == "dynamics_aware":
             # Windows re-solved in flight from the measured odometry (compiled now, before arming).
-            self.replanner = await asyncio.to_thread(self._make_replanner, checked.px4_limits,
-                                                     asyncio.get_running_loop())
+            self.replanner = await asyncio.to_thread(
+                self._make_replanner, checked.px4_limits, asyncio.get_running_loop()
+            )
         start_local = self.frame.reference_to_local(self.plan.setpoint(self.plan.t_start))
         self.journal.event("frame", {"origin": list(self.frame.origin), "heading": self.frame.heading})
         # Planning took a while: the vehicle must still be as checked.
         again = self._check_reasons(time.monotonic())
         if again:
             raise MissionFailure(ExitCode.VEHICLE_CHECK, "vehicle no longer ready: " + "; ".join(again))
-        self.console.line(f"               plan: {self.plan.duration:.1f} s, segments "
-                          f"{', '.join(s.name for s in self.plan.segments)}")
+        self.console.line(
+            f"               plan: {self.plan.duration:.1f} s, segments {', '.join(s.name for s in self.plan.segments)}"
+        )
         return start_local
 
     async def _phase_confirm(self) -> None:
@@ -396,8 +443,9 @@ class MissionRunner:
         if self.opt.confirm is None:
             return
         self.journal.transition(Phase.CONFIRM, "waiting for the operator's confirmation")
-        ok = await _in_daemon_thread(self.opt.confirm, f"ARM and fly '{self.mission.name}' "
-                                                       f"({self.plan.duration:.0f} s) on {self.link.url}?")
+        ok = await _in_daemon_thread(
+            self.opt.confirm, f"ARM and fly '{self.mission.name}' ({self.plan.duration:.0f} s) on {self.link.url}?"
+        )
         self.journal.operator(f"confirmation {'given' if ok else 'refused'}")
         if not ok:
             raise MissionFailure(ExitCode.VEHICLE_CHECK, "the operator did not confirm")
@@ -407,8 +455,11 @@ class MissionRunner:
         self.journal.transition(Phase.PIN, ", ".join(f"{n}={v}" for n, v in self.mission.failsafe.px4_params()))
         for name, value in self.mission.failsafe.px4_params():
             cur = checked.failsafe_now[name]
-            same = (cur.value == value) if isinstance(value, int) else \
-                float(np.float32(cur.value)) == float(np.float32(value))
+            same = (
+                (cur.value == value)
+                if isinstance(value, int)
+                else float(np.float32(cur.value)) == float(np.float32(value))
+            )
             if same:
                 continue
             try:
@@ -435,9 +486,8 @@ class MissionRunner:
         # reads this deliberate pause as a dead loop and stops the stream for good.
         await asyncio.sleep(2 * self.loop_health.period)
         self.journal.event("gc_before_flight", {"seconds": round(gc_s, 4)})
-        self.gc_pauses.reset()          # count the pauses of the flight only
-        self.journal.transition(Phase.PRESTREAM,
-                                f"{m.timing.prestream_s:g} s of setpoints at {m.stream.rate_hz:g} Hz")
+        self.gc_pauses.reset()  # count the pauses of the flight only
+        self.journal.transition(Phase.PRESTREAM, f"{m.timing.prestream_s:g} s of setpoints at {m.stream.rate_hz:g} Hz")
         self._start_streamer(start_local)
         await asyncio.sleep(m.timing.prestream_s)
         if not self.streamer.running:
@@ -463,19 +513,20 @@ class MissionRunner:
         """OFFBOARD: the real (second) ACK, then the heartbeat showing it; the plan clock starts at
         the acceptance and the streamer switches from the first setpoint to the plan."""
         self.journal.transition(Phase.OFFBOARD, "requesting OFFBOARD")
-        self.safety.expected_modes = None    # the switch itself changes the mode
+        self.safety.expected_modes = None  # the switch itself changes the mode
         out = await self.cmd.set_mode(wire.PX4Mode.OFFBOARD, deadline_s=self.opt.offboard_deadline_s)
         if not out.accepted:
             await self.safe.disarm_on_ground("OFFBOARD refused")
-            raise MissionFailure(ExitCode.VEHICLE_CHECK,
-                                 f"OFFBOARD refused: {out.result.name if out.result is not None else 'no ACK'}"
-                                 f" (ACKs {list(out.acks)})")
+            raise MissionFailure(
+                ExitCode.VEHICLE_CHECK,
+                f"OFFBOARD refused: {out.result.name if out.result is not None else 'no ACK'} (ACKs {list(out.acks)})",
+            )
         self.t_plan0 = time.monotonic()
         self.streamer.set_program(self._plan_program())
         if not await self.safe.wait_mode({wire.PX4Mode.OFFBOARD.custom_mode}, 3.0):
             raise MissionFailure(ExitCode.ABORTED, "OFFBOARD accepted but the heartbeat never showed it")
         self.safety.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})
-        self.safety.expect_armed = self.link.state.armed     # the heartbeat showing OFFBOARD shows it armed
+        self.safety.expect_armed = self.link.state.armed  # the heartbeat showing OFFBOARD shows it armed
         self.safety.watch_fence = True
 
     async def _phase_fly_plan(self) -> None:
@@ -492,7 +543,7 @@ class MissionRunner:
                 self.journal.transition(want, name)
             self._segname = name
             if self.replanner is not None:
-                self.replanner.tick()           # never blocks: the solve runs in a worker
+                self.replanner.tick()  # never blocks: the solve runs in a worker
             await asyncio.sleep(0.05)
         if self.replanner is not None:
             self.replanner.close()
@@ -507,8 +558,7 @@ class MissionRunner:
     # ------------------------------------------------------------------------------------------
     def _check_reasons(self, now: float) -> list[str]:
         m = self.mission
-        return readiness_reasons(self.link.state, now, m.safety.heartbeat_timeout_s,
-                                 m.safety.odometry_max_age_s)
+        return readiness_reasons(self.link.state, now, m.safety.heartbeat_timeout_s, m.safety.odometry_max_age_s)
 
     async def _decide_dialect(self) -> None:
         pref = self.opt.private_dialect
@@ -527,24 +577,33 @@ class MissionRunner:
         t_start = self.plan.t_start
 
         def on_stop(reason: str) -> None:
-            self.rec.record_event("info" if not reason.startswith("unhealthy") else "fault",
-                                  f"streamer stopped: {reason}", source="streamer",
-                                  level="info" if not reason.startswith("unhealthy") else "error")
+            self.rec.record_event(
+                "info" if not reason.startswith("unhealthy") else "fault",
+                f"streamer stopped: {reason}",
+                source="streamer",
+                level="info" if not reason.startswith("unhealthy") else "error",
+            )
             if reason.startswith("unhealthy"):
                 loop.call_soon_threadsafe(self.interrupt, "safety", f"streamer stopped: {reason}")
 
         loop = asyncio.get_running_loop()
         self.safety = SafetyMonitor(
-            self.link.state, SafetyLimits(self.mission.safety.heartbeat_timeout_s,
-                                          self.mission.safety.odometry_max_age_s),
-            fence=self.mission.geofence, to_mission=self._to_mission, on_trip=self._on_trip)
+            self.link.state,
+            SafetyLimits(self.mission.safety.heartbeat_timeout_s, self.mission.safety.odometry_max_age_s),
+            fence=self.mission.geofence,
+            to_mission=self._to_mission,
+            on_trip=self._on_trip,
+        )
         self.safety.setpoint_probe = self._setpoint_probe
         self._spawn(self.safety.run(), "safety")
         self.streamer = Streamer(
-            self.link, StreamerConfig(self.mission.stream.rate_hz, send_private=self._private),
+            self.link,
+            StreamerConfig(self.mission.stream.rate_hz, send_private=self._private),
             lambda now: (t_start, hold),
             health=[self.loop_health.check, self.safety.alive],
-            on_sent=self._on_setpoint_sent, on_stop=on_stop)
+            on_sent=self._on_setpoint_sent,
+            on_stop=on_stop,
+        )
         self.safe.attach(self.streamer, self.safety)
         self.streamer.start()
 
@@ -560,14 +619,28 @@ class MissionRunner:
     def _record_plan(self) -> None:
         plan = self.plan
         times, refs = plan.sample(0.05)
-        self.rec.record_plan(time.monotonic(), times, refs, kind="plan", name="plan",
-                             method=plan.diagnostics.method, diagnostics=plan.diagnostics)
+        self.rec.record_plan(
+            time.monotonic(),
+            times,
+            refs,
+            kind="plan",
+            name="plan",
+            method=plan.diagnostics.method,
+            diagnostics=plan.diagnostics,
+        )
         for seg in plan.segments:
             if seg.waypoints is not None:
                 t_seg = times[(times >= seg.t0) & (times <= seg.t1)]
-                self.rec.record_plan(time.monotonic(), t_seg, plan.evaluate(t_seg), kind="window",
-                                     name=seg.name, method=seg.method, waypoints=seg.waypoints,
-                                     diagnostics=seg.diagnostics)
+                self.rec.record_plan(
+                    time.monotonic(),
+                    t_seg,
+                    plan.evaluate(t_seg),
+                    kind="window",
+                    name=seg.name,
+                    method=seg.method,
+                    waypoints=seg.waypoints,
+                    diagnostics=seg.diagnostics,
+                )
 
     def _setpoint_probe(self):
         last = self.streamer.last_setpoint if self.streamer is not None else None
@@ -588,6 +661,7 @@ class MissionRunner:
             plan = live.plan if live is not None else fixed
             t_plan = plan.t_start + (now - t0)
             return t_plan, frame.reference_to_local(plan.setpoint(t_plan))
+
         return program
 
     def _make_replanner(self, px4_limits: dict, loop):
@@ -604,12 +678,26 @@ class MissionRunner:
         def notify(text: str) -> None:
             loop.call_soon_threadsafe(self.console.line, "               " + text)
 
-        rp = FlightReplanner(self.mission, dynamics_aware_setup(self.mission), LivePlan(self.plan),
-                             frame=self.frame, limits=limits, t_plan_fn=self._t_plan,
-                             odometry_fn=lambda: self.link.state.odometry, recorder=self.rec,
-                             notify=notify)
-        self.journal.event("replanner_ready", {"windows": rp.n_windows, "warmup_s": rp.warmup(),
-                                               "lead_s": rp.config.lead_s, "guard_s": rp.config.guard_s})
+        rp = FlightReplanner(
+            self.mission,
+            dynamics_aware_setup(self.mission),
+            LivePlan(self.plan),
+            frame=self.frame,
+            limits=limits,
+            t_plan_fn=self._t_plan,
+            odometry_fn=lambda: self.link.state.odometry,
+            recorder=self.rec,
+            notify=notify,
+        )
+        self.journal.event(
+            "replanner_ready",
+            {
+                "windows": rp.n_windows,
+                "warmup_s": rp.warmup(),
+                "lead_s": rp.config.lead_s,
+                "guard_s": rp.config.guard_s,
+            },
+        )
         return rp
 
     def _to_mission(self, p_local):
@@ -656,21 +744,29 @@ class MissionRunner:
         rtt = self.link.timesync.rtt_s
         t_txt = "     -" if tp is None else f"{tp:6.2f}"
         e_txt = "    -" if not math.isfinite(err) else f"{err:5.2f}"
-        return (f"  {self.phase.value:<10} t={t_txt}s mode={mode:<11} err={e_txt}m "
-                f"sp={s.stats.rate():5.1f}Hz skip={s.stats.skipped} link={self.link.stats.link_quality() * 100:5.1f}% "
-                f"hb={st.heartbeat_age(now):.1f}s rtt={'-' if rtt is None else f'{rtt * 1e3:.1f}ms'}")
+        return (
+            f"  {self.phase.value:<10} t={t_txt}s mode={mode:<11} err={e_txt}m "
+            f"sp={s.stats.rate():5.1f}Hz skip={s.stats.skipped} link={self.link.stats.link_quality() * 100:5.1f}% "
+            f"hb={st.heartbeat_age(now):.1f}s rtt={'-' if rtt is None else f'{rtt * 1e3:.1f}ms'}"
+        )
 
     def _link_summary(self) -> dict:
         ls = self.link.stats
         ts = self.link.timesync
-        return {"rx_messages": ls.rx_messages, "tx_messages": ls.tx_messages, "tx_dropped": ls.tx_dropped,
-                "rx_by_type": dict(sorted(ls.rx_by_type.items())),
-                "tx_by_type": dict(sorted(ls.tx_by_type.items())),
-                "rx_other_source": ls.rx_other_source, "rx_other_autopilot": ls.rx_other_autopilot,
-                "target_component": self.link.target_component,
-                "seq_lost": ls.seq_lost, "link_quality": ls.link_quality(),
-                "timesync_rtt_ms": None if ts.rtt_s is None else ts.rtt_s * 1e3,
-                "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns * 1e-6}
+        return {
+            "rx_messages": ls.rx_messages,
+            "tx_messages": ls.tx_messages,
+            "tx_dropped": ls.tx_dropped,
+            "rx_by_type": dict(sorted(ls.rx_by_type.items())),
+            "tx_by_type": dict(sorted(ls.tx_by_type.items())),
+            "rx_other_source": ls.rx_other_source,
+            "rx_other_autopilot": ls.rx_other_autopilot,
+            "target_component": self.link.target_component,
+            "seq_lost": ls.seq_lost,
+            "link_quality": ls.link_quality(),
+            "timesync_rtt_ms": None if ts.rtt_s is None else ts.rtt_s * 1e3,
+            "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns * 1e-6,
+        }
 
 
 async def _in_daemon_thread(fn, *args):
@@ -682,7 +778,7 @@ async def _in_daemon_thread(fn, *args):
     def run():
         try:
             res = fn(*args)
-        except BaseException as exc:       # handed to the awaiting task
+        except BaseException as exc:  # handed to the awaiting task
             loop.call_soon_threadsafe(lambda e=exc: fut.done() or fut.set_exception(e))
         else:
             loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(res))

@@ -25,7 +25,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Trip:
-    kind: str        # heartbeat_lost | odometry_stale | estimator_reset | fence_vehicle | fence_setpoint | mode_taken
+    kind: str  # heartbeat_lost | odometry_stale | estimator_reset | fence_vehicle | fence_setpoint | mode_taken
     reason: str
     t: float
 
@@ -54,13 +54,15 @@ def check_odometry(odo_t_recv: float | None, now: float, max_age_s: float) -> Tr
 
 def check_estimator_reset(reset_counter: int | None, reset_at_check: int, now: float) -> Trip | None:
     if reset_counter is not None and reset_counter != reset_at_check:
-        return Trip("estimator_reset",
-                    f"estimator reset (ODOMETRY reset_counter {reset_at_check} -> {reset_counter})", now)
+        return Trip(
+            "estimator_reset", f"estimator reset (ODOMETRY reset_counter {reset_at_check} -> {reset_counter})", now
+        )
     return None
 
 
-def check_fence(fence, p_mission: np.ndarray, altitude: float, now: float, *, what: str,
-                check_min: bool) -> Trip | None:
+def check_fence(
+    fence, p_mission: np.ndarray, altitude: float, now: float, *, what: str, check_min: bool
+) -> Trip | None:
     """``fence`` is the mission's ``GeofenceConfig``; ``p_mission`` the horizontal position in the
     mission frame, ``altitude`` above the origin's ground point."""
     x, y = float(p_mission[0]), float(p_mission[1])
@@ -90,9 +92,16 @@ class SafetyMonitor:
     for this monitor (a dead watchdog must stop the stream).
     """
 
-    def __init__(self, state, limits: SafetyLimits, *, fence=None,
-                 to_mission: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None,
-                 on_trip: Callable[[Trip], None], rate_hz: float = 20.0):
+    def __init__(
+        self,
+        state,
+        limits: SafetyLimits,
+        *,
+        fence=None,
+        to_mission: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None,
+        on_trip: Callable[[Trip], None],
+        rate_hz: float = 20.0,
+    ):
         self.state = state
         self.limits = limits
         self.fence = fence
@@ -101,12 +110,12 @@ class SafetyMonitor:
         self.period = 1.0 / rate_hz
         self.last_beat = time.monotonic()
         self.reset_at_check: int | None = None
-        self.expected_modes: frozenset[int] | None = None   # None: mode not watched
+        self.expected_modes: frozenset[int] | None = None  # None: mode not watched
         self.watch_link = False
         self.watch_fence = False
-        self.expect_armed = False        # in flight: a disarm we did not ask for is a takeover
+        self.expect_armed = False  # in flight: a disarm we did not ask for is a takeover
         self.setpoint_probe: Callable[[], tuple[np.ndarray, bool] | None] | None = None
-        self.tripped: Trip | None = None        # the first trip
+        self.tripped: Trip | None = None  # the first trip
         self._reported: set[str] = set()
 
     def alive(self, now: float) -> str | None:
@@ -125,10 +134,9 @@ class SafetyMonitor:
         if self.expect_armed and s.heartbeat is not None and not s.heartbeat.armed:
             return Trip("mode_taken", "vehicle disarmed by someone else (or by its own failsafe)", now)
         if self.watch_link:
-            trip = (check_heartbeat(None if s.heartbeat is None else s.heartbeat.t_recv, now,
-                                    lim.heartbeat_timeout_s)
-                    or check_odometry(None if s.odometry is None else s.odometry.t_recv, now,
-                                      lim.odometry_max_age_s))
+            trip = check_heartbeat(
+                None if s.heartbeat is None else s.heartbeat.t_recv, now, lim.heartbeat_timeout_s
+            ) or check_odometry(None if s.odometry is None else s.odometry.t_recv, now, lim.odometry_max_age_s)
             if trip:
                 return trip
             if self.reset_at_check is not None and s.odometry is not None:
@@ -146,8 +154,7 @@ class SafetyMonitor:
                 if probe is not None:
                     p_local, in_mission_window = probe
                     p_m, alt = self.to_mission(p_local)
-                    trip = check_fence(self.fence, p_m, alt, now, what="setpoint",
-                                       check_min=in_mission_window)
+                    trip = check_fence(self.fence, p_m, alt, now, what="setpoint", check_min=in_mission_window)
                     if trip:
                         return trip
         return None

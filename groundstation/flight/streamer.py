@@ -46,7 +46,7 @@ PREPARED_MAX_AGE_S = 0.001
 @dataclass(frozen=True)
 class StreamerConfig:
     rate_hz: float = 100.0
-    send_private: bool = False       # GS_SETPOINT_JERK + GS_SETPOINT_SEQ (sim_link dialect)
+    send_private: bool = False  # GS_SETPOINT_JERK + GS_SETPOINT_SEQ (sim_link dialect)
 
     def __post_init__(self):
         if not (1.0 <= self.rate_hz <= 1000.0):
@@ -56,13 +56,13 @@ class StreamerConfig:
 @dataclass
 class StreamerStats:
     sent: int = 0
-    skipped: int = 0                 # deadlines passed without a send (stalls)
-    stalls: int = 0                  # occasions on which at least one deadline was skipped
-    max_late_s: float = 0.0          # worst lateness of a send behind its deadline
+    skipped: int = 0  # deadlines passed without a send (stalls)
+    stalls: int = 0  # occasions on which at least one deadline was skipped
+    max_late_s: float = 0.0  # worst lateness of a send behind its deadline
     #: messages the socket accepted, per MAVLink type (SET_POSITION_TARGET_LOCAL_NED, and with the
     #: private dialect GS_SETPOINT_JERK and GS_SETPOINT_SEQ)
     sent_by_type: dict[str, int] = field(default_factory=dict)
-    send_failed: int = 0             # messages the socket refused (buffer full, link closed)
+    send_failed: int = 0  # messages the socket refused (buffer full, link closed)
     t_first: float | None = None
     t_last: float | None = None
     stop_reason: str | None = None
@@ -113,19 +113,46 @@ class GcPauses:
             self._t = None
 
 
-def encode_setpoint(codec, dialect, target: tuple[int, int], time_boot_ms: int, seq: int,
-                    t_plan: float, r14: np.ndarray, send_private: bool) -> tuple[list, dict]:
+def encode_setpoint(
+    codec,
+    dialect,
+    target: tuple[int, int],
+    time_boot_ms: int,
+    seq: int,
+    t_plan: float,
+    r14: np.ndarray,
+    send_private: bool,
+) -> tuple[list, dict]:
     """The messages of one tick (message 84, type_mask 0, LOCAL_NED, and optionally the private
     pair) and the NED fields put on the wire."""
     f = wire.setpoint_enu_to_ned(r14)
     ts, tc = target
-    msgs = [codec.set_position_target_local_ned_encode(
-        time_boot_ms, ts, tc, wire.MAV_FRAME_LOCAL_NED, 0,
-        f["x"], f["y"], f["z"], f["vx"], f["vy"], f["vz"], f["afx"], f["afy"], f["afz"],
-        f["yaw"], f["yaw_rate"])]
+    msgs = [
+        codec.set_position_target_local_ned_encode(
+            time_boot_ms,
+            ts,
+            tc,
+            wire.MAV_FRAME_LOCAL_NED,
+            0,
+            f["x"],
+            f["y"],
+            f["z"],
+            f["vx"],
+            f["vy"],
+            f["vz"],
+            f["afx"],
+            f["afy"],
+            f["afz"],
+            f["yaw"],
+            f["yaw_rate"],
+        )
+    ]
     if send_private:
-        msgs.append(codec.gs_setpoint_jerk_encode(time_boot_ms, seq & 0xFFFFFFFF, float(t_plan),
-                                                  f["jx"], f["jy"], f["jz"], ts, tc))
+        msgs.append(
+            codec.gs_setpoint_jerk_encode(
+                time_boot_ms, seq & 0xFFFFFFFF, float(t_plan), f["jx"], f["jy"], f["jz"], ts, tc
+            )
+        )
         msgs.append(codec.gs_setpoint_seq_encode(time_boot_ms, seq & 0xFFFFFFFF, float(t_plan), ts, tc))
     return msgs, f
 
@@ -138,10 +165,17 @@ class Streamer:
     the deadline check (tests inject a blocking sleep there).
     """
 
-    def __init__(self, link, config: StreamerConfig, program: Program, *,
-                 health: Sequence[HealthCheck] = (), on_sent: OnSent | None = None,
-                 on_stop: Callable[[str], None] | None = None,
-                 stall_hook: Callable[[int], None] | None = None):
+    def __init__(
+        self,
+        link,
+        config: StreamerConfig,
+        program: Program,
+        *,
+        health: Sequence[HealthCheck] = (),
+        on_sent: OnSent | None = None,
+        on_stop: Callable[[str], None] | None = None,
+        stall_hook: Callable[[int], None] | None = None,
+    ):
         self.link = link
         self.config = config
         self._program = program
@@ -196,7 +230,7 @@ class Streamer:
         reason = "stopped"
         try:
             reason = self._loop_body()
-        except BaseException as exc:          # a bug: stop streaming, say why
+        except BaseException as exc:  # a bug: stop streaming, say why
             reason = f"streamer error: {exc!r}"
         finally:
             if self.stats.stop_reason is None:
@@ -210,7 +244,7 @@ class Streamer:
             if self._loop is not None and self._done is not None:
                 try:
                     self._loop.call_soon_threadsafe(_set_once, self._done, final)
-                except RuntimeError:            # loop already closed
+                except RuntimeError:  # loop already closed
                     pass
 
     def _evaluate(self, t: float, seq: int, time_boot_ms: int):
@@ -222,8 +256,9 @@ class Streamer:
             return f"unhealthy: setpoint producer failed: {exc!r}"
         if r.shape != (14,) or not np.all(np.isfinite(r)) or not math.isfinite(t_plan):
             return "unhealthy: setpoint producer returned a non-finite setpoint"
-        msgs, ned = encode_setpoint(self.link.codec, None, self.link.target, time_boot_ms, seq,
-                                    t_plan, r, self.config.send_private)
+        msgs, ned = encode_setpoint(
+            self.link.codec, None, self.link.target, time_boot_ms, seq, t_plan, r, self.config.send_private
+        )
         return t_plan, r, msgs, ned
 
     def _loop_body(self) -> str:
@@ -259,7 +294,7 @@ class Streamer:
                 k = due
             if stop.is_set():
                 break
-            late = now - (t0 + k * period)       # negative when this send took the next slot
+            late = now - (t0 + k * period)  # negative when this send took the next slot
             if late > st.max_late_s:
                 st.max_late_s = late
             for check in self.health:

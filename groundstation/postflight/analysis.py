@@ -147,10 +147,28 @@ class Analysis:
     samples: tuple = field(repr=False, compare=False, default=())
 
     def to_dict(self) -> dict:
-        d = {k: getattr(self, k) for k in ("folder", "mission", "policy", "vehicle", "rho", "D",
-                                           "exit_status", "exit_reason", "notes", "time_alignment",
-                                           "thrust_model", "overall", "flight", "setpoint_timing",
-                                           "saturation", "penalty", "rollout")}
+        d = {
+            k: getattr(self, k)
+            for k in (
+                "folder",
+                "mission",
+                "policy",
+                "vehicle",
+                "rho",
+                "D",
+                "exit_status",
+                "exit_reason",
+                "notes",
+                "time_alignment",
+                "thrust_model",
+                "overall",
+                "flight",
+                "setpoint_timing",
+                "saturation",
+                "penalty",
+                "rollout",
+            )
+        }
         d["D"] = list(self.D)
         d["notes"] = list(self.notes)
         d["phases"] = [{"phase": p, "t0": a, "t1": b} for p, a, b in self.phases]
@@ -161,6 +179,7 @@ class Analysis:
 # --------------------------------------------------------------------------------------------
 # The inputs of a window: the log's arrays on one clock, the mission's cost and the vehicle's model
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True, eq=False)
 class SentReference:
@@ -262,6 +281,7 @@ class WindowArrays:
 # Small pure helpers
 # --------------------------------------------------------------------------------------------
 
+
 def interp_reference(t_plan_sp: np.ndarray, r_sp: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Setpoints (t_plan increasing, r (n, 14)) at plan times t: linear per channel, yaw unwrapped."""
     out = np.empty((len(t), 14))
@@ -279,8 +299,12 @@ def hermite(t_k: np.ndarray, y: np.ndarray, dy: np.ndarray, t: np.ndarray) -> np
     h = (t_k[i + 1] - t_k[i])[:, None]
     s = ((t - t_k[i])[:, None]) / h
     s2, s3 = s * s, s * s * s
-    return ((2 * s3 - 3 * s2 + 1) * y[i] + (s3 - 2 * s2 + s) * h * dy[i]
-            + (-2 * s3 + 3 * s2) * y[i + 1] + (s3 - s2) * h * dy[i + 1])
+    return (
+        (2 * s3 - 3 * s2 + 1) * y[i]
+        + (s3 - 2 * s2 + s) * h * dy[i]
+        + (-2 * s3 + 3 * s2) * y[i + 1]
+        + (s3 - s2) * h * dy[i + 1]
+    )
 
 
 def odometry_interpolant(t_od: np.ndarray, p: np.ndarray, v: np.ndarray, yaw: np.ndarray):
@@ -296,6 +320,7 @@ def odometry_interpolant(t_od: np.ndarray, p: np.ndarray, v: np.ndarray, yaw: np
         else:
             pos = np.stack([np.interp(t, t_od, p[:, k]) for k in range(3)], axis=1)
         return pos, np.interp(t, t_od, yaw_u)
+
     return at
 
 
@@ -322,8 +347,12 @@ def percentiles_ms(x: np.ndarray) -> dict:
     x = x[np.isfinite(x)]
     if not len(x):
         return {"p50_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
-    return {"p50_ms": float(np.percentile(x, 50) * 1e3), "p99_ms": float(np.percentile(x, 99) * 1e3),
-            "max_ms": float(np.max(x) * 1e3), "n": int(len(x))}
+    return {
+        "p50_ms": float(np.percentile(x, 50) * 1e3),
+        "p99_ms": float(np.percentile(x, 99) * 1e3),
+        "max_ms": float(np.max(x) * 1e3),
+        "n": int(len(x)),
+    }
 
 
 def setpoint_timing(t: np.ndarray, lateness: np.ndarray, rate_hz: float) -> dict:
@@ -333,8 +362,13 @@ def setpoint_timing(t: np.ndarray, lateness: np.ndarray, rate_hz: float) -> dict
     nominal = 1.0 / rate_hz
     out = {"count": int(len(t)), "rate_hz_nominal": rate_hz}
     if len(t) < 2:
-        return out | {"period_deviation": percentiles_ms(np.array([])), "gaps": 0, "longest_gap_ms": None,
-                      "skipped": 0, "lateness": percentiles_ms(np.array([]))}
+        return out | {
+            "period_deviation": percentiles_ms(np.array([])),
+            "gaps": 0,
+            "longest_gap_ms": None,
+            "skipped": 0,
+            "lateness": percentiles_ms(np.array([])),
+        }
     period = np.diff(t)
     dev = np.abs(period - nominal)
     gaps = period > 1.5 * nominal
@@ -352,8 +386,17 @@ def setpoint_timing(t: np.ndarray, lateness: np.ndarray, rate_hz: float) -> dict
     }
 
 
-def best_lag(t: np.ndarray, p_ref: np.ndarray, t_od: np.ndarray, p_od: np.ndarray, v_od: np.ndarray,
-             yaw_od: np.ndarray, lag_min: float, lag_max: float, step: float = 0.01) -> float | None:
+def best_lag(
+    t: np.ndarray,
+    p_ref: np.ndarray,
+    t_od: np.ndarray,
+    p_od: np.ndarray,
+    v_od: np.ndarray,
+    yaw_od: np.ndarray,
+    lag_min: float,
+    lag_max: float,
+    step: float = 0.01,
+) -> float | None:
     """The shift tau in [lag_min, lag_max] minimising sum |p(t + tau) - p_ref(t)|^2 (odometry
     covering every shifted time), refined by a parabola through the best three; None if no shift
     is covered."""
@@ -369,8 +412,8 @@ def best_lag(t: np.ndarray, p_ref: np.ndarray, t_od: np.ndarray, p_od: np.ndarra
     if not np.isfinite(cost).any():
         return None
     i = int(np.argmin(cost))
-    if 0 < i < len(taus) - 1 and np.all(np.isfinite(cost[i - 1:i + 2])):
-        c0, c1, c2 = cost[i - 1:i + 2]
+    if 0 < i < len(taus) - 1 and np.all(np.isfinite(cost[i - 1 : i + 2])):
+        c0, c1, c2 = cost[i - 1 : i + 2]
         den = c0 - 2 * c1 + c2
         if den > 0:
             return float(taus[i] + 0.5 * step * (c0 - c2) / den)
@@ -380,6 +423,7 @@ def best_lag(t: np.ndarray, p_ref: np.ndarray, t_od: np.ndarray, p_od: np.ndarra
 # --------------------------------------------------------------------------------------------
 # Mission-derived objects
 # --------------------------------------------------------------------------------------------
+
 
 def mission_cost_weights(mission, checkpoint_meta=None):
     """D of the mission: the checkpoint's when there is one, else planner.cost's default."""
@@ -431,7 +475,7 @@ def phases_from(log: flight_log.FlightLog, t_end: float) -> tuple[tuple[str, flo
             continue
         if out and out[-1][0] == name:
             continue  # mission[k] -> mission[k+1] stays one phase
-        t1 = next((tt for nn, tt in marks[i + 1:] if nn != name), t_end)
+        t1 = next((tt for nn, tt in marks[i + 1 :] if nn != name), t_end)
         out.append((name, float(t), float(t1)))
     return tuple(out)
 
@@ -439,6 +483,7 @@ def phases_from(log: flight_log.FlightLog, t_end: float) -> tuple[tuple[str, flo
 # --------------------------------------------------------------------------------------------
 # The analysis
 # --------------------------------------------------------------------------------------------
+
 
 def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOptions()) -> Analysis:
     """Compute every figure of the module docstring from a loaded flight log."""
@@ -453,16 +498,23 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
     try:
         clock = timealign.estimate(log.round_trips, log.one_way)
         t0 = float(log.metadata.get("t0_monotonic", "nan"))
-        ta = {"aligned": True, "method": "TIMESYNC (min-RTT filter)", **clock.to_dict(),
-              "offset_is": "vehicle time minus flight time (ground monotonic time minus t0_monotonic)",
-              "offset_vs_monotonic_s": clock.theta0 - t0, "summary": timealign.describe(clock)}
+        ta = {
+            "aligned": True,
+            "method": "TIMESYNC (min-RTT filter)",
+            **clock.to_dict(),
+            "offset_is": "vehicle time minus flight time (ground monotonic time minus t0_monotonic)",
+            "offset_vs_monotonic_s": clock.theta0 - t0,
+            "summary": timealign.describe(clock),
+        }
     except timealign.AlignmentError as exc:
         clock = None
-        ta = {"aligned": False, "method": "receive time (NOT aligned: includes the link latency)",
-              "reason": str(exc)}
-        notes.insert(0, f"CLOCKS NOT ALIGNED: {exc}. Odometry and ATTITUDE_TARGET are placed at "
-                        f"their ground-station receive times, so every error below includes the "
-                        f"link latency.")
+        ta = {"aligned": False, "method": "receive time (NOT aligned: includes the link latency)", "reason": str(exc)}
+        notes.insert(
+            0,
+            f"CLOCKS NOT ALIGNED: {exc}. Odometry and ATTITUDE_TARGET are placed at "
+            f"their ground-station receive times, so every error below includes the "
+            f"link latency.",
+        )
     t_od = od.t_rx.copy()
     if clock is not None:
         has = np.isfinite(od.t_vehicle)
@@ -489,8 +541,7 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
     system, policy, qp = system_and_policy(m, log.params)
     g0 = float(qp.gravity)
     hover = log.params.get("MPC_THR_HOVER")
-    tm = {"mapping": "c = g * thrust / MPC_THR_HOVER (linear thrust curve, PX4's hover thrust)",
-          "gravity_m_s2": g0}
+    tm = {"mapping": "c = g * thrust / MPC_THR_HOVER (linear thrust curve, PX4's hover thrust)", "gravity_m_s2": g0}
     if hover is None:
         from planner.params import PX4CascadeParams
 
@@ -515,10 +566,18 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             notes.append(f"learned penalty not evaluated: {pen_info['reason']}")
     weights = mission_cost_weights(m, pen.meta if pen is not None else None)
     D = np.asarray(weights.D, float)
-    thrust = ThrustModel(g0=g0, hover=hover, tau_thrust=float(qp.tau_thrust), thr_min=thr_min, thr_max=thr_max,
-                         tilt_max=tilt_max)
-    inputs = WindowInputs(cost=WindowCost(N=N, dt=dt, rho=rho, D=D), reference=sent, odometry=odo, commands=cmd,
-                          thrust=thrust, prediction=Prediction(penalty=pen, frame=log.frame), options=options)
+    thrust = ThrustModel(
+        g0=g0, hover=hover, tau_thrust=float(qp.tau_thrust), thr_min=thr_min, thr_max=thr_max, tilt_max=tilt_max
+    )
+    inputs = WindowInputs(
+        cost=WindowCost(N=N, dt=dt, rho=rho, D=D),
+        reference=sent,
+        odometry=odo,
+        commands=cmd,
+        thrust=thrust,
+        prediction=Prediction(penalty=pen, frame=log.frame),
+        options=options,
+    )
 
     # ---- phases -----------------------------------------------------------------------------
     t_end = float(max(sp.t[-1] if len(sp.t) else 0.0, t_od[-1] if len(t_od) else 0.0))
@@ -559,14 +618,21 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         U = sum(r.U for r in usable) if has_u else None
         e = np.concatenate(all_e)
         y = np.concatenate(all_y)
-        overall.update({
-            "E": E, "E_position": sum(r.E_position for r in usable), "E_yaw": sum(r.E_yaw for r in usable),
-            "U": U, "g": rho * E + (U if U is not None else 0.0), "g_is_rho_E_only": not has_u,
-            "rms_position_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
-            "max_position_m": float(np.max(np.linalg.norm(e, axis=1))),
-            "rms_yaw_rad": float(np.sqrt(np.mean(y ** 2))), "max_yaw_rad": float(np.max(np.abs(y))),
-            "lag_s": _overall_lag(usable, sent, odo, dt, options),
-        })
+        overall.update(
+            {
+                "E": E,
+                "E_position": sum(r.E_position for r in usable),
+                "E_yaw": sum(r.E_yaw for r in usable),
+                "U": U,
+                "g": rho * E + (U if U is not None else 0.0),
+                "g_is_rho_E_only": not has_u,
+                "rms_position_m": float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
+                "max_position_m": float(np.max(np.linalg.norm(e, axis=1))),
+                "rms_yaw_rad": float(np.sqrt(np.mean(y**2))),
+                "max_yaw_rad": float(np.max(np.abs(y))),
+                "lag_s": _overall_lag(usable, sent, odo, dt, options),
+            }
+        )
         if all(r.g_hat is not None for r in usable):
             overall["g_hat"] = sum(r.g_hat for r in usable)
         if all(r.rollout_g is not None for r in usable):
@@ -574,16 +640,22 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             overall["rollout_U"] = sum(r.rollout_U for r in usable)
             overall["rollout_g"] = sum(r.rollout_g for r in usable)
         if not has_u:
-            notes.append("the vehicle sent no ATTITUDE_TARGET in (some) windows: U is not known there; "
-                         "g is rho * E only")
+            notes.append(
+                "the vehicle sent no ATTITUDE_TARGET in (some) windows: U is not known there; g is rho * E only"
+            )
 
     # ---- whole flight (odometry-time errors against the reference as sent) -------------------
     flight, series = _flight_series(sp, odo, log.frame, t_fly0, t_fly1)
     series.update(phases=phases, windows=[(r.name, r.t_ground0, r.t_ground0 + r.N * dt) for r in results])
 
     # ---- saturation over the flight ---------------------------------------------------------
-    sat = {"MPC_THR_MIN": thr_min, "MPC_THR_MAX": thr_max, "MPC_TILTMAX_AIR_deg": math.degrees(tilt_max),
-           "thrust_margin": options.thrust_margin, "tilt_margin_deg": options.tilt_margin_deg}
+    sat = {
+        "MPC_THR_MIN": thr_min,
+        "MPC_THR_MAX": thr_max,
+        "MPC_TILTMAX_AIR_deg": math.degrees(tilt_max),
+        "thrust_margin": options.thrust_margin,
+        "tilt_margin_deg": options.tilt_margin_deg,
+    }
     if t_fly0 is not None:
         sat.update(_saturation(cmd, odo, t_fly0, t_fly1, thrust, options))
         # The in-flight thrust level, as a check on the hover-thrust conversion.
@@ -592,26 +664,51 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             med = float(np.median(at.thrust[sel]))
             tm["in_flight_median_thrust"] = med
             if abs(med / hover - 1.0) > 0.1:
-                notes.append(f"in-flight median thrust {med:.3f} differs from MPC_THR_HOVER {hover:.3f} by "
-                             f"more than 10 %: the thrust conversion (and U) may be off")
+                notes.append(
+                    f"in-flight median thrust {med:.3f} differs from MPC_THR_HOVER {hover:.3f} by "
+                    f"more than 10 %: the thrust conversion (and U) may be off"
+                )
     else:
         sat["reason"] = "the vehicle never flew under the plan"
 
     timing = setpoint_timing(sp.t, sp.lateness, float(m.stream.rate_hz))
     if plan_offset is not None:
-        tsel = (sp.t >= (t_fly0 if t_fly0 is not None else -np.inf))
+        tsel = sp.t >= (t_fly0 if t_fly0 is not None else -np.inf)
         timing["in_flight"] = setpoint_timing(sp.t[tsel], sp.lateness[tsel], float(m.stream.rate_hz))
 
     summ = log.summary or {}
-    series.update(t_od=t_od, p_od_m=to_mission_frame(log.frame, p_od), yaw_od=yaw_od,
-                  t_sp=sp.t, p_sp_m=to_mission_frame(log.frame, sp.r[:, 0:3]) if len(sp.t) else np.zeros((0, 3)),
-                  yaw_sp=sp.r[:, 12] if len(sp.t) else np.zeros(0), frame_known=log.frame is not None)
-    return Analysis(folder=str(log.folder), mission=m.name, policy=m.vehicle.policy, vehicle=qp.name, rho=rho,
-                    D=tuple(float(x) for x in D), exit_status=summ.get("exit_status"),
-                    exit_reason=str(summ.get("reason", "")), notes=tuple(notes), time_alignment=ta,
-                    thrust_model=tm, windows=tuple(results), overall=overall, flight=flight,
-                    setpoint_timing=timing, saturation=sat, penalty=pen_info, rollout=rollout_info,
-                    phases=phases, series=series, samples=tuple(samples))
+    series.update(
+        t_od=t_od,
+        p_od_m=to_mission_frame(log.frame, p_od),
+        yaw_od=yaw_od,
+        t_sp=sp.t,
+        p_sp_m=to_mission_frame(log.frame, sp.r[:, 0:3]) if len(sp.t) else np.zeros((0, 3)),
+        yaw_sp=sp.r[:, 12] if len(sp.t) else np.zeros(0),
+        frame_known=log.frame is not None,
+    )
+    return Analysis(
+        folder=str(log.folder),
+        mission=m.name,
+        policy=m.vehicle.policy,
+        vehicle=qp.name,
+        rho=rho,
+        D=tuple(float(x) for x in D),
+        exit_status=summ.get("exit_status"),
+        exit_reason=str(summ.get("reason", "")),
+        notes=tuple(notes),
+        time_alignment=ta,
+        thrust_model=tm,
+        windows=tuple(results),
+        overall=overall,
+        flight=flight,
+        setpoint_timing=timing,
+        saturation=sat,
+        penalty=pen_info,
+        rollout=rollout_info,
+        phases=phases,
+        series=series,
+        samples=tuple(samples),
+    )
 
 
 def sent_reference(sp: flight_log.Setpoints) -> SentReference:
@@ -641,37 +738,49 @@ def _window(w: flight_log.Window, inp: WindowInputs) -> tuple[WindowResult, Wind
     od, cmd, th, options = inp.odometry, inp.commands, inp.thrust, inp.options
     t_od = od.t
     n_win = int(round((w.t1 - w.t0) / dt))
-    base = dict(name=w.name, t_plan0=w.t0, t_plan1=w.t1, N=N,
-                t_ground0=(w.t0 + plan_offset) if plan_offset is not None else math.nan)
+    base = dict(
+        name=w.name,
+        t_plan0=w.t0,
+        t_plan1=w.t1,
+        N=N,
+        t_ground0=(w.t0 + plan_offset) if plan_offset is not None else math.nan,
+    )
     if n_win != N:
         return WindowResult(usable=False, reason=f"window spans {n_win} steps, the mission's N is {N}", **base), None
     if plan_offset is None or not len(ts_plan):
         return WindowResult(usable=False, reason="the plan clock never ran", **base), None
     tp = w.t0 + dt * np.arange(N + 1)
     if tp[0] < ts_plan[0] - 0.5 * dt or tp[-1] > ts_plan[-1] + 0.5 * dt:
-        return WindowResult(usable=False, reason=f"setpoints cover plan time {ts_plan[0]:.2f}-{ts_plan[-1]:.2f} s "
-                            f"only (the flight left the plan)", **base), None
+        return WindowResult(
+            usable=False,
+            reason=f"setpoints cover plan time {ts_plan[0]:.2f}-{ts_plan[-1]:.2f} s only (the flight left the plan)",
+            **base,
+        ), None
     tg = tp + plan_offset
     if not len(t_od) or tg[0] < t_od[0] or tg[-1] > t_od[-1]:
         return WindowResult(usable=False, reason="odometry does not cover the window", **base), None
     inside = (t_od >= tg[0] - options.max_interp_gap_s) & (t_od <= tg[-1] + options.max_interp_gap_s)
     gaps = np.diff(t_od[inside])
     if len(gaps) and gaps.max() > options.max_interp_gap_s:
-        return WindowResult(usable=False, reason=f"odometry gap of {gaps.max() * 1e3:.0f} ms in the window",
-                            **base), None
+        return WindowResult(
+            usable=False, reason=f"odometry gap of {gaps.max() * 1e3:.0f} ms in the window", **base
+        ), None
     ref = interp_reference(ts_plan, r_run, tp)
     p, yaw = interp_odometry(t_od, od.p, od.v, od.yaw, tg)
     e = p - ref[:, 0:3]
     ey = wire.wrap_pi(yaw - ref[:, 12])
-    E_pos = float(np.sum(e ** 2))
-    E_yaw = float(np.sum(ey ** 2))
+    E_pos = float(np.sum(e**2))
+    E_yaw = float(np.sum(ey**2))
     E = E_pos + E_yaw
 
     # U from the ATTITUDE_TARGET samples nearest to the grid instants 0..N-1: ground times in
     # [t_0 - dt/2, t_N - dt/2) (a sample stamped in whole ms, mapped with a sub-ms clock error, still
     # lands on its own step).
-    sel = (cmd.t >= tg[0] - 0.5 * dt) & (cmd.t < tg[-1] - 0.5 * dt) & np.isfinite(cmd.thrust) if cmd.n \
+    sel = (
+        (cmd.t >= tg[0] - 0.5 * dt) & (cmd.t < tg[-1] - 0.5 * dt) & np.isfinite(cmd.thrust)
+        if cmd.n
         else np.zeros(0, bool)
+    )
     U = None
     n_u = int(sel.sum()) if cmd.n else 0
     if n_u:
@@ -683,8 +792,9 @@ def _window(w: flight_log.Window, inp: WindowInputs) -> tuple[WindowResult, Wind
     # Saturation inside the window.
     thr_s = tilt_s = None
     if n_u:
-        at_lim = ((cmd.thrust[sel] >= th.thr_max - options.thrust_margin)
-                  | (cmd.thrust[sel] <= th.thr_min + options.thrust_margin))
+        at_lim = (cmd.thrust[sel] >= th.thr_max - options.thrust_margin) | (
+            cmd.thrust[sel] <= th.thr_min + options.thrust_margin
+        )
         thr_s = float(at_lim.mean() * N * dt)
     osel = (t_od >= tg[0]) & (t_od <= tg[-1])
     if osel.any():
@@ -703,14 +813,28 @@ def _window(w: flight_log.Window, inp: WindowInputs) -> tuple[WindowResult, Wind
     g_hat = in_dom = None
     if inp.prediction.penalty is not None:
         g_hat, in_dom = _predict(inp.prediction.penalty, x0, ref, rho, inp.prediction.frame)
-    res = WindowResult(usable=True, E=E, E_position=E_pos, E_yaw=E_yaw, U=U, U_samples=n_u, g=g,
-                       g_is_rho_E_only=U is None,
-                       rms_position_m=float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
-                       max_position_m=float(np.max(np.linalg.norm(e, axis=1))),
-                       rms_yaw_rad=float(np.sqrt(np.mean(ey ** 2))), max_yaw_rad=float(np.max(np.abs(ey))),
-                       lag_s=lag, setpoint_gaps=n_gaps, setpoint_longest_gap_ms=longest,
-                       thrust_saturated_s=thr_s, tilt_saturated_s=tilt_s, g_hat=g_hat,
-                       g_hat_in_domain=in_dom, **base)
+    res = WindowResult(
+        usable=True,
+        E=E,
+        E_position=E_pos,
+        E_yaw=E_yaw,
+        U=U,
+        U_samples=n_u,
+        g=g,
+        g_is_rho_E_only=U is None,
+        rms_position_m=float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
+        max_position_m=float(np.max(np.linalg.norm(e, axis=1))),
+        rms_yaw_rad=float(np.sqrt(np.mean(ey**2))),
+        max_yaw_rad=float(np.max(np.abs(ey))),
+        lag_s=lag,
+        setpoint_gaps=n_gaps,
+        setpoint_longest_gap_ms=longest,
+        thrust_saturated_s=thr_s,
+        tilt_saturated_s=tilt_s,
+        g_hat=g_hat,
+        g_hat_in_domain=in_dom,
+        **base,
+    )
     return res, WindowArrays(x0=x0, ref=ref, p=p, e_pos=e, e_yaw=ey)
 
 
@@ -737,8 +861,9 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def lagged_thrust(t: float, t_at: np.ndarray, c_cmd: np.ndarray, tau: float, g0: float,
-                  history_s: float = 0.5) -> float | None:
+def lagged_thrust(
+    t: float, t_at: np.ndarray, c_cmd: np.ndarray, tau: float, g0: float, history_s: float = 0.5
+) -> float | None:
     """The actual collective thrust c at t (m/s^2, the lagged state of the model), from the commands
     reported before it: the first-order lag c' = (c_cmd - c) / tau of planner.quadrotor run over
     the last ``history_s`` of samples (zero-order hold between them), started at hover g. None
@@ -778,9 +903,13 @@ def quad_state(x0: dict):
 
     from planner.quadrotor import QuadState
 
-    return QuadState(p=jnp.asarray(x0["p"], jnp.float32), v=jnp.asarray(x0["v"], jnp.float32),
-                     R=jnp.asarray(x0["R"], jnp.float32), c=jnp.asarray(x0["c"], jnp.float32),
-                     w=jnp.asarray(x0["w"], jnp.float32))
+    return QuadState(
+        p=jnp.asarray(x0["p"], jnp.float32),
+        v=jnp.asarray(x0["v"], jnp.float32),
+        R=jnp.asarray(x0["R"], jnp.float32),
+        c=jnp.asarray(x0["c"], jnp.float32),
+        w=jnp.asarray(x0["w"], jnp.float32),
+    )
 
 
 def mission_state_and_ref(frame, x0: dict, ref: np.ndarray) -> tuple[dict, np.ndarray]:
@@ -792,7 +921,7 @@ def mission_state_and_ref(frame, x0: dict, ref: np.ndarray) -> tuple[dict, np.nd
     o = np.asarray(frame.origin)
     out = np.array(ref, dtype=float, copy=True)
     for k in range(4):
-        out[:, 3 * k:3 * k + 3] = ref[:, 3 * k:3 * k + 3] @ Rz
+        out[:, 3 * k : 3 * k + 3] = ref[:, 3 * k : 3 * k + 3] @ Rz
     out[:, 0:3] -= o @ Rz
     out[:, 12] = ref[:, 12] - frame.heading
     x = {"p": (x0["p"] - o) @ Rz, "v": x0["v"] @ Rz, "R": Rz.T @ x0["R"], "c": x0["c"], "w": x0["w"]}
@@ -809,7 +938,7 @@ def _predict(pen, x0, ref, rho, frame):
     try:
         dom = pen.domain_report(xs, r32)
         in_dom = bool(dom.in_domain)
-    except Exception:  # noqa: BLE001 - the domain check is informative only
+    except Exception:
         in_dom = None
     return g_hat, in_dom
 
@@ -830,19 +959,24 @@ def load_checkpoint(log, system, policy, qp, rho, N, dt):
         from groundstation.storage import penalty_io
 
         if path is None and ck.get("shipped"):
-            path = penalty_io.shipped_path(ck.get("system", "quadrotor"), ck.get("policy", policy_name(policy)),
-                                           ck.get("vehicle", qp.name))
+            path = penalty_io.shipped_path(
+                ck.get("system", "quadrotor"), ck.get("policy", policy_name(policy)), ck.get("vehicle", qp.name)
+            )
         if path is None:
             return None, {"available": False, "reason": "checkpoint.json names no checkpoint path (key 'path')"}
         if not path.is_absolute():
             cand = log.folder / path
             path = cand if penalty_io.checkpoint_paths(cand)[0].exists() else path
         pen = penalty_io.load_penalty(path, system="quadrotor", policy=policy, vehicle=qp, rho=rho, N=N, dt=dt)
-    except Exception as exc:  # noqa: BLE001 - CheckpointError, PenaltyMismatch, format errors
-        return None, {"available": False, "path": str(path) if path else None,
-                      "reason": f"{type(exc).__name__}: {exc}"}
-    return pen, {"available": True, "path": str(path), "mode": pen.meta.mode, "policy": pen.meta.policy,
-                 "vehicle": pen.meta.vehicle}
+    except Exception as exc:
+        return None, {"available": False, "path": str(path) if path else None, "reason": f"{type(exc).__name__}: {exc}"}
+    return pen, {
+        "available": True,
+        "path": str(path),
+        "mode": pen.meta.mode,
+        "policy": pen.meta.policy,
+        "vehicle": pen.meta.vehicle,
+    }
 
 
 def policy_name(policy) -> str:
@@ -860,14 +994,18 @@ def _rollouts(results, inputs, system, policy, weights, rho, info):
         ro = rollout_jit(system, policy, quad_state(x0), jnp.asarray(ref, jnp.float32), weights)
         E, U = float(ro.E), float(ro.U)
         out[i] = dataclasses.replace(out[i], rollout_E=E, rollout_U=U, rollout_g=rho * E + U)
-    info = dict(info, windows=len(inputs),
-                note="x_0 from the logged odometry at each window start; controller state (integrators) "
-                     "starts from zero as in planner.rollout")
+    info = dict(
+        info,
+        windows=len(inputs),
+        note="x_0 from the logged odometry at each window start; controller state (integrators) "
+        "starts from zero as in planner.rollout",
+    )
     return out, info
 
 
-def _overall_lag(usable: list[WindowResult], sent: SentReference, od: AlignedOdometry, dt: float,
-                 options: AnalysisOptions) -> float | None:
+def _overall_lag(
+    usable: list[WindowResult], sent: SentReference, od: AlignedOdometry, dt: float, options: AnalysisOptions
+) -> float | None:
     """``best_lag`` over the span of the usable windows, on the dt grid of plan time."""
     t0 = min(r.t_plan0 for r in usable)
     t1 = max(r.t_plan1 for r in usable)
@@ -876,8 +1014,9 @@ def _overall_lag(usable: list[WindowResult], sent: SentReference, od: AlignedOdo
     return best_lag(tp + sent.offset, ref[:, 0:3], od.t, od.p, od.v, od.yaw, options.lag_min_s, options.lag_max_s)
 
 
-def _saturation(cmd: AlignedCommands, od: AlignedOdometry, t0: float, t1: float, th: ThrustModel,
-                options: AnalysisOptions) -> dict:
+def _saturation(
+    cmd: AlignedCommands, od: AlignedOdometry, t0: float, t1: float, th: ThrustModel, options: AnalysisOptions
+) -> dict:
     """Time [s] at the thrust and tilt limits over [t0, t1], as the fraction of samples at them."""
     dur = t1 - t0
     out = {"flight_s": dur}
@@ -897,8 +1036,13 @@ def _saturation(cmd: AlignedCommands, od: AlignedOdometry, t0: float, t1: float,
     return out
 
 
-def _flight_series(sp: flight_log.Setpoints, od: AlignedOdometry, frame: flight_log.MissionFrameLog | None,
-                   t0: float | None, t1: float | None) -> tuple[dict, dict]:
+def _flight_series(
+    sp: flight_log.Setpoints,
+    od: AlignedOdometry,
+    frame: flight_log.MissionFrameLog | None,
+    t0: float | None,
+    t1: float | None,
+) -> tuple[dict, dict]:
     """Whole-flight error at the odometry samples against the reference as sent (linear in send
     time), and its summary over the flight under the plan (take-off to landing)."""
     series = {}
@@ -911,14 +1055,22 @@ def _flight_series(sp: flight_log.Setpoints, od: AlignedOdometry, frame: flight_
         yr = np.interp(tt, sp.t, np.unwrap(sp.r[:, 12]))
         e = p_od[inside] - pr
         ey = wire.wrap_pi(yaw_od[inside] - yr)
-        series.update(t_err=tt, e_norm=np.linalg.norm(e, axis=1), e_yaw=ey,
-                      e_mission=to_mission_frame(frame, p_od[inside]) - to_mission_frame(frame, pr))
+        series.update(
+            t_err=tt,
+            e_norm=np.linalg.norm(e, axis=1),
+            e_yaw=ey,
+            e_mission=to_mission_frame(frame, p_od[inside]) - to_mission_frame(frame, pr),
+        )
         if t0 is not None:
             f = (tt >= t0) & (tt <= t1)
             if f.any():
-                flight = {"t0": t0, "t1": t1, "samples": int(f.sum()),
-                          "rms_position_m": float(np.sqrt(np.mean(np.sum(e[f] ** 2, axis=1)))),
-                          "max_position_m": float(np.max(np.linalg.norm(e[f], axis=1))),
-                          "rms_yaw_rad": float(np.sqrt(np.mean(ey[f] ** 2))),
-                          "note": "odometry samples against the reference as sent (not the 100 Hz grid)"}
+                flight = {
+                    "t0": t0,
+                    "t1": t1,
+                    "samples": int(f.sum()),
+                    "rms_position_m": float(np.sqrt(np.mean(np.sum(e[f] ** 2, axis=1)))),
+                    "max_position_m": float(np.max(np.linalg.norm(e[f], axis=1))),
+                    "rms_yaw_rad": float(np.sqrt(np.mean(ey[f] ** 2))),
+                    "note": "odometry samples against the reference as sent (not the 100 Hz grid)",
+                }
     return flight, series

@@ -31,9 +31,16 @@ from groundstation.postflight import timealign
 from groundstation.recording import log_folder, mcap_file
 
 RECOVERED_NAME = "flight.recovered.mcap"
-_TOPICS = ("/setpoint", mcap_file.TOPIC_ODOMETRY, mcap_file.TOPIC_EVENTS, mcap_file.TOPIC_PLAN,
-           "/mavlink/in/TIMESYNC", "/mavlink/out/TIMESYNC", "/mavlink/in/ATTITUDE_TARGET",
-           "/mavlink/in/PARAM_VALUE")
+_TOPICS = (
+    "/setpoint",
+    mcap_file.TOPIC_ODOMETRY,
+    mcap_file.TOPIC_EVENTS,
+    mcap_file.TOPIC_PLAN,
+    "/mavlink/in/TIMESYNC",
+    "/mavlink/out/TIMESYNC",
+    "/mavlink/in/ATTITUDE_TARGET",
+    "/mavlink/in/PARAM_VALUE",
+)
 
 
 class FlightLogError(Exception):
@@ -45,6 +52,7 @@ class FlightLogError(Exception):
 # --------------------------------------------------------------------------------------------
 # The arrays
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Setpoints:
@@ -138,13 +146,15 @@ class FlightLog:
 
     def transitions(self) -> list[tuple[float, str, str]]:
         """(t, from, to) of the mission's state transitions."""
-        return [(e.t, str(e.data.get("from", "")), str(e.data.get("to", ""))) for e in self.events
-                if e.kind == "transition"]
+        return [
+            (e.t, str(e.data.get("from", "")), str(e.data.get("to", ""))) for e in self.events if e.kind == "transition"
+        ]
 
 
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
+
 
 def _complete(path: Path) -> bool:
     try:
@@ -174,8 +184,9 @@ def resolve_mcap(folder: Path) -> tuple[Path, mcap_file.RecoveryReport | None]:
     an earlier one that is newer than the source)."""
     src = folder / log_folder.MCAP_NAME
     if not src.exists():
-        raise FlightLogError(f"{folder}: no {log_folder.MCAP_NAME} (not a flight folder, or the "
-                             f"recording never started)")
+        raise FlightLogError(
+            f"{folder}: no {log_folder.MCAP_NAME} (not a flight folder, or the recording never started)"
+        )
     if src.is_dir():
         raise FlightLogError(f"{src}: is a directory, not an MCAP file")
     if _complete(src):
@@ -200,8 +211,10 @@ def load_flight(folder: str | os.PathLike) -> FlightLog:
     path, recovery = resolve_mcap(folder)
     notes = []
     if recovery is not None:
-        notes.append(f"flight.mcap was truncated (the recorder did not finish it): recovered "
-                     f"{recovery.messages} messages into {path.name} ({recovery.error or 'clean end'})")
+        notes.append(
+            f"flight.mcap was truncated (the recorder did not finish it): recovered "
+            f"{recovery.messages} messages into {path.name} ({recovery.error or 'clean end'})"
+        )
     try:
         _, metadata = mcap_file.read_summary(path)
         buckets: dict[str, list] = {t: [] for t in _TOPICS}
@@ -213,8 +226,9 @@ def load_flight(folder: str | os.PathLike) -> FlightLog:
     try:
         t0 = float(meta["t0_monotonic"])
     except (KeyError, ValueError):
-        raise FlightLogError(f"{path}: no 'flight' metadata with t0_monotonic (not written by "
-                             f"groundstation.recording.recorder?)") from None
+        raise FlightLogError(
+            f"{path}: no 'flight' metadata with t0_monotonic (not written by groundstation.recording.recorder?)"
+        ) from None
 
     # The mission: the resolved mission.yaml, else the copy attached to the MCAP.
     myaml = folder / log_folder.MISSION_NAME
@@ -231,7 +245,7 @@ def load_flight(folder: str | os.PathLike) -> FlightLog:
         mission = parse_mission_text(text, source=source, base_dir=folder)
     except ConfigError as exc:
         raise FlightLogError(f"{source}: not a valid mission ({exc})") from None
-    except Exception as exc:  # noqa: BLE001 - a damaged copy is an unreadable flight file, never a traceback
+    except Exception as exc:
         raise FlightLogError(f"{source}: not readable as a mission ({type(exc).__name__})") from None
 
     sp = _setpoints(buckets["/setpoint"])
@@ -239,8 +253,16 @@ def load_flight(folder: str | os.PathLike) -> FlightLog:
     at = _attitude_target(buckets["/mavlink/in/ATTITUDE_TARGET"])
     rt, ow = _timesync(buckets["/mavlink/in/TIMESYNC"], buckets["/mavlink/out/TIMESYNC"], t0)
     params = _params(buckets["/mavlink/in/PARAM_VALUE"])
-    events = tuple(Event(float(e.get("t", math.nan)), str(e.get("kind", "")), str(e.get("level", "")),
-                         str(e.get("message", "")), e.get("data") or {}) for e in buckets[mcap_file.TOPIC_EVENTS])
+    events = tuple(
+        Event(
+            float(e.get("t", math.nan)),
+            str(e.get("kind", "")),
+            str(e.get("level", "")),
+            str(e.get("message", "")),
+            e.get("data") or {},
+        )
+        for e in buckets[mcap_file.TOPIC_EVENTS]
+    )
     windows, span = _windows(buckets[mcap_file.TOPIC_PLAN])
     frame = None
     for e in events:
@@ -260,11 +282,27 @@ def load_flight(folder: str | os.PathLike) -> FlightLog:
             notes.append(f"summary.json unreadable: {exc}")
     else:
         notes.append("no summary.json: the recorder did not close normally")
-    return FlightLog(folder=folder, mcap_path=path, recovery=recovery, metadata=meta, mission=mission,
-                     mission_yaml=text, setpoints=sp, odometry=od, attitude_target=at,
-                     round_trips=rt, one_way=ow, params=params, events=events, windows=windows,
-                     plan_span=span, frame=frame, checkpoint=checkpoint, summary=summary,
-                     notes=tuple(notes))
+    return FlightLog(
+        folder=folder,
+        mcap_path=path,
+        recovery=recovery,
+        metadata=meta,
+        mission=mission,
+        mission_yaml=text,
+        setpoints=sp,
+        odometry=od,
+        attitude_target=at,
+        round_trips=rt,
+        one_way=ow,
+        params=params,
+        events=events,
+        windows=windows,
+        plan_span=span,
+        frame=frame,
+        checkpoint=checkpoint,
+        summary=summary,
+        notes=tuple(notes),
+    )
 
 
 def _attachment(path: Path, name: str) -> str | None:
@@ -275,7 +313,7 @@ def _attachment(path: Path, name: str) -> str | None:
             for a in make_reader(f).iter_attachments():
                 if a.name == name:
                     return bytes(a.data).decode("utf-8")
-    except Exception:  # noqa: BLE001 - a missing attachment is reported by the caller
+    except Exception:
         return None
     return None
 
@@ -308,8 +346,7 @@ def _odometry(recs: list) -> Odometry:
     q = np.array([[_f((r.get("q") or {}).get(k)) for k in "wxyz"] for r in recs]).reshape(n, 4)
     w = np.array([_vec(r.get("w_body")) for r in recs]).reshape(n, 3)
     order = np.argsort(t, kind="stable")
-    return Odometry(t_rx=t[order], t_vehicle=tv[order], p=p[order], v=v[order], yaw=yaw[order],
-                    q=q[order], w=w[order])
+    return Odometry(t_rx=t[order], t_vehicle=tv[order], p=p[order], v=v[order], yaw=yaw[order], q=q[order], w=w[order])
 
 
 def _attitude_target(recs: list) -> AttitudeTarget:
@@ -317,8 +354,12 @@ def _attitude_target(recs: list) -> AttitudeTarget:
     t = np.array([_f(r.get("t")) for r in recs])
     tv = np.array([_f(r.get("t_vehicle")) for r in recs])
     thr = np.array([_f((r.get("msg") or {}).get("thrust")) for r in recs])
-    frd = np.array([[_f((r.get("msg") or {}).get(k)) for k in ("body_roll_rate", "body_pitch_rate",
-                                                               "body_yaw_rate")] for r in recs]).reshape(n, 3)
+    frd = np.array(
+        [
+            [_f((r.get("msg") or {}).get(k)) for k in ("body_roll_rate", "body_pitch_rate", "body_yaw_rate")]
+            for r in recs
+        ]
+    ).reshape(n, 3)
     rates = wire.body_rates_frd_to_flu(frd) if n else frd
     order = np.argsort(t, kind="stable")
     return AttitudeTarget(t_rx=t[order], t_vehicle=tv[order], thrust=thr[order], rates=rates[order])

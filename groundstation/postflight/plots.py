@@ -62,8 +62,9 @@ def write_plots(a: Analysis, folder: Path) -> list[str]:
             ax.plot(s["t_od"], s["p_od_m"][:, k], color="#e07000", lw=1.1, label="odometry (aligned)")
         ax.set_ylabel(f"{lab} [m]")
         ax.grid(alpha=0.3)
-    axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + _phase_handles(), loc="upper right",
-                   fontsize=8, ncol=5)
+    axes[0].legend(
+        handles=axes[0].get_legend_handles_labels()[0] + _phase_handles(), loc="upper right", fontsize=8, ncol=5
+    )
     axes[-1].set_xlabel("flight time [s] (ground-station clock)")
     fig.suptitle(f"{a.mission}: position, reference vs flown ({frame}; dotted: replanning windows)")
     fig.tight_layout()
@@ -85,8 +86,9 @@ def write_plots(a: Analysis, folder: Path) -> list[str]:
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="0.3", lw=0.5)
-    axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + _phase_handles(), fontsize=8, ncol=4,
-                   loc="upper right")
+    axes[0].legend(
+        handles=axes[0].get_legend_handles_labels()[0] + _phase_handles(), fontsize=8, ncol=4, loc="upper right"
+    )
     axes[1].legend(fontsize=8, loc="upper right")
     fig.suptitle(f"{a.mission}: tracking error (odometry minus reference, {frame})")
     fig.tight_layout()
@@ -98,8 +100,13 @@ def write_plots(a: Analysis, folder: Path) -> list[str]:
     fig, ax = plt.subplots(figsize=(max(7.0, 1.6 * len(usable) + 4), 4.2))
     if usable:
         x = np.arange(len(usable))
-        bars = [("measured g = rho E" + (" + U" if all(w.U is not None for w in usable) else " (no U known)"),
-                 [w.g for w in usable], "#e07000")]
+        bars = [
+            (
+                "measured g = rho E" + (" + U" if all(w.U is not None for w in usable) else " (no U known)"),
+                [w.g for w in usable],
+                "#e07000",
+            )
+        ]
         if all(w.g_hat is not None for w in usable):
             bars.append(("predicted g_hat (learned penalty)", [w.g_hat for w in usable], "#1f5fbf"))
         if all(w.rollout_g is not None for w in usable):
@@ -109,8 +116,9 @@ def write_plots(a: Analysis, folder: Path) -> list[str]:
             xs = x + (j - (len(bars) - 1) / 2) * width
             ax.bar(xs, vals, width, color=col, label=label)
             for xi, v in zip(xs, vals):
-                ax.annotate(f"{v:.4g}", (xi, v), ha="center", va="bottom", fontsize=7,
-                            xytext=(0, 2), textcoords="offset points")
+                ax.annotate(
+                    f"{v:.4g}", (xi, v), ha="center", va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points"
+                )
         ax.set_xticks(x, [w.name for w in usable])
         ax.set_ylim(0, 1.45 * max(max(v) for _, v, _ in bars))  # room for the legend
         ax.legend(fontsize=8, loc="upper left")

@@ -43,89 +43,136 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
     penalty and the rollout, then the plots (file names relative to the folder)."""
     o = a.overall
     ta = a.time_alignment
-    L = [f"# Flight analysis: {a.mission}", "",
-         f"Folder `{a.folder}`. Vehicle `{a.vehicle}`, policy `{a.policy}`, rho = {a.rho:g}, "
-         f"D = diag({', '.join(f'{d:g}' for d in a.D)}). Flight exit status {a.exit_status}"
-         + (f" ({a.exit_reason})" if a.exit_reason else "") + ".", ""]
+    L = [
+        f"# Flight analysis: {a.mission}",
+        "",
+        f"Folder `{a.folder}`. Vehicle `{a.vehicle}`, policy `{a.policy}`, rho = {a.rho:g}, "
+        f"D = diag({', '.join(f'{d:g}' for d in a.D)}). Flight exit status {a.exit_status}"
+        + (f" ({a.exit_reason})" if a.exit_reason else "")
+        + ".",
+        "",
+    ]
     if not ta.get("aligned"):
-        L += [f"**Clocks NOT aligned:** {ta.get('reason')}. Figures use receive times and include the link "
-              f"latency.", ""]
+        L += [
+            f"**Clocks NOT aligned:** {ta.get('reason')}. Figures use receive times and include the link latency.",
+            "",
+        ]
     if a.notes:
         L += ["## Notes", ""] + [f"- {n}" for n in a.notes] + [""]
     L += ["## Overall (replanning windows)", ""]
     if o.get("usable_windows"):
-        L += ["| quantity | value |", "|---|---:|",
-              f"| windows used | {o['usable_windows']} of {o['windows']} |",
-              f"| g = rho E + U | {_fmt(o['g'])}"
-              + (" (rho E only: no ATTITUDE_TARGET)" if o["g_is_rho_E_only"] else "") + " |",
-              f"| E (position + yaw) [m^2 + rad^2] | {_fmt(o['E'])} ({_fmt(o['E_position'])} + {_fmt(o['E_yaw'])}) |",
-              f"| U | {_fmt(o['U'])} |",
-              f"| predicted g_hat | {_fmt(o.get('g_hat'))} |",
-              f"| model rollout g | {_fmt(o.get('rollout_g'))} |",
-              f"| RMS / max position error [m] | {_fmt(o['rms_position_m'], '.3f')} / "
-              f"{_fmt(o['max_position_m'], '.3f')} |",
-              f"| RMS / max yaw error [deg] | {_fmt(math.degrees(o['rms_yaw_rad']), '.2f')} / "
-              f"{_fmt(math.degrees(o['max_yaw_rad']), '.2f')} |",
-              f"| lag (odometry behind reference) [s] | {_fmt(o['lag_s'], '.3f')} |", ""]
+        L += [
+            "| quantity | value |",
+            "|---|---:|",
+            f"| windows used | {o['usable_windows']} of {o['windows']} |",
+            f"| g = rho E + U | {_fmt(o['g'])}"
+            + (" (rho E only: no ATTITUDE_TARGET)" if o["g_is_rho_E_only"] else "")
+            + " |",
+            f"| E (position + yaw) [m^2 + rad^2] | {_fmt(o['E'])} ({_fmt(o['E_position'])} + {_fmt(o['E_yaw'])}) |",
+            f"| U | {_fmt(o['U'])} |",
+            f"| predicted g_hat | {_fmt(o.get('g_hat'))} |",
+            f"| model rollout g | {_fmt(o.get('rollout_g'))} |",
+            f"| RMS / max position error [m] | {_fmt(o['rms_position_m'], '.3f')} / "
+            f"{_fmt(o['max_position_m'], '.3f')} |",
+            f"| RMS / max yaw error [deg] | {_fmt(math.degrees(o['rms_yaw_rad']), '.2f')} / "
+            f"{_fmt(math.degrees(o['max_yaw_rad']), '.2f')} |",
+            f"| lag (odometry behind reference) [s] | {_fmt(o['lag_s'], '.3f')} |",
+            "",
+        ]
     else:
         L += ["No usable replanning window (see the table and the notes).", ""]
-    L += ["## Per window", "",
-          "| window | usable | g | rho E | U (samples) | g_hat | rollout g | RMS pos [m] | max pos [m] | RMS yaw [deg] "
-          "| lag [s] | thrust sat [s] | tilt sat [s] | setpoint gaps (longest ms) |",
-          "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    L += [
+        "## Per window",
+        "",
+        "| window | usable | g | rho E | U (samples) | g_hat | rollout g | RMS pos [m] | max pos [m] | RMS yaw [deg] "
+        "| lag [s] | thrust sat [s] | tilt sat [s] | setpoint gaps (longest ms) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for w in a.windows:
         if not w.usable:
             L.append(f"| {w.name} | no: {w.reason} | | | | | | | | | | | | |")
             continue
-        L.append(f"| {w.name} | yes | {_fmt(w.g)} | {_fmt(a.rho * w.E)} | {_fmt(w.U)} ({w.U_samples}) | "
-                 f"{_fmt(w.g_hat)} | {_fmt(w.rollout_g)} | {_fmt(w.rms_position_m, '.3f')} | "
-                 f"{_fmt(w.max_position_m, '.3f')} | {_fmt(math.degrees(w.rms_yaw_rad), '.2f')} | "
-                 f"{_fmt(w.lag_s, '.3f')} | {_fmt(w.thrust_saturated_s, '.2f')} | {_fmt(w.tilt_saturated_s, '.2f')} | "
-                 f"{w.setpoint_gaps} ({_fmt(w.setpoint_longest_gap_ms, '.0f')}) |")
+        L.append(
+            f"| {w.name} | yes | {_fmt(w.g)} | {_fmt(a.rho * w.E)} | {_fmt(w.U)} ({w.U_samples}) | "
+            f"{_fmt(w.g_hat)} | {_fmt(w.rollout_g)} | {_fmt(w.rms_position_m, '.3f')} | "
+            f"{_fmt(w.max_position_m, '.3f')} | {_fmt(math.degrees(w.rms_yaw_rad), '.2f')} | "
+            f"{_fmt(w.lag_s, '.3f')} | {_fmt(w.thrust_saturated_s, '.2f')} | {_fmt(w.tilt_saturated_s, '.2f')} | "
+            f"{w.setpoint_gaps} ({_fmt(w.setpoint_longest_gap_ms, '.0f')}) |"
+        )
     L += ["", "## Time alignment", ""]
     if ta.get("aligned"):
-        L += [ta["summary"] + ".",
-              f"Odometry transport (receive time minus aligned vehicle time): "
-              f"p50 {_fmt(ta.get('odometry_transport', {}).get('p50_ms'), '.2f')} ms, "
-              f"p99 {_fmt(ta.get('odometry_transport', {}).get('p99_ms'), '.2f')} ms.", ""]
+        L += [
+            ta["summary"] + ".",
+            f"Odometry transport (receive time minus aligned vehicle time): "
+            f"p50 {_fmt(ta.get('odometry_transport', {}).get('p50_ms'), '.2f')} ms, "
+            f"p99 {_fmt(ta.get('odometry_transport', {}).get('p99_ms'), '.2f')} ms.",
+            "",
+        ]
     else:
         L += [f"Not aligned: {ta.get('reason')}", ""]
     f = a.flight
     if f:
-        L += ["## Whole flight under the plan (take-off to landing)", "",
-              f"RMS / max position error {f['rms_position_m']:.3f} / {f['max_position_m']:.3f} m, RMS yaw error "
-              f"{math.degrees(f['rms_yaw_rad']):.2f} deg over {f['samples']} odometry samples ({f['note']}).", ""]
+        L += [
+            "## Whole flight under the plan (take-off to landing)",
+            "",
+            f"RMS / max position error {f['rms_position_m']:.3f} / {f['max_position_m']:.3f} m, RMS yaw error "
+            f"{math.degrees(f['rms_yaw_rad']):.2f} deg over {f['samples']} odometry samples ({f['note']}).",
+            "",
+        ]
     st = a.setpoint_timing
     pdv, lat = st.get("period_deviation", {}), st.get("lateness", {})
-    L += ["## Setpoint timing (sender)", "",
-          f"{st['count']} setpoints, nominal {st['rate_hz_nominal']:g} Hz, measured "
-          f"{_fmt(st.get('rate_hz_measured'), '.2f')} Hz. "
-          f"Period deviation p50 / p99 / max: {_fmt(pdv.get('p50_ms'), '.3f')} / {_fmt(pdv.get('p99_ms'), '.3f')} / "
-          f"{_fmt(pdv.get('max_ms'), '.3f')} ms. Gaps (> 1.5 periods): {st.get('gaps')}, longest "
-          f"{_fmt(st.get('longest_gap_ms'), '.1f')} ms. Skipped deadlines: {st.get('skipped')}. Lateness p50 / p99 / "
-          f"max: {_fmt(lat.get('p50_ms'), '.3f')} / {_fmt(lat.get('p99_ms'), '.3f')} / "
-          f"{_fmt(lat.get('max_ms'), '.3f')} ms.", ""]
+    L += [
+        "## Setpoint timing (sender)",
+        "",
+        f"{st['count']} setpoints, nominal {st['rate_hz_nominal']:g} Hz, measured "
+        f"{_fmt(st.get('rate_hz_measured'), '.2f')} Hz. "
+        f"Period deviation p50 / p99 / max: {_fmt(pdv.get('p50_ms'), '.3f')} / {_fmt(pdv.get('p99_ms'), '.3f')} / "
+        f"{_fmt(pdv.get('max_ms'), '.3f')} ms. Gaps (> 1.5 periods): {st.get('gaps')}, longest "
+        f"{_fmt(st.get('longest_gap_ms'), '.1f')} ms. Skipped deadlines: {st.get('skipped')}. Lateness p50 / p99 / "
+        f"max: {_fmt(lat.get('p50_ms'), '.3f')} / {_fmt(lat.get('p99_ms'), '.3f')} / "
+        f"{_fmt(lat.get('max_ms'), '.3f')} ms.",
+        "",
+    ]
     sat = a.saturation
-    L += ["## Saturation (in flight)", "",
-          f"Thrust at MPC_THR_MAX {sat.get('MPC_THR_MAX')}: {_fmt(sat.get('thrust_at_max_s'), '.2f')} s, "
-          f"at MPC_THR_MIN {_fmt(sat.get('MPC_THR_MIN'), '.3f')}: {_fmt(sat.get('thrust_at_min_s'), '.2f')} s; "
-          f"tilt at MPC_TILTMAX_AIR "
-          f"{_fmt(sat.get('MPC_TILTMAX_AIR_deg'), '.1f')} deg (margin {sat.get('tilt_margin_deg')} deg): "
-          f"{_fmt(sat.get('tilt_at_limit_s'), '.2f')} s, max tilt {_fmt(sat.get('max_tilt_deg'), '.1f')} deg."
-          + (f" {sat['thrust']}." if 'thrust' in sat else ""), ""]
+    L += [
+        "## Saturation (in flight)",
+        "",
+        f"Thrust at MPC_THR_MAX {sat.get('MPC_THR_MAX')}: {_fmt(sat.get('thrust_at_max_s'), '.2f')} s, "
+        f"at MPC_THR_MIN {_fmt(sat.get('MPC_THR_MIN'), '.3f')}: {_fmt(sat.get('thrust_at_min_s'), '.2f')} s; "
+        f"tilt at MPC_TILTMAX_AIR "
+        f"{_fmt(sat.get('MPC_TILTMAX_AIR_deg'), '.1f')} deg (margin {sat.get('tilt_margin_deg')} deg): "
+        f"{_fmt(sat.get('tilt_at_limit_s'), '.2f')} s, max tilt {_fmt(sat.get('max_tilt_deg'), '.1f')} deg."
+        + (f" {sat['thrust']}." if "thrust" in sat else ""),
+        "",
+    ]
     tm = a.thrust_model
-    L += ["## Input cost U and the thrust conversion", "",
-          f"{tm['mapping']}; MPC_THR_HOVER = {tm['MPC_THR_HOVER']:g} ({tm['MPC_THR_HOVER_source']}), g = "
-          f"{tm['gravity_m_s2']:g} m/s^2; {tm['ATTITUDE_TARGET_samples']} ATTITUDE_TARGET samples"
-          + (f", in-flight median thrust {tm['in_flight_median_thrust']:.3f}"
-             if 'in_flight_median_thrust' in tm else "")
-          + ". U per window = N x mean over the window's samples.", ""]
+    L += [
+        "## Input cost U and the thrust conversion",
+        "",
+        f"{tm['mapping']}; MPC_THR_HOVER = {tm['MPC_THR_HOVER']:g} ({tm['MPC_THR_HOVER_source']}), g = "
+        f"{tm['gravity_m_s2']:g} m/s^2; {tm['ATTITUDE_TARGET_samples']} ATTITUDE_TARGET samples"
+        + (f", in-flight median thrust {tm['in_flight_median_thrust']:.3f}" if "in_flight_median_thrust" in tm else "")
+        + ". U per window = N x mean over the window's samples.",
+        "",
+    ]
     pen = a.penalty
-    L += ["## Learned penalty", "", (f"Checkpoint `{pen.get('path')}` ({pen.get('mode')})." if pen.get("available")
-                                     else f"Not evaluated: {pen.get('reason')}."), ""]
+    L += [
+        "## Learned penalty",
+        "",
+        (
+            f"Checkpoint `{pen.get('path')}` ({pen.get('mode')})."
+            if pen.get("available")
+            else f"Not evaluated: {pen.get('reason')}."
+        ),
+        "",
+    ]
     ro = a.rollout
-    L += ["## Model rollout", "", (f"{ro.get('note')}." if ro.get("windows") else
-                                   f"Not run: {ro.get('reason', 'disabled (--no-rollout)')}."), ""]
+    L += [
+        "## Model rollout",
+        "",
+        (f"{ro.get('note')}." if ro.get("windows") else f"Not run: {ro.get('reason', 'disabled (--no-rollout)')}."),
+        "",
+    ]
     L += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
     return "\n".join(L)
 
@@ -142,13 +189,16 @@ def write_outputs(a: Analysis, folder: Path) -> dict[str, Path]:
 # The command
 # --------------------------------------------------------------------------------------------
 
+
 def add_analyze_arguments(parser) -> None:
     """``groundstation analyze FLIGHT_FOLDER [--no-rollout] [--no-penalty] [--json] [--quiet]``."""
-    parser.description = ("Post-flight analysis of a flight folder: the true tracking cost g = rho E + U per "
-                          "replanning window from the log (odometry vs reference at the same instants, clocks "
-                          "aligned with TIMESYNC), the learned penalty's prediction, a model rollout, errors, lag, "
-                          "saturation and setpoint timing. Writes report.md, analysis.json and PNG plots into the "
-                          "folder. Exit 0 analysed, 8 missing or corrupt flight file.")
+    parser.description = (
+        "Post-flight analysis of a flight folder: the true tracking cost g = rho E + U per "
+        "replanning window from the log (odometry vs reference at the same instants, clocks "
+        "aligned with TIMESYNC), the learned penalty's prediction, a model rollout, errors, lag, "
+        "saturation and setpoint timing. Writes report.md, analysis.json and PNG plots into the "
+        "folder. Exit 0 analysed, 8 missing or corrupt flight file."
+    )
     parser.add_argument("folder", metavar="FLIGHT_FOLDER", help="logs/<UTC>_<mission>/")
     parser.add_argument("--no-rollout", action="store_true", help="skip the model rollout of each window")
     parser.add_argument("--no-penalty", action="store_true", help="do not evaluate the learned penalty")
@@ -164,8 +214,10 @@ def run_analyze(args) -> int:
         return flight_log.FlightLogError.exit_code
     if log.recovery is not None and not getattr(args, "quiet", False):
         print(f"flight.mcap was truncated: recovered {log.recovery.messages} messages into {log.mcap_path}")
-    a = analyze(log, AnalysisOptions(rollout=not getattr(args, "no_rollout", False),
-                                     penalty=not getattr(args, "no_penalty", False)))
+    a = analyze(
+        log,
+        AnalysisOptions(rollout=not getattr(args, "no_rollout", False), penalty=not getattr(args, "no_penalty", False)),
+    )
     try:
         paths = write_outputs(a, log.folder)
     except log_folder.FlightFolderError as exc:
@@ -178,11 +230,13 @@ def run_analyze(args) -> int:
         for n in a.notes:
             print(f"note: {n}")
         if o.get("usable_windows"):
-            print(f"{o['usable_windows']}/{o['windows']} windows: g = {o['g']:.4g}"
-                  + (" (rho E only)" if o["g_is_rho_E_only"] else f" (rho E {a.rho * o['E']:.4g} + U {o['U']:.4g})")
-                  + (f", model rollout {o['rollout_g']:.4g}" if "rollout_g" in o else "")
-                  + (f", predicted {o['g_hat']:.4g}" if "g_hat" in o else "")
-                  + f"; RMS position error {o['rms_position_m']:.3f} m, lag {_fmt(o['lag_s'], '.3f')} s")
+            print(
+                f"{o['usable_windows']}/{o['windows']} windows: g = {o['g']:.4g}"
+                + (" (rho E only)" if o["g_is_rho_E_only"] else f" (rho E {a.rho * o['E']:.4g} + U {o['U']:.4g})")
+                + (f", model rollout {o['rollout_g']:.4g}" if "rollout_g" in o else "")
+                + (f", predicted {o['g_hat']:.4g}" if "g_hat" in o else "")
+                + f"; RMS position error {o['rms_position_m']:.3f} m, lag {_fmt(o['lag_s'], '.3f')} s"
+            )
         else:
             print("no usable replanning window")
     print(f"report: {paths['report']}")

@@ -65,38 +65,44 @@ def locate(folder: str | os.PathLike) -> ReviewTarget:
         raise ReviewError(f"{folder}: no such flight folder")
     rrd = folder / log_folder.RRD_NAME
     if not rrd.is_file():
-        raise ReviewError(f"{folder}: no {log_folder.RRD_NAME} (the mission logged with rerun: false, or the "
-                          f"recording never started)")
+        raise ReviewError(
+            f"{folder}: no {log_folder.RRD_NAME} (the mission logged with rerun: false, or the recording never started)"
+        )
     return ReviewTarget(folder=folder, rrd=rrd, rerun=rerun_binary())
 
 
 def verify(target: ReviewTarget, timeout_s: float = 60.0) -> None:
     """``rerun rrd verify``: ReviewError (exit 8) when the file is damaged."""
     try:
-        out = subprocess.run([str(target.rerun), "rrd", "verify", str(target.rrd)], capture_output=True,
-                             text=True, timeout=timeout_s)
+        out = subprocess.run(
+            [str(target.rerun), "rrd", "verify", str(target.rrd)], capture_output=True, text=True, timeout=timeout_s
+        )
     except (OSError, subprocess.SubprocessError) as exc:
         raise ReviewError(f"cannot run {target.rerun} rrd verify: {exc}") from None
     if out.returncode != 0:
         why = (out.stderr or out.stdout).strip().splitlines()
-        raise ReviewError(f"{target.rrd}: damaged Rerun recording (rerun rrd verify: "
-                          f"{why[-1] if why else 'exit ' + str(out.returncode)})")
+        raise ReviewError(
+            f"{target.rrd}: damaged Rerun recording (rerun rrd verify: "
+            f"{why[-1] if why else 'exit ' + str(out.returncode)})"
+        )
 
 
 def instructions(target: ReviewTarget) -> str:
     """What to run where there is a display (or a browser, or a Vulkan driver)."""
     name = target.folder.name
-    return "\n".join([
-        "no display here (DISPLAY and WAYLAND_DISPLAY are unset): the Rerun viewer cannot open.",
-        "Instead, either:",
-        f"  - copy the folder to a machine with a display (e.g. scp -r {target.folder} laptop:) and run there:",
-        f"      rerun {name}/{target.rrd.name}      (pip install rerun-sdk==0.41.* gives the same viewer)",
-        f"  - serve it to a browser: {target.rerun} --web-viewer {target.rrd}   (open the printed URL; "
-        f"forward the port over ssh if remote)",
-        "  - take a headless screenshot (needs a Vulkan driver, e.g. mesa-vulkan-drivers):",
-        f"      groundstation review {target.folder} --screenshot {target.folder / 'rerun.png'}",
-        f"  - or read the analysis: groundstation analyze {target.folder}  ->  {target.folder / 'report.md'}",
-    ])
+    return "\n".join(
+        [
+            "no display here (DISPLAY and WAYLAND_DISPLAY are unset): the Rerun viewer cannot open.",
+            "Instead, either:",
+            f"  - copy the folder to a machine with a display (e.g. scp -r {target.folder} laptop:) and run there:",
+            f"      rerun {name}/{target.rrd.name}      (pip install rerun-sdk==0.41.* gives the same viewer)",
+            f"  - serve it to a browser: {target.rerun} --web-viewer {target.rrd}   (open the printed URL; "
+            f"forward the port over ssh if remote)",
+            "  - take a headless screenshot (needs a Vulkan driver, e.g. mesa-vulkan-drivers):",
+            f"      groundstation review {target.folder} --screenshot {target.folder / 'rerun.png'}",
+            f"  - or read the analysis: groundstation analyze {target.folder}  ->  {target.folder / 'report.md'}",
+        ]
+    )
 
 
 def analysis_line(folder: Path) -> str | None:
@@ -107,28 +113,45 @@ def analysis_line(folder: Path) -> str | None:
         a = json.loads(p.read_text())
         o = a.get("overall", {})
         if o.get("usable_windows"):
-            return (f"analysis: g = {o['g']:.4g} over {o['usable_windows']} window(s), RMS position error "
-                    f"{o['rms_position_m']:.3f} m; report {folder / 'report.md'}")
+            return (
+                f"analysis: g = {o['g']:.4g} over {o['usable_windows']} window(s), RMS position error "
+                f"{o['rms_position_m']:.3f} m; report {folder / 'report.md'}"
+            )
         return f"analysis: no usable window; report {folder / 'report.md'}"
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
 
 def screenshot_command(target: ReviewTarget, out: Path, size: str = "1600x1000") -> list[str]:
-    return [str(target.rerun), "--headless", "--renderer", "vulkan", "--window-size", size,
-            "--screenshot-to", str(out), str(target.rrd)]
+    return [
+        str(target.rerun),
+        "--headless",
+        "--renderer",
+        "vulkan",
+        "--window-size",
+        size,
+        "--screenshot-to",
+        str(out),
+        str(target.rrd),
+    ]
 
 
 def add_review_arguments(parser) -> None:
     """``groundstation review FLIGHT_FOLDER [--screenshot PNG] [--no-verify] [--print-command]``."""
-    parser.description = __doc__.split("\n\n")[0] + " Exit 0 shown, 2 not shown here (no display: prints " \
+    parser.description = (
+        __doc__.split("\n\n")[0] + " Exit 0 shown, 2 not shown here (no display: prints "
         "what to run instead), 8 missing or damaged flight.rrd."
+    )
     parser.add_argument("folder", metavar="FLIGHT_FOLDER", help="logs/<UTC>_<mission>/")
-    parser.add_argument("--screenshot", metavar="PNG", help="write a headless screenshot instead of opening "
-                                                            "the viewer (needs a Vulkan driver)")
+    parser.add_argument(
+        "--screenshot",
+        metavar="PNG",
+        help="write a headless screenshot instead of opening the viewer (needs a Vulkan driver)",
+    )
     parser.add_argument("--no-verify", action="store_true", help="skip `rerun rrd verify`")
-    parser.add_argument("--print-command", action="store_true",
-                        help="print the viewer command and exit 0 without running it")
+    parser.add_argument(
+        "--print-command", action="store_true", help="print the viewer command and exit 0 without running it"
+    )
 
 
 def run_review(args, env=None) -> int:
@@ -157,8 +180,11 @@ def run_review(args, env=None) -> int:
             return ExitCode.USAGE
         if res.returncode != 0 or not out.is_file():
             text = res.stderr + res.stdout
-            why = "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)" \
-                if "adapter" in text.lower() else f"rerun exited {res.returncode}"
+            why = (
+                "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)"
+                if "adapter" in text.lower()
+                else f"rerun exited {res.returncode}"
+            )
             print(f"groundstation review: screenshot failed: {why}", file=sys.stderr)
             return ExitCode.USAGE
         print(f"screenshot: {out}")

@@ -149,12 +149,20 @@ class ClockAlignment:
 
     def to_dict(self) -> dict:
         return {
-            "model": self.model, "offset_s": self.theta0, "offset_at_ground_time_s": self.t_ref,
-            "drift_ppm": self.drift * 1e6, "round_trips": self.n_round_trips, "used": self.n_used,
-            "rtt_min_ms": self.rtt_min_s * 1e3, "rtt_median_ms": self.rtt_median_s * 1e3,
-            "rtt_p95_ms": self.rtt_p95_s * 1e3, "rtt_max_ms": self.rtt_max_s * 1e3,
-            "latency_one_way_ms": self.latency_s * 1e3, "residual_max_ms": self.residual_max_s * 1e3,
-            "error_bound_ms": self.error_bound_s * 1e3, "one_way_samples": self.n_one_way,
+            "model": self.model,
+            "offset_s": self.theta0,
+            "offset_at_ground_time_s": self.t_ref,
+            "drift_ppm": self.drift * 1e6,
+            "round_trips": self.n_round_trips,
+            "used": self.n_used,
+            "rtt_min_ms": self.rtt_min_s * 1e3,
+            "rtt_median_ms": self.rtt_median_s * 1e3,
+            "rtt_p95_ms": self.rtt_p95_s * 1e3,
+            "rtt_max_ms": self.rtt_max_s * 1e3,
+            "latency_one_way_ms": self.latency_s * 1e3,
+            "residual_max_ms": self.residual_max_s * 1e3,
+            "error_bound_ms": self.error_bound_s * 1e3,
+            "one_way_samples": self.n_one_way,
             "one_way_violation_ms": self.one_way_violation_s * 1e3,
             "knots": len(self.knots_t),
         }
@@ -165,7 +173,7 @@ def _min_rtt_bins(rt: RoundTrips, cfg: AlignConfig) -> np.ndarray:
     tm = rt.t_mid
     rtt = rt.rtt
     bins = np.floor((tm - tm.min()) / cfg.bin_s).astype(int)
-    order = np.lexsort((rtt, bins))          # by bin, then by RTT
+    order = np.lexsort((rtt, bins))  # by bin, then by RTT
     first = np.r_[True, bins[order][1:] != bins[order][:-1]]
     best = order[first]
     limit = cfg.rtt_factor * rtt.min() + cfg.rtt_slack_s
@@ -197,8 +205,10 @@ def estimate(rt: RoundTrips, one_way: OneWay | None = None, config: AlignConfig 
     """The clock alignment from logged TIMESYNC exchanges (see the module docstring)."""
     valid = np.isfinite(rt.s) & np.isfinite(rt.c) & np.isfinite(rt.r) & (rt.rtt >= 0) & (rt.rtt <= config.max_rtt_s)
     if not valid.any():
-        raise AlignmentError("cannot align the vehicle clock: no TIMESYNC round trip in the log "
-                             f"({len(rt.s)} answers, none with 0 <= RTT <= {config.max_rtt_s:g} s)")
+        raise AlignmentError(
+            "cannot align the vehicle clock: no TIMESYNC round trip in the log "
+            f"({len(rt.s)} answers, none with 0 <= RTT <= {config.max_rtt_s:g} s)"
+        )
     rt = RoundTrips(rt.s[valid], rt.c[valid], rt.r[valid])
     rtt = rt.rtt
     idx = _min_rtt_bins(rt, config)
@@ -217,11 +227,24 @@ def estimate(rt: RoundTrips, one_way: OneWay | None = None, config: AlignConfig 
         resid = float(np.abs(res).max())
         n_used = len(tb)
     out = ClockAlignment(
-        model=model, theta0=theta0, t_ref=t_ref, drift=drift, knots_t=kt, knots_theta=ky,
-        n_round_trips=int(len(rtt)), n_used=n_used, rtt_min_s=float(rtt.min()),
-        rtt_median_s=float(np.median(rtt)), rtt_p95_s=float(np.percentile(rtt, 95)),
-        rtt_max_s=float(rtt.max()), latency_s=0.5 * float(rtt.min()), residual_max_s=resid,
-        error_bound_s=bound, n_one_way=0, one_way_violation_s=0.0)
+        model=model,
+        theta0=theta0,
+        t_ref=t_ref,
+        drift=drift,
+        knots_t=kt,
+        knots_theta=ky,
+        n_round_trips=int(len(rtt)),
+        n_used=n_used,
+        rtt_min_s=float(rtt.min()),
+        rtt_median_s=float(np.median(rtt)),
+        rtt_p95_s=float(np.percentile(rtt, 95)),
+        rtt_max_s=float(rtt.max()),
+        latency_s=0.5 * float(rtt.min()),
+        residual_max_s=resid,
+        error_bound_s=bound,
+        n_one_way=0,
+        one_way_violation_s=0.0,
+    )
     if one_way is not None and len(one_way.a):
         ok = np.isfinite(one_way.a) & np.isfinite(one_way.b)
         a, b = one_way.a[ok], one_way.b[ok]
@@ -238,9 +261,18 @@ def _replace(obj, **kw):
     return dataclasses.replace(obj, **kw)
 
 
-def synthetic_exchange(theta: float, n: int, *, period_s: float = 1.0, up_s: float = 0.002,
-                       down_s: float = 0.002, jitter_s: float = 0.0, drift: float = 0.0,
-                       t_start: float = 100.0, seed: int = 0) -> tuple[RoundTrips, OneWay]:
+def synthetic_exchange(
+    theta: float,
+    n: int,
+    *,
+    period_s: float = 1.0,
+    up_s: float = 0.002,
+    down_s: float = 0.002,
+    jitter_s: float = 0.0,
+    drift: float = 0.0,
+    t_start: float = 100.0,
+    seed: int = 0,
+) -> tuple[RoundTrips, OneWay]:
     """A TIMESYNC exchange between a ground clock and a vehicle clock t_v = t_g + theta + drift
     (t_g - t_start), with one-way delays up_s (ground -> vehicle) and down_s plus exponential
     queueing jitter of mean jitter_s on each leg (seeded). For tests and the bench."""
@@ -262,13 +294,17 @@ def describe(al: ClockAlignment) -> str:
     """One line for the report."""
     d = al.to_dict()
     extra = "" if al.model == "line" else f", piecewise through {d['knots']} bins (clock not linear)"
-    return (f"offset vehicle - ground {al.theta0:+.6f} s, drift {d['drift_ppm']:+.1f} ppm{extra}; "
-            f"RTT min/median/p95 {d['rtt_min_ms']:.2f}/{d['rtt_median_ms']:.2f}/{d['rtt_p95_ms']:.2f} ms "
-            f"over {al.n_round_trips} round trips ({al.n_used} used); "
-            f"one-way latency ~{d['latency_one_way_ms']:.2f} ms; "
-            f"alignment error <= {d['error_bound_ms']:.2f} ms" + (
-                f"; WARNING: the vehicle's own TIMESYNC stamps contradict it by up to "
-                f"{d['one_way_violation_ms']:.2f} ms "
-                f"(its clock jitters beyond the round-trip bound: a loaded simulator?)"
-                if al.one_way_violation_s > al.error_bound_s else ""))
-
+    return (
+        f"offset vehicle - ground {al.theta0:+.6f} s, drift {d['drift_ppm']:+.1f} ppm{extra}; "
+        f"RTT min/median/p95 {d['rtt_min_ms']:.2f}/{d['rtt_median_ms']:.2f}/{d['rtt_p95_ms']:.2f} ms "
+        f"over {al.n_round_trips} round trips ({al.n_used} used); "
+        f"one-way latency ~{d['latency_one_way_ms']:.2f} ms; "
+        f"alignment error <= {d['error_bound_ms']:.2f} ms"
+        + (
+            f"; WARNING: the vehicle's own TIMESYNC stamps contradict it by up to "
+            f"{d['one_way_violation_ms']:.2f} ms "
+            f"(its clock jitters beyond the round-trip bound: a loaded simulator?)"
+            if al.one_way_violation_s > al.error_bound_s
+            else ""
+        )
+    )

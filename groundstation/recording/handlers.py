@@ -27,9 +27,25 @@ from groundstation.recording import mcap_file, rrd_file
 from groundstation.storage import jsonio
 
 __all__ = [
-    "MAV_IN", "MAV_OUT", "ODOM", "SETPOINT", "PLAN", "EVENT", "KIND_NAMES",
-    "TimeBase", "TrackingTotals", "WriterState", "Columns", "Target", "HANDLERS",
-    "mavlink_in", "mavlink_out", "odometry", "setpoint", "plan", "event",
+    "MAV_IN",
+    "MAV_OUT",
+    "ODOM",
+    "SETPOINT",
+    "PLAN",
+    "EVENT",
+    "KIND_NAMES",
+    "TimeBase",
+    "TrackingTotals",
+    "WriterState",
+    "Columns",
+    "Target",
+    "HANDLERS",
+    "mavlink_in",
+    "mavlink_out",
+    "odometry",
+    "setpoint",
+    "plan",
+    "event",
 ]
 
 # Record kinds: the first element of each queued tuple, the index into HANDLERS and KIND_NAMES.
@@ -37,9 +53,8 @@ MAV_IN, MAV_OUT, ODOM, SETPOINT, PLAN, EVENT = range(6)
 KIND_NAMES = ("mavlink_in", "mavlink_out", "odometry", "setpoint", "plan", "event")
 
 # MAV_SEVERITY (0 emergency .. 7 debug) -> the recorder's levels.
-_SEVERITY_LEVEL = {0: "fatal", 1: "fatal", 2: "error", 3: "error", 4: "warning", 5: "info", 6: "info",
-                   7: "debug"}
-_MAX_PATH_POSES = 2000      # planned paths are decimated to at most this many poses / strip points
+_SEVERITY_LEVEL = {0: "fatal", 1: "fatal", 2: "error", 3: "error", 4: "warning", 5: "info", 6: "info", 7: "debug"}
+_MAX_PATH_POSES = 2000  # planned paths are decimated to at most this many poses / strip points
 
 
 @dataclass(frozen=True)
@@ -77,10 +92,12 @@ class TrackingTotals:
 
     def summary(self) -> dict:
         n = self.samples
-        return {"samples": n,
-                "rms_position_error_m": math.sqrt(self.sum_e2 / n) if n else None,
-                "max_position_error_m": self.max_e if n else None,
-                "rms_yaw_error_rad": math.sqrt(self.sum_yaw2 / n) if n else None}
+        return {
+            "samples": n,
+            "rms_position_error_m": math.sqrt(self.sum_e2 / n) if n else None,
+            "max_position_error_m": self.max_e if n else None,
+            "rms_yaw_error_rad": math.sqrt(self.sum_yaw2 / n) if n else None,
+        }
 
 
 @dataclass
@@ -142,8 +159,12 @@ class Columns:
                 color = [30, 120, 255] if kind == "plan" else [120, 200, 255]
                 rrd.send_strips(ent, np.array([ft]), [pts], color=color, radius=0.015)
         if self.events:
-            rrd.send_text(rrd_file.ENT_EVENTS, np.array([e[0] for e in self.events]),
-                          [e[1] for e in self.events], [e[2] for e in self.events])
+            rrd.send_text(
+                rrd_file.ENT_EVENTS,
+                np.array([e[0] for e in self.events]),
+                [e[1] for e in self.events],
+                [e[2] for e in self.events],
+            )
         return flown_last
 
 
@@ -195,15 +216,20 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
         if hasattr(msg, "reason"):
             fields["reason"] = str(msg.reason)
     mc = target.mcap
-    if mc is None:      # no flight.mcap: only the derived events (and the counts) remain
+    if mc is None:  # no flight.mcap: only the derived events (and the counts) remain
         return fields
     topic = prefix + mtype
     if not mc.has_json_channel(topic):
         types = dict(zip(getattr(msg, "fieldnames", ()), getattr(msg, "fieldtypes", ())))
         mc.add_json_channel(topic, mcap_file.mavlink_schema(mtype, fields, types))
     tv = _vehicle_time(fields)
-    record = {"t": target.time.flight(t), "t_vehicle": tv, "sysid": msg.get_srcSystem(),
-              "compid": msg.get_srcComponent(), "msg": fields}
+    record = {
+        "t": target.time.flight(t),
+        "t_vehicle": tv,
+        "sysid": msg.get_srcSystem(),
+        "compid": msg.get_srcComponent(),
+        "msg": fields,
+    }
     mc.write_json(topic, mcap_file.json_payload(record), target.time.ns(t))
     return fields
 
@@ -218,8 +244,16 @@ def mavlink_in(target: Target, t: float, msg) -> None:
     if mtype == "STATUSTEXT":
         text = str(fields.get("text", "")).rstrip("\t\x00 ")
         sev = int(fields.get("severity", 6))
-        event(target, t, "statustext", _SEVERITY_LEVEL.get(sev, "info"), text, f"sys{msg.get_srcSystem()}",
-              {"severity": sev, "id": fields.get("id"), "chunk_seq": fields.get("chunk_seq")}, None)
+        event(
+            target,
+            t,
+            "statustext",
+            _SEVERITY_LEVEL.get(sev, "info"),
+            text,
+            f"sys{msg.get_srcSystem()}",
+            {"severity": sev, "id": fields.get("id"), "chunk_seq": fields.get("chunk_seq")},
+            None,
+        )
     elif mtype == "COMMAND_ACK":
         result = int(fields.get("result", -1))
         try:
@@ -227,11 +261,21 @@ def mavlink_in(target: Target, t: float, msg) -> None:
         except ValueError:
             rname = str(result)
         level = "info" if result in (wire.Result.ACCEPTED, wire.Result.IN_PROGRESS) else "warning"
-        event(target, t, "command_ack", level, f"COMMAND_ACK command {fields.get('command')}: {rname}",
-              f"sys{msg.get_srcSystem()}", {"command": fields.get("command"), "result": result,
-                                            "target_system": fields.get("target_system"),
-                                            "target_component": fields.get("target_component")},
-              None)
+        event(
+            target,
+            t,
+            "command_ack",
+            level,
+            f"COMMAND_ACK command {fields.get('command')}: {rname}",
+            f"sys{msg.get_srcSystem()}",
+            {
+                "command": fields.get("command"),
+                "result": result,
+                "target_system": fields.get("target_system"),
+                "target_component": fields.get("target_component"),
+            },
+            None,
+        )
     elif mtype == "HEARTBEAT" and fields.get("type") != wire.MAV_TYPE_GCS:
         sysid = msg.get_srcSystem()
         armed = bool(int(fields.get("base_mode", 0)) & wire.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -240,10 +284,21 @@ def mavlink_in(target: Target, t: float, msg) -> None:
         if seen.get(sysid) != state:
             seen[sysid] = state
             label = target.state.mode_label(state[0])
-            event(target, t, "mode", "info", f"vehicle {sysid}: {label}, {'armed' if armed else 'disarmed'}",
-                  f"sys{sysid}", {"custom_mode": state[0], "armed": armed,
-                                  "base_mode": fields.get("base_mode"),
-                                  "system_status": fields.get("system_status")}, None)
+            event(
+                target,
+                t,
+                "mode",
+                "info",
+                f"vehicle {sysid}: {label}, {'armed' if armed else 'disarmed'}",
+                f"sys{sysid}",
+                {
+                    "custom_mode": state[0],
+                    "armed": armed,
+                    "base_mode": fields.get("base_mode"),
+                    "system_status": fields.get("system_status"),
+                },
+                None,
+            )
 
 
 def mavlink_out(target: Target, t: float, msg) -> None:
@@ -267,8 +322,14 @@ def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w)
     ns = target.time.ns(t)
     mc = target.mcap
     if mc is not None:
-        body = {"t": ft, "t_vehicle": tv, "p": _vec(p), "v": _vec(v), "yaw": yaw,
-                "q": {"w": float(q[0]), "x": float(q[1]), "y": float(q[2]), "z": float(q[3])}}
+        body = {
+            "t": ft,
+            "t_vehicle": tv,
+            "p": _vec(p),
+            "v": _vec(v),
+            "yaw": yaw,
+            "q": {"w": float(q[0]), "x": float(q[1]), "y": float(q[2]), "z": float(q[3])},
+        }
         if w is not None:
             body["w_body"] = _vec(w)
         mc.write_json(mcap_file.TOPIC_ODOMETRY, mcap_file.json_payload(body), ns)
@@ -283,16 +344,30 @@ def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w)
         norm = float(math.sqrt(e @ e))
         yaw_err = float(wrap_pi(yaw - float(r[12]))) if math.isfinite(float(r[12])) else math.nan
         if mc is not None:
-            rec = {"t": ft, "t_vehicle": tv, "e": _vec(e), "norm": norm,
-                   "yaw_error": yaw_err if math.isfinite(yaw_err) else None, "setpoint_seq": int(seq),
-                   "setpoint_age": t - t_sp}
+            rec = {
+                "t": ft,
+                "t_vehicle": tv,
+                "e": _vec(e),
+                "norm": norm,
+                "yaw_error": yaw_err if math.isfinite(yaw_err) else None,
+                "setpoint_seq": int(seq),
+                "setpoint_age": t - t_sp,
+            }
             mc.write_json(mcap_file.TOPIC_TRACKING, mcap_file.json_payload(rec), ns)
         cols.track.append((ft, tvv, e[0], e[1], e[2], norm, yaw_err))
         target.state.tracking.add(norm, yaw_err)
 
 
-def setpoint(target: Target, t: float, t_plan: float, r, ned: Mapping[str, float] | None, seq: int,
-             lateness: float | None, type_mask: int | None) -> None:
+def setpoint(
+    target: Target,
+    t: float,
+    t_plan: float,
+    r,
+    ned: Mapping[str, float] | None,
+    seq: int,
+    lateness: float | None,
+    type_mask: int | None,
+) -> None:
     """One sent setpoint r_t (14 values, ENU) with the NED fields put on the wire; it becomes the
     reference the following odometry samples are compared with."""
     r = np.asarray(r, dtype=float)
@@ -300,10 +375,19 @@ def setpoint(target: Target, t: float, t_plan: float, r, ned: Mapping[str, float
         raise ValueError(f"setpoint must have 14 values, got shape {r.shape}")
     ft = target.time.flight(t)
     if target.mcap is not None:
-        body = {"t": ft, "t_vehicle": None, "t_plan": float(t_plan), "seq": int(seq),
-                "lateness": None if lateness is None else float(lateness),
-                "p": _vec(r[0:3]), "v": _vec(r[3:6]), "a": _vec(r[6:9]), "j": _vec(r[9:12]),
-                "yaw": float(r[12]), "yaw_rate": float(r[13])}
+        body = {
+            "t": ft,
+            "t_vehicle": None,
+            "t_plan": float(t_plan),
+            "seq": int(seq),
+            "lateness": None if lateness is None else float(lateness),
+            "p": _vec(r[0:3]),
+            "v": _vec(r[3:6]),
+            "a": _vec(r[6:9]),
+            "j": _vec(r[9:12]),
+            "yaw": float(r[12]),
+            "yaw_rate": float(r[13]),
+        }
         if ned is not None:
             on_wire = {k: float(ned[k]) for k in mcap_file.NED_KEYS if k in ned}
             if type_mask is not None:
@@ -318,8 +402,7 @@ def setpoint(target: Target, t: float, t_plan: float, r, ned: Mapping[str, float
     state.last_setpoint_t = t
 
 
-def plan(target: Target, t: float, kind: str, name: str, method: str, times, refs, waypoints,
-         diagnostics) -> None:
+def plan(target: Target, t: float, kind: str, name: str, method: str, times, refs, waypoints, diagnostics) -> None:
     """A plan or a replanned window: its description and waypoints, and its path (decimated to
     at most _MAX_PATH_POSES poses)."""
     times = np.asarray(times, dtype=float)
@@ -333,13 +416,23 @@ def plan(target: Target, t: float, kind: str, name: str, method: str, times, ref
         wt = np.asarray(waypoints.t, dtype=float).reshape(-1)
         wp = np.asarray(waypoints.p, dtype=float).reshape(-1, 3)
         wy = np.asarray(waypoints.yaw, dtype=float).reshape(-1)
-        wps = [{"t": float(a), "x": float(b[0]), "y": float(b[1]), "z": float(b[2]), "yaw": float(c)}
-               for a, b, c in zip(wt, wp, wy)]
+        wps = [
+            {"t": float(a), "x": float(b[0]), "y": float(b[1]), "z": float(b[2]), "yaw": float(c)}
+            for a, b, c in zip(wt, wp, wy)
+        ]
     ft = target.time.flight(t)
-    body = {"t": ft, "t_vehicle": None, "kind": kind, "name": str(name), "method": str(method),
-            "t0": float(times[0]) if len(times) else None, "t1": float(times[-1]) if len(times) else None,
-            "n_samples": int(len(times)), "waypoints": wps,
-            "diagnostics": jsonio.jsonable(diagnostics) if diagnostics is not None else {}}
+    body = {
+        "t": ft,
+        "t_vehicle": None,
+        "kind": kind,
+        "name": str(name),
+        "method": str(method),
+        "t0": float(times[0]) if len(times) else None,
+        "t1": float(times[-1]) if len(times) else None,
+        "n_samples": int(len(times)),
+        "waypoints": wps,
+        "diagnostics": jsonio.jsonable(diagnostics) if diagnostics is not None else {},
+    }
     ns = target.time.ns(t)
     if target.mcap is not None:
         target.mcap.write_json(mcap_file.TOPIC_PLAN, mcap_file.json_payload(body), ns)
@@ -348,12 +441,18 @@ def plan(target: Target, t: float, kind: str, name: str, method: str, times, ref
     target.cols.plans.append((kind, ft, refs[idx, 0:3].copy()))
 
 
-def event(target: Target, t: float, kind: str, level: str, message: str, source: str, data,
-          tv: float | None) -> None:
+def event(target: Target, t: float, kind: str, level: str, message: str, source: str, data, tv: float | None) -> None:
     """An event: one record on /events, one MCAP log line and one Rerun text row."""
     ft = target.time.flight(t)
-    body = {"t": ft, "t_vehicle": tv, "kind": str(kind), "level": level, "source": str(source),
-            "message": message, "data": jsonio.jsonable(data) if data is not None else {}}
+    body = {
+        "t": ft,
+        "t_vehicle": tv,
+        "kind": str(kind),
+        "level": level,
+        "source": str(source),
+        "message": message,
+        "data": jsonio.jsonable(data) if data is not None else {},
+    }
     ns = target.time.ns(t)
     if target.mcap is not None:
         target.mcap.write_json(mcap_file.TOPIC_EVENTS, mcap_file.json_payload(body), ns)

@@ -23,6 +23,7 @@ import re
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+
 from groundstation.exit_codes import ExitCode
 from groundstation.storage import jsonio
 
@@ -88,18 +89,19 @@ def safe_mission_name(name: str) -> str:
 def folder_name(start_utc: _dt.datetime, mission_name: str) -> str:
     """``YYYYmmddTHHMMSSZ_<mission>`` from a timezone-aware (or naive UTC) start time."""
     if start_utc.tzinfo is not None:
-        start_utc = start_utc.astimezone(_dt.timezone.utc)
+        start_utc = start_utc.astimezone(_dt.UTC)
     return f"{start_utc.strftime(FOLDER_TIME_FORMAT)}_{safe_mission_name(mission_name)}"
 
 
-def create_flight_folder(root: str | os.PathLike, mission_name: str,
-                         start_utc: _dt.datetime | None = None) -> FlightFolder:
+def create_flight_folder(
+    root: str | os.PathLike, mission_name: str, start_utc: _dt.datetime | None = None
+) -> FlightFolder:
     """Create ``root/<UTC>_<mission>/`` (and ``root``). Two flights in the same second of the same
     mission get ``_2``, ``_3`` ... suffixes rather than sharing a folder."""
     if start_utc is None:
-        start_utc = _dt.datetime.now(_dt.timezone.utc)
+        start_utc = _dt.datetime.now(_dt.UTC)
     elif start_utc.tzinfo is None:
-        start_utc = start_utc.replace(tzinfo=_dt.timezone.utc)
+        start_utc = start_utc.replace(tzinfo=_dt.UTC)
     root = Path(root)
     base = folder_name(start_utc, mission_name)
     try:

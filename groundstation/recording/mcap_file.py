@@ -32,25 +32,25 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from groundstation.storage import jsonio
 from groundstation.exit_codes import ExitCode
+from groundstation.storage import jsonio
 
 # ---------------------------------------------------------------------------------------------
 # Topics
 # ---------------------------------------------------------------------------------------------
 
-TOPIC_MAVLINK_IN = "/mavlink/in/"      # + message type, e.g. /mavlink/in/ATTITUDE
-TOPIC_MAVLINK_OUT = "/mavlink/out/"    # + message type, e.g. /mavlink/out/COMMAND_LONG
-TOPIC_ODOMETRY = "/vehicle/odometry"   # JSON "Odometry" (ENU)
-TOPIC_POSE = "/vehicle/pose"           # foxglove.PoseInFrame (frame "world", ENU)
-TOPIC_TF = "/tf"                       # foxglove.FrameTransform world -> base_link
-TOPIC_SETPOINT = "/setpoint"           # JSON "Setpoint"
-TOPIC_TRACKING = "/tracking/error"     # JSON "TrackingError"
-TOPIC_PLAN = "/plan"                   # JSON "Plan" (waypoints, method, diagnostics)
-TOPIC_PLAN_PATH = "/plan/path"         # foxglove.PosesInFrame: the whole planned reference
-TOPIC_PLAN_WINDOW = "/plan/window"     # foxglove.PosesInFrame: each replanned window
-TOPIC_EVENTS = "/events"               # JSON "Event"
-TOPIC_LOG = "/log"                     # foxglove.Log (the same events, for Foxglove's Log panel)
+TOPIC_MAVLINK_IN = "/mavlink/in/"  # + message type, e.g. /mavlink/in/ATTITUDE
+TOPIC_MAVLINK_OUT = "/mavlink/out/"  # + message type, e.g. /mavlink/out/COMMAND_LONG
+TOPIC_ODOMETRY = "/vehicle/odometry"  # JSON "Odometry" (ENU)
+TOPIC_POSE = "/vehicle/pose"  # foxglove.PoseInFrame (frame "world", ENU)
+TOPIC_TF = "/tf"  # foxglove.FrameTransform world -> base_link
+TOPIC_SETPOINT = "/setpoint"  # JSON "Setpoint"
+TOPIC_TRACKING = "/tracking/error"  # JSON "TrackingError"
+TOPIC_PLAN = "/plan"  # JSON "Plan" (waypoints, method, diagnostics)
+TOPIC_PLAN_PATH = "/plan/path"  # foxglove.PosesInFrame: the whole planned reference
+TOPIC_PLAN_WINDOW = "/plan/window"  # foxglove.PosesInFrame: each replanned window
+TOPIC_EVENTS = "/events"  # JSON "Event"
+TOPIC_LOG = "/log"  # foxglove.Log (the same events, for Foxglove's Log panel)
 
 WORLD_FRAME = "world"
 BODY_FRAME = "base_link"
@@ -77,8 +77,7 @@ _STR = {"type": "string"}
 
 
 def _vec3(description: str) -> dict:
-    return {"type": "object", "description": description,
-            "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+    return {"type": "object", "description": description, "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
 
 
 _TIMES = {
@@ -104,8 +103,10 @@ SETPOINT_SCHEMA = {
         "ned": {
             "type": "object",
             "description": "SET_POSITION_TARGET_LOCAL_NED fields as sent (+ jerk of the private message)",
-            "properties": {k: _NUM for k in ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz",
-                                             "jx", "jy", "jz", "yaw", "yaw_rate")}
+            "properties": {
+                k: _NUM
+                for k in ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "jx", "jy", "jz", "yaw", "yaw_rate")
+            }
             | {"type_mask": _INT},
         },
     },
@@ -121,8 +122,11 @@ ODOMETRY_SCHEMA = {
         "p": _vec3("position, ENU [m]"),
         "v": _vec3("velocity, ENU [m/s]"),
         "yaw": {"type": "number", "description": "yaw psi, ENU [rad]"},
-        "q": {"type": "object", "description": "attitude, ENU-from-FLU unit quaternion",
-              "properties": {"w": _NUM, "x": _NUM, "y": _NUM, "z": _NUM}},
+        "q": {
+            "type": "object",
+            "description": "attitude, ENU-from-FLU unit quaternion",
+            "properties": {"w": _NUM, "x": _NUM, "y": _NUM, "z": _NUM},
+        },
         "w_body": _vec3("body rates, FLU [rad/s]"),
     },
 }
@@ -130,7 +134,7 @@ ODOMETRY_SCHEMA = {
 TRACKING_SCHEMA = {
     "title": "TrackingError",
     "description": "Flown minus reference: e = p - p_ref (ENU), |e|, wrap(psi - psi_ref), at each odometry"
-                   " sample against the latest setpoint sent before it",
+    " sample against the latest setpoint sent before it",
     "type": "object",
     "properties": {
         **_TIMES,
@@ -156,8 +160,7 @@ PLAN_SCHEMA = {
         "n_samples": _INT,
         "waypoints": {
             "type": "array",
-            "items": {"type": "object", "properties": {"t": _NUM, "x": _NUM, "y": _NUM, "z": _NUM,
-                                                        "yaw": _NUM}},
+            "items": {"type": "object", "properties": {"t": _NUM, "x": _NUM, "y": _NUM, "z": _NUM, "yaw": _NUM}},
         },
         "diagnostics": {"type": "object", "description": "the method's diagnostics", "properties": {}},
     },
@@ -169,8 +172,10 @@ EVENT_SCHEMA = {
     "type": "object",
     "properties": {
         **_TIMES,
-        "kind": {"type": "string",
-                 "description": "mode | command_ack | statustext | operator | transition | fault | info"},
+        "kind": {
+            "type": "string",
+            "description": "mode | command_ack | statustext | operator | transition | fault | info",
+        },
         "level": {"type": "string", "description": "debug | info | warning | error | fatal"},
         "source": _STR,
         "message": _STR,
@@ -223,6 +228,7 @@ def mavlink_schema(msg_type: str, fields: Mapping, fieldtypes: Mapping[str, str]
 # JSON payloads without NaN
 # ---------------------------------------------------------------------------------------------
 
+
 def json_payload(obj) -> bytes:
     """Compact JSON bytes with non-finite floats as null. The fast path is one ``json.dumps``; only a
     record that actually holds a NaN (PX4 sends them for unused fields) pays for the clean-up."""
@@ -235,6 +241,7 @@ def json_payload(obj) -> bytes:
 # ---------------------------------------------------------------------------------------------
 # Writer sink (foxglove-sdk)
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class McapSinkConfig:
@@ -262,13 +269,17 @@ class McapSink:
         if config.compression not in compression:
             raise ValueError(f"MCAP compression must be zstd, lz4 or None, not {config.compression!r}")
         self._ctx = foxglove.Context()
-        options = MCAPWriteOptions(compression=compression[config.compression], profile=PROFILE,
-                                   chunk_size=config.chunk_size,
-                                   compression_threads=config.compression_threads)
+        options = MCAPWriteOptions(
+            compression=compression[config.compression],
+            profile=PROFILE,
+            chunk_size=config.chunk_size,
+            compression_threads=config.compression_threads,
+        )
         self.path = Path(path)
         try:
-            self._writer = foxglove.open_mcap(str(self.path), allow_overwrite=False, context=self._ctx,
-                                              writer_options=options)
+            self._writer = foxglove.open_mcap(
+                str(self.path), allow_overwrite=False, context=self._ctx, writer_options=options
+            )
         except Exception as exc:  # the SDK raises its own FoxgloveError subclasses
             raise McapFileError(f"cannot create {self.path}: {exc}") from None
         self._json: dict[str, object] = {}
@@ -277,8 +288,13 @@ class McapSink:
         self._poses: dict[str, object] = {}
         self._log = fch.LogChannel(TOPIC_LOG, context=self._ctx)
         self._fch = fch
-        self._levels = {"debug": fm.LogLevel.Debug, "info": fm.LogLevel.Info, "warning": fm.LogLevel.Warning,
-                        "error": fm.LogLevel.Error, "fatal": fm.LogLevel.Fatal}
+        self._levels = {
+            "debug": fm.LogLevel.Debug,
+            "info": fm.LogLevel.Info,
+            "warning": fm.LogLevel.Warning,
+            "error": fm.LogLevel.Error,
+            "fatal": fm.LogLevel.Fatal,
+        }
         self.counts: dict[str, int] = {}
         self._closed = False
 
@@ -289,8 +305,7 @@ class McapSink:
     def add_json_channel(self, topic: str, schema: dict) -> None:
         if "title" not in schema:
             raise ValueError(f"JSON schema for {topic} needs a title")
-        self._json[topic] = self._foxglove.Channel(topic, schema=schema, message_encoding="json",
-                                                   context=self._ctx)
+        self._json[topic] = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx)
 
     def _count(self, topic: str) -> None:
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -310,11 +325,16 @@ class McapSink:
         stamp = self._stamp(log_time_ns)
         pos = fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
         rot = fm.Quaternion(x=float(q_wxyz[1]), y=float(q_wxyz[2]), z=float(q_wxyz[3]), w=float(q_wxyz[0]))
-        self._pose.log(fm.PoseInFrame(timestamp=stamp, frame_id=WORLD_FRAME,
-                                      pose=fm.Pose(position=pos, orientation=rot)), log_time=log_time_ns)
-        self._tf.log(fm.FrameTransform(timestamp=stamp, parent_frame_id=WORLD_FRAME,
-                                       child_frame_id=BODY_FRAME, translation=pos, rotation=rot),
-                     log_time=log_time_ns)
+        self._pose.log(
+            fm.PoseInFrame(timestamp=stamp, frame_id=WORLD_FRAME, pose=fm.Pose(position=pos, orientation=rot)),
+            log_time=log_time_ns,
+        )
+        self._tf.log(
+            fm.FrameTransform(
+                timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=BODY_FRAME, translation=pos, rotation=rot
+            ),
+            log_time=log_time_ns,
+        )
         self._count(TOPIC_POSE)
         self._count(TOPIC_TF)
 
@@ -323,26 +343,31 @@ class McapSink:
         fm = self._fm
         if topic not in self._poses:
             self._poses[topic] = self._fch.PosesInFrameChannel(topic, context=self._ctx)
-        poses = [fm.Pose(position=fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                         orientation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * float(y)),
-                                                   w=math.cos(0.5 * float(y))))
-                 for p, y in zip(positions, yaws)]
-        self._poses[topic].log(fm.PosesInFrame(timestamp=self._stamp(log_time_ns), frame_id=WORLD_FRAME,
-                                               poses=poses), log_time=log_time_ns)
+        poses = [
+            fm.Pose(
+                position=fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                orientation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * float(y)), w=math.cos(0.5 * float(y))),
+            )
+            for p, y in zip(positions, yaws)
+        ]
+        self._poses[topic].log(
+            fm.PosesInFrame(timestamp=self._stamp(log_time_ns), frame_id=WORLD_FRAME, poses=poses), log_time=log_time_ns
+        )
         self._count(topic)
 
     def write_log(self, log_time_ns: int, level: str, message: str, name: str) -> None:
         fm = self._fm
-        self._log.log(fm.Log(timestamp=self._stamp(log_time_ns), level=self._levels[level],
-                             message=message, name=name), log_time=log_time_ns)
+        self._log.log(
+            fm.Log(timestamp=self._stamp(log_time_ns), level=self._levels[level], message=message, name=name),
+            log_time=log_time_ns,
+        )
         self._count(TOPIC_LOG)
 
     def write_metadata(self, name: str, values: Mapping[str, str]) -> None:
         self._writer.write_metadata(name, {str(k): str(v) for k, v in values.items()})
 
     def attach(self, name: str, media_type: str, data: bytes, time_ns: int) -> None:
-        self._writer.attach(log_time=time_ns, create_time=time_ns, name=name, media_type=media_type,
-                            data=data)
+        self._writer.attach(log_time=time_ns, create_time=time_ns, name=name, media_type=media_type, data=data)
 
     def flush(self) -> None:
         """Close the open chunk and flush the file: what is written survives a SIGKILL."""
@@ -422,15 +447,21 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None) 
     path = Path(path)
     _check_mcap_file(path)
     if not _has_footer(path):
-        raise McapFileError(f"{path}: truncated MCAP (no footer; the writer did not finish): "
-                            f"run recover_mcap on it")
+        raise McapFileError(f"{path}: truncated MCAP (no footer; the writer did not finish): run recover_mcap on it")
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=[_json_decoder_factory(), ProtobufDecoderFactory()])
             for schema, channel, message, decoded in reader.iter_decoded_messages(
-                    topics=list(topics) if topics is not None else None):
-                yield McapMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                  message.publish_time, message.sequence, decoded)
+                topics=list(topics) if topics is not None else None
+            ):
+                yield McapMessage(
+                    channel.topic,
+                    schema.name if schema else "",
+                    message.log_time,
+                    message.publish_time,
+                    message.sequence,
+                    decoded,
+                )
     except McapFileError:
         raise
     except Exception as exc:  # mcap raises several unrelated types on damaged files
@@ -451,8 +482,7 @@ def read_summary(path: str | os.PathLike):
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
                 raise McapFileError(f"{path}: MCAP without a summary section")
-            counts = {summary.channels[cid].topic: n
-                      for cid, n in summary.statistics.channel_message_counts.items()}
+            counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             return counts, metadata
     except McapFileError:
@@ -464,6 +494,7 @@ def read_summary(path: str | os.PathLike):
 # ---------------------------------------------------------------------------------------------
 # Recovery of a truncated file
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class RecoveryReport:
@@ -516,19 +547,20 @@ def recover_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> RecoveryRepo
             for record in StreamReader(f, validate_crcs=True).records:
                 if isinstance(record, Schema):
                     if record.id not in schema_map:
-                        schema_map[record.id] = writer.register_schema(record.name, record.encoding,
-                                                                       record.data)
+                        schema_map[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel):
                     if record.id not in channel_map:
                         channel_map[record.id] = writer.register_channel(
-                            record.topic, record.message_encoding, schema_map.get(record.schema_id, 0),
-                            dict(record.metadata))
+                            record.topic,
+                            record.message_encoding,
+                            schema_map.get(record.schema_id, 0),
+                            dict(record.metadata),
+                        )
                 elif isinstance(record, Message):
                     cid = channel_map.get(record.channel_id)
                     if cid is None:  # a message before its channel: not written by a sane writer
                         continue
-                    writer.add_message(cid, record.log_time, record.data, record.publish_time,
-                                       record.sequence)
+                    writer.add_message(cid, record.log_time, record.data, record.publish_time, record.sequence)
                     n_msg += 1
                     first = record.log_time if first is None else min(first, record.log_time)
                     last = record.log_time if last is None else max(last, record.log_time)
@@ -536,14 +568,24 @@ def recover_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> RecoveryRepo
                     writer.add_metadata(record.name, dict(record.metadata))
                     n_meta += 1
                 elif isinstance(record, Attachment):
-                    writer.add_attachment(record.create_time, record.log_time, record.name,
-                                          record.media_type, record.data)
+                    writer.add_attachment(
+                        record.create_time, record.log_time, record.name, record.media_type, record.data
+                    )
                     n_att += 1
             completed = True
         except Exception as exc:  # EndOfFile, struct errors, zstd errors, CRC errors on the cut chunk
             error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         writer.finish()
-    return RecoveryReport(src=src, dst=dst, messages=n_msg, channels=len(channel_map),
-                          schemas=len(schema_map), metadata=n_meta, attachments=n_att,
-                          first_log_time_ns=first, last_log_time_ns=last,
-                          truncated=not (completed and _has_footer(src)), error=error)
+    return RecoveryReport(
+        src=src,
+        dst=dst,
+        messages=n_msg,
+        channels=len(channel_map),
+        schemas=len(schema_map),
+        metadata=n_meta,
+        attachments=n_att,
+        first_log_time_ns=first,
+        last_log_time_ns=last,
+        truncated=not (completed and _has_footer(src)),
+        error=error,
+    )

@@ -49,22 +49,25 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from groundstation.recording import handlers
-from groundstation.recording import log_folder
-from groundstation.recording import mcap_file
-from groundstation.recording import rrd_file
+from groundstation.recording import handlers, log_folder, mcap_file, rrd_file
 from groundstation.storage import jsonio
 
 _log = logging.getLogger(__name__)
 
 # Record kinds (first element of each queued tuple): what groundstation.recording.handlers writes.
-_MAV_IN, _MAV_OUT, _ODOM, _SETPOINT, _PLAN, _EVENT = (handlers.MAV_IN, handlers.MAV_OUT, handlers.ODOM,
-                                                      handlers.SETPOINT, handlers.PLAN, handlers.EVENT)
+_MAV_IN, _MAV_OUT, _ODOM, _SETPOINT, _PLAN, _EVENT = (
+    handlers.MAV_IN,
+    handlers.MAV_OUT,
+    handlers.ODOM,
+    handlers.SETPOINT,
+    handlers.PLAN,
+    handlers.EVENT,
+)
 _KIND_NAMES = handlers.KIND_NAMES
 
 LEVELS = ("debug", "info", "warning", "error", "fatal")
 EVENT_KINDS = ("mode", "command_ack", "statustext", "operator", "transition", "fault", "info")
-_YIELD_EVERY = 16           # the writer releases the GIL every few records (see _process)
+_YIELD_EVERY = 16  # the writer releases the GIL every few records (see _process)
 
 
 @dataclass(frozen=True)
@@ -97,7 +100,7 @@ def preload(rerun: bool = True, mcap: bool = True) -> None:
     """Import the writers' libraries and build the Rerun blueprint now (0.3-1.5 s on this machine).
     ``start()`` calls it; an app may call it earlier, e.g. while the planner runs."""
     if mcap:
-        import foxglove  # noqa: F401
+        import foxglove
         import foxglove.channels  # noqa: F401
 
     if rerun:
@@ -119,10 +122,18 @@ class Recorder:
     (Plan.setpoint returns one), do not mutate a buffer you already handed over.
     """
 
-    def __init__(self, root: str | Path, mission_name: str, *, clock: Callable[[], float] = time.monotonic,
-                 config: RecorderConfig = RecorderConfig(), mission_yaml: str | None = None,
-                 checkpoint: Mapping | None = None, metadata: Mapping[str, str] | None = None,
-                 mode_label: Callable[[int], str] | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        mission_name: str,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        config: RecorderConfig = RecorderConfig(),
+        mission_yaml: str | None = None,
+        checkpoint: Mapping | None = None,
+        metadata: Mapping[str, str] | None = None,
+        mode_label: Callable[[int], str] | None = None,
+    ):
         log_folder.safe_mission_name(mission_name)  # fail now on an unusable name
         self.root = Path(root)
         self.mission_name = mission_name
@@ -154,7 +165,7 @@ class Recorder:
         self._writer_errors = 0
         self._first_error: str | None = None
         self._writer_cpu = 0.0
-        self._time: handlers.TimeBase | None = None      # set by start()
+        self._time: handlers.TimeBase | None = None  # set by start()
         self._state: handlers.WriterState | None = None  # the handlers' carried state, from start()
         self._flown_last = None
 
@@ -170,6 +181,7 @@ class Recorder:
             raise RuntimeError("Recorder already closed")
         if self._mode_label is None:
             from groundstation.wire import mode_label  # numpy + pymavlink only
+
             self._mode_label = mode_label
         # Heavy imports before t0: flight time starts when the recorder is ready.
         preload(rerun=self.config.rerun, mcap=self.config.mcap)
@@ -178,7 +190,7 @@ class Recorder:
         self._epoch_ns = int(self.epoch_start * 1e9)
         self._time = handlers.TimeBase(t0=self.t0, epoch_ns=self._epoch_ns)
         self._state = handlers.WriterState(mode_label=self._mode_label)
-        start_utc = _dt.datetime.fromtimestamp(self.epoch_start, _dt.timezone.utc)
+        start_utc = _dt.datetime.fromtimestamp(self.epoch_start, _dt.UTC)
         self.folder = log_folder.create_flight_folder(self.root, self.mission_name, start_utc)
         f = self.folder
         if self._mission_yaml is not None:
@@ -219,21 +231,26 @@ class Recorder:
         if self._mcap is not None:
             self._mcap.write_metadata(mcap_file.METADATA_NAME, meta)
             if self._mission_yaml is not None:
-                self._mcap.attach("mission.yaml", "application/yaml", self._mission_yaml.encode(),
-                                  self._epoch_ns)
-            for topic, schema in ((mcap_file.TOPIC_ODOMETRY, mcap_file.ODOMETRY_SCHEMA),
-                                  (mcap_file.TOPIC_SETPOINT, mcap_file.SETPOINT_SCHEMA),
-                                  (mcap_file.TOPIC_TRACKING, mcap_file.TRACKING_SCHEMA),
-                                  (mcap_file.TOPIC_PLAN, mcap_file.PLAN_SCHEMA),
-                                  (mcap_file.TOPIC_EVENTS, mcap_file.EVENT_SCHEMA)):
+                self._mcap.attach("mission.yaml", "application/yaml", self._mission_yaml.encode(), self._epoch_ns)
+            for topic, schema in (
+                (mcap_file.TOPIC_ODOMETRY, mcap_file.ODOMETRY_SCHEMA),
+                (mcap_file.TOPIC_SETPOINT, mcap_file.SETPOINT_SCHEMA),
+                (mcap_file.TOPIC_TRACKING, mcap_file.TRACKING_SCHEMA),
+                (mcap_file.TOPIC_PLAN, mcap_file.PLAN_SCHEMA),
+                (mcap_file.TOPIC_EVENTS, mcap_file.EVENT_SCHEMA),
+            ):
                 self._mcap.add_json_channel(topic, schema)
             self._mcap.flush()
         if self.config.rerun:
-            self._rrd = rrd_file.RrdSink(f.rrd, application_id="groundstation",
-                                       recording_name=f.path.name, start_time_ns=self._epoch_ns,
-                                       flush_tick_s=self.config.rerun_flush_tick_s)
+            self._rrd = rrd_file.RrdSink(
+                f.rrd,
+                application_id="groundstation",
+                recording_name=f.path.name,
+                start_time_ns=self._epoch_ns,
+                flush_tick_s=self.config.rerun_flush_tick_s,
+            )
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         if not self._started:
             self.start()
         return self
@@ -252,8 +269,15 @@ class Recorder:
     def _atexit_close(self) -> None:
         self.close(exit_status=1, reason="process exit without Recorder.close()")
 
-    def close(self, exit_status: int = 0, reason: str = "", tracking: Mapping[str, float] | None = None,
-              *, link: Mapping | None = None, streamer: Mapping | None = None) -> dict:
+    def close(
+        self,
+        exit_status: int = 0,
+        reason: str = "",
+        tracking: Mapping[str, float] | None = None,
+        *,
+        link: Mapping | None = None,
+        streamer: Mapping | None = None,
+    ) -> dict:
         """Stop accepting records, drain the queue, finish flight.mcap and flight.rrd, write
         summary.json and return its content. Idempotent: later calls return the first summary.
         ``tracking``: the caller's tracking figures (e.g. E, U, g, RMS errors), stored as given;
@@ -276,9 +300,18 @@ class Recorder:
 
     def _close(self, exit_status: int, reason: str, tracking, link=None, streamer=None) -> dict:
         if self._started and self._accepting:
-            self._put((_EVENT, float(self.clock()), "info", "info",
-                       f"recording closed: exit status {exit_status}" + (f" ({reason})" if reason else ""),
-                       "recorder", None, None))
+            self._put(
+                (
+                    _EVENT,
+                    float(self.clock()),
+                    "info",
+                    "info",
+                    f"recording closed: exit status {exit_status}" + (f" ({reason})" if reason else ""),
+                    "recorder",
+                    None,
+                    None,
+                )
+            )
         self._accepting = False
         if not self._started:
             self._closed = True
@@ -294,7 +327,7 @@ class Recorder:
         self._closed = True
         try:
             atexit.unregister(self._atexit_close)
-        except Exception:  # noqa: BLE001 - interpreter shutting down
+        except Exception:
             pass
         summary = self._make_summary(exit_status, reason, tracking, writer_hung)
         summary["link"] = jsonio.jsonable(dict(link)) if link is not None else None
@@ -309,8 +342,12 @@ class Recorder:
 
     def stats(self) -> dict:
         """Cheap counters for a status line: queued, dropped, records handled, writer errors."""
-        return {"queued": len(self._q), "dropped": self._dropped, "writer_errors": self._writer_errors,
-                "records": dict(zip(_KIND_NAMES, self._records))}
+        return {
+            "queued": len(self._q),
+            "dropped": self._dropped,
+            "writer_errors": self._writer_errors,
+            "records": dict(zip(_KIND_NAMES, self._records)),
+        }
 
     # ------------------------------------------------------------------------------------------
     # Hot path: enqueue only
@@ -332,23 +369,40 @@ class Recorder:
         ``record_setpoint``) and its send time."""
         self._put((_MAV_OUT, t_tx, msg))
 
-    def record_odometry(self, t_rx: float, t_vehicle: float | None, p, v, yaw: float,
-                        q_wxyz=None, w_body=None) -> None:
+    def record_odometry(self, t_rx: float, t_vehicle: float | None, p, v, yaw: float, q_wxyz=None, w_body=None) -> None:
         """Vehicle odometry already in ENU: p, v (3,), yaw psi [rad], optional attitude
         ``q_wxyz`` (ENU-from-FLU, w first, as groundstation.wire returns it; default: level at yaw)
         and body rates ``w_body`` (FLU). t_vehicle: the message's time_usec in seconds (or None)."""
         self._put((_ODOM, t_rx, t_vehicle, p, v, yaw, q_wxyz, w_body))
 
-    def record_setpoint(self, t_tx: float, t_plan: float, r, ned: Mapping[str, float] | None = None,
-                        seq: int = 0, lateness: float | None = None, type_mask: int | None = None) -> None:
+    def record_setpoint(
+        self,
+        t_tx: float,
+        t_plan: float,
+        r,
+        ned: Mapping[str, float] | None = None,
+        seq: int = 0,
+        lateness: float | None = None,
+        type_mask: int | None = None,
+    ) -> None:
         """One sent setpoint: r the 14-value ENU reference r_t (planner.reference order), t_plan the
         plan time it was evaluated at, ``ned`` the fields put on the wire (the dict of
         ``wire.setpoint_enu_to_ned``), seq the streamer's sequence number, lateness = send time minus
         its deadline [s]."""
         self._put((_SETPOINT, t_tx, t_plan, r, ned, seq, lateness, type_mask))
 
-    def record_plan(self, t: float, times, refs, *, kind: str = "plan", name: str = "plan",
-                    method: str = "", waypoints=None, diagnostics=None) -> None:
+    def record_plan(
+        self,
+        t: float,
+        times,
+        refs,
+        *,
+        kind: str = "plan",
+        name: str = "plan",
+        method: str = "",
+        waypoints=None,
+        diagnostics=None,
+    ) -> None:
         """A plan (kind 'plan') or one replanned window (kind 'window'): ``times`` (K,) plan times and
         ``refs`` (K, 14) references sampled from it (e.g. ``plan.sample(0.05)``), the waypoints (an
         object with t (W,), p (W, 3), yaw (W,), e.g. planner.polynomials.Waypoints), the method name
@@ -357,17 +411,24 @@ class Recorder:
             raise ValueError(f"record_plan kind must be 'plan' or 'window', not {kind!r}")
         self._put((_PLAN, t, kind, name, method, times, refs, waypoints, diagnostics))
 
-    def record_event(self, kind: str, message: str, *, level: str = "info", source: str = "",
-                     data: Mapping | None = None, t: float | None = None,
-                     t_vehicle: float | None = None) -> None:
+    def record_event(
+        self,
+        kind: str,
+        message: str,
+        *,
+        level: str = "info",
+        source: str = "",
+        data: Mapping | None = None,
+        t: float | None = None,
+        t_vehicle: float | None = None,
+    ) -> None:
         """An event: kind one of mode, command_ack, statustext, operator, transition, fault, info;
         level debug | info | warning | error | fatal; t defaults to clock() now. STATUSTEXT,
         COMMAND_ACK and vehicle mode/arming changes (HEARTBEAT) are derived from
         ``record_mavlink_in`` automatically: do not record them twice."""
         if level not in LEVELS:
             raise ValueError(f"event level must be one of {', '.join(LEVELS)}, not {level!r}")
-        self._put((_EVENT, self.clock() if t is None else t, kind, level, str(message), source, data,
-                   t_vehicle))
+        self._put((_EVENT, self.clock() if t is None else t, kind, level, str(message), source, data, t_vehicle))
 
     # ------------------------------------------------------------------------------------------
     # Writer thread
@@ -376,8 +437,9 @@ class Recorder:
         self._writer_errors += 1
         if self._first_error is None:
             self._first_error = f"{type(exc).__name__}: {exc}"
-            _log.error("flight recorder: %s (further errors are counted in summary.json)", self._first_error,
-                       exc_info=exc)
+            _log.error(
+                "flight recorder: %s (further errors are counted in summary.json)", self._first_error, exc_info=exc
+            )
 
     def _run(self) -> None:
         """Drain every drain_period_s into MCAP (+ Rerun columns); every flush_period_s send the
@@ -396,11 +458,11 @@ class Recorder:
                     last_flush = now
                     if self._mcap is not None:
                         self._mcap.flush()
-                    batch, cols = cols, handlers.Columns()   # (without Rerun the columns are dropped)
+                    batch, cols = cols, handlers.Columns()  # (without Rerun the columns are dropped)
                     if self._rrd is not None:
                         self._flown_last = batch.send(self._rrd, self._flown_last)
                         self._rrd.flush()
-            except Exception as exc:  # noqa: BLE001 - the flight goes on; counted and logged
+            except Exception as exc:
                 self._note_error(exc)
             if stopping:
                 break
@@ -409,17 +471,17 @@ class Recorder:
             self._drain(cols)
             if self._rrd is not None:
                 self._flown_last = cols.send(self._rrd, self._flown_last)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._note_error(exc)
         try:
             if self._mcap is not None:
                 self._mcap.close()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._note_error(exc)
         try:
             if self._rrd is not None:
                 self._rrd.close()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._note_error(exc)
         self._writer_cpu = time.thread_time() - cpu0
 
@@ -442,7 +504,7 @@ class Recorder:
             try:
                 table[item[0]](target, *item[1:])
                 self._records[item[0]] += 1
-            except Exception as exc:  # noqa: BLE001 - one bad record must not lose the batch
+            except Exception as exc:
                 self._note_error(exc)
             if k % _YIELD_EVERY == _YIELD_EVERY - 1:
                 # Hand the GIL to the event loop now rather than after the 5 ms switch interval:
@@ -453,8 +515,10 @@ class Recorder:
     def _make_summary(self, exit_status: int, reason: str, tracking, writer_hung: bool) -> dict:
         f = self.folder
         recorded = self._state.tracking.summary()
-        files = {name: (p.stat().st_size if p.exists() else None)
-                 for name, p in (("flight.mcap", f.mcap), ("flight.rrd", f.rrd))}
+        files = {
+            name: (p.stat().st_size if p.exists() else None)
+            for name, p in (("flight.mcap", f.mcap), ("flight.rrd", f.rrd))
+        }
         return {
             "mission": self.mission_name,
             "folder": str(f.path),

@@ -36,6 +36,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
 from groundstation.exit_codes import ExitCode
 
 FLIGHT_TIME = "flight_time"
@@ -79,9 +80,9 @@ def _warm_columns() -> None:
     """Run every column type the writer sends once, into a throwaway in-memory recording: the first
     use of an archetype's converters costs up to seconds of imports and Arrow set-up on a loaded
     machine, and the writer thread would hold the GIL for all of it in the middle of a flight."""
-    import rerun as rr
-
     import tempfile
+
+    import rerun as rr
 
     rec = rr.RecordingStream("groundstation-warmup")
     scratch = tempfile.NamedTemporaryFile(suffix=".rrd", delete=False)
@@ -91,10 +92,18 @@ def _warm_columns() -> None:
     idx = [rr.TimeColumn(FLIGHT_TIME, duration=t), rr.TimeColumn(VEHICLE_TIME, duration=t)]
     rec.send_columns("/s", indexes=idx, columns=rr.Scalars.columns(scalars=np.zeros((2, 4))))
     rec.send_columns("/s1", indexes=idx, columns=rr.Scalars.columns(scalars=np.zeros(2)))
-    rec.send_columns("/tf", indexes=idx, columns=rr.Transform3D.columns(
-        translation=np.zeros((2, 3)), quaternion=np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))))
-    rec.send_columns("/l", indexes=idx, columns=rr.LineStrips3D.columns(
-        strips=[np.zeros((2, 3)), np.zeros((3, 3))], colors=[[1, 2, 3]] * 2, radii=[0.1] * 2))
+    rec.send_columns(
+        "/tf",
+        indexes=idx,
+        columns=rr.Transform3D.columns(translation=np.zeros((2, 3)), quaternion=np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))),
+    )
+    rec.send_columns(
+        "/l",
+        indexes=idx,
+        columns=rr.LineStrips3D.columns(
+            strips=[np.zeros((2, 3)), np.zeros((3, 3))], colors=[[1, 2, 3]] * 2, radii=[0.1] * 2
+        ),
+    )
     rec.send_columns("/x", indexes=idx, columns=rr.TextLog.columns(text=["a", "b"], level=["INFO", "WARN"]))
     rec.flush(timeout_sec=5.0)
     rec.disconnect()
@@ -111,10 +120,15 @@ def default_blueprint():
     and yaw in the middle; tracking error, setpoint timing and the event log on the right."""
     import rerun.blueprint as rrb
 
-    since_start = rrb.VisibleTimeRange(FLIGHT_TIME, start=rrb.TimeRangeBoundary.infinite(),
-                                       end=rrb.TimeRangeBoundary.cursor_relative())
-    series = [rrb.TimeSeriesView(origin=f"/series/{a}", name=f"{a}: reference vs odometry "
-                                 + ("[rad]" if a == "yaw" else "[m]")) for a in AXES]
+    since_start = rrb.VisibleTimeRange(
+        FLIGHT_TIME, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
+    )
+    series = [
+        rrb.TimeSeriesView(
+            origin=f"/series/{a}", name=f"{a}: reference vs odometry " + ("[rad]" if a == "yaw" else "[m]")
+        )
+        for a in AXES
+    ]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin=ENT_WORLD, name="flight (ENU)", time_ranges=since_start),
@@ -133,17 +147,22 @@ def default_blueprint():
 class RrdSink:
     """One open flight.rrd. Only the recorder's writer thread sends to it (after ``__init__``)."""
 
-    def __init__(self, path: str | os.PathLike, *, application_id: str = "groundstation",
-                 recording_name: str | None = None, start_time_ns: int | None = None,
-                 flush_tick_s: float = 0.05):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        application_id: str = "groundstation",
+        recording_name: str | None = None,
+        start_time_ns: int | None = None,
+        flush_tick_s: float = 0.05,
+    ):
         import rerun as rr
 
         self._rr = rr
         self.path = Path(path)
         # A short batcher tick: rows logged with rr.log (only the static set-up here) reach the file
         # within 50 ms; send_columns chunks bypass the batcher and the writer calls flush() itself.
-        self._rec = rr.RecordingStream(application_id,
-                                       batcher_config=rr.ChunkBatcherConfig(flush_tick=flush_tick_s))
+        self._rec = rr.RecordingStream(application_id, batcher_config=rr.ChunkBatcherConfig(flush_tick=flush_tick_s))
         try:
             self._rec.save(str(self.path), default_blueprint=_cached_blueprint())
         except Exception as exc:
@@ -162,15 +181,23 @@ class RrdSink:
         rec.log(ENT_WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(ENT_VEHICLE, rr.TransformAxes3D(0.3), static=True)
         for a in AXES:
-            rec.log(ENT_SERIES_REF[a], rr.SeriesLines(colors=[_REF_COLOR], names=["reference"], widths=[1.5]),
-                    static=True)
-            rec.log(ENT_SERIES_ODOM[a], rr.SeriesLines(colors=[_ODOM_COLOR], names=["odometry"], widths=[1.5]),
-                    static=True)
-        rec.log(ENT_TRACK_POS, rr.SeriesLines(colors=[[220, 50, 50], [50, 170, 50], [50, 80, 220], [0, 0, 0]],
-                                              names=["e_x", "e_y", "e_z", "|e|"]), static=True)
+            rec.log(
+                ENT_SERIES_REF[a], rr.SeriesLines(colors=[_REF_COLOR], names=["reference"], widths=[1.5]), static=True
+            )
+            rec.log(
+                ENT_SERIES_ODOM[a], rr.SeriesLines(colors=[_ODOM_COLOR], names=["odometry"], widths=[1.5]), static=True
+            )
+        rec.log(
+            ENT_TRACK_POS,
+            rr.SeriesLines(
+                colors=[[220, 50, 50], [50, 170, 50], [50, 80, 220], [0, 0, 0]], names=["e_x", "e_y", "e_z", "|e|"]
+            ),
+            static=True,
+        )
         rec.log(ENT_TRACK_YAW, rr.SeriesLines(colors=[[160, 60, 200]], names=["yaw error"]), static=True)
-        rec.log(ENT_TIMING, rr.SeriesLines(colors=[[90, 90, 90], [230, 40, 40]],
-                                           names=["period", "lateness"]), static=True)
+        rec.log(
+            ENT_TIMING, rr.SeriesLines(colors=[[90, 90, 90], [230, 40, 40]], names=["period", "lateness"]), static=True
+        )
         self._rec.flush()
 
     # -- columns --------------------------------------------------------------------------------
@@ -188,20 +215,36 @@ class RrdSink:
         # the event loop thread waits at most that long, not a whole 5 ms switch interval.
         time.sleep(0)
 
-    def send_scalars(self, entity: str, t: np.ndarray, values: np.ndarray,
-                     t_vehicle: np.ndarray | None = None) -> None:
+    def send_scalars(self, entity: str, t: np.ndarray, values: np.ndarray, t_vehicle: np.ndarray | None = None) -> None:
         """values (n,) or (n, k): one row per time, k series in the entity. NaN is a gap."""
         self._send(entity, t, t_vehicle, self._rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
 
-    def send_transforms(self, entity: str, t: np.ndarray, translations: np.ndarray, quats_wxyz: np.ndarray,
-                        t_vehicle: np.ndarray | None = None) -> None:
+    def send_transforms(
+        self,
+        entity: str,
+        t: np.ndarray,
+        translations: np.ndarray,
+        quats_wxyz: np.ndarray,
+        t_vehicle: np.ndarray | None = None,
+    ) -> None:
         q = np.asarray(quats_wxyz, dtype=float)
         xyzw = np.concatenate([q[:, 1:4], q[:, :1]], axis=1)  # project wxyz -> Rerun xyzw
-        self._send(entity, t, t_vehicle, self._rr.Transform3D.columns(
-            translation=np.asarray(translations, dtype=float), quaternion=xyzw))
+        self._send(
+            entity,
+            t,
+            t_vehicle,
+            self._rr.Transform3D.columns(translation=np.asarray(translations, dtype=float), quaternion=xyzw),
+        )
 
-    def send_strips(self, entity: str, t: np.ndarray, strips: Sequence[np.ndarray], color=None,
-                    radius: float | None = None, t_vehicle: np.ndarray | None = None) -> None:
+    def send_strips(
+        self,
+        entity: str,
+        t: np.ndarray,
+        strips: Sequence[np.ndarray],
+        color=None,
+        radius: float | None = None,
+        t_vehicle: np.ndarray | None = None,
+    ) -> None:
         """One line strip (m, 3) per row."""
         n = len(strips)
         kw = {}
@@ -211,10 +254,17 @@ class RrdSink:
             kw["radii"] = [radius] * n
         self._send(entity, t, t_vehicle, self._rr.LineStrips3D.columns(strips=list(strips), **kw))
 
-    def send_text(self, entity: str, t: np.ndarray, texts: Sequence[str], levels: Sequence[str],
-                  t_vehicle: np.ndarray | None = None) -> None:
-        self._send(entity, t, t_vehicle, self._rr.TextLog.columns(
-            text=list(texts), level=[TEXT_LEVELS[lv] for lv in levels]))
+    def send_text(
+        self,
+        entity: str,
+        t: np.ndarray,
+        texts: Sequence[str],
+        levels: Sequence[str],
+        t_vehicle: np.ndarray | None = None,
+    ) -> None:
+        self._send(
+            entity, t, t_vehicle, self._rr.TextLog.columns(text=list(texts), level=[TEXT_LEVELS[lv] for lv in levels])
+        )
 
     def flush(self) -> None:
         """Push everything sent so far to the file (bounded wait: never hang a shutdown)."""
@@ -231,6 +281,7 @@ class RrdSink:
 # ---------------------------------------------------------------------------------------------
 # Reading back (tests, analysis)
 # ---------------------------------------------------------------------------------------------
+
 
 def rrd_rows(path: str | os.PathLike) -> dict[str, int]:
     """Rows per entity path of the first recording in an .rrd (static rows included), read with
@@ -260,8 +311,7 @@ def rrd_timeline_rows(path: str | os.PathLike, timeline: str = FLIGHT_TIME) -> d
     return rows
 
 
-def rrd_column(path: str | os.PathLike, entity: str, component: str = "Scalars:scalars",
-               timeline: str = FLIGHT_TIME):
+def rrd_column(path: str | os.PathLike, entity: str, component: str = "Scalars:scalars", timeline: str = FLIGHT_TIME):
     """(times [s], values list) of one component of an entity (e.g. ``Scalars:scalars``,
     ``LineStrips3D:strips``, ``Transform3D:translation``, ``TextLog:text``), sorted by ``timeline``."""
     import rerun.chunk as rrc
@@ -305,8 +355,9 @@ def recover_rrd(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
         raise RrdFileError(f"{src}: no such file")
     if dst.exists() and dst.resolve() == src.resolve():
         raise RrdFileError(f"{dst}: recovery must write a new file, not the source")
-    out = subprocess.run([rerun_cli(), "rrd", "merge", str(src), "-o", str(dst)], capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        [rerun_cli(), "rrd", "merge", str(src), "-o", str(dst)], capture_output=True, text=True, timeout=300
+    )
     if out.returncode != 0 or not dst.is_file():
         last = (out.stderr.strip().splitlines() or ["no output"])[-1]
         raise RrdFileError(f"{src}: rerun rrd merge failed ({last})")

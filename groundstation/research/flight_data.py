@@ -50,11 +50,11 @@ class FlightSamples:
     N: int
     dt: float
     windows: tuple[str, ...]
-    x0: dict                      # QuadState field -> (n, ...) arrays
-    refs: np.ndarray              # (n, N+1, 14)
-    flown: np.ndarray             # (n, K, 3) at planner.dataset flown indices
-    E: np.ndarray                 # (n,)
-    U: np.ndarray                 # (n,) NaN where unknown
+    x0: dict  # QuadState field -> (n, ...) arrays
+    refs: np.ndarray  # (n, N+1, 14)
+    flown: np.ndarray  # (n, K, 3) at planner.dataset flown indices
+    E: np.ndarray  # (n,)
+    U: np.ndarray  # (n,) NaN where unknown
     frame_known: bool
     notes: tuple[str, ...]
 
@@ -81,28 +81,47 @@ def flight_samples(folder: str | os.PathLike, flown_stride: int = 15) -> FlightS
     notes = list(a.notes)
     if log.frame is None:
         notes.append("no mission-frame event in the log: samples are in the local ENU frame")
-    x0 = {k: np.array([x[k] for x in xs], dtype=np.float32) if xs else np.zeros((0,))
-          for k in ("p", "v", "R", "c", "w")}
-    return FlightSamples(folder=str(log.folder), mission=m.name, policy=m.vehicle.policy, vehicle=a.vehicle,
-                         D=a.D, N=N, dt=m.trajectory.dt_s, windows=tuple(names), x0=x0,
-                         refs=np.array(refs, dtype=np.float32).reshape(-1, N + 1, 14),
-                         flown=np.array(flown, dtype=np.float32).reshape(-1, len(idx), 3),
-                         E=np.array(E, dtype=np.float32), U=np.array(U, dtype=np.float32),
-                         frame_known=log.frame is not None, notes=tuple(notes))
+    x0 = {
+        k: np.array([x[k] for x in xs], dtype=np.float32) if xs else np.zeros((0,)) for k in ("p", "v", "R", "c", "w")
+    }
+    return FlightSamples(
+        folder=str(log.folder),
+        mission=m.name,
+        policy=m.vehicle.policy,
+        vehicle=a.vehicle,
+        D=a.D,
+        N=N,
+        dt=m.trajectory.dt_s,
+        windows=tuple(names),
+        x0=x0,
+        refs=np.array(refs, dtype=np.float32).reshape(-1, N + 1, 14),
+        flown=np.array(flown, dtype=np.float32).reshape(-1, len(idx), 3),
+        E=np.array(E, dtype=np.float32),
+        U=np.array(U, dtype=np.float32),
+        frame_known=log.frame is not None,
+        notes=tuple(notes),
+    )
 
 
 def check_one_training_set(flights: list[FlightSamples]) -> None:
     """Refuse flights that must not share a training set: different policies (PX4's controller and
     SE(3) are never mixed), vehicles, N, dt or D."""
-    for attr, what in (("policy", "policies"), ("vehicle", "vehicles"), ("N", "horizons N"),
-                       ("dt", "control periods dt"), ("D", "input weights D")):
+    for attr, what in (
+        ("policy", "policies"),
+        ("vehicle", "vehicles"),
+        ("N", "horizons N"),
+        ("dt", "control periods dt"),
+        ("D", "input weights D"),
+    ):
         groups: dict = {}
         for f in flights:
             groups.setdefault(getattr(f, attr), []).append(Path(f.folder).name)
         if len(groups) > 1:
             detail = "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
-            raise FlightDatasetError(f"refusing to mix {what} in one training set ({detail}): a penalty is learned "
-                               f"for one closed loop; build one dataset per {attr}")
+            raise FlightDatasetError(
+                f"refusing to mix {what} in one training set ({detail}): a penalty is learned "
+                f"for one closed loop; build one dataset per {attr}"
+            )
 
 
 def build_dataset(folders, out: str | os.PathLike, *, flown_stride: int = 15, skip_e_only: bool = False) -> dict:
@@ -118,34 +137,68 @@ def build_dataset(folders, out: str | os.PathLike, *, flown_stride: int = 15, sk
         keep.append(m)
     n = int(sum(k.sum() for k in keep))
     if n == 0:
-        raise FlightDatasetError("no usable replanning window in " + ", ".join(str(f) for f in folders)
-                           + (" (E-only windows skipped)" if skip_e_only else ""))
+        raise FlightDatasetError(
+            "no usable replanning window in "
+            + ", ".join(str(f) for f in folders)
+            + (" (E-only windows skipped)" if skip_e_only else "")
+        )
     f0 = flights[0]
     cat = lambda get: np.concatenate([get(f)[k] for f, k in zip(flights, keep)])
     x0 = {k: cat(lambda f, k=k: f.x0[k]) for k in ("p", "v", "R", "c", "w")}
     E, U = cat(lambda f: f.E), cat(lambda f: f.U)
     src = np.concatenate([np.full(int(k.sum()), i) for i, k in enumerate(keep)]).astype(np.int64)
     win = np.concatenate([np.arange(len(f.E))[k] for f, k in zip(flights, keep)]).astype(np.int64)
-    cfg = dsm.DatasetConfig(system="quadrotor", policy=f0.policy, vehicle=f0.vehicle, n_sets=1, refs_per_set=2,
-                            N=f0.N, dt=f0.dt, D=f0.D, flown_stride=flown_stride)
+    cfg = dsm.DatasetConfig(
+        system="quadrotor",
+        policy=f0.policy,
+        vehicle=f0.vehicle,
+        n_sets=1,
+        refs_per_set=2,
+        N=f0.N,
+        dt=f0.dt,
+        D=f0.D,
+        flown_stride=flown_stride,
+    )
     meta = {
         "kind": "flights",
-        "note": ("samples measured on flights (groundstation.research.flight_data); config_json gives the system, "
-                 "policy, vehicle, N, dt, D and flown stride they share, its sampling fields do not describe them; "
-                 "the size is len(E). U is NaN where the vehicle sent no ATTITUDE_TARGET (family_has_U = 0)."),
-        "policy": f0.policy, "vehicle": f0.vehicle, "N": f0.N, "dt": f0.dt, "D": list(f0.D),
+        "note": (
+            "samples measured on flights (groundstation.research.flight_data); config_json gives the system, "
+            "policy, vehicle, N, dt, D and flown stride they share, its sampling fields do not describe them; "
+            "the size is len(E). U is NaN where the vehicle sent no ATTITUDE_TARGET (family_has_U = 0)."
+        ),
+        "policy": f0.policy,
+        "vehicle": f0.vehicle,
+        "N": f0.N,
+        "dt": f0.dt,
+        "D": list(f0.D),
         "frame": "mission coordinates (ENU, origin at the mission origin, x along the reference heading)",
-        "sources": [{"folder": f.folder, "mission": f.mission, "windows": [w for w, k in zip(f.windows, kk) if k],
-                     "frame_known": f.frame_known} for f, kk in zip(flights, keep)],
-        "samples": n, "e_only_samples": int(np.sum(~np.isfinite(U))),
+        "sources": [
+            {
+                "folder": f.folder,
+                "mission": f.mission,
+                "windows": [w for w, k in zip(f.windows, kk) if k],
+                "frame_known": f.frame_known,
+            }
+            for f, kk in zip(flights, keep)
+        ],
+        "samples": n,
+        "e_only_samples": int(np.sum(~np.isfinite(U))),
         "code_version": log_folder.code_version(),
     }
-    arrays = {"E": E, "U": U, "flown": cat(lambda f: f.flown), "refs": cat(lambda f: f.refs),
-              **{f"x0_{k}": v for k, v in x0.items()},
-              "family_has_U": np.isfinite(U).astype(np.int64), "family_source": src,
-              "family_window": win, "family_set_index": np.arange(n, dtype=np.int64),
-              "config_json": np.array(json.dumps(dict(dsm.config_pairs(cfg)))), "seed": np.array(-1),
-              "meta_json": np.array(json.dumps(meta))}
+    arrays = {
+        "E": E,
+        "U": U,
+        "flown": cat(lambda f: f.flown),
+        "refs": cat(lambda f: f.refs),
+        **{f"x0_{k}": v for k, v in x0.items()},
+        "family_has_U": np.isfinite(U).astype(np.int64),
+        "family_source": src,
+        "family_window": win,
+        "family_set_index": np.arange(n, dtype=np.int64),
+        "config_json": np.array(json.dumps(dict(dsm.config_pairs(cfg)))),
+        "seed": np.array(-1),
+        "meta_json": np.array(json.dumps(meta)),
+    }
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -165,12 +218,14 @@ def read_dataset_meta(path: str | os.PathLike) -> dict:
 
 def add_dataset_arguments(parser) -> None:
     """``groundstation dataset FOLDERS... --out FILE [--flown-stride K] [--skip-e-only]``."""
-    parser.description = ("Turn flight folders into training samples for the learned penalty: per complete "
-                          "replanning window the initial state, the reference r_{0:N} in mission coordinates, "
-                          "the measured E and U (U = NaN and flagged where the vehicle sent no ATTITUDE_TARGET) "
-                          "and the flown path, as an .npz in planner.dataset's layout with the source folders, "
-                          "policy and vehicle. Flights of different policies (PX4 cascade vs SE(3)) or vehicles "
-                          "are refused. Exit 0 written, 2 refused combination / nothing usable, 8 unreadable folder.")
+    parser.description = (
+        "Turn flight folders into training samples for the learned penalty: per complete "
+        "replanning window the initial state, the reference r_{0:N} in mission coordinates, "
+        "the measured E and U (U = NaN and flagged where the vehicle sent no ATTITUDE_TARGET) "
+        "and the flown path, as an .npz in planner.dataset's layout with the source folders, "
+        "policy and vehicle. Flights of different policies (PX4 cascade vs SE(3)) or vehicles "
+        "are refused. Exit 0 written, 2 refused combination / nothing usable, 8 unreadable folder."
+    )
     parser.add_argument("folders", nargs="+", metavar="FLIGHT_FOLDER")
     parser.add_argument("--out", required=True, metavar="FILE", help="output .npz")
     parser.add_argument("--flown-stride", type=int, default=15, help="flown positions every K steps (default 15)")
@@ -189,6 +244,8 @@ def run_dataset(args) -> int:
     except FlightDatasetError as exc:
         print(f"groundstation dataset: {exc}", file=sys.stderr)
         return FlightDatasetError.exit_code
-    print(f"{meta['samples']} samples ({meta['e_only_samples']} E only) from {len(meta['sources'])} flight(s), "
-          f"policy {meta['policy']}, vehicle {meta['vehicle']} -> {args.out}")
+    print(
+        f"{meta['samples']} samples ({meta['e_only_samples']} E only) from {len(meta['sources'])} flight(s), "
+        f"policy {meta['policy']}, vehicle {meta['vehicle']} -> {args.out}"
+    )
     return 0

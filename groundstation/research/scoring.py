@@ -8,6 +8,7 @@ of the reference sum_tau |r_tau - w_tau|^2 and the RMS waypoint distances of the
 the flown path. Nothing here imports JAX at module level (the CLI builds its parsers from these
 constants).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,14 +39,17 @@ class QuadrotorPolicy:
     results/README.md, the figure names); ``seed_offset`` separates its held-out draws from the
     other policy's.
     """
+
     name: str
     vehicle: str
     key: str
     seed_offset: int
 
 
-POLICIES = {p.name: p for p in (QuadrotorPolicy("se3", "hummingbird", "se3", 0),
-                                QuadrotorPolicy("px4_cascade", "px4_sih", "px4", 1))}
+POLICIES = {
+    p.name: p
+    for p in (QuadrotorPolicy("se3", "hummingbird", "se3", 0), QuadrotorPolicy("px4_cascade", "px4_sih", "px4", 1))
+}
 
 
 def policy_by_key(key: str) -> QuadrotorPolicy:
@@ -62,13 +66,25 @@ def repo_path(path) -> str:
         return str(path)
 
 
-def load_penalty(system_obj, policy_obj, params, pname: str, vname: str, folder: str | None,
-                 allow_missing: bool, log: Callable[[str], None]):
+def load_penalty(
+    system_obj,
+    policy_obj,
+    params,
+    pname: str,
+    vname: str,
+    folder: str | None,
+    allow_missing: bool,
+    log: Callable[[str], None],
+):
     """The learned penalty of (``pname``, ``vname``) from ``folder`` (default the shipped one):
     (penalty or None when missing and ``allow_missing``, the checkpoint stem as results name it)."""
     from groundstation.storage import penalty_io as pio
-    stem = (Path(folder) / pio.checkpoint_stem("quadrotor", pname, vname)) if folder else \
-        pio.shipped_path("quadrotor", pname, vname)
+
+    stem = (
+        (Path(folder) / pio.checkpoint_stem("quadrotor", pname, vname))
+        if folder
+        else pio.shipped_path("quadrotor", pname, vname)
+    )
     try:
         p = pio.load_penalty(stem, system="quadrotor", policy=policy_obj, vehicle=params)
         log(f"  penalty {stem} ({p.meta.mode}, rhos {p.meta.rho_range}, dataset seed {p.meta.dataset_seed})")
@@ -80,8 +96,9 @@ def load_penalty(system_obj, policy_obj, params, pname: str, vname: str, folder:
         raise
 
 
-def planning_config(limits, *, solver: str = "lbfgs", maxiter: int = MISSION_MAXITER,
-                    limit_weight: float | None = None, **kw):
+def planning_config(
+    limits, *, solver: str = "lbfgs", maxiter: int = MISSION_MAXITER, limit_weight: float | None = None, **kw
+):
     """The DynamicsAwareConfig of the evaluation and of ``trust``: ``limits`` in the objective, as a
     mission plans (``limit_weight`` None: the planner's default weight; 0 drops the term)."""
     from planner import dynamics_aware as da
@@ -94,8 +111,10 @@ def planning_config(limits, *, solver: str = "lbfgs", maxiter: int = MISSION_MAX
 def vehicle_config(pname: str, params, solver: str, maxiter: int, limit_weight: float | None, **kw):
     """planning_config with the vehicle's limits (groundstation.flight.planning.vehicle_limits)."""
     from groundstation.flight.planning import vehicle_limits
-    return planning_config(vehicle_limits(pname, params), solver=solver, maxiter=maxiter,
-                           limit_weight=limit_weight, **kw)
+
+    return planning_config(
+        vehicle_limits(pname, params), solver=solver, maxiter=maxiter, limit_weight=limit_weight, **kw
+    )
 
 
 def draw_sets(system, seed: int, sets: int, cfg):
@@ -140,7 +159,9 @@ def scores(system, policy, x0s, refs, waypoints, widx) -> dict:
     wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi
     wp_err = np.sum((ref_w[..., :3] - wp) ** 2, axis=(1, 2)) + np.sum(wrap(ref_w[..., 12] - wy) ** 2, axis=1)
     return {
-        "E": np.asarray(ro.E, float), "U": np.asarray(ro.U, float), "waypoint_error": wp_err,
+        "E": np.asarray(ro.E, float),
+        "U": np.asarray(ro.U, float),
+        "waypoint_error": wp_err,
         "waypoint_rms_m": np.sqrt(np.mean(np.sum((ref_w[..., :3] - wp) ** 2, -1), -1)),
         "flown_waypoint_rms_m": np.sqrt(np.mean(np.sum((p - wp) ** 2, -1), -1)),
         "flown_xs": np.asarray(ro.xs.p),
@@ -151,6 +172,7 @@ def plan_and_score(wlist, cfg, flown_idx, x0s, penalty, system, policy, waypoint
     """Solve every window under ``cfg`` as one batch and score the references by closed-loop
     rollouts: (references, solver output, wall time, scores)."""
     from planner import dynamics_aware as da
+
     wins = da.stack_windows([da.build_window(w, cfg, flown_idx=flown_idx) for w in wlist])
     refs, sol, wall = _solve_batch(wins, x0s, cfg, penalty, system, policy)
     return refs, sol, wall, scores(system, policy, x0s, refs, waypoints, widx)
@@ -159,13 +181,21 @@ def plan_and_score(wlist, cfg, flown_idx, x0s, penalty, system, policy, waypoint
 def _solve_batch(windows, x0s, cfg, penalty, system, policy):
     """One batched solve: (host references (B, N+1, 14), solver output, wall time)."""
     from planner import dynamics_aware as da
+
     t0 = time.perf_counter()
     out = da.solve_batch(windows, x0s, cfg, penalty=penalty, system=system, policy=policy)
     wall = time.perf_counter() - t0
-    refs = np.stack([da.host_reference(windows._replace(c_p64=windows.c_p64[i]),
-                                       da.host_coefficients(windows._replace(c_p64=windows.c_p64[i]),
-                                                            (np.asarray(out.xi[0][i]), np.asarray(out.xi[1][i]))))
-                     for i in range(windows.c_p64.shape[0])])
+    refs = np.stack(
+        [
+            da.host_reference(
+                windows._replace(c_p64=windows.c_p64[i]),
+                da.host_coefficients(
+                    windows._replace(c_p64=windows.c_p64[i]), (np.asarray(out.xi[0][i]), np.asarray(out.xi[1][i]))
+                ),
+            )
+            for i in range(windows.c_p64.shape[0])
+        ]
+    )
     return refs, out, wall
 
 
@@ -173,6 +203,7 @@ def feasible(refs, limits) -> np.ndarray:
     """(B,) bool: every sample of each reference (B, N+1, 14) within ``limits`` (no geofence;
     all True without limits)."""
     from planner.feasibility import within_limits
+
     refs = np.asarray(refs, np.float64)
     if limits is None:
         return np.ones(refs.shape[0], bool)

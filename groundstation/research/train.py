@@ -12,6 +12,7 @@ both. The CLI (groundstation/cli.py) calls ``add_train_arguments(subparser)`` an
 
 Exit codes: 0 ok, 2 bad arguments, 8 unreadable / unwritable file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,30 +31,62 @@ DEFAULT_TEST_SETS = 250
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the `train` options to ``parser`` (a subparser of the CLI)."""
     parser.add_argument("--system", choices=("quadrotor", "unicycle"), default="quadrotor")
-    parser.add_argument("--policy", choices=("se3", "px4_cascade", "unicycle"), default=None,
-                        help="tracking policy (default: se3 for the quadrotor, unicycle for the unicycle)")
-    parser.add_argument("--vehicle", choices=("hummingbird", "crazyflie", "px4_sih"), default=None,
-                        help="vehicle preset (default: hummingbird for se3, px4_sih for px4_cascade)")
+    parser.add_argument(
+        "--policy",
+        choices=("se3", "px4_cascade", "unicycle"),
+        default=None,
+        help="tracking policy (default: se3 for the quadrotor, unicycle for the unicycle)",
+    )
+    parser.add_argument(
+        "--vehicle",
+        choices=("hummingbird", "crazyflie", "px4_sih"),
+        default=None,
+        help="vehicle preset (default: hummingbird for se3, px4_sih for px4_cascade)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="training-set seed")
     parser.add_argument("--test-seed", type=int, default=None, help="held-out set seed (default seed + 1000)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="checkpoint stem (writes STEM.json and STEM.msgpack; default "
-                             "planner/checkpoints/{system}_{policy}_{vehicle})")
-    parser.add_argument("--n-sets", type=int, default=None,
-                        help=f"waypoint sets in the training set (x refs-per-set rollouts; default {DEFAULT_SETS})")
-    parser.add_argument("--test-sets", type=int, default=None,
-                        help=f"waypoint sets in the held-out set (default {DEFAULT_TEST_SETS})")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="checkpoint stem (writes STEM.json and STEM.msgpack; default "
+        "planner/checkpoints/{system}_{policy}_{vehicle})",
+    )
+    parser.add_argument(
+        "--n-sets",
+        type=int,
+        default=None,
+        help=f"waypoint sets in the training set (x refs-per-set rollouts; default {DEFAULT_SETS})",
+    )
+    parser.add_argument(
+        "--test-sets", type=int, default=None, help=f"waypoint sets in the held-out set (default {DEFAULT_TEST_SETS})"
+    )
     parser.add_argument("--refs-per-set", type=int, default=8)
-    parser.add_argument("--mode", choices=("rho_free", "per_rho"), default="per_rho",
-                        help="the paper's one network per rho (default: the better held-out fidelity "
-                             "in results/penalty/compare) or one network for log E and log U serving "
-                             "every rho in [min rho, max rho]")
-    parser.add_argument("--compare", action="store_true",
-                        help="also fit the other mode on the same data and report both")
-    parser.add_argument("--rhos", type=float, nargs="+", default=None,
-                        help="rho values (default 1 3 10 30 100; unicycle 0.1 0.3 1 3 10)")
-    parser.add_argument("--hidden", type=int, nargs="+", default=None,
-                        help="cost-network widths (paper: 500 400 200 quadrotor, 1000 500 200 unicycle)")
+    parser.add_argument(
+        "--mode",
+        choices=("rho_free", "per_rho"),
+        default="per_rho",
+        help="the paper's one network per rho (default: the better held-out fidelity "
+        "in results/penalty/compare) or one network for log E and log U serving "
+        "every rho in [min rho, max rho]",
+    )
+    parser.add_argument(
+        "--compare", action="store_true", help="also fit the other mode on the same data and report both"
+    )
+    parser.add_argument(
+        "--rhos",
+        type=float,
+        nargs="+",
+        default=None,
+        help="rho values (default 1 3 10 30 100; unicycle 0.1 0.3 1 3 10)",
+    )
+    parser.add_argument(
+        "--hidden",
+        type=int,
+        nargs="+",
+        default=None,
+        help="cost-network widths (paper: 500 400 200 quadrotor, 1000 500 200 unicycle)",
+    )
     parser.add_argument("--flown-hidden", type=int, nargs="+", default=[256, 256])
     parser.add_argument("--layout", choices=("relative", "paper_raw"), default="relative")
     parser.add_argument("--stride", type=int, default=5, help="reference subsampling of the relative layout")
@@ -64,31 +97,61 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--train-seed", type=int, default=0, help="network initialisation / batch order seed")
     parser.add_argument("--dataset-dir", type=Path, default=REPO / "data" / "penalty")
     parser.add_argument("--report-dir", type=Path, default=REPO / "results" / "penalty")
-    parser.add_argument("--p-wide", type=float, default=0.0,
-                        help="probability of a free variant being a 'wide' null-space reference "
-                             "(planner.dataset; 0: the original families only)")
-    parser.add_argument("--exact-sets", type=int, default=0,
-                        help="training waypoint sets whose free variants lie on the line from minimum "
-                             "jerk to the exact-bound optimum (one exact solve each; default 0)")
-    parser.add_argument("--test-exact-sets", type=int, default=None,
-                        help="the same for the held-out set (default: exact-sets scaled to its size)")
-    parser.add_argument("--exact-rho", type=float, default=10.0,
-                        help="rho of the exact-bound and planned solves")
-    parser.add_argument("--planned-from", type=Path, default=None,
-                        help="checkpoint stem of a learned penalty whose dynamics-aware plans label the "
-                             "'planned line' family (data aggregation, planner.dataset)")
-    parser.add_argument("--planned-sets", type=int, default=0,
-                        help="training waypoint sets (after the exact ones) planned with --planned-from")
-    parser.add_argument("--test-planned-sets", type=int, default=None,
-                        help="the same for the held-out set (default: planned-sets scaled to its size)")
-    parser.add_argument("--planned-trust", type=float, default=float("inf"),
-                        help="trust radius of the planned solves (default: none)")
-    parser.add_argument("--offset-vel", type=float, default=None,
-                        help="std of the initial-velocity offsets, m/s (planner.dataset; default 0.15)")
-    parser.add_argument("--offset-tilt", type=float, default=None,
-                        help="std of the initial roll/pitch offsets, rad (default 0.03)")
-    parser.add_argument("--offset-rate", type=float, default=None,
-                        help="std of the initial body-rate offsets, rad/s (default 0.1)")
+    parser.add_argument(
+        "--p-wide",
+        type=float,
+        default=0.0,
+        help="probability of a free variant being a 'wide' null-space reference "
+        "(planner.dataset; 0: the original families only)",
+    )
+    parser.add_argument(
+        "--exact-sets",
+        type=int,
+        default=0,
+        help="training waypoint sets whose free variants lie on the line from minimum "
+        "jerk to the exact-bound optimum (one exact solve each; default 0)",
+    )
+    parser.add_argument(
+        "--test-exact-sets",
+        type=int,
+        default=None,
+        help="the same for the held-out set (default: exact-sets scaled to its size)",
+    )
+    parser.add_argument("--exact-rho", type=float, default=10.0, help="rho of the exact-bound and planned solves")
+    parser.add_argument(
+        "--planned-from",
+        type=Path,
+        default=None,
+        help="checkpoint stem of a learned penalty whose dynamics-aware plans label the "
+        "'planned line' family (data aggregation, planner.dataset)",
+    )
+    parser.add_argument(
+        "--planned-sets",
+        type=int,
+        default=0,
+        help="training waypoint sets (after the exact ones) planned with --planned-from",
+    )
+    parser.add_argument(
+        "--test-planned-sets",
+        type=int,
+        default=None,
+        help="the same for the held-out set (default: planned-sets scaled to its size)",
+    )
+    parser.add_argument(
+        "--planned-trust", type=float, default=float("inf"), help="trust radius of the planned solves (default: none)"
+    )
+    parser.add_argument(
+        "--offset-vel",
+        type=float,
+        default=None,
+        help="std of the initial-velocity offsets, m/s (planner.dataset; default 0.15)",
+    )
+    parser.add_argument(
+        "--offset-tilt", type=float, default=None, help="std of the initial roll/pitch offsets, rad (default 0.03)"
+    )
+    parser.add_argument(
+        "--offset-rate", type=float, default=None, help="std of the initial body-rate offsets, rad/s (default 0.1)"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny data and networks (smoke test)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
@@ -98,6 +161,7 @@ def code_version() -> str:
     """The checkpoint's code version: the repository's git commit (+ '-dirty' with uncommitted
     changes to tracked files), or 'unknown' outside git (groundstation.recording.log_folder)."""
     from groundstation.recording.log_folder import code_version as tree_version
+
     v = tree_version(REPO)
     if not v["git_commit"]:
         return "unknown"
@@ -122,8 +186,8 @@ def _resolve(args) -> tuple[str, str, str]:
 
 def _progress(enabled: bool, total: int, desc: str):
     from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="", disable=not enabled, file=sys.stderr,
-                dynamic_ncols=True, leave=True)
+
+    return tqdm(total=total, desc=desc, unit="", disable=not enabled, file=sys.stderr, dynamic_ncols=True, leave=True)
 
 
 def _dataset_name(stem: str, seed: int, cfg) -> str:
@@ -135,6 +199,7 @@ def _dataset_name(stem: str, seed: int, cfg) -> str:
     if cfg.planned_sets > 0:
         tag += f"_planned{cfg.planned_sets}_{cfg.planned_penalty[:8]}"
     from planner import dataset as dsm
+
     base = dsm.DatasetConfig()
     if (cfg.offset_vel, cfg.offset_tilt, cfg.offset_rate) != (base.offset_vel, base.offset_tilt, base.offset_rate):
         tag += f"_off{cfg.offset_vel:g}_{cfg.offset_tilt:g}_{cfg.offset_rate:g}"
@@ -145,6 +210,7 @@ def _dataset(cfg, seed, path: Path, show: bool, penalty=None):
     """Generate (or reuse an identical saved) dataset and save it."""
     from groundstation.storage import penalty_io as pio
     from planner import dataset as dsm
+
     if path.is_file():
         try:
             old = pio.load_dataset(path)
@@ -163,8 +229,9 @@ def _dataset(cfg, seed, path: Path, show: bool, penalty=None):
 
     n_solves = cfg.exact_sets + cfg.planned_sets
     ebar = _progress(show and n_solves > 0, n_solves, f"exact/planned solves seed {seed}")
-    ds = dsm.generate(cfg, seed, progress=tick, exact_progress=ebar.update,
-                      penalty=penalty if cfg.planned_sets else None)
+    ds = dsm.generate(
+        cfg, seed, progress=tick, exact_progress=ebar.update, penalty=penalty if cfg.planned_sets else None
+    )
     dt = time.perf_counter() - t
     bar.close()
     ebar.close()
@@ -174,6 +241,7 @@ def _dataset(cfg, seed, path: Path, show: bool, penalty=None):
 
 def _fit(train, test, spec, tcfg, show, version):
     from planner import training as tr
+
     bars = {}
 
     def cb(name, step, tl, vl):
@@ -198,19 +266,20 @@ def run_train(args) -> int:
     from planner import dataset as dsm
     from planner import penalty as pen
     from planner import training as tr
+
     try:
         system, policy, vehicle = _resolve(args)
         uni = system == "unicycle"
         n_sets = args.n_sets or (12 if args.quick else (1000 if uni else DEFAULT_SETS))
         test_sets = args.test_sets or (6 if args.quick else (50 if uni else DEFAULT_TEST_SETS))
         rhos = tuple(args.rhos or ((0.1, 0.3, 1.0, 3.0, 10.0) if uni else (1.0, 3.0, 10.0, 30.0, 100.0)))
-        hidden = tuple(args.hidden or ((32, 32) if args.quick else
-                                       ((1000, 500, 200) if uni else (500, 400, 200))))
+        hidden = tuple(args.hidden or ((32, 32) if args.quick else ((1000, 500, 200) if uni else (500, 400, 200))))
         flown_hidden = (16,) if args.quick and args.flown_hidden == [256, 256] else tuple(args.flown_hidden)
         max_steps = args.max_steps or (300 if args.quick else 15000)
         kw = dict(system=system, policy=policy, vehicle=vehicle)
         if uni:
             from planner import unicycle as u
+
             kw.update(N=u.N, dt=u.DT, flown_stride=5, refs_per_set=1, chunk=64)
         else:
             kw.update(refs_per_set=args.refs_per_set)
@@ -219,10 +288,16 @@ def run_train(args) -> int:
         for name in ("offset_vel", "offset_tilt", "offset_rate"):
             if getattr(args, name) is not None:
                 kw[name] = float(getattr(args, name))
-        test_exact = (args.test_exact_sets if args.test_exact_sets is not None
-                      else int(round(args.exact_sets * test_sets / n_sets)))
-        test_planned = (args.test_planned_sets if args.test_planned_sets is not None
-                        else int(round(args.planned_sets * test_sets / n_sets)))
+        test_exact = (
+            args.test_exact_sets
+            if args.test_exact_sets is not None
+            else int(round(args.exact_sets * test_sets / n_sets))
+        )
+        test_planned = (
+            args.test_planned_sets
+            if args.test_planned_sets is not None
+            else int(round(args.planned_sets * test_sets / n_sets))
+        )
         planner_pen = None
         if args.planned_sets or args.test_planned_sets:
             if args.planned_from is None:
@@ -232,13 +307,26 @@ def run_train(args) -> int:
         cfg = dsm.DatasetConfig(n_sets=n_sets, exact_sets=args.exact_sets, planned_sets=args.planned_sets, **kw)
         tcfg_ = dsm.DatasetConfig(n_sets=test_sets, exact_sets=test_exact, planned_sets=test_planned, **kw)
         test_seed = args.seed + 1000 if args.test_seed is None else args.test_seed
-        spec = tr.PenaltySpec(mode=args.mode, rhos=rhos, hidden=hidden, flown_hidden=flown_hidden,
-                              layout_kind=args.layout, stride=args.stride)
+        spec = tr.PenaltySpec(
+            mode=args.mode,
+            rhos=rhos,
+            hidden=hidden,
+            flown_hidden=flown_hidden,
+            layout_kind=args.layout,
+            stride=args.stride,
+        )
         from planner import features as ft
+
         ft.FeatureLayout(system=system, kind=args.layout, N=cfg.N, stride=args.stride if not uni else 1)
-        tcfg = tr.TrainConfig(lr=args.lr, batch=args.batch, max_steps=max_steps, patience=args.patience,
-                              eval_every=min(500, max_steps), seed=args.train_seed,
-                              warmup=min(200, max_steps // 10))
+        tcfg = tr.TrainConfig(
+            lr=args.lr,
+            batch=args.batch,
+            max_steps=max_steps,
+            patience=args.patience,
+            eval_every=min(500, max_steps),
+            seed=args.train_seed,
+            warmup=min(200, max_steps // 10),
+        )
     except pio.CheckpointError as e:
         print(f"groundstation train: {e}", file=sys.stderr)
         return ExitCode.BAD_FILE
@@ -251,21 +339,32 @@ def run_train(args) -> int:
     name = Path(out).name
     show = not args.no_progress
     try:
-        train, t_data = _dataset(cfg, args.seed, args.dataset_dir / _dataset_name(stem, args.seed, cfg), show,
-                                 planner_pen)
-        test, t_test = _dataset(tcfg_, test_seed, args.dataset_dir / _dataset_name(stem, test_seed, tcfg_), show,
-                                planner_pen)
+        train, t_data = _dataset(
+            cfg, args.seed, args.dataset_dir / _dataset_name(stem, args.seed, cfg), show, planner_pen
+        )
+        test, t_test = _dataset(
+            tcfg_, test_seed, args.dataset_dir / _dataset_name(stem, test_seed, tcfg_), show, planner_pen
+        )
         version = code_version()
         fit, t_fit = _fit(train, test, spec, tcfg, show, version)
-        extra = dict(dataset_s=round(t_data, 2), test_dataset_s=round(t_test, 2), train_s=round(t_fit, 2),
-                     steps=[r.steps for r in fit.results], best_steps=[r.best_step for r in fit.results])
+        extra = dict(
+            dataset_s=round(t_data, 2),
+            test_dataset_s=round(t_test, 2),
+            train_s=round(t_fit, 2),
+            steps=[r.steps for r in fit.results],
+            best_steps=[r.best_step for r in fit.results],
+        )
         if args.compare:
             other = "per_rho" if args.mode == "rho_free" else "rho_free"
             alt, t_alt = _fit(train, test, dataclasses.replace(spec, mode=other), tcfg, show, version)
             extra["compare"] = {
-                m.meta.mode: dict(train_s=round(t, 2), weights_bytes=len(pen.weights_to_bytes(m)),
-                                  metrics=[dataclasses.asdict(x) for x in m.meta.metrics])
-                for m, t in ((fit.penalty, t_fit), (alt.penalty, t_alt))}
+                m.meta.mode: dict(
+                    train_s=round(t, 2),
+                    weights_bytes=len(pen.weights_to_bytes(m)),
+                    metrics=[dataclasses.asdict(x) for x in m.meta.metrics],
+                )
+                for m, t in ((fit.penalty, t_fit), (alt.penalty, t_alt))
+            }
         jp, mp = pio.save_penalty(fit.penalty, out)
         # Refuse to report a checkpoint that does not read back exactly.
         back = pio.load_penalty(out, system=system, policy=policy, vehicle=vehicle)
@@ -273,8 +372,7 @@ def run_train(args) -> int:
             print(f"groundstation train: checkpoint {out} does not read back identically", file=sys.stderr)
             return ExitCode.BAD_FILE
         extra["weights_bytes"] = mp.stat().st_size
-        md, js, png = pio.write_report(args.report_dir, name, fit.penalty, fit.test_log_true,
-                                       fit.test_log_pred, extra)
+        md, js, png = pio.write_report(args.report_dir, name, fit.penalty, fit.test_log_true, fit.test_log_pred, extra)
     except pio.CheckpointError as e:
         print(f"groundstation train: {e}", file=sys.stderr)
         return ExitCode.BAD_FILE
@@ -288,7 +386,9 @@ def run_train(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = add_train_arguments(argparse.ArgumentParser(prog="groundstation train", description=__doc__.split("\n")[0]))
+    parser = add_train_arguments(
+        argparse.ArgumentParser(prog="groundstation train", description=__doc__.split("\n")[0])
+    )
     return run_train(parser.parse_args(argv))
 
 

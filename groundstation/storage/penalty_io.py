@@ -12,13 +12,14 @@ vehicle)``.
 Dataset = one ``.npz`` with every array of planner.dataset.Dataset plus its DatasetConfig (JSON)
 and seed, so that the file says how to regenerate itself.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -59,9 +60,17 @@ def save_penalty(p: pen.LearnedPenalty, path) -> tuple[Path, Path]:
     return jp, mp
 
 
-def load_penalty(path, *, system: Optional[str] = None, policy=None, vehicle=None,
-                 rho: Optional[float] = None, N: Optional[int] = None, dt: Optional[float] = None,
-                 D: Optional[Sequence[float]] = None) -> pen.LearnedPenalty:
+def load_penalty(
+    path,
+    *,
+    system: str | None = None,
+    policy=None,
+    vehicle=None,
+    rho: float | None = None,
+    N: int | None = None,
+    dt: float | None = None,
+    D: Sequence[float] | None = None,
+) -> pen.LearnedPenalty:
     """Read a checkpoint and check it against the mission (arguments left None are not checked).
 
     Raises CheckpointError (missing / unreadable / inconsistent files) or PenaltyMismatch."""
@@ -84,17 +93,18 @@ def load_shipped(system: str, policy, vehicle, **kw) -> pen.LearnedPenalty:
     every gain and vehicle parameter is checked too) or names."""
     pname = policy if isinstance(policy, str) else pen.describe_policy(policy)[0]
     vname = vehicle if isinstance(vehicle, str) else pen.describe_vehicle(vehicle)[0]
-    return load_penalty(shipped_path(system, pname, vname), system=system, policy=policy,
-                        vehicle=vehicle, **kw)
+    return load_penalty(shipped_path(system, pname, vname), system=system, policy=policy, vehicle=vehicle, **kw)
 
 
 # --------------------------------------------------------------------------------------------
 # Datasets
 # --------------------------------------------------------------------------------------------
 
+
 def save_dataset(ds, path) -> Path:
     """One compressed .npz: arrays, ``config_json`` and ``seed``."""
     from planner import dataset as dsm
+
     path = Path(path)
     arrays = {"E": ds.E, "U": ds.U, "flown": ds.flown}
     for k, v in ds.x0.items():
@@ -118,6 +128,7 @@ def save_dataset(ds, path) -> Path:
 def load_dataset(path):
     """Inverse of ``save_dataset``; CheckpointError if the file is missing or malformed."""
     from planner import dataset as dsm
+
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"dataset file not found: {path}")
@@ -127,9 +138,18 @@ def load_dataset(path):
             x0 = {k[3:]: z[k] for k in z.files if k.startswith("x0_")}
             fam = {k[7:]: z[k] for k in z.files if k.startswith("family_")}
             get = lambda k: z[k] if k in z.files else None
-            return dsm.Dataset(config=cfg, seed=int(z["seed"]), x0=x0, breaks=get("breaks"),
-                               coefficients=get("coefficients"), refs=get("refs"), E=z["E"],
-                               U=z["U"], flown=z["flown"], family=fam)
+            return dsm.Dataset(
+                config=cfg,
+                seed=int(z["seed"]),
+                x0=x0,
+                breaks=get("breaks"),
+                coefficients=get("coefficients"),
+                refs=get("refs"),
+                E=z["E"],
+                U=z["U"],
+                flown=z["flown"],
+                family=fam,
+            )
     except (KeyError, ValueError, OSError, TypeError) as e:
         raise CheckpointError(f"malformed dataset file {path}: {e}") from None
 
@@ -138,11 +158,14 @@ def load_dataset(path):
 # Fidelity reports
 # --------------------------------------------------------------------------------------------
 
-def write_report(out_dir, name: str, p: pen.LearnedPenalty, log_true: dict, log_pred: dict,
-                 extra: Optional[dict] = None) -> tuple[Path, Path, Path]:
+
+def write_report(
+    out_dir, name: str, p: pen.LearnedPenalty, log_true: dict, log_pred: dict, extra: dict | None = None
+) -> tuple[Path, Path, Path]:
     """results/penalty/NAME.{md,json,png}: held-out Spearman and R^2 of log g per rho and a
     predicted-vs-true scatter (one subplot per rho)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -150,11 +173,23 @@ def write_report(out_dir, name: str, p: pen.LearnedPenalty, log_true: dict, log_
     out.mkdir(parents=True, exist_ok=True)
     m = p.meta
     rows = [dataclasses.asdict(x) for x in m.metrics]
-    doc = dict(name=name, system=m.system, policy=m.policy, vehicle=m.vehicle, mode=m.mode,
-               layout=dataclasses.asdict(m.layout), hidden=list(m.hidden), dataset_seed=m.dataset_seed,
-               dataset_size=m.dataset_size, test_seed=m.test_seed, test_size=m.test_size,
-               flown_rmse_m=m.flown_rmse, code_version=m.code_version, metrics=rows,
-               targets=dict(spearman=0.95, r2=0.9))
+    doc = dict(
+        name=name,
+        system=m.system,
+        policy=m.policy,
+        vehicle=m.vehicle,
+        mode=m.mode,
+        layout=dataclasses.asdict(m.layout),
+        hidden=list(m.hidden),
+        dataset_seed=m.dataset_seed,
+        dataset_size=m.dataset_size,
+        test_seed=m.test_seed,
+        test_size=m.test_size,
+        flown_rmse_m=m.flown_rmse,
+        code_version=m.code_version,
+        metrics=rows,
+        targets=dict(spearman=0.95, r2=0.9),
+    )
     if extra:
         doc.update(extra)
     jp = out / f"{name}.json"
@@ -177,15 +212,25 @@ def write_report(out_dir, name: str, p: pen.LearnedPenalty, log_true: dict, log_
     fig.savefig(pp, dpi=90)
     plt.close(fig)
 
-    lines = [f"# Learned tracking penalty: {m.system} / {m.policy} / {m.vehicle}", "",
-             f"Mode `{m.mode}`, layout `{m.layout.kind}` (stride {m.layout.stride}, {m.layout.size} inputs), "
-             f"hidden {list(m.hidden)}, weights stored as {m.storage_dtype}.",
-             f"Training set: seed {m.dataset_seed}, {m.dataset_size} rollouts. Held-out test set: seed "
-             f"{m.test_seed}, {m.test_size} rollouts (drawn like the training set). Code {m.code_version}.", "",
-             "| rho | Spearman (log g) | R^2 (log g) | n |", "|---:|---:|---:|---:|"]
+    lines = [
+        f"# Learned tracking penalty: {m.system} / {m.policy} / {m.vehicle}",
+        "",
+        f"Mode `{m.mode}`, layout `{m.layout.kind}` (stride {m.layout.stride}, {m.layout.size} inputs), "
+        f"hidden {list(m.hidden)}, weights stored as {m.storage_dtype}.",
+        f"Training set: seed {m.dataset_seed}, {m.dataset_size} rollouts. Held-out test set: seed "
+        f"{m.test_seed}, {m.test_size} rollouts (drawn like the training set). Code {m.code_version}.",
+        "",
+        "| rho | Spearman (log g) | R^2 (log g) | n |",
+        "|---:|---:|---:|---:|",
+    ]
     lines += [f"| {x.rho:g} | {x.spearman:.4f} | {x.r2:.4f} | {x.n} |" for x in m.metrics]
-    lines += ["", f"Flown-path head: RMS position error {m.flown_rmse * 100:.2f} cm over "
-              f"{len(m.flown_indices)} points per path.", "", f"![scatter]({pp.name})", ""]
+    lines += [
+        "",
+        f"Flown-path head: RMS position error {m.flown_rmse * 100:.2f} cm over {len(m.flown_indices)} points per path.",
+        "",
+        f"![scatter]({pp.name})",
+        "",
+    ]
     if extra:
         lines += ["## Extra", "", "```json", json.dumps(pen._json_float(extra), indent=1), "```", ""]
     mp = out / f"{name}.md"

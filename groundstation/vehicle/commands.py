@@ -40,8 +40,8 @@ class ParamError(Exception):
 @dataclass(frozen=True)
 class CommandOutcome:
     command: int
-    result: wire.Result | None       # the final (real) result; None if never acknowledged
-    acks: tuple                        # every (dt_s, result) seen, in order
+    result: wire.Result | None  # the final (real) result; None if never acknowledged
+    acks: tuple  # every (dt_s, result) seen, in order
     attempts: int
     elapsed_s: float
 
@@ -71,18 +71,26 @@ class Commands:
         self.link = link
         self._locks: dict[int, asyncio.Lock] = {}
         self._param_types: dict[str, int] = {}
-        self._on_event = on_event     # fn(kind: str, payload: dict) for the recorder / console
+        self._on_event = on_event  # fn(kind: str, payload: dict) for the recorder / console
 
     def _event(self, kind: str, **payload) -> None:
         if self._on_event is not None:
             self._on_event(kind, payload)
 
     # ------------------------------------------------------------------------------------------
-    async def command_long(self, command: int, params=(), *, ack_timeout: float = 0.5,
-                           retries: int = 3, retry_rejected_until: float | None = None,
-                           retry_interval: float = 0.5, two_acks: bool = False,
-                           second_ack_window: float = 1.0,
-                           target: tuple[int, int] | None = None) -> CommandOutcome:
+    async def command_long(
+        self,
+        command: int,
+        params=(),
+        *,
+        ack_timeout: float = 0.5,
+        retries: int = 3,
+        retry_rejected_until: float | None = None,
+        retry_interval: float = 0.5,
+        two_acks: bool = False,
+        second_ack_window: float = 1.0,
+        target: tuple[int, int] | None = None,
+    ) -> CommandOutcome:
         """Send a COMMAND_LONG and return its final result.
 
         - No ACK within ``ack_timeout``: resend (confirmation + 1), up to ``retries`` resends.
@@ -94,12 +102,21 @@ class Commands:
         """
         lock = self._locks.setdefault(command, asyncio.Lock())
         async with lock:
-            return await self._command_long(command, _params7(params), ack_timeout, retries,
-                                            retry_rejected_until, retry_interval, two_acks,
-                                            second_ack_window, target)
+            return await self._command_long(
+                command,
+                _params7(params),
+                ack_timeout,
+                retries,
+                retry_rejected_until,
+                retry_interval,
+                two_acks,
+                second_ack_window,
+                target,
+            )
 
-    async def _command_long(self, command, p, ack_timeout, retries, rejected_until, retry_interval,
-                            two_acks, second_ack_window, target):
+    async def _command_long(
+        self, command, p, ack_timeout, retries, rejected_until, retry_interval, two_acks, second_ack_window, target
+    ):
         link = self.link
         queue: asyncio.Queue = asyncio.Queue()
 
@@ -123,22 +140,22 @@ class Commands:
                 link.send(link.codec.command_long_encode(ts, tc, command, confirmation & 0xFF, *p))
                 self._event("command_sent", command=command, params=p, attempt=attempts)
                 confirmation += 1
-                result = await self._await_result(queue, t_sent, ack_timeout, two_acks,
-                                                  second_ack_window, acks)
+                result = await self._await_result(queue, t_sent, ack_timeout, two_acks, second_ack_window, acks)
                 if result is None:
                     if attempts > retries:
                         self._event("command_timeout", command=command, attempts=attempts)
-                        return CommandOutcome(command, None, tuple(acks), attempts,
-                                              time.monotonic() - t_start)
+                        return CommandOutcome(command, None, tuple(acks), attempts, time.monotonic() - t_start)
                     continue
-                if (result == wire.Result.TEMPORARILY_REJECTED and rejected_until is not None
-                        and time.monotonic() + retry_interval < rejected_until):
+                if (
+                    result == wire.Result.TEMPORARILY_REJECTED
+                    and rejected_until is not None
+                    and time.monotonic() + retry_interval < rejected_until
+                ):
                     await asyncio.sleep(retry_interval)
                     confirmation = 0
                     continue
                 self._event("command_result", command=command, result=int(result), attempts=attempts)
-                return CommandOutcome(command, result, tuple(acks), attempts,
-                                      time.monotonic() - t_start)
+                return CommandOutcome(command, result, tuple(acks), attempts, time.monotonic() - t_start)
         finally:
             unsub()
 
@@ -185,8 +202,11 @@ class Commands:
                 # No ACK at all (a lossy radio, a vehicle busy booting): keep asking until the
                 # deadline; arming is idempotent, and the deadline bounds the wait.
                 continue
-            raise CommandError(wire.CMD_COMPONENT_ARM_DISARM, out.result,
-                               f"arming refused: {_result_name(out.result)} after {out.attempts} attempts")
+            raise CommandError(
+                wire.CMD_COMPONENT_ARM_DISARM,
+                out.result,
+                f"arming refused: {_result_name(out.result)} after {out.attempts} attempts",
+            )
 
     async def disarm(self, *, force: bool = False) -> CommandOutcome:
         """Disarm. ``force`` (21196) disarms in the air: a kill, only on an explicit, confirmed action."""
@@ -197,8 +217,8 @@ class Commands:
         """DO_SET_MODE (custom) with PX4's two ACKs; TEMPORARILY_REJECTED retried until the deadline."""
         until = time.monotonic() + deadline_s if deadline_s > 0 else None
         return await self.command_long(
-            wire.CMD_DO_SET_MODE, [1.0, float(mode.main), float(mode.sub)], two_acks=True,
-            retry_rejected_until=until)
+            wire.CMD_DO_SET_MODE, [1.0, float(mode.main), float(mode.sub)], two_acks=True, retry_rejected_until=until
+        )
 
     async def land(self) -> CommandOutcome:
         """MAV_CMD_NAV_LAND at the current position (PX4: AUTO.LAND); all params NaN as PX4 accepts."""
@@ -217,9 +237,12 @@ class Commands:
             raise ParamError(f"parameter name {name!r} longer than 16 characters")
         ts, tc = link.target
         for _ in range(retries + 1):
-            waiter = asyncio.ensure_future(link.wait_for(
-                lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout))
-            await asyncio.sleep(0)        # subscribe before the request goes out
+            waiter = asyncio.ensure_future(
+                link.wait_for(
+                    lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout
+                )
+            )
+            await asyncio.sleep(0)  # subscribe before the request goes out
             link.send(link.codec.param_request_read_encode(ts, tc, name.encode("ascii"), -1))
             msg = await waiter
             if msg is not None:
@@ -234,8 +257,9 @@ class Commands:
             out[n] = await self.read_param(n)
         return out
 
-    async def set_param(self, name: str, value: float | int, *, param_type: int | None = None,
-                        timeout: float = 0.7, retries: int = 2) -> Param:
+    async def set_param(
+        self, name: str, value: float | int, *, param_type: int | None = None, timeout: float = 0.7, retries: int = 2
+    ) -> Param:
         """PARAM_SET with PX4's encoding; confirmed only by the echoed PARAM_VALUE carrying the value."""
         link = self.link
         if param_type is None:
@@ -247,8 +271,11 @@ class Commands:
         ts, tc = link.target
         last = None
         for _ in range(retries + 1):
-            waiter = asyncio.ensure_future(link.wait_for(
-                lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout))
+            waiter = asyncio.ensure_future(
+                link.wait_for(
+                    lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout
+                )
+            )
             await asyncio.sleep(0)
             link.send(link.codec.param_set_encode(ts, tc, name.encode("ascii"), encoded, param_type))
             self._event("param_set", name=name, value=value, param_type=param_type)

@@ -41,9 +41,10 @@ class LinkError(Exception):
 # URLs and identity
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class LinkURL:
-    kind: str              # "udpin" | "udpout" | "serial"
+    kind: str  # "udpin" | "udpout" | "serial"
     host: str = ""
     port: int = 0
     device: str = ""
@@ -57,8 +58,23 @@ class LinkURL:
 
 _UDP_RE = re.compile(r"^(udp|udpin|udpout)://(\[[^\]]*\]|[^:/]*):(\d+)$")
 _SERIAL_RE = re.compile(r"^serial://(/[^:?]+)(?::(\d+)|\?baud=(\d+))?$")
-SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600,
-                1000000, 1152000, 1500000, 2000000, 3000000)
+SERIAL_BAUDS = (
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    460800,
+    500000,
+    576000,
+    921600,
+    1000000,
+    1152000,
+    1500000,
+    2000000,
+    3000000,
+)
 
 
 def parse_url(url: str) -> LinkURL:
@@ -87,7 +103,9 @@ def parse_url(url: str) -> LinkURL:
         if baud not in SERIAL_BAUDS:
             raise LinkError(f"{url!r}: unsupported baud rate {baud} (one of {', '.join(map(str, SERIAL_BAUDS))})")
         return LinkURL("serial", device=device, baud=baud)
-    raise LinkError(f"{url!r}: expected udp://HOST:PORT, udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEVICE[:BAUD | ?baud=BAUD]")
+    raise LinkError(
+        f"{url!r}: expected udp://HOST:PORT, udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEVICE[:BAUD | ?baud=BAUD]"
+    )
 
 
 @dataclass(frozen=True)
@@ -109,16 +127,17 @@ class GCSIdentity:
 # Link statistics and time sync
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass
 class LinkStats:
     rx_datagrams: int = 0
     rx_bytes: int = 0
     rx_messages: int = 0
-    rx_other_source: int = 0     # messages from other systems / components (not our vehicle)
-    rx_foreign_peer: int = 0     # datagrams from an address other than the learned peer
+    rx_other_source: int = 0  # messages from other systems / components (not our vehicle)
+    rx_foreign_peer: int = 0  # datagrams from an address other than the learned peer
     tx_messages: int = 0
     tx_bytes: int = 0
-    tx_dropped: int = 0          # no peer yet, or the socket buffer was full
+    tx_dropped: int = 0  # no peer yet, or the socket buffer was full
     #: messages of the vehicle counted in rx_messages, per MAVLink type (what the recorder's
     #: ``on_receive`` hook sees, one for one)
     rx_by_type: dict[str, int] = field(default_factory=dict)
@@ -128,7 +147,7 @@ class LinkStats:
     #: autopilot HEARTBEATs of the target system from a component other than the pinned one
     rx_other_autopilot: int = 0
     last_rx: float = -math.inf
-    seq_lost: int = 0            # gaps in the vehicle's MAVLink sequence numbers
+    seq_lost: int = 0  # gaps in the vehicle's MAVLink sequence numbers
     _last_seq: int | None = None
 
     def link_quality(self) -> float:
@@ -164,6 +183,7 @@ class TimeSync:
 # --------------------------------------------------------------------------------------------
 # Transports
 # --------------------------------------------------------------------------------------------
+
 
 class _UDPProtocol(asyncio.DatagramProtocol):
     def __init__(self, link: Link):
@@ -214,9 +234,16 @@ class Link:
     HEARTBEAT_PERIOD = 1.0
     TIMESYNC_PERIOD = 1.0
 
-    def __init__(self, url: str | LinkURL, identity: GCSIdentity = GCSIdentity(), *,
-                 target_system: int | None = None, target_component: int | None = None,
-                 sock: socket.socket | None = None, task_group: asyncio.TaskGroup | None = None):
+    def __init__(
+        self,
+        url: str | LinkURL,
+        identity: GCSIdentity = GCSIdentity(),
+        *,
+        target_system: int | None = None,
+        target_component: int | None = None,
+        sock: socket.socket | None = None,
+        task_group: asyncio.TaskGroup | None = None,
+    ):
         self.url = parse_url(url) if isinstance(url, str) else url
         self.identity = identity
         self.target_system = target_system
@@ -240,7 +267,7 @@ class Link:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._heartbeat_event: asyncio.Event | None = None
         self._closed = False
-        self._adopt_sock = sock       # an already bound UDP socket (rehearse: no port race)
+        self._adopt_sock = sock  # an already bound UDP socket (rehearse: no port race)
         self._task_group = task_group
         #: fn(msg, t_tx) for every message sent from the event loop (not the streamer's setpoints)
         self.on_send: list[Callable[[object, float], None]] = []
@@ -288,8 +315,7 @@ class Link:
                 self._sock = raw
                 transport, _ = await self._loop.create_datagram_endpoint(lambda: _UDPProtocol(self), sock=raw)
                 if u.kind == "udpout":
-                    infos = await self._loop.getaddrinfo(u.host, u.port, family=socket.AF_INET,
-                                                         type=socket.SOCK_DGRAM)
+                    infos = await self._loop.getaddrinfo(u.host, u.port, family=socket.AF_INET, type=socket.SOCK_DGRAM)
                     self.peer = infos[0][4]
             else:
                 transport = None
@@ -299,8 +325,10 @@ class Link:
         self._transport = transport
         self.t_open = time.monotonic()
         spawn = self._task_group.create_task if self._task_group is not None else asyncio.create_task
-        self._tasks = [spawn(self._heartbeat_loop(), name="gcs-heartbeat"),
-                       spawn(self._timesync_loop(), name="gcs-timesync")]
+        self._tasks = [
+            spawn(self._heartbeat_loop(), name="gcs-heartbeat"),
+            spawn(self._timesync_loop(), name="gcs-timesync"),
+        ]
 
     def _open_serial(self) -> None:
         fd = os.open(self.url.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
@@ -360,7 +388,7 @@ class Link:
         st = self.stats
         if self.url.kind == "udpin":
             if self.peer is None:
-                self.peer = addr      # learn the peer from the first packet, as PX4 does
+                self.peer = addr  # learn the peer from the first packet, as PX4 does
             elif addr != self.peer:
                 st.rx_foreign_peer += 1
                 return
@@ -379,7 +407,7 @@ class Link:
                 # CRC: skipped quietly, but their sequence numbers still count for the link quality.
                 buf = msg.get_msgbuf()
                 if len(buf) >= 7 and buf[0] == 0xFD and buf[5] == self.target_system:
-                    self._count_seq_raw(buf[6], buf[4])    # pymavlink leaves its header empty
+                    self._count_seq_raw(buf[6], buf[4])  # pymavlink leaves its header empty
                 continue
             self._dispatch(msg, t)
 
@@ -388,8 +416,7 @@ class Link:
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         kind = msg.get_type()
         if self.target_system is None:
-            if (kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID
-                    and msg.type != wire.MAV_TYPE_GCS):
+            if kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID and msg.type != wire.MAV_TYPE_GCS:
                 self.target_system = src_sys
             else:
                 st.rx_other_source += 1
@@ -576,8 +603,7 @@ class Link:
         return (self.target_system or 1, self.target_component or 1)
 
     async def _heartbeat_loop(self) -> None:
-        msg = self.codec.heartbeat_encode(wire.MAV_TYPE_GCS, wire.MAV_AUTOPILOT_INVALID, 0, 0,
-                                          wire.SystemStatus.ACTIVE)
+        msg = self.codec.heartbeat_encode(wire.MAV_TYPE_GCS, wire.MAV_AUTOPILOT_INVALID, 0, 0, wire.SystemStatus.ACTIVE)
         next_t = time.monotonic()
         while True:
             self.send(msg)

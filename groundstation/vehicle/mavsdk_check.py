@@ -33,9 +33,11 @@ def mavsdk_url(url: str | LinkURL) -> str:
 
 async def _first(agen, timeout: float):
     """The first item of a MAVSDK subscription, or None after ``timeout``."""
+
     async def first():
         async for item in agen:
             return item
+
     try:
         return await asyncio.wait_for(first(), timeout)
     except TimeoutError:
@@ -44,8 +46,7 @@ async def _first(agen, timeout: float):
         await agen.aclose()
 
 
-async def mavsdk_check(url: str, *, timeout_s: float = 20.0,
-                       identity: GCSIdentity = GCSIdentity()) -> CheckReport:
+async def mavsdk_check(url: str, *, timeout_s: float = 20.0, identity: GCSIdentity = GCSIdentity()) -> CheckReport:
     from mavsdk import LogLevel, log_subscribe
     from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
     from mavsdk.asyncio.plugins.param import ParamAsync
@@ -94,8 +95,11 @@ async def mavsdk_check(url: str, *, timeout_s: float = 20.0,
         if health is None:
             reasons.append("no health report")
         else:
-            facts += [("armable", health.is_armable), ("local_position_ok", health.is_local_position_ok),
-                      ("home_position_ok", health.is_home_position_ok)]
+            facts += [
+                ("armable", health.is_armable),
+                ("local_position_ok", health.is_local_position_ok),
+                ("home_position_ok", health.is_home_position_ok),
+            ]
             if not health.is_armable:
                 reasons.append("not armable (health checks not passed)")
             if not health.is_local_position_ok:
@@ -107,8 +111,11 @@ async def mavsdk_check(url: str, *, timeout_s: float = 20.0,
         landed = await _first(tel.subscribe_landed_state(), 3.0)
         battery = await _first(tel.subscribe_battery(), 5.0)
         pv = await _first(tel.subscribe_position_velocity_ned(), 3.0)
-        facts += [("armed", armed), ("mode", None if mode is None else FlightMode(mode).name),
-                  ("landed_state", None if landed is None else LandedState(landed).name)]
+        facts += [
+            ("armed", armed),
+            ("mode", None if mode is None else FlightMode(mode).name),
+            ("landed_state", None if landed is None else LandedState(landed).name),
+        ]
         if armed is None or armed:
             reasons.append("vehicle armed" if armed else "no armed state")
         if landed is None or LandedState(landed) != LandedState.ON_GROUND:
@@ -129,7 +136,7 @@ async def mavsdk_check(url: str, *, timeout_s: float = 20.0,
                 get = param.get_param_float if kind == "float" else param.get_param_int
                 value = await asyncio.wait_for(get(name), 5.0)
                 facts.append((name, round(value, 6) if kind == "float" else value))
-            except Exception as exc:      # MAVSDK's ParamError or a timeout: reported
+            except Exception as exc:  # MAVSDK's ParamError or a timeout: reported
                 reasons.append(f"parameter {name}: {type(exc).__name__}: {exc}")
     if log:
         facts.append(("mavsdk_warnings", "; ".join(log[-5:])))

@@ -20,7 +20,7 @@ from groundstation.vehicle.commands import Commands, ParamError
 from groundstation.vehicle.link import GCSIdentity, Link, LinkError
 from groundstation.vehicle.state import VehicleState
 
-MIN_BATTERY_FRACTION = 0.3     # refuse a take-off below 30 % (when the vehicle reports it)
+MIN_BATTERY_FRACTION = 0.3  # refuse a take-off below 30 % (when the vehicle reports it)
 
 #: The read-only INT32 parameter a vehicle that reads GS_SETPOINT_JERK / GS_SETPOINT_SEQ announces.
 DIALECT_PARAM = "GS_DIALECT"
@@ -32,8 +32,9 @@ INFO_MESSAGES = (148, 242)
 FAILSAFE_PARAM_NAMES = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_RCL_ACT")
 
 
-def readiness_reasons(st: VehicleState, now: float, heartbeat_timeout_s: float = 3.0,
-                      odometry_max_age_s: float = 0.3) -> list[str]:
+def readiness_reasons(
+    st: VehicleState, now: float, heartbeat_timeout_s: float = 3.0, odometry_max_age_s: float = 0.3
+) -> list[str]:
     """Why the vehicle is not ready for a take-off (empty: ready). Pure, on a VehicleState."""
     r = []
     hb = st.heartbeat
@@ -71,8 +72,13 @@ class CheckReport:
     facts: tuple[tuple[str, object], ...]
 
     def to_dict(self) -> dict:
-        return {"backend": self.backend, "url": self.url, "ok": self.ok, "reasons": list(self.reasons),
-                **{k: jsonio.jsonable(v) for k, v in self.facts}}
+        return {
+            "backend": self.backend,
+            "url": self.url,
+            "ok": self.ok,
+            "reasons": list(self.reasons),
+            **{k: jsonio.jsonable(v) for k, v in self.facts},
+        }
 
     def text(self) -> str:
         lines = [f"{self.backend} check of {self.url}: {'READY' if self.ok else 'NOT READY'}"]
@@ -81,8 +87,14 @@ class CheckReport:
         return "\n".join(lines)
 
 
-async def native_check(url: str, *, timeout_s: float = 20.0, identity: GCSIdentity = GCSIdentity(),
-                       heartbeat_timeout_s: float = 3.0, odometry_max_age_s: float = 0.3) -> CheckReport:
+async def native_check(
+    url: str,
+    *,
+    timeout_s: float = 20.0,
+    identity: GCSIdentity = GCSIdentity(),
+    heartbeat_timeout_s: float = 3.0,
+    odometry_max_age_s: float = 0.3,
+) -> CheckReport:
     """Preflight checks over our own link, read-only (requests, parameter reads, heartbeats)."""
     facts: list = []
     try:
@@ -100,10 +112,13 @@ async def native_check(url: str, *, timeout_s: float = 20.0, identity: GCSIdenti
                 await asyncio.sleep(0.25)
             st = link.state
             hb = st.heartbeat
-            facts += [("sysid/compid", f"{link.target_system}/{link.target_component}"),
-                      ("mode", hb.mode_label), ("armed", hb.armed),
-                      ("system_status", _status_name(hb.system_status)),
-                      ("landed_state", _landed_name(st.landed_state))]
+            facts += [
+                ("sysid/compid", f"{link.target_system}/{link.target_component}"),
+                ("mode", hb.mode_label),
+                ("armed", hb.armed),
+                ("system_status", _status_name(hb.system_status)),
+                ("landed_state", _landed_name(st.landed_state)),
+            ]
             if st.odometry is not None:
                 facts.append(("position_enu_m", [round(float(x), 3) for x in st.odometry.p]))
             if st.battery is not None:

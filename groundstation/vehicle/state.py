@@ -68,21 +68,21 @@ class Odometry:
 class Attitude:
     t_recv: float
     time_boot_ms: int
-    q: np.ndarray          # ENU from FLU (w, x, y, z)
-    w: np.ndarray          # body rates FLU (rad/s)
+    q: np.ndarray  # ENU from FLU (w, x, y, z)
+    w: np.ndarray  # body rates FLU (rad/s)
 
 
 @dataclass(frozen=True)
 class Battery:
     t_recv: float
-    voltage_v: float       # NaN when unknown
-    remaining: float       # fraction 0..1, NaN when unknown
+    voltage_v: float  # NaN when unknown
+    remaining: float  # fraction 0..1, NaN when unknown
 
 
 @dataclass(frozen=True)
 class Home:
     t_recv: float
-    p: np.ndarray          # local ENU position of home
+    p: np.ndarray  # local ENU position of home
     lat_deg: float
     lon_deg: float
     alt_m: float
@@ -169,8 +169,9 @@ class VehicleState:
         return handler(self, msg, t_recv)
 
     def _on_heartbeat(self, m, t):
-        self.heartbeat = Heartbeat(t, int(m.custom_mode), int(m.base_mode), int(m.system_status),
-                                   int(m.type), int(m.autopilot))
+        self.heartbeat = Heartbeat(
+            t, int(m.custom_mode), int(m.base_mode), int(m.system_status), int(m.type), int(m.autopilot)
+        )
         self.heartbeat_count += 1
 
     def _on_odometry(self, m, t):
@@ -189,10 +190,14 @@ class VehicleState:
         if self.odometry is not None and reset != self.odometry.reset_counter:
             self.odometry_resets += 1
         self.odometry = Odometry(
-            t_recv=t, time_usec=int(m.time_usec), p=wire.ned_to_enu(p_ned), v=wire.ned_to_enu(v),
+            t_recv=t,
+            time_usec=int(m.time_usec),
+            p=wire.ned_to_enu(p_ned),
+            v=wire.ned_to_enu(v),
             q=wire.matrix_to_quat_wxyz(wire.rotation_frd_ned_to_flu_enu(R_ned_frd)),
             w=wire.body_rates_frd_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed]),
-            reset_counter=reset)
+            reset_counter=reset,
+        )
 
     def _on_local_position(self, m, t):
         self.local_position = (t, wire.ned_to_enu([m.x, m.y, m.z]), wire.ned_to_enu([m.vx, m.vy, m.vz]))
@@ -203,8 +208,9 @@ class VehicleState:
             q = wire.quat_frd_ned_to_flu_enu(q_ned)
         except ValueError:
             return
-        self.attitude = Attitude(t, int(m.time_boot_ms), q,
-                                 wire.body_rates_frd_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed]))
+        self.attitude = Attitude(
+            t, int(m.time_boot_ms), q, wire.body_rates_frd_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed])
+        )
 
     def _on_sys_status(self, m, t):
         # SYS_STATUS: voltage in mV (UINT16_MAX unknown), remaining in % (-1 unknown).
@@ -224,12 +230,12 @@ class VehicleState:
         self.landed_t_recv = t
 
     def _on_home_position(self, m, t):
-        self.home = Home(t, wire.ned_to_enu([m.x, m.y, m.z]), m.latitude * 1e-7, m.longitude * 1e-7,
-                         m.altitude * 1e-3)
+        self.home = Home(t, wire.ned_to_enu([m.x, m.y, m.z]), m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
 
     def _on_autopilot_version(self, m, t):
-        self.autopilot_version = AutopilotVersion(t, int(m.capabilities), int(m.flight_sw_version),
-                                                  int(m.vendor_id), int(m.product_id), int(m.uid))
+        self.autopilot_version = AutopilotVersion(
+            t, int(m.capabilities), int(m.flight_sw_version), int(m.vendor_id), int(m.product_id), int(m.uid)
+        )
 
     def _on_estimator_status(self, m, t):
         self.estimator_flags = int(m.flags)

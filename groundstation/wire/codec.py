@@ -49,8 +49,7 @@ def dialect() -> ModuleType:
             for name in ("development.xml", "common.xml", "standard.xml", "minimal.xml"):
                 shutil.copy(src / name, tmp)
             shutil.copy(DIALECT_XML, tmp)
-            opts = mavgen.Opts(os.path.join(tmp, DIALECT_NAME), wire_protocol="2.0",
-                               language="Python3", validate=False)
+            opts = mavgen.Opts(os.path.join(tmp, DIALECT_NAME), wire_protocol="2.0", language="Python3", validate=False)
             # mavgen prints its progress; keep the operator's terminal clean.
             with contextlib.redirect_stdout(io.StringIO()):
                 ok = mavgen.mavgen(opts, [os.path.join(tmp, DIALECT_XML.name)])

@@ -19,9 +19,12 @@ MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
 _INT_FORMATS = {
-    MAV_PARAM_TYPE_UINT8: "<B", MAV_PARAM_TYPE_INT8: "<b",
-    MAV_PARAM_TYPE_UINT16: "<H", MAV_PARAM_TYPE_INT16: "<h",
-    MAV_PARAM_TYPE_UINT32: "<I", MAV_PARAM_TYPE_INT32: "<i",
+    MAV_PARAM_TYPE_UINT8: "<B",
+    MAV_PARAM_TYPE_INT8: "<b",
+    MAV_PARAM_TYPE_UINT16: "<H",
+    MAV_PARAM_TYPE_INT16: "<h",
+    MAV_PARAM_TYPE_UINT32: "<I",
+    MAV_PARAM_TYPE_INT32: "<i",
 }
 
 
@@ -67,7 +70,7 @@ STATUSTEXT_CHUNK = 50
 def statustext_chunks(text: str) -> list[bytes]:
     """PX4 ends every text with a TAB and splits texts over 50 characters into 50-byte chunks."""
     raw = (text + "\t").encode("ascii", errors="replace")
-    return [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)] or [b""]
+    return [raw[i : i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)] or [b""]
 
 
 def join_statustext(chunks: list) -> str:

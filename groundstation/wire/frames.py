@@ -68,11 +68,13 @@ def quat_wxyz_to_matrix(q) -> np.ndarray:
     if n == 0.0:
         raise ValueError("zero quaternion")
     w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quat_wxyz(R) -> np.ndarray:
@@ -122,18 +124,26 @@ def setpoint_enu_to_ned(r14) -> dict:
     r = np.asarray(r14, dtype=float)
     if r.shape != (14,):
         raise ValueError(f"setpoint must have 14 values, got shape {r.shape}")
-    p, v, a, j = (enu_to_ned(r[i:i + 3]) for i in (0, 3, 6, 9))
+    p, v, a, j = (enu_to_ned(r[i : i + 3]) for i in (0, 3, 6, 9))
     return {
-        "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
-        "vx": float(v[0]), "vy": float(v[1]), "vz": float(v[2]),
-        "afx": float(a[0]), "afy": float(a[1]), "afz": float(a[2]),
-        "jx": float(j[0]), "jy": float(j[1]), "jz": float(j[2]),
-        "yaw": float(yaw_enu_to_ned(r[12])), "yaw_rate": float(yaw_rate_enu_to_ned(r[13])),
+        "x": float(p[0]),
+        "y": float(p[1]),
+        "z": float(p[2]),
+        "vx": float(v[0]),
+        "vy": float(v[1]),
+        "vz": float(v[2]),
+        "afx": float(a[0]),
+        "afy": float(a[1]),
+        "afz": float(a[2]),
+        "jx": float(j[0]),
+        "jy": float(j[1]),
+        "jz": float(j[2]),
+        "yaw": float(yaw_enu_to_ned(r[12])),
+        "yaw_rate": float(yaw_rate_enu_to_ned(r[13])),
     }
 
 
-def setpoint_ned_to_enu(x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate,
-                        jx=0.0, jy=0.0, jz=0.0) -> np.ndarray:
+def setpoint_ned_to_enu(x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate, jx=0.0, jy=0.0, jz=0.0) -> np.ndarray:
     """The inverse of ``setpoint_enu_to_ned``; NaN (ignored) fields stay NaN."""
     out = np.empty(14)
     out[0:3] = ned_to_enu([x, y, z])
@@ -148,6 +158,7 @@ def setpoint_ned_to_enu(x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate,
 # --------------------------------------------------------------------------------------------
 # Euler angles, BODY_NED setpoints, local NED <-> geodetic
 # --------------------------------------------------------------------------------------------
+
 
 def euler_zyx_from_matrix(R) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of a world-from-body rotation, ZYX convention (as PX4's ATTITUDE for
@@ -183,8 +194,9 @@ def ned_to_geodetic(ned, lat0_deg: float, lon0_deg: float, alt0_m: float) -> tup
     return math.degrees(lat), math.degrees(lon), alt0_m - d
 
 
-def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, lat0_deg: float, lon0_deg: float,
-                    alt0_m: float) -> np.ndarray:
+def geodetic_to_ned(
+    lat_deg: float, lon_deg: float, alt_m: float, lat0_deg: float, lon0_deg: float, alt0_m: float
+) -> np.ndarray:
     """The inverse of ``ned_to_geodetic``."""
     lat, lon = math.radians(lat_deg), math.radians(lon_deg)
     lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)

@@ -65,7 +65,7 @@ class PX4Mode(enum.Enum):
         return self.name.replace("_", ".", 1) if self.name.startswith("AUTO_") else self.name
 
     @classmethod
-    def from_custom_mode(cls, custom_mode: int) -> "PX4Mode | None":
+    def from_custom_mode(cls, custom_mode: int) -> PX4Mode | None:
         main, sub = decode_custom_mode(custom_mode)
         for mode in cls:
             if mode.main == main and (mode.sub == sub or (main != MainMode.AUTO and sub == 0)):
@@ -73,7 +73,7 @@ class PX4Mode(enum.Enum):
         return None
 
     @classmethod
-    def from_label(cls, label: str) -> "PX4Mode":
+    def from_label(cls, label: str) -> PX4Mode:
         for mode in cls:
             if mode.label == label or mode.name == label:
                 return mode
@@ -100,13 +100,13 @@ def mode_label(custom_mode: int) -> str:
 # Observed base_mode values (px4-capture): AUTO.LOITER disarmed 29 (0x1d), armed 157 (0x9d);
 # OFFBOARD armed 145 (0x91), disarmed 17 (0x11); POSCTL armed 209 (0xd1); AUTO.LAND armed 157.
 _BASE_MODE_FLAGS = {
-    MainMode.MANUAL: 0x40 | 0x01,          # manual input enabled + custom
+    MainMode.MANUAL: 0x40 | 0x01,  # manual input enabled + custom
     MainMode.STABILIZED: 0x40 | 0x10 | 0x01,
     MainMode.ACRO: 0x40 | 0x01,
     MainMode.ALTCTL: 0x40 | 0x10 | 0x01,
-    MainMode.POSCTL: 0x40 | 0x10 | 0x01,   # 0x51 (0xd1 armed), as captured
+    MainMode.POSCTL: 0x40 | 0x10 | 0x01,  # 0x51 (0xd1 armed), as captured
     MainMode.AUTO: 0x10 | 0x08 | 0x04 | 0x01,  # 0x1d (0x9d armed), as captured
-    MainMode.OFFBOARD: 0x10 | 0x01,        # 0x11 (0x91 armed), as captured
+    MainMode.OFFBOARD: 0x10 | 0x01,  # 0x11 (0x91 armed), as captured
 }
 
 
@@ -115,7 +115,6 @@ def base_mode_for(custom_mode: int, armed: bool) -> int:
     main, _ = decode_custom_mode(custom_mode)
     flags = _BASE_MODE_FLAGS.get(main, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
     return flags | (MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-
 
 
 class SystemStatus(enum.IntEnum):

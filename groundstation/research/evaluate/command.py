@@ -5,6 +5,7 @@ Runs the quadrotor planners experiment for each ``--policies`` entry (spelt as t
 unicycle experiment, then writes results/quadrotor.json, results/evaluation_full.json, the
 figures and results/README.md. Exit codes: 0 ok, 2 usage, 8 missing or bad checkpoint.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,29 +33,45 @@ QUADROTOR_JSON_KEYS = ("J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoin
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``groundstation evaluate``."""
     parser.add_argument("--out", default="results", help="output folder (default results/)")
-    parser.add_argument("--quick", action="store_true",
-                        help="a few sets, three rhos, short unicycle and replanning runs (minutes)")
-    parser.add_argument("--sets", type=int, default=None, help="held-out waypoint sets per policy (default 50; quick 4)")
+    parser.add_argument(
+        "--quick", action="store_true", help="a few sets, three rhos, short unicycle and replanning runs (minutes)"
+    )
+    parser.add_argument(
+        "--sets", type=int, default=None, help="held-out waypoint sets per policy (default 50; quick 4)"
+    )
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the held-out draws")
     parser.add_argument("--rhos", default=None, help="comma-separated rhos (default 1,3,10,30,100; quick 1,10,100)")
     parser.add_argument("--default-rho", type=float, default=DEFAULT_RHO, help="the flight rho")
-    parser.add_argument("--policies", default=",".join(POLICIES),
-                        help=f"comma-separated: {', '.join(POLICIES)}")
-    parser.add_argument("--checkpoints", default=None,
-                        help="folder of the penalty checkpoints (default planner/checkpoints)")
-    parser.add_argument("--allow-missing-penalty", action="store_true",
-                        help="evaluate without the learned planners when a checkpoint is missing")
+    parser.add_argument("--policies", default=",".join(POLICIES), help=f"comma-separated: {', '.join(POLICIES)}")
+    parser.add_argument(
+        "--checkpoints", default=None, help="folder of the penalty checkpoints (default planner/checkpoints)"
+    )
+    parser.add_argument(
+        "--allow-missing-penalty",
+        action="store_true",
+        help="evaluate without the learned planners when a checkpoint is missing",
+    )
     # the iteration cap a mission plans with, so that the figures are those of the windows that fly
-    parser.add_argument("--maxiter", type=int, default=MISSION_MAXITER,
-                        help=f"optimiser iterations per window (default {MISSION_MAXITER}, as missions)")
+    parser.add_argument(
+        "--maxiter",
+        type=int,
+        default=MISSION_MAXITER,
+        help=f"optimiser iterations per window (default {MISSION_MAXITER}, as missions)",
+    )
     parser.add_argument("--solver", default="lbfgs", choices=("lbfgs", "lbfgsb"))
-    parser.add_argument("--replan-windows", type=int, default=None,
-                        help="windows of the long-horizon experiment (default 4; quick 2)")
-    parser.add_argument("--unicycle-problems", type=int, default=None,
-                        help="unicycle problems for the timing (default 200; quick 8)")
-    parser.add_argument("--limit-weight", type=float, default=None,
-                        help="weight of the vehicle-limit term in the dynamics-aware objective "
-                             "(default the planner's; 0: the paper's objective without limits)")
+    parser.add_argument(
+        "--replan-windows", type=int, default=None, help="windows of the long-horizon experiment (default 4; quick 2)"
+    )
+    parser.add_argument(
+        "--unicycle-problems", type=int, default=None, help="unicycle problems for the timing (default 200; quick 8)"
+    )
+    parser.add_argument(
+        "--limit-weight",
+        type=float,
+        default=None,
+        help="weight of the vehicle-limit term in the dynamics-aware objective "
+        "(default the planner's; 0: the paper's objective without limits)",
+    )
     parser.add_argument("--skip-unicycle", action="store_true")
     parser.add_argument("--skip-replan", action="store_true")
 
@@ -64,6 +81,7 @@ class EvaluateOptions:
     """The checked arguments: ``sets`` held-out sets per policy, the rhos (with the default rho
     among them), the policies (keys of scoring.POLICIES), the replanning windows and the unicycle
     problems."""
+
     sets: int
     rhos: tuple
     policies: tuple
@@ -99,9 +117,13 @@ def _options(args) -> EvaluateOptions:
     if default_rho not in rhos:
         rhos = tuple(sorted(rhos + (default_rho,)))
     return EvaluateOptions(
-        sets=sets, rhos=rhos, policies=policies, default_rho=default_rho,
+        sets=sets,
+        rhos=rhos,
+        policies=policies,
+        default_rho=default_rho,
         replan_windows=args.replan_windows if args.replan_windows is not None else (2 if quick else 4),
-        unicycle_problems=args.unicycle_problems if args.unicycle_problems is not None else (8 if quick else 200))
+        unicycle_problems=args.unicycle_problems if args.unicycle_problems is not None else (8 if quick else 200),
+    )
 
 
 def _ratios(q: dict) -> tuple[dict, list]:
@@ -122,9 +144,12 @@ def _ratios(q: dict) -> tuple[dict, list]:
 
 def _quadrotor_json(quad: dict, default_rho: float, seeds: dict) -> dict:
     """results/quadrotor.json: {policy key: {rho: {planner: the QUADROTOR_JSON_KEYS means}}}."""
-    qjson = {name: {f"{float(r):g}": {p: {k: v[p][k] for k in QUADROTOR_JSON_KEYS} for p in v}
-                    for r, v in q["summary"].items()}
-             for name, q in quad.items()}
+    qjson = {
+        name: {
+            f"{float(r):g}": {p: {k: v[p][k] for k in QUADROTOR_JSON_KEYS} for p in v} for r, v in q["summary"].items()
+        }
+        for name, q in quad.items()
+    }
     qjson["default_rho"] = default_rho
     qjson["seeds"] = seeds
     return qjson
@@ -133,7 +158,7 @@ def _quadrotor_json(quad: dict, default_rho: float, seeds: dict) -> dict:
 def _command_line(args) -> str:
     """The command line that reproduces the run, as the README quotes it."""
     argv = " ".join(getattr(args, "argv", None) or sys.argv[1:])
-    argv = argv[len("evaluate"):].strip() if argv.split(" ")[0] == "evaluate" else argv  # via the CLI
+    argv = argv[len("evaluate") :].strip() if argv.split(" ")[0] == "evaluate" else argv  # via the CLI
     return f"groundstation evaluate {argv}".strip() if argv else "groundstation evaluate"
 
 
@@ -159,10 +184,19 @@ def run_evaluate(args) -> int:
         for name in opt.policies:
             key = POLICIES[name].key
             log(f"quadrotor {key}: {opt.sets} sets, rhos {', '.join(f'{r:g}' for r in rhos)}")
-            q = evaluate_policy(name, sets=opt.sets, seed=args.seed, rhos=rhos, default_rho=default_rho,
-                                maxiter=args.maxiter, solver=args.solver, checkpoints=args.checkpoints,
-                                allow_missing=args.allow_missing_penalty, log=log,
-                                limit_weight=args.limit_weight)
+            q = evaluate_policy(
+                name,
+                sets=opt.sets,
+                seed=args.seed,
+                rhos=rhos,
+                default_rho=default_rho,
+                maxiter=args.maxiter,
+                solver=args.solver,
+                checkpoints=args.checkpoints,
+                allow_missing=args.allow_missing_penalty,
+                log=log,
+                limit_weight=args.limit_weight,
+            )
             q["summary"] = {r: summary(v["per_trajectory"]) for r, v in q["rho"].items()}
             q["ratios"], q["ratio_columns"] = _ratios(q)
             q["solve_time_default_rho"] = q["rho"][default_rho]["solve_time_per_window_s"]
@@ -170,39 +204,66 @@ def run_evaluate(args) -> int:
             seeds[key] = q["seed"]
             quad[key] = q
             # crash-safe: what is done so far (the final files are written at the end)
-            (out_dir / "evaluation_partial.json").write_text(json.dumps(
-                {k: {"summary": v["summary"], "targets": v["targets"], "seed": v["seed"]} for k, v in quad.items()}) + "\n")
+            (out_dir / "evaluation_partial.json").write_text(
+                json.dumps(
+                    {k: {"summary": v["summary"], "targets": v["targets"], "seed": v["seed"]} for k, v in quad.items()}
+                )
+                + "\n"
+            )
             if not args.skip_replan:
                 log(f"replanning {key}: {opt.replan_windows} windows")
-                replans[key] = replan_experiment(name, windows=opt.replan_windows, seed=args.seed, rho=default_rho,
-                                                 maxiter=args.maxiter, solver=args.solver,
-                                                 checkpoints=args.checkpoints,
-                                                 allow_missing=args.allow_missing_penalty, log=log,
-                                                 limit_weight=args.limit_weight)
+                replans[key] = replan_experiment(
+                    name,
+                    windows=opt.replan_windows,
+                    seed=args.seed,
+                    rho=default_rho,
+                    maxiter=args.maxiter,
+                    solver=args.solver,
+                    checkpoints=args.checkpoints,
+                    allow_missing=args.allow_missing_penalty,
+                    log=log,
+                    limit_weight=args.limit_weight,
+                )
                 replan_seeds[key] = replans[key]["seed"]
         uni: dict | None = None
         if not args.skip_unicycle:
             log(f"unicycle: {opt.unicycle_problems} problems")
-            uni = unicycle_experiment(problems=opt.unicycle_problems, seed=args.seed + 7, out_dir=out_dir, log=log,
-                                      checkpoints=args.checkpoints, maxiter=50,
-                                      allow_missing=args.allow_missing_penalty)
+            uni = unicycle_experiment(
+                problems=opt.unicycle_problems,
+                seed=args.seed + 7,
+                out_dir=out_dir,
+                log=log,
+                checkpoints=args.checkpoints,
+                maxiter=50,
+                allow_missing=args.allow_missing_penalty,
+            )
     except (pio.CheckpointError, PenaltyMismatch) as e:
         print(f"groundstation evaluate: {e}", file=sys.stderr)
         return ExitCode.BAD_FILE
     except ValueError as e:
         print(f"groundstation evaluate: {e}", file=sys.stderr)
         return ExitCode.USAGE
-    doc = {"generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": f"{platform.machine()}, {platform.python_version()}", "default_rho": default_rho,
-           "seeds": seeds, "replan_seeds": replan_seeds, "maxiter": args.maxiter, "quadrotor": quad,
-           "replan": replans, "unicycle": uni, "wall_time_s": time.time() - t_start}
+    doc = {
+        "generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "machine": f"{platform.machine()}, {platform.python_version()}",
+        "default_rho": default_rho,
+        "seeds": seeds,
+        "replan_seeds": replan_seeds,
+        "maxiter": args.maxiter,
+        "quadrotor": quad,
+        "replan": replans,
+        "unicycle": uni,
+        "wall_time_s": time.time() - t_start,
+    }
     figs = figures(quad, replans, out_dir, default_rho)
     (out_dir / "quadrotor.json").write_text(json.dumps(_quadrotor_json(quad, default_rho, seeds), indent=1) + "\n")
     (out_dir / "evaluation_full.json").write_text(json.dumps(strip(doc)) + "\n")
     (out_dir / "README.md").write_text(readme(doc, figs, _command_line(args)))
     (out_dir / "evaluation_partial.json").unlink(missing_ok=True)  # superseded by the final files
-    log(f"wrote {out_dir / 'quadrotor.json'}, {out_dir / 'README.md'} and {len(figs)} figures "
-        f"in {time.time() - t_start:.0f} s")
+    log(
+        f"wrote {out_dir / 'quadrotor.json'}, {out_dir / 'README.md'} and {len(figs)} figures "
+        f"in {time.time() - t_start:.0f} s"
+    )
     return ExitCode.OK
 
 

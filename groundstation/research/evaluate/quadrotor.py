@@ -8,6 +8,7 @@ trajectory: E, U, g_true = rho E + U, J = waypoint error + g_true, the reference
 waypoint RMS, the share within the vehicle's limits, and for the learned planners the iterations,
 whether x_0 and the reference lie in the penalty's domain and the predicted g_hat.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -30,9 +31,20 @@ from groundstation.research.scoring import (
 )
 
 
-def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float, maxiter: int,
-                    solver: str, checkpoints: str | None, allow_missing: bool, log: Callable[[str], None],
-                    limit_weight: float | None = None) -> dict:
+def evaluate_policy(
+    name: str,
+    *,
+    sets: int,
+    seed: int,
+    rhos,
+    default_rho: float,
+    maxiter: int,
+    solver: str,
+    checkpoints: str | None,
+    allow_missing: bool,
+    log: Callable[[str], None],
+    limit_weight: float | None = None,
+) -> dict:
     """Every planner at every rho on the held-out sets for the policy ``name`` (a key of
     scoring.POLICIES); per-trajectory arrays."""
     import jax
@@ -53,25 +65,42 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
     base_cfg = vehicle_config(pname, params, solver, maxiter, limit_weight)
     amps, waypoints, wlist, x0s, widx = draw_sets(system, set_seed, sets, base_cfg)
     mj, pl = baseline_refs(waypoints, DT, WINDOW_STEPS)
-    per = {"min_jerk": scores(system, policy, x0s, mj, waypoints, widx),
-           "polynomial": scores(system, policy, x0s, pl, waypoints, widx)}
+    per = {
+        "min_jerk": scores(system, policy, x0s, mj, waypoints, widx),
+        "polynomial": scores(system, policy, x0s, pl, waypoints, widx),
+    }
     within = lambda refs: np.asarray(feasible(refs, base_cfg.limits), float)
     per["min_jerk"]["within_limits"] = within(mj)
     per["polynomial"]["within_limits"] = within(pl)
-    out = {"penalty_checkpoint": stem if penalty is not None else None, "sets": sets,
-           "seed": set_seed, "rho": {},
-           "learned": penalty is not None,
-           "penalty_meta": None if penalty is None else {
-               "mode": penalty.meta.mode, "dataset_seed": penalty.meta.dataset_seed,
-               "dataset_size": penalty.meta.dataset_size, "test_seed": penalty.meta.test_seed},
-           "trust_radius": None if penalty is None else {
-               obj: da.trust_radius_for(dataclasses.replace(base_cfg, objective=obj), penalty.meta)
-               for obj in ("tracking", "flown_path")},
-           "trust_selection": None if penalty is None else dict(penalty.meta.trust_selection),
-           "limit_term": {"weight": float(base_cfg.limit_weight), "margin": float(base_cfg.limit_margin),
-                          "limits": _limits_doc(base_cfg.limits)},
-           "amplitudes": amps.tolist(),
-           "example": {"min_jerk": mj[0, :, :3].tolist(), "polynomial": pl[0, :, :3].tolist()}}
+    out = {
+        "penalty_checkpoint": stem if penalty is not None else None,
+        "sets": sets,
+        "seed": set_seed,
+        "rho": {},
+        "learned": penalty is not None,
+        "penalty_meta": None
+        if penalty is None
+        else {
+            "mode": penalty.meta.mode,
+            "dataset_seed": penalty.meta.dataset_seed,
+            "dataset_size": penalty.meta.dataset_size,
+            "test_seed": penalty.meta.test_seed,
+        },
+        "trust_radius": None
+        if penalty is None
+        else {
+            obj: da.trust_radius_for(dataclasses.replace(base_cfg, objective=obj), penalty.meta)
+            for obj in ("tracking", "flown_path")
+        },
+        "trust_selection": None if penalty is None else dict(penalty.meta.trust_selection),
+        "limit_term": {
+            "weight": float(base_cfg.limit_weight),
+            "margin": float(base_cfg.limit_margin),
+            "limits": _limits_doc(base_cfg.limits),
+        },
+        "amplitudes": amps.tolist(),
+        "example": {"min_jerk": mj[0, :, :3].tolist(), "polynomial": pl[0, :, :3].tolist()},
+    }
     flown_idx = da.learned_flown_indices(penalty) if penalty is not None else None
     for rho in rhos:
         log(f"  {pol.key} rho={rho:g}")
@@ -83,22 +112,38 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
         for label, objective, kind in variants:
             # The exact planners solve the planning problem itself (no trust region: that is a
             # guard against the network's errors, not part of the problem): the upper bound.
-            cfg = dataclasses.replace(base_cfg, objective=objective, penalty=kind, rho=float(rho),
-                                      trust_radius=base_cfg.trust_radius if kind == "learned" else math.inf)
+            cfg = dataclasses.replace(
+                base_cfg,
+                objective=objective,
+                penalty=kind,
+                rho=float(rho),
+                trust_radius=base_cfg.trust_radius if kind == "learned" else math.inf,
+            )
             fi = flown_idx if objective == "flown_path" else None
             refs, sol, wall, sc = plan_and_score(wlist, cfg, fi, x0s, penalty, system, policy, waypoints, widx)
             sc["within_limits"] = within(refs)
             sc["iterations"] = np.asarray(sol.iterations, float)
             sc["converged"] = np.asarray(sol.converged, float)
             if kind == "learned":
-                dom = [bool(penalty.domain_report(jax.tree_util.tree_map(lambda a: a[i], x0s),
-                                                  jnp.asarray(refs[i], jnp.float32)).in_domain)
-                       for i in range(sets)]
+                dom = [
+                    bool(
+                        penalty.domain_report(
+                            jax.tree_util.tree_map(lambda a, i=i: a[i], x0s),
+                            jnp.asarray(refs[i], jnp.float32),
+                        ).in_domain
+                    )
+                    for i in range(sets)
+                ]
                 sc["in_domain"] = np.asarray(dom, float)
                 sc["predicted"] = np.asarray(sol.after.penalty, float)
             res[label] = sc
             timing[label] = wall / sets
-            if float(rho) == float(default_rho) and label in ("exact_bound", "dynamics_aware", "flown_path_exact", "flown_path"):
+            if float(rho) == float(default_rho) and label in (
+                "exact_bound",
+                "dynamics_aware",
+                "flown_path_exact",
+                "flown_path",
+            ):
                 out["example"][label] = refs[0, :, :3].tolist()
                 out["example"][label + "_flown"] = sc["flown_xs"][0].tolist()
         for k in res:
@@ -110,11 +155,11 @@ def evaluate_policy(name: str, *, sets: int, seed: int, rhos, default_rho: float
             out["example"]["waypoints"] = np.asarray(wlist[0].p).tolist()
         for k in res:
             res[k].pop("flown_xs", None)
-        out["rho"][float(rho)] = {"per_trajectory": {k: {m: np.asarray(v).tolist() for m, v in d.items()}
-                                                     for k, d in res.items()},
-                                  "solve_time_per_window_s": timing}
+        out["rho"][float(rho)] = {
+            "per_trajectory": {k: {m: np.asarray(v).tolist() for m, v in d.items()} for k, d in res.items()},
+            "solve_time_per_window_s": timing,
+        }
     return out
-
 
 
 def _limits_doc(limits) -> dict:

@@ -5,6 +5,7 @@ Three references of the same waypoints: the minimum-jerk chain (anchored windows
 into the minimum-jerk spline through every waypoint), every dynamics-aware window as solved (the
 paper's method), and the windows planner.replan's model check lets through (what a mission flies).
 """
+
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -15,9 +16,19 @@ import numpy as np
 from groundstation.research.scoring import DT, POLICIES, WINDOW_STEPS, load_penalty, vehicle_config
 
 
-def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter: int, solver: str,
-                      checkpoints: str | None, allow_missing: bool, log: Callable[[str], None],
-                      limit_weight: float | None = None) -> dict:
+def replan_experiment(
+    name: str,
+    *,
+    windows: int,
+    seed: int,
+    rho: float,
+    maxiter: int,
+    solver: str,
+    checkpoints: str | None,
+    allow_missing: bool,
+    log: Callable[[str], None],
+    limit_weight: float | None = None,
+) -> dict:
     """A mission of ``windows`` Lissajous windows: minimum jerk (anchored windows, which chain into
     the minimum-jerk spline through every waypoint) vs dynamics-aware replanning (learned penalty
     if available, else the exact bound); the closed loop flies the whole spliced reference with
@@ -40,8 +51,13 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     kind = "learned" if penalty is not None else "exact"
     cfg = vehicle_config(pname, params, solver, maxiter, limit_weight, penalty=kind, rho=rho)
     x0 = system.hover_state()
-    out = {"seed": seed + 100 + pol.seed_offset, "windows": windows, "penalty": kind,
-           "amplitudes": np.asarray(amps).tolist()}
+    out = {
+        "seed": seed + 100 + pol.seed_offset,
+        "windows": windows,
+        "penalty": kind,
+        "amplitudes": np.asarray(amps).tolist(),
+    }
+
     # the paper's method (every learned window flown), then the product's (planner.replan's
     # model check: minimum jerk wherever the model finds the learned window worse)
     def replanned(screen):
@@ -78,8 +94,13 @@ def replan_experiment(name: str, *, windows: int, seed: int, rho: float, maxiter
     for label, ref in runs:
         ro = rollout_jit(system, policy, x0, jnp.asarray(ref, jnp.float32))
         E, U = float(ro.E), float(ro.U)
-        res[label] = {"E": E, "U": U, "g_true": rho * E + U, "flown": np.asarray(ro.xs.p).tolist(),
-                      "ref": ref[:, :3].tolist()}
+        res[label] = {
+            "E": E,
+            "U": U,
+            "g_true": rho * E + U,
+            "flown": np.asarray(ro.xs.p).tolist(),
+            "ref": ref[:, :3].tolist(),
+        }
     out["planners"] = res
     out["solve_time_s"] = times
     out["in_domain"] = in_domain

@@ -2,6 +2,7 @@
 rho, an example plan and its flown path per policy, the replanning missions, and the document
 with every table, the targets and the command line that reproduces it.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,6 +16,7 @@ from groundstation.research.scoring import DT, WINDOW_STEPS, QuadrotorPolicy, po
 def figures(quad: dict, replans: dict, out_dir: Path, default_rho: float) -> dict:
     """Draw the figures into ``out_dir``/figures: {figure key: file name} for the README."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -23,13 +25,20 @@ def figures(quad: dict, replans: dict, out_dir: Path, default_rho: float) -> dic
     fdir.mkdir(parents=True, exist_ok=True)
     for name, q in quad.items():
         rhos = sorted(q["rho"], key=float)
-        pairs = [("dynamics_aware", "min_jerk"), ("dynamics_aware", "polynomial"),
-                 ("exact_bound", "min_jerk"), ("exact_bound", "polynomial")]
+        pairs = [
+            ("dynamics_aware", "min_jerk"),
+            ("dynamics_aware", "polynomial"),
+            ("exact_bound", "min_jerk"),
+            ("exact_bound", "polynomial"),
+        ]
         pairs = [p for p in pairs if p[0] in q["rho"][rhos[0]]["per_trajectory"]]
         fig, axes = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 3.6), squeeze=False)
         for ax, (a, b) in zip(axes[0], pairs):
-            data = [np.asarray(q["rho"][r]["per_trajectory"][a]["g_true"]) /
-                    np.asarray(q["rho"][r]["per_trajectory"][b]["g_true"]) for r in rhos]
+            data = [
+                np.asarray(q["rho"][r]["per_trajectory"][a]["g_true"])
+                / np.asarray(q["rho"][r]["per_trajectory"][b]["g_true"])
+                for r in rhos
+            ]
             ax.boxplot(data, whis=(0, 100))
             ax.plot(range(1, len(rhos) + 1), [np.mean(d) for d in data], "k*", label="mean")
             ax.set_xticks(range(1, len(rhos) + 1), [f"{float(r):g}" for r in rhos])
@@ -48,8 +57,13 @@ def figures(quad: dict, replans: dict, out_dir: Path, default_rho: float) -> dic
         if "waypoints" in ex:
             fig, axes = plt.subplots(1, 2, figsize=(10, 4))
             wp = np.asarray(ex["waypoints"])
-            for label, color in (("min_jerk", "C0"), ("polynomial", "C1"), ("dynamics_aware", "C2"),
-                                 ("exact_bound", "C3"), ("flown_path_exact", "C4")):
+            for label, color in (
+                ("min_jerk", "C0"),
+                ("polynomial", "C1"),
+                ("dynamics_aware", "C2"),
+                ("exact_bound", "C3"),
+                ("flown_path_exact", "C4"),
+            ):
                 if label in ex:
                     r = np.asarray(ex[label])
                     axes[0].plot(r[:, 0], r[:, 1], color=color, label=f"{label} reference")
@@ -75,9 +89,10 @@ def figures(quad: dict, replans: dict, out_dir: Path, default_rho: float) -> dic
         axes[0].plot(mj[:, 0], mj[:, 1], "C0", lw=1.5, label="minimum-jerk path (all waypoints)")
         da_ref = np.asarray(pl["dynamics_aware"]["ref"])
         for k in range(rpl["windows"]):
-            seg = da_ref[WINDOW_STEPS * k:WINDOW_STEPS * (k + 1) + 1]
-            axes[0].plot(seg[:, 0], seg[:, 1], color="C2", lw=1.2,
-                         label="replanned windows (dynamics-aware)" if k == 0 else None)
+            seg = da_ref[WINDOW_STEPS * k : WINDOW_STEPS * (k + 1) + 1]
+            axes[0].plot(
+                seg[:, 0], seg[:, 1], color="C2", lw=1.2, label="replanned windows (dynamics-aware)" if k == 0 else None
+            )
             axes[0].plot(seg[0, 0], seg[0, 1], "g|", ms=10)
         fl = np.asarray(pl["dynamics_aware"]["flown"])
         axes[0].plot(fl[::10, 0], fl[::10, 1], "r.", ms=3, label="closed loop (dynamics-aware)")
@@ -105,7 +120,6 @@ def figures(quad: dict, replans: dict, out_dir: Path, default_rho: float) -> dic
     return figs
 
 
-
 def targets(summary: dict, policy: QuadrotorPolicy, default_rho: float) -> list:
     """(target, measured, pass) rows of the evaluation's targets for ``policy``: J below minimum jerk's
     and half the polynomial's at every rho; at the default rho g_true <= 0.7 x minimum jerk's, the
@@ -116,23 +130,42 @@ def targets(summary: dict, policy: QuadrotorPolicy, default_rho: float) -> list:
     learned = all("dynamics_aware" in s for s in rk.values())
     da_key = "dynamics_aware" if learned else "exact_bound"
     for rho, s in sorted(rk.items()):
-        rows.append((f"rho={rho:g}: J({da_key}) < J(min_jerk)",
-                     f"{s[da_key]['J']:.4g} vs {s['min_jerk']['J']:.4g}", s[da_key]["J"] < s["min_jerk"]["J"]))
-        rows.append((f"rho={rho:g}: J({da_key}) <= 0.5 J(polynomial)",
-                     f"ratio {s[da_key]['J'] / s['polynomial']['J']:.3f}",
-                     s[da_key]["J"] <= 0.5 * s["polynomial"]["J"]))
+        rows.append(
+            (
+                f"rho={rho:g}: J({da_key}) < J(min_jerk)",
+                f"{s[da_key]['J']:.4g} vs {s['min_jerk']['J']:.4g}",
+                s[da_key]["J"] < s["min_jerk"]["J"],
+            )
+        )
+        rows.append(
+            (
+                f"rho={rho:g}: J({da_key}) <= 0.5 J(polynomial)",
+                f"ratio {s[da_key]['J'] / s['polynomial']['J']:.3f}",
+                s[da_key]["J"] <= 0.5 * s["polynomial"]["J"],
+            )
+        )
     s = rk.get(float(default_rho))
     if s is not None:
         r = s[da_key]["g_true"] / s["min_jerk"]["g_true"]
         rows.append((f"default rho: g_true({da_key}) <= 0.7 g_true(min_jerk)", f"ratio {r:.3f}", r <= 0.7))
-        rows.append((f"default rho: reference waypoint RMS({da_key}) <= 5 cm",
-                     f"{100 * s[da_key]['waypoint_rms_m']:.2g} cm", s[da_key]["waypoint_rms_m"] <= 0.05))
+        rows.append(
+            (
+                f"default rho: reference waypoint RMS({da_key}) <= 5 cm",
+                f"{100 * s[da_key]['waypoint_rms_m']:.2g} cm",
+                s[da_key]["waypoint_rms_m"] <= 0.05,
+            )
+        )
         if learned:
             red_l = s["min_jerk"]["g_true"] - s["dynamics_aware"]["g_true"]
             red_e = s["min_jerk"]["g_true"] - s["exact_bound"]["g_true"]
             frac = red_l / red_e if red_e > 0 else float("nan")
-            rows.append(("default rho: learned reaches >= 1/2 of the exact bound's reduction of g",
-                         f"{frac:.2f} of it", frac >= 0.5))
+            rows.append(
+                (
+                    "default rho: learned reaches >= 1/2 of the exact bound's reduction of g",
+                    f"{frac:.2f} of it",
+                    frac >= 0.5,
+                )
+            )
         if policy.name == "px4_cascade":
             r = s[da_key]["flown_waypoint_rms_m"] / s["min_jerk"]["flown_waypoint_rms_m"]
             rows.append((f"PX4: flown waypoint RMS({da_key}) <= 0.6 x min_jerk's", f"ratio {r:.3f}", r <= 0.6))
@@ -143,33 +176,38 @@ def targets(summary: dict, policy: QuadrotorPolicy, default_rho: float) -> list:
     return rows
 
 
-
 def readme(doc: dict, figs: dict, args_line: str) -> str:
     """results/README.md of the evaluation record ``doc``, its figures ``figs`` and the command line."""
-    L = ["# Results: dynamics-aware planning, evaluated with the true closed-loop cost", "",
-         f"Regenerated by `{args_line}` on {doc['generated_utc']} ({doc['machine']}). "
-         "Do not edit by hand.", "",
-         "Every number is from closed-loop rollouts of the planner's own model (planner.rollout), "
-         "never from the network. g_true = rho E + U (planner.cost: E = summed squared position and "
-         "yaw error over the 301 steps, U = summed (u - u_hover)^T D (u - u_hover), D = 1e-3 I); "
-         "J = waypoint error of the reference (sum over the waypoint times of |r_tau - w_tau|^2, "
-         "position and yaw) + g_true; waypoint RMS of the reference at the waypoint times and of the "
-         "flown path (m). Means over the held-out sets; RMS columns are root-mean-square over sets.", "",
-         "Planners: `min_jerk` (minimum-jerk quintic spline, C^4, at rest at both ends); "
-         "`polynomial` (the paper's non-smooth baseline: piecewise linear with its own derivatives "
-         "as feed-forward; not flyable); `dynamics_aware` (learned penalty g_hat, waypoints held "
-         "as hard constraints by the null-space parametrisation, C^2, rest ends, optax L-BFGS "
-         f"from minimum jerk, at most {doc['maxiter']} iterations, trust region |xi_j| <= R "
-         "around minimum jerk, R selected per checkpoint on validation sets by `groundstation trust` "
-         "and listed per policy below); `exact_bound` (the same problem with the exact "
-         "rollout cost differentiated through the rollout and no trust region: the upper bound); "
-         "`flown_path` / `flown_path_exact` (beyond the paper: the flown path scored against the "
-         "minimum-jerk path through the waypoints at the steps 0, 15, ..., 300, reference waypoints "
-         "free to lead, start and final position held; learned flown-path head / exact rollout).", "",
-         f"Default flight rho: **{doc['default_rho']:g}**. Seeds: held-out Lissajous sets "
-         f"`PRNGKey(seed)` with seed {doc['seeds']} (per policy), replanning missions "
-         f"{doc.get('replan_seeds', {})}; the checkpoints' own dataset/test seeds are listed per "
-         "policy below and differ from these.", ""]
+    L = [
+        "# Results: dynamics-aware planning, evaluated with the true closed-loop cost",
+        "",
+        f"Regenerated by `{args_line}` on {doc['generated_utc']} ({doc['machine']}). Do not edit by hand.",
+        "",
+        "Every number is from closed-loop rollouts of the planner's own model (planner.rollout), "
+        "never from the network. g_true = rho E + U (planner.cost: E = summed squared position and "
+        "yaw error over the 301 steps, U = summed (u - u_hover)^T D (u - u_hover), D = 1e-3 I); "
+        "J = waypoint error of the reference (sum over the waypoint times of |r_tau - w_tau|^2, "
+        "position and yaw) + g_true; waypoint RMS of the reference at the waypoint times and of the "
+        "flown path (m). Means over the held-out sets; RMS columns are root-mean-square over sets.",
+        "",
+        "Planners: `min_jerk` (minimum-jerk quintic spline, C^4, at rest at both ends); "
+        "`polynomial` (the paper's non-smooth baseline: piecewise linear with its own derivatives "
+        "as feed-forward; not flyable); `dynamics_aware` (learned penalty g_hat, waypoints held "
+        "as hard constraints by the null-space parametrisation, C^2, rest ends, optax L-BFGS "
+        f"from minimum jerk, at most {doc['maxiter']} iterations, trust region |xi_j| <= R "
+        "around minimum jerk, R selected per checkpoint on validation sets by `groundstation trust` "
+        "and listed per policy below); `exact_bound` (the same problem with the exact "
+        "rollout cost differentiated through the rollout and no trust region: the upper bound); "
+        "`flown_path` / `flown_path_exact` (beyond the paper: the flown path scored against the "
+        "minimum-jerk path through the waypoints at the steps 0, 15, ..., 300, reference waypoints "
+        "free to lead, start and final position held; learned flown-path head / exact rollout).",
+        "",
+        f"Default flight rho: **{doc['default_rho']:g}**. Seeds: held-out Lissajous sets "
+        f"`PRNGKey(seed)` with seed {doc['seeds']} (per policy), replanning missions "
+        f"{doc.get('replan_seeds', {})}; the checkpoints' own dataset/test seeds are listed per "
+        "policy below and differ from these.",
+        "",
+    ]
     L.append("## Quadrotor")
     for name, q in doc["quadrotor"].items():
         p = policy_by_key(name)
@@ -177,26 +215,40 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
         L += ["", f"### {name}: {pol} on {veh} ({q['sets']} held-out sets, seed {q['seed']})", ""]
         if q.get("penalty_meta"):
             m = q["penalty_meta"]
-            L.append(f"Learned penalty `{q['penalty_checkpoint']}`: {m['mode']}, trained on "
-                     f"{m['dataset_size']} rollouts (dataset seed {m['dataset_seed']}, test seed {m['test_seed']}).")
+            L.append(
+                f"Learned penalty `{q['penalty_checkpoint']}`: {m['mode']}, trained on "
+                f"{m['dataset_size']} rollouts (dataset seed {m['dataset_seed']}, test seed {m['test_seed']})."
+            )
             tr_ = q.get("trust_radius") or {}
             sel = q.get("trust_selection") or {}
-            how = (f"selected by `groundstation trust` on {sel.get('sets')} validation sets, seed "
-                   f"{sel.get('seed')}, rho {sel.get('rho')}" if sel else
-                   "none selected for this checkpoint: planner.dynamics_aware.DEFAULT_TRUST_RADIUS")
-            L.append(f"Trust radius R: tracking {tr_.get('tracking', float('nan')):g}, flown path "
-                     f"{tr_.get('flown_path', float('nan')):g} ({how}).")
+            how = (
+                f"selected by `groundstation trust` on {sel.get('sets')} validation sets, seed "
+                f"{sel.get('seed')}, rho {sel.get('rho')}"
+                if sel
+                else "none selected for this checkpoint: planner.dynamics_aware.DEFAULT_TRUST_RADIUS"
+            )
+            L.append(
+                f"Trust radius R: tracking {tr_.get('tracking', float('nan')):g}, flown path "
+                f"{tr_.get('flown_path', float('nan')):g} ({how})."
+            )
         else:
-            L.append("No learned penalty checkpoint was available: the learned planners are missing "
-                     "from this run and the targets are checked on the exact bound.")
+            L.append(
+                "No learned penalty checkpoint was available: the learned planners are missing "
+                "from this run and the targets are checked on the exact bound."
+            )
         lt = q.get("limit_term") or {}
         if lt:
-            L.append(f"Vehicle limits in the objective (dynamics-aware, exact bound and flown-path planners "
-                     f"alike): weight {lt['weight']:g}, margin {lt['margin']:g}, limits {lt['limits']}. "
-                     "'within limits' is the share of plans whose every sample respects every limit "
-                     "(planner.feasibility.within_limits, the full limits, no margin).")
-        L += ["", "| rho | planner | J | g_true | E | U | ref. waypoint RMS [cm] | flown waypoint RMS [cm] | within limits | iters | in domain |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+            L.append(
+                f"Vehicle limits in the objective (dynamics-aware, exact bound and flown-path planners "
+                f"alike): weight {lt['weight']:g}, margin {lt['margin']:g}, limits {lt['limits']}. "
+                "'within limits' is the share of plans whose every sample respects every limit "
+                "(planner.feasibility.within_limits, the full limits, no margin)."
+            )
+        L += [
+            "",
+            "| rho | planner | J | g_true | E | U | ref. waypoint RMS [cm] | flown waypoint RMS [cm] | within limits | iters | in domain |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for rho, s in sorted(q["summary"].items(), key=lambda kv: float(kv[0])):
             for planner in PLANNERS + EXTRA_PLANNERS:
                 if planner not in s:
@@ -205,15 +257,26 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
                 it = f"{r['iterations_mean']:.0f}" if "iterations_mean" in r else "-"
                 dom = f"{100 * r['in_domain_fraction']:.0f} %" if "in_domain_fraction" in r else "-"
                 wl = f"{100 * r['within_limits_fraction']:.0f} %" if "within_limits_fraction" in r else "-"
-                L.append(f"| {float(rho):g} | {planner} | {r['J']:.4g} | {r['g_true']:.4g} | {r['E']:.4g} | "
-                         f"{r['U']:.4g} | {100 * r['waypoint_rms_m']:.2f} | {100 * r['flown_waypoint_rms_m']:.2f} | {wl} | {it} | {dom} |")
-        L += ["", "Median per-trajectory ratio of g_true (dynamics-aware or exact bound / baseline):", "",
-              "| rho | " + " | ".join(q["ratio_columns"]) + " |", "|---" * (len(q["ratio_columns"]) + 1) + "|"]
+                L.append(
+                    f"| {float(rho):g} | {planner} | {r['J']:.4g} | {r['g_true']:.4g} | {r['E']:.4g} | "
+                    f"{r['U']:.4g} | {100 * r['waypoint_rms_m']:.2f} | {100 * r['flown_waypoint_rms_m']:.2f} | {wl} | {it} | {dom} |"
+                )
+        L += [
+            "",
+            "Median per-trajectory ratio of g_true (dynamics-aware or exact bound / baseline):",
+            "",
+            "| rho | " + " | ".join(q["ratio_columns"]) + " |",
+            "|---" * (len(q["ratio_columns"]) + 1) + "|",
+        ]
         for rho, row in sorted(q["ratios"].items(), key=lambda kv: float(kv[0])):
             L.append(f"| {float(rho):g} | " + " | ".join(f"{row[c]:.3f}" for c in q["ratio_columns"]) + " |")
-        L += ["", "Solve time per window in the batched evaluation (s, the batch's wall time / sets; "
-              "bench/plan.py has single-window timings): " + ", ".join(
-                  f"{k} {v:.3f}" for k, v in q["solve_time_default_rho"].items()), ""]
+        L += [
+            "",
+            "Solve time per window in the batched evaluation (s, the batch's wall time / sets; "
+            "bench/plan.py has single-window timings): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in q["solve_time_default_rho"].items()),
+            "",
+        ]
         L += ["Targets (issue 4):", "", "| target | measured | met |", "|---|---|---|"]
         for t, m, ok in q["targets"]:
             L.append(f"| {t} | {m} | {'yes' if ok else '**no**'} |")
@@ -221,28 +284,37 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
             if key in figs:
                 L += ["", f"![{key}](figures/{figs[key]})"]
     if doc.get("replan"):
-        L += ["", "## Long-horizon replanning", "",
-              "Windows of N = 300 steps spliced by planner.replan: each window starts exactly where "
-              "the previous reference ends (p, v, a), its end velocity and acceleration anchored to "
-              "the minimum-jerk spline through all waypoints; the predicted vehicle state (a rollout "
-              "of the planner's model along the previous window) enters only as the penalty's x_0. "
-              "The closed loop then flies the whole spliced reference with one continuous controller.", "",
-              "`dynamics_aware` flies every learned window (the paper's method); `checked` is what a "
-              "mission flies: planner.replan's model check replaces a learned window by minimum jerk "
-              "(same boundary conditions) when the planner's own closed loop from the predicted x_0 "
-              "finds it worse (objective or limit excess).", "",
-              "| policy | windows | penalty | windows in the penalty's domain | g_true min_jerk | g_true dynamics_aware | ratio | learned windows kept by the check | g_true checked | ratio | solve time per window [s] |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+        L += [
+            "",
+            "## Long-horizon replanning",
+            "",
+            "Windows of N = 300 steps spliced by planner.replan: each window starts exactly where "
+            "the previous reference ends (p, v, a), its end velocity and acceleration anchored to "
+            "the minimum-jerk spline through all waypoints; the predicted vehicle state (a rollout "
+            "of the planner's model along the previous window) enters only as the penalty's x_0. "
+            "The closed loop then flies the whole spliced reference with one continuous controller.",
+            "",
+            "`dynamics_aware` flies every learned window (the paper's method); `checked` is what a "
+            "mission flies: planner.replan's model check replaces a learned window by minimum jerk "
+            "(same boundary conditions) when the planner's own closed loop from the predicted x_0 "
+            "finds it worse (objective or limit excess).",
+            "",
+            "| policy | windows | penalty | windows in the penalty's domain | g_true min_jerk | g_true dynamics_aware | ratio | learned windows kept by the check | g_true checked | ratio | solve time per window [s] |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for name, r in doc["replan"].items():
             a, b = r["planners"]["min_jerk"]["g_true"], r["planners"]["dynamics_aware"]["g_true"]
             dom = r.get("in_domain") or []
             dom_s = f"{sum(dom)} of {len(dom)}" if dom else "-"
             kept = r.get("model_check_kept") or []
             chk = r["planners"].get("dynamics_aware_checked")
-            chk_s = (f"{sum(kept)} of {len(kept)} | {chk['g_true']:.4g} | {chk['g_true'] / a:.3f}" if chk
-                     else "- | - | -")
-            L.append(f"| {name} | {r['windows']} | {r['penalty']} | {dom_s} | {a:.4g} | {b:.4g} | {b / a:.3f} | "
-                     f"{chk_s} | {np.median(r['solve_time_s']):.3f} (first, with compilation, {r['solve_time_s'][0]:.2f}) |")
+            chk_s = (
+                f"{sum(kept)} of {len(kept)} | {chk['g_true']:.4g} | {chk['g_true'] / a:.3f}" if chk else "- | - | -"
+            )
+            L.append(
+                f"| {name} | {r['windows']} | {r['penalty']} | {dom_s} | {a:.4g} | {b:.4g} | {b / a:.3f} | "
+                f"{chk_s} | {np.median(r['solve_time_s']):.3f} (first, with compilation, {r['solve_time_s'][0]:.2f}) |"
+            )
         for name in doc["replan"]:
             if f"replan_{name}" in figs:
                 L += ["", f"![replan_{name}](figures/{figs[f'replan_{name}']})"]
@@ -250,18 +322,29 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
         u = doc["unicycle"]
         L += ["", "## Unicycle", "", u.get("description", ""), ""]
         if "table" in u:
-            L += ["| penalty | rho | mean g_true ratio (dynamics-aware / polynomial) | median | n |",
-                  "|---|---|---|---|---|"]
+            L += [
+                "| penalty | rho | mean g_true ratio (dynamics-aware / polynomial) | median | n |",
+                "|---|---|---|---|---|",
+            ]
             for row in u["table"]:
-                L.append(f"| {row.get('penalty', 'exact')} | {row['rho']:g} | {row['mean']:.3f} | "
-                         f"{row['median']:.3f} | {row['n']} |")
+                L.append(
+                    f"| {row.get('penalty', 'exact')} | {row['rho']:g} | {row['mean']:.3f} | "
+                    f"{row['median']:.3f} | {row['n']} |"
+                )
         if "timing" in u:
             t = u["timing"]
-            parts = [f"{k}-penalty PGD {t[f'pgd_{k}_mean_s']:.3f} +/- {t[f'pgd_{k}_std_s']:.3f} s"
-                     for k in u.get("penalties", ()) if f"pgd_{k}_mean_s" in t]
-            L += ["", f"Solve times on the same {t['n']} problems (rho {t['rho']:g}): " + ", ".join(parts) +
-                  f", iLQR {t['ilqr_mean_s']:.3f} +/- {t['ilqr_std_s']:.3f} s (paper: 6.9 +/- 0.7 s vs "
-                  "11.4 +/- 0.5 s)."]
+            parts = [
+                f"{k}-penalty PGD {t[f'pgd_{k}_mean_s']:.3f} +/- {t[f'pgd_{k}_std_s']:.3f} s"
+                for k in u.get("penalties", ())
+                if f"pgd_{k}_mean_s" in t
+            ]
+            L += [
+                "",
+                f"Solve times on the same {t['n']} problems (rho {t['rho']:g}): "
+                + ", ".join(parts)
+                + f", iLQR {t['ilqr_mean_s']:.3f} +/- {t['ilqr_std_s']:.3f} s (paper: 6.9 +/- 0.7 s vs "
+                "11.4 +/- 0.5 s).",
+            ]
         if "figure" in u:
             L += ["", f"![unicycle](figures/{u['figure']})"]
     L += ["", "## Reproduce", "", "```", args_line, "```", ""]
@@ -272,7 +355,9 @@ def strip(doc: dict) -> dict:
     """The full record without the bulky example paths."""
     d = dict(doc)
     d["quadrotor"] = {k: {kk: vv for kk, vv in q.items() if kk != "example"} for k, q in doc["quadrotor"].items()}
-    d["replan"] = {k: {kk: vv for kk, vv in r.items() if kk != "planners"} |
-                   {"g_true": {p: r["planners"][p]["g_true"] for p in r["planners"]}}
-                   for k, r in doc["replan"].items()}
+    d["replan"] = {
+        k: {kk: vv for kk, vv in r.items() if kk != "planners"}
+        | {"g_true": {p: r["planners"][p]["g_true"] for p in r["planners"]}}
+        for k, r in doc["replan"].items()
+    }
     return d
