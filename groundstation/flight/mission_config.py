@@ -93,6 +93,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from groundstation.wire import SERIAL_BAUDS
+
 __all__ = [
     "ConfigError",
     "VehicleConfig",
@@ -157,21 +159,6 @@ DEFAULT_GCS_SYSID = 217
 DEFAULT_GCS_COMPID = 190
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_STANDARD_BAUDS = (
-    9600,
-    19200,
-    38400,
-    57600,
-    115200,
-    230400,
-    460800,
-    500000,
-    921600,
-    1000000,
-    1500000,
-    2000000,
-    3000000,
-)
 
 # MAVLink 2 sizes (bytes): payload + 12 of framing (10 header + 2 CRC, unsigned).
 _MAVLINK2_FRAMING = 12
@@ -699,8 +686,8 @@ def _parse_link(s: _Section) -> LinkConfig:
         kw: dict = dict(scheme=scheme, host=host, port=port)
     elif m := _SERIAL_RE.match(url):
         baud = int(m.group(2))
-        if baud not in _STANDARD_BAUDS:
-            raise s.error("url", f"baud {baud} is not a standard rate ({', '.join(map(str, _STANDARD_BAUDS))})")
+        if baud not in SERIAL_BAUDS:
+            raise s.error("url", f"baud {baud} is not a standard rate ({', '.join(map(str, SERIAL_BAUDS))})")
         kw = dict(scheme="serial", device=m.group(1), baud=baud)
     else:
         raise s.error(

@@ -58,23 +58,6 @@ class LinkURL:
 
 _UDP_RE = re.compile(r"^(udp|udpin|udpout)://(\[[^\]]*\]|[^:/]*):(\d+)$")
 _SERIAL_RE = re.compile(r"^serial://(/[^:?]+)(?::(\d+)|\?baud=(\d+))?$")
-SERIAL_BAUDS = (
-    9600,
-    19200,
-    38400,
-    57600,
-    115200,
-    230400,
-    460800,
-    500000,
-    576000,
-    921600,
-    1000000,
-    1152000,
-    1500000,
-    2000000,
-    3000000,
-)
 
 
 def parse_url(url: str) -> LinkURL:
@@ -100,8 +83,8 @@ def parse_url(url: str) -> LinkURL:
         device, baud_a, baud_b = m.groups()
         baud_s = baud_a or baud_b
         baud = int(baud_s) if baud_s else 57600
-        if baud not in SERIAL_BAUDS:
-            raise LinkError(f"{url!r}: unsupported baud rate {baud} (one of {', '.join(map(str, SERIAL_BAUDS))})")
+        if baud not in wire.SERIAL_BAUDS:
+            raise LinkError(f"{url!r}: unsupported baud rate {baud} (one of {', '.join(map(str, wire.SERIAL_BAUDS))})")
         return LinkURL("serial", device=device, baud=baud)
     raise LinkError(
         f"{url!r}: expected udp://HOST:PORT, udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEVICE[:BAUD | ?baud=BAUD]"

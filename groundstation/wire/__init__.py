@@ -19,6 +19,7 @@ from __future__ import annotations
 from groundstation.wire.codec import (
     DIALECT_NAME,
     DIALECT_XML,
+    SERIAL_BAUDS,
     dialect,
     make_codec,
     parse_datagram,
@@ -109,6 +110,7 @@ from groundstation.wire.modes import (
 )
 
 __all__ = [
+    "SERIAL_BAUDS",
     "DIALECT_XML",
     "DIALECT_NAME",
     "dialect",

@@ -108,3 +108,23 @@ def parse_datagram(codec, data: bytes) -> list:
             continue
         out.append(m)
     return out
+
+
+# The serial rates a link may use (the mission config and the link check the same list).
+SERIAL_BAUDS = (
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    460800,
+    500000,
+    576000,
+    921600,
+    1000000,
+    1152000,
+    1500000,
+    2000000,
+    3000000,
+)
