@@ -1,4 +1,4 @@
-"""The flight log of a real rehearsal read back with the libraries' own readers (issue 7).
+"""The flight log of a real rehearsal read back with the libraries' own readers.
 
 One rehearsal of flight_configs/default.yaml (watchdog loosened, see ``flight``; module-scoped:
 ``python -m groundstation rehearse``,
