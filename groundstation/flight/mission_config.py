@@ -1152,16 +1152,7 @@ def load_mission(path: str | Path) -> Mission:
         raise ConfigError(source, "", "no such file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(source, "", f"cannot read: {e}") from None
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(yaml)"
-        problem = getattr(e, "problem", None) or str(e)
-        raise ConfigError(source, where, f"invalid YAML: {problem}") from None
-    if data is None:
-        raise ConfigError(source, "", "the file is empty")
-    return parse_mission(data, source=source, base_dir=path.parent)
+    return parse_mission_text(text, source, base_dir=path.parent)
 
 
 def parse_mission_text(text: str, source: str, base_dir: Path | None = None) -> Mission:
