@@ -11,8 +11,8 @@ for each. A handler turns its plain inputs (a pymavlink message, ENU arrays, flo
 
 Times: ``t`` is the ground station's monotonic clock [s]; records store the flight time t - t0 and
 MCAP log times epoch_start + (t - t0) in ns (``TimeBase``). Frames are converted nowhere here.
-``groundstation.wire`` (pymavlink) is imported by the handlers that use it, on the writer thread:
-importing this module costs numpy only.
+``groundstation.wire`` loads pymavlink only when a codec is made, so importing this module costs
+numpy only.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from groundstation import wire
 from groundstation.recording import mcap_file, rrd_file
 from groundstation.storage import jsonio
 
@@ -237,8 +238,6 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
 def mavlink_in(target: Target, t: float, msg) -> None:
     """A received message: its raw record, plus the events derived from STATUSTEXT, COMMAND_ACK
     and a vehicle's HEARTBEAT whose (custom mode, armed) changed."""
-    from groundstation import wire
-
     fields = _mavlink(target, mcap_file.TOPIC_MAVLINK_IN, t, msg)
     mtype = msg.get_type()
     if mtype == "STATUSTEXT":
@@ -309,8 +308,6 @@ def mavlink_out(target: Target, t: float, msg) -> None:
 def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w) -> None:
     """One ENU odometry sample (q_wxyz None: level at yaw), and its tracking error against the
     latest setpoint handled before it."""
-    from groundstation.wire import wrap_pi
-
     p = np.asarray(p, dtype=float)
     v = np.asarray(v, dtype=float)
     yaw = float(yaw)
@@ -342,7 +339,7 @@ def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w)
         t_sp, r, seq = last
         e = p - r[0:3]
         norm = float(math.sqrt(e @ e))
-        yaw_err = float(wrap_pi(yaw - float(r[12]))) if math.isfinite(float(r[12])) else math.nan
+        yaw_err = float(wire.wrap_pi(yaw - float(r[12]))) if math.isfinite(float(r[12])) else math.nan
         if mc is not None:
             rec = {
                 "t": ft,
