@@ -55,7 +55,7 @@ _EXPORTS: dict[str, str] = {
     "Waypoints": "planner.polynomials",
     "PiecewisePoly": "planner.polynomials",
     "min_jerk": "planner.polynomials",
-    "wrap_angle": "planner.angles",
+    "wrap_angle": "planner.geometry",
     # rollout and cost
     "Rollout": "planner.rollout",
     "rollout_batch": "planner.rollout",

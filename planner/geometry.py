@@ -16,9 +16,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from planner.angles import wrap_angle  # noqa: F401 - part of the geometry API
-
 _TINY = 1e-12
+
+
+def wrap_angle(a):
+    """Wrap an angle to (-pi, pi]; smooth (atan2 of sin, cos), so gradients are 1 everywhere.
+    The traced form (cost E, features, rollouts); host-side numpy code uses
+    ``planner.angles.wrap_pi``."""
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
 def hat(w):

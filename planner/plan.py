@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.angles import wrap_angle
+from planner.angles import wrap_pi
 
 __all__ = [
     "ObjectiveTerms",
@@ -375,7 +375,7 @@ def _objective(poly_np, w) -> ObjectiveTerms:
     )
     r = plan.evaluate(np.asarray(w.t))
     # the polynomial's own value at each waypoint: the last waypoint is the end of the last piece
-    err = float(np.sum((r[:, :3] - np.asarray(w.p)) ** 2) + np.sum(wrap_angle(r[:, 12] - np.asarray(w.yaw)) ** 2))
+    err = float(np.sum((r[:, :3] - np.asarray(w.p)) ** 2) + np.sum(wrap_pi(r[:, 12] - np.asarray(w.yaw)) ** 2))
     # integral of |jerk|^2 over x, y, z: jerk of a quintic piece in u is quadratic, integrate
     # exactly with 4-point Gauss-Legendre per piece (exact to degree 7)
     br, cf = np.asarray(poly_np.breaks), np.asarray(poly_np.coefficients)
@@ -493,7 +493,7 @@ def rest_to_rest_duration(
     d = np.asarray(p1, float) - np.asarray(p0, float)
     dxy, dz = float(np.hypot(d[0], d[1])), float(d[2])
     dist = float(np.linalg.norm(d))
-    dyaw = abs(float(wrap_angle(yaw1 - yaw0)))
+    dyaw = abs(float(wrap_pi(yaw1 - yaw0)))
     vz = max_speed_up if dz > 0 else max_speed_down
     cands = [
         min_duration,
@@ -531,7 +531,7 @@ def rest_to_rest_segment(
     # The end yaw is kept exactly (the next segment starts there); the start is moved by a whole
     # turn if need be so that the yaw takes the shorter way round (same heading physically).
     end = np.append(np.asarray(p1, float), float(yaw1))
-    start = np.append(np.asarray(p0, float), float(yaw1) - float(wrap_angle(float(yaw1) - float(yaw0))))
+    start = np.append(np.asarray(p0, float), float(yaw1) - float(wrap_pi(float(yaw1) - float(yaw0))))
     pieces, breaks = [], [float(t0)]
 
     def const(v):
