@@ -26,6 +26,7 @@ from pathlib import Path
 
 from groundstation.exit_codes import ExitCode
 from groundstation.storage import jsonio
+from groundstation.storage.paths import REPO_ROOT
 
 FOLDER_TIME_FORMAT = "%Y%m%dT%H%M%SZ"
 MCAP_NAME = "flight.mcap"
@@ -150,7 +151,7 @@ def code_version(repo_dir: str | os.PathLike | None = None) -> dict:
     fields are null: that is not a failure."""
     from importlib import metadata
 
-    repo = Path(repo_dir) if repo_dir is not None else Path(__file__).resolve().parents[2]
+    repo = Path(repo_dir) if repo_dir is not None else REPO_ROOT
     try:
         package_version = metadata.version(PACKAGE_NAME)
     except metadata.PackageNotFoundError:

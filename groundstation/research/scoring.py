@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-#: the repository root (the default folders of the research commands, and the anchor of the
-#: repo-relative paths their results name)
-REPO = Path(__file__).resolve().parents[2]
+from groundstation.storage.paths import REPO_ROOT
+
 #: planner.solvers.SolverConfig().maxiter, what a mission's windows are solved with (a test checks
 #: they agree; the CLI's parsers do not import JAX)
 MISSION_MAXITER = 100
@@ -61,7 +60,7 @@ def repo_path(path) -> str:
     """``path`` relative to the repository when it lies inside it, else as given: the results
     files name no machine's folders."""
     try:
-        return Path(path).resolve().relative_to(REPO).as_posix()
+        return Path(path).resolve().relative_to(REPO_ROOT).as_posix()
     except ValueError:
         return str(path)
 

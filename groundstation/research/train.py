@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from groundstation.exit_codes import ExitCode
-from groundstation.research.scoring import POLICIES, REPO
+from groundstation.research.scoring import POLICIES
+from groundstation.storage.paths import REPO_ROOT
 
 DEFAULT_SETS = 4000
 DEFAULT_TEST_SETS = 250
@@ -95,8 +96,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--batch", type=int, default=64, help="SGD mini-batch (paper: 64)")
     parser.add_argument("--patience", type=int, default=8, help="evaluations without improvement before stopping")
     parser.add_argument("--train-seed", type=int, default=0, help="network initialisation / batch order seed")
-    parser.add_argument("--dataset-dir", type=Path, default=REPO / "data" / "penalty")
-    parser.add_argument("--report-dir", type=Path, default=REPO / "results" / "penalty")
+    parser.add_argument("--dataset-dir", type=Path, default=REPO_ROOT / "data" / "penalty")
+    parser.add_argument("--report-dir", type=Path, default=REPO_ROOT / "results" / "penalty")
     parser.add_argument(
         "--p-wide",
         type=float,
@@ -162,7 +163,7 @@ def code_version() -> str:
     changes to tracked files), or 'unknown' outside git (groundstation.recording.log_folder)."""
     from groundstation.recording.log_folder import code_version as tree_version
 
-    v = tree_version(REPO)
+    v = tree_version(REPO_ROOT)
     if not v["git_commit"]:
         return "unknown"
     return v["git_commit"] + ("-dirty" if v["git_dirty"] else "")

@@ -37,7 +37,8 @@ from pathlib import Path
 
 from groundstation.exit_codes import ExitCode
 from groundstation.research import scoring
-from groundstation.research.scoring import MISSION_MAXITER, POLICIES, REPO, repo_path
+from groundstation.research.scoring import MISSION_MAXITER, POLICIES, repo_path
+from groundstation.storage.paths import REPO_ROOT
 
 DEFAULT_SEED = 20261113  # differs from the evaluation's (20261213) and the datasets' seeds
 DEFAULT_RADII = (0.5, 1.0, 2.0, 5.0, 10.0)
@@ -194,7 +195,7 @@ def run_trust(args) -> int:
         min_feasible=args.min_feasible,
         limit_weight=args.limit_weight,
     )
-    report = args.report or REPO / "results" / "penalty" / f"trust_{Path(stem).name}.json"
+    report = args.report or REPO_ROOT / "results" / "penalty" / f"trust_{Path(stem).name}.json"
     try:
         report.parent.mkdir(parents=True, exist_ok=True)
         report.write_text(json.dumps({"checkpoint": repo_path(stem), **res}, indent=1))

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from groundstation.storage import jsonio
+from groundstation.storage.paths import REPO_ROOT
 from planner import penalty as pen
 
-CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "planner" / "checkpoints"
+CHECKPOINT_DIR = REPO_ROOT / "planner" / "checkpoints"
 
 
 class CheckpointError(Exception):
