@@ -21,12 +21,12 @@ from pathlib import Path
 
 def jsonable(obj):
     """Plain JSON values, recursively; non-finite floats -> None; unknown objects -> ``str``."""
+    if isinstance(obj, enum.Enum):  # before str and int: IntEnum and str-mixin enums are both
+        return jsonable(obj.value)
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, (str, int, bool)) or obj is None:  # bool and IntEnum are ints
-        return obj.value if isinstance(obj, enum.Enum) else obj
-    if isinstance(obj, enum.Enum):
-        return jsonable(obj.value)
+    if isinstance(obj, (str, int)) or obj is None:  # bool is an int
+        return obj
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         obj = dataclasses.asdict(obj)
     if isinstance(obj, Mapping):
