@@ -105,9 +105,8 @@ class TrackingTotals:
 class WriterState:
     """What the handlers carry from one record to the next (writer thread only): the latest
     setpoint (t, r, seq) and its time, each vehicle's last (custom_mode, armed) seen in HEARTBEAT,
-    the tracking sums, and the custom-mode labeller for the mode events."""
+    and the tracking sums."""
 
-    mode_label: Callable[[int], str]
     last_setpoint: tuple | None = None
     last_setpoint_t: float | None = None
     heartbeats: dict[int, tuple] = field(default_factory=dict)
@@ -282,7 +281,7 @@ def mavlink_in(target: Target, t: float, msg) -> None:
         seen = target.state.heartbeats
         if seen.get(sysid) != state:
             seen[sysid] = state
-            label = target.state.mode_label(state[0])
+            label = wire.mode_label(state[0])
             event(
                 target,
                 t,

@@ -132,7 +132,6 @@ class Recorder:
         mission_yaml: str | None = None,
         checkpoint: Mapping | None = None,
         metadata: Mapping[str, str] | None = None,
-        mode_label: Callable[[int], str] | None = None,
     ):
         log_folder.safe_mission_name(mission_name)  # fail now on an unusable name
         self.root = Path(root)
@@ -142,7 +141,6 @@ class Recorder:
         self._mission_yaml = mission_yaml
         self._checkpoint = dict(checkpoint) if checkpoint is not None else None
         self._metadata = dict(metadata or {})
-        self._mode_label = mode_label
         self._q: collections.deque = collections.deque()
         self._max_queue = config.max_queue
         self._accepting = True
@@ -179,17 +177,13 @@ class Recorder:
             raise RuntimeError("Recorder.start() called twice")
         if self._closed:
             raise RuntimeError("Recorder already closed")
-        if self._mode_label is None:
-            from groundstation.wire import mode_label  # numpy + pymavlink only
-
-            self._mode_label = mode_label
         # Heavy imports before t0: flight time starts when the recorder is ready.
         preload(rerun=self.config.rerun, mcap=self.config.mcap)
         self.t0 = float(self.clock())
         self.epoch_start = time.time()
         self._epoch_ns = int(self.epoch_start * 1e9)
         self._time = handlers.TimeBase(t0=self.t0, epoch_ns=self._epoch_ns)
-        self._state = handlers.WriterState(mode_label=self._mode_label)
+        self._state = handlers.WriterState()
         start_utc = _dt.datetime.fromtimestamp(self.epoch_start, _dt.UTC)
         self.folder = log_folder.create_flight_folder(self.root, self.mission_name, start_utc)
         f = self.folder
