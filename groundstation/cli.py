@@ -4,8 +4,9 @@ Flight:
   plan MISSION            plan and check only, no vehicle: the plan summary and its feasibility
   rehearse MISSION        start sim_link as a separate process on ephemeral ports and fly the
                           mission against it, logging to logs/<UTC>_<mission>/ (``make run``)
-  fly MISSION --url URL   fly a real vehicle over an explicit connection (typed confirmation
-                          before arming unless --yes; --yes never skips a check)
+  fly MISSION [--url URL] fly a real vehicle over the mission's link.url (or --url; typed
+                          confirmation before arming unless --yes, which never skips a check),
+                          then write the same report as rehearse
   check URL               connect and run the preflight checks (read-only), natively or with
                           MAVSDK (--backend mavsdk)
   kill URL                forced disarm (motors stop, the vehicle falls): typed confirmation
@@ -139,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser(
         "fly",
         help="fly a mission on a real vehicle",
-        description="Connect to the vehicle at --url, run the read-only checks, plan "
+        description="Connect to the vehicle at the mission's link.url (or --url), run the read-only checks, plan "
         "completely, then ask for a typed confirmation (unless --yes) before "
         "anything changes on the vehicle. First Ctrl-C: hold then land; "
         "second: land at once.",
@@ -147,13 +148,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("mission", help="mission YAML")
     sp.add_argument(
         "--url",
-        required=True,
-        help="udp://HOST:PORT (bind; PX4 SITL offboard link: udp://127.0.0.1:14540), "
-        "udpout://HOST:PORT, serial:///dev/ttyUSB0:57600",
+        help="overrides the mission's link.url: udp://HOST:PORT (bind; PX4 SITL offboard link: "
+        "udp://127.0.0.1:14540), udpout://HOST:PORT, serial:///dev/ttyUSB0:57600",
     )
     sp.add_argument("--yes", action="store_true", help="do not ask for the typed confirmation (never skips a check)")
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
     sp.add_argument("--quiet", action="store_true")
+    sp.add_argument(
+        "--no-report",
+        action="store_true",
+        help="skip the post-flight analysis (report.md, analysis.json, plots) of the log",
+    )
 
     sp = sub.add_parser(
         "check",
@@ -430,7 +435,16 @@ def _fly(
             else (runner._streamer_summary() if runner.streamer is not None else None)
         )
         rec_summary = rec.close(
-            exit_status=code, reason=reason, tracking=tracking, link=link_stats, streamer=streamer_stats
+            exit_status=code,
+            reason=reason,
+            tracking=tracking,
+            link=link_stats,
+            streamer=streamer_stats,
+            flight=(
+                {"estimator_resets": result.estimator_resets, "params_restored": result.params_restored}
+                if result is not None
+                else None
+            ),
         )
     summary = {
         "mission": mission.name,
@@ -442,6 +456,8 @@ def _fly(
         "link": result.link,
         "tracking": result.tracking,
         "failsafe_params": result.failsafe_params,
+        "estimator_resets": result.estimator_resets,
+        "params_restored": result.params_restored,
         "recorder": {
             k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors") if k in rec_summary
         },
@@ -519,11 +535,14 @@ def cmd_fly(args) -> int:
     from groundstation.vehicle.link import GCSIdentity
 
     mission = _load(args.mission)
-    if not _url_ok("fly", args.url):
+    url = args.url or mission.link.url
+    if not _url_ok("fly", url):
         return ExitCode.USAGE
+    if not args.quiet:
+        print(f"link: {url}" + ("" if args.url else " (the mission's link.url)"))
     confirm = None if args.yes else _typed_confirmation
     options = FlightOptions(
-        url=args.url,
+        url=url,
         identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),
         target_sysid=mission.link.target_sysid,
         confirm=confirm,
@@ -532,6 +551,8 @@ def cmd_fly(args) -> int:
     code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet)
     if summary:
         _print_summary(summary)
+        if not args.no_report and summary.get("log_folder"):
+            _report(Path(summary["log_folder"]))
     return code
 
 

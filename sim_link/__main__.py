@@ -68,6 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--speed", type=float, help="simulation speed factor (PX4_SIM_SPEED_FACTOR)")
     p.add_argument("--no-noise", action="store_true", help="no sensor noise on the telemetry")
+    p.add_argument(
+        "--estimator",
+        choices=("px4", "perfect"),
+        help="the estimate's error: px4 (EKF2's heading realignment after take-off, its reset counter;"
+        " the default) or perfect (estimate = truth)",
+    )
     p.add_argument("--rc", action="store_true", help="an RC transmitter is present")
     p.add_argument("--ready-time", type=float, help="seconds until health checks pass (default 4.0)")
     p.add_argument(
@@ -115,6 +121,8 @@ def config_from_args(a: argparse.Namespace) -> SimConfig:
         kw["remote"] = parse_hostport(a.remote)
     if a.rc:
         kw["rc_present"] = True
+    if a.estimator:
+        kw["estimator"] = dataclasses.replace(cfg.estimator, model=a.estimator)
     if a.no_noise:
         kw["noise"] = dataclasses.replace(cfg.noise, enabled=False)
     if a.param:

@@ -13,25 +13,37 @@ import time
 
 from groundstation import wire
 
-
-class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, owner):
-        self.owner = owner
-
-    def datagram_received(self, data, addr):
-        self.owner._rx(data, addr)
+# A wait measured on a vehicle's simulated clock still gives up after this many times its
+# nominal wall duration (a vehicle that has stopped altogether).
+WALL_CAP = 6.0
 
 
 class MavClient:
-    def __init__(self, sysid: int = 42, compid: int = 191, target: tuple[int, int] = (1, 1), clock=time.monotonic):
-        self.clock = clock  # receive timestamps (e.g. a vehicle's simulated clock)
+    """``clock``: receive timestamps (e.g. a vehicle's simulated clock). With ``sim_speed`` (that
+    vehicle's speed factor) the timeouts of ``wait_for`` and ``command`` are the wall seconds they
+    name at that nominal speed, counted on the vehicle's clock: a host too busy to run the vehicle
+    at its speed stretches the wait instead of failing it (up to WALL_CAP times)."""
+
+    def __init__(
+        self,
+        sysid: int = 42,
+        compid: int = 191,
+        target: tuple[int, int] = (1, 1),
+        clock=time.monotonic,
+        sim_speed: float | None = None,
+    ):
+        self.clock = clock
+        self.sim_speed = sim_speed
         self.codec = wire.make_codec(sysid, compid)
         self.rx_codec = wire.make_codec(sysid, compid)
         self.sysid, self.compid = sysid, compid
         self.target = target
         self.msgs: list[tuple[float, object]] = []
         self.datagrams = 0
-        self.transport = None
+        self.sock: socket.socket | None = None
+        self.send_errors = 0
+        self.recv_errors = 0
+        self._loop = None
         self.dest = None
         self._waiters: list = []
         self._hb_task = None
@@ -41,19 +53,40 @@ class MavClient:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
         sock.bind(("127.0.0.1", port))
-        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
+        sock.setblocking(False)
+        # Every datagram waiting is read when the socket is readable (asyncio's datagram transport
+        # reads one per loop iteration: with a vehicle in the same busy loop, an ACK then queued
+        # behind seconds of telemetry).
+        loop.add_reader(sock.fileno(), self._on_readable)
+        self.sock, self._loop = sock, loop
         self.dest = dest
         return self
 
+    def _on_readable(self) -> None:
+        for _ in range(10000):
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable from a vehicle that has gone
+                self.recv_errors += 1
+                return
+            self._rx(data, addr)
+
     @property
     def port(self) -> int:
-        return self.transport.get_extra_info("sockname")[1]
+        return self.sock.getsockname()[1]
 
     def close(self) -> None:
         if self._hb_task is not None:
             self._hb_task.cancel()
-        if self.transport is not None:
-            self.transport.close()
+        if self.sock is not None:
+            try:
+                self._loop.remove_reader(self.sock.fileno())
+            except (ValueError, RuntimeError):  # the loop has closed already
+                pass
+            self.sock.close()
+            self.sock = None
 
     async def __aenter__(self):
         return self
@@ -81,11 +114,27 @@ class MavClient:
     def timed(self, name: str, since: float = 0.0) -> list[tuple[float, object]]:
         return [(t, m) for t, m in self.msgs if t >= since and m.get_type() == name]
 
+    def _budget(self, timeout: float):
+        """A predicate: has the wait of ``timeout`` (see the class docstring) run out?"""
+        w0 = time.monotonic()
+        if self.sim_speed is None:
+            return lambda: time.monotonic() - w0 >= timeout
+        s0 = self.clock()
+        sim_budget = timeout * self.sim_speed
+        return lambda: self.clock() - s0 >= sim_budget or time.monotonic() - w0 >= WALL_CAP * timeout
+
     async def wait_for(self, pred, timeout: float = 5.0):
         fut = asyncio.get_running_loop().create_future()
         self._waiters.append((pred, fut))
         try:
-            return await asyncio.wait_for(fut, timeout)
+            if self.sim_speed is None:
+                return await asyncio.wait_for(fut, timeout)
+            out = self._budget(timeout)
+            while not fut.done():
+                if out():
+                    raise TimeoutError(f"no matching message in {timeout} s (at the vehicle's speed)")
+                await asyncio.wait({fut}, timeout=0.02)
+            return fut.result()
         finally:
             if (pred, fut) in self._waiters:
                 self._waiters.remove((pred, fut))
@@ -95,11 +144,17 @@ class MavClient:
 
     # ------------------------------------------------------------------ send
     def send(self, msg) -> None:
-        self.transport.sendto(msg.pack(self.codec), self.dest)
+        self._sendto(msg.pack(self.codec))
         self.codec.seq = (self.codec.seq + 1) % 256
 
     def send_raw(self, data: bytes) -> None:
-        self.transport.sendto(data, self.dest)
+        self._sendto(data)
+
+    def _sendto(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.dest)
+        except OSError:  # a full send buffer, or the vehicle's port gone (ICMP unreachable)
+            self.send_errors += 1
 
     def heartbeat(self) -> None:
         self.send(self.codec.heartbeat_encode(wire.MAV_TYPE_GCS, wire.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
@@ -120,12 +175,12 @@ class MavClient:
         """Send COMMAND_LONG and return the first n_acks COMMAND_ACKs for it."""
         n0 = len(self.msgs)
         self.send(self.command_long_msg(command, params))
-        deadline = time.monotonic() + timeout
+        out = self._budget(timeout)
 
         def acks():
             return [m for _, m in self.msgs[n0:] if m.get_type() == "COMMAND_ACK" and m.command == command]
 
-        while len(acks()) < n_acks and time.monotonic() < deadline:
+        while len(acks()) < n_acks and not out():
             await asyncio.sleep(0.005)
         if n_acks > 1:
             await asyncio.sleep(0.01)  # a further, unexpected ACK would show here

@@ -11,6 +11,7 @@ A vehicle YAML file looks like (every key optional; unknown keys are an error na
     rc_present: false
     params: {COM_OF_LOSS_T: 0.5, COM_OBL_RC_ACT: 4}
     noise: {enabled: true, pos_std: 0.01, vel_std: 0.02, att_std: 0.002, rate_std: 0.005}
+    estimator: {model: px4, realign_min_deg: 2, realign_max_deg: 20}   # or {model: perfect}
     mismatch: {mass_scale: 1.1, drag_scale: 1.0, lag_scale: 1.5, latency_steps: 2}
     rates: {ATTITUDE: 50}    # stream rate overrides, Hz (0 = off)
     faults:
@@ -50,6 +51,29 @@ class NoiseConfig:
     vel_std: float = 0.02
     att_std: float = 0.002
     rate_std: float = 0.005
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The estimate's error and reset counter (sim_link.estimator): ``model`` px4 (EKF2's heading
+    realignment after take-off and its boot reset counter) or perfect (estimate = truth, counter 0)."""
+
+    model: str = "px4"
+    boot_reset_counter: int = 13
+    realign_delay_s: float = 5.75
+    realign_min_deg: float = 2.0
+    realign_max_deg: float = 20.0
+    realign_decay_s: float = 2.0
+
+    def __post_init__(self):
+        if self.model not in ("px4", "perfect"):
+            raise SimConfigError(f"estimator.model must be px4 or perfect, got {self.model!r}")
+        if not 0 <= self.boot_reset_counter <= 255:
+            raise SimConfigError(f"estimator.boot_reset_counter must be in 0..255, got {self.boot_reset_counter}")
+        if not (0.0 <= self.realign_min_deg <= self.realign_max_deg <= 90.0):
+            raise SimConfigError("estimator: need 0 <= realign_min_deg <= realign_max_deg <= 90")
+        if not (self.realign_delay_s >= 0.0 and self.realign_decay_s > 0.0):
+            raise SimConfigError("estimator: realign_delay_s must be >= 0 and realign_decay_s > 0")
 
 
 @dataclass(frozen=True)
@@ -153,6 +177,7 @@ class SimConfig:
     rc_present: bool = False
     params: tuple[tuple[str, float], ...] = ()
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
     mismatch: MismatchConfig = field(default_factory=MismatchConfig)
     rates: tuple[tuple[str, float], ...] = ()
@@ -284,6 +309,14 @@ def from_mapping(raw: dict, source: str = "<config>", base: SimConfig | None = N
             kw["noise"] = _sub(where, NoiseConfig, v, lambda w, kk, x: bool(x) if kk == "enabled" else _num(w, x))
         elif k == "faults":
             kw["faults"] = _sub(where, FaultConfig, v, _fault_value)
+        elif k == "estimator":
+
+            def _est(w, kk, x):
+                if kk == "model":
+                    return str(x)
+                return int(_num(w, x)) if kk == "boot_reset_counter" else _num(w, x)
+
+            kw["estimator"] = _sub(where, EstimatorConfig, v, _est)
         elif k == "mismatch":
             kw["mismatch"] = _sub(
                 where, MismatchConfig, v, lambda w, kk, x: int(_num(w, x)) if kk == "latency_steps" else _num(w, x)

@@ -137,10 +137,14 @@ def _contact(true: qparams.QuadParams, floor_z: float, x: quad.QuadState) -> tup
     return quad.QuadState(p=p, v=v, R=R, c=x.c, w=w), below
 
 
-def control_step(spec: PhysicsSpec, carry: Carry, r, p_offset, thrust_scale, idle):
-    """One control period: (new carry, flat read-out of OUT_SIZE floats). Pure; jitted by ``compiled``."""
+def control_step(spec: PhysicsSpec, carry: Carry, r, est_offset, thrust_scale, idle):
+    """One control period: (new carry, flat read-out of OUT_SIZE floats). Pure; jitted by ``compiled``.
+
+    The controller flies the estimate, as PX4's does: ``est_offset`` = (dp ENU (3), dpsi) is the
+    estimate's error, p_est = p + dp and R_est = R_z(dpsi) R (a heading error rotates the estimated
+    attitude about world z). The read-out is the true state."""
     x = carry.x
-    x_est = x._replace(p=x.p + p_offset)
+    x_est = x._replace(p=x.p + est_offset[:3], R=geo.rot_z(est_offset[3]) @ x.R)
     u, cs = spec.policy.act(carry.cstate, x_est, r)
     cs0 = spec.policy.init(x_est)
     u = jnp.where(idle, jnp.zeros_like(u), u)
@@ -172,7 +176,7 @@ def compiled(spec: PhysicsSpec):
     args = (
         carry,
         jnp.zeros(14, jnp.float32),
-        jnp.zeros(3, jnp.float32),
+        jnp.zeros(4, jnp.float32),
         jnp.asarray(1.0, jnp.float32),
         jnp.asarray(True),
     )
@@ -217,9 +221,8 @@ class Physics:
         self.spec = spec
         self._fn = compiled(spec)
         self.carry = initial_carry(spec, p0, yaw0)
-        self._zero3 = jnp.zeros(3, jnp.float32)
-        self._off_host = np.zeros(3)
-        self._off_dev = self._zero3
+        self._off_host = np.zeros(4)
+        self._off_dev = jnp.zeros(4, jnp.float32)
         self.out = np.zeros(OUT_SIZE)
         self.out[po.R] = np.asarray(self.carry.x.R).reshape(-1)
         self.out[po.P] = np.asarray(self.carry.x.p)
@@ -238,9 +241,10 @@ class Physics:
         self.carry = Carry(x=old.x, cstate=old.cstate if same else cs, ubuf=ubuf)
         self.spec, self._fn = spec, fn
 
-    def step(self, r: np.ndarray, p_offset: np.ndarray, thrust_scale: float, idle: bool) -> np.ndarray:
-        if not np.array_equal(p_offset, self._off_host):
-            self._off_host = np.array(p_offset, dtype=float)
+    def step(self, r: np.ndarray, est_offset: np.ndarray, thrust_scale: float, idle: bool) -> np.ndarray:
+        """One control period with the estimate's error est_offset = (dp ENU, dpsi) (see control_step)."""
+        if not np.array_equal(est_offset, self._off_host):
+            self._off_host = np.array(est_offset, dtype=float)
             self._off_dev = jnp.asarray(self._off_host, jnp.float32)
         self.carry, out = self._fn(
             self.carry,

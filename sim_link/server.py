@@ -28,6 +28,7 @@ from groundstation import wire
 from groundstation.wire import PX4Mode, Result
 from sim_link import physics_out as po
 from sim_link.config import SimConfig
+from sim_link.estimator import EstimatorErrors
 from sim_link.faults import LinkFaults, VehicleFaults
 from sim_link.params import CONTROLLER_NAMES, HASH_CHECK, ParamStore, ParamStoreError
 from sim_link.stats import (
@@ -45,7 +46,11 @@ from sim_link.vehicle import Setpoint, Vehicle, validate_setpoint
 DT = 0.01
 STATUSTEXT_QUEUE = 8  # PX4's uORB queue of mavlink_log messages
 PARAMS_PER_TICK = 10  # PARAM_REQUEST_LIST streamed at ~1000/s (PX4: 905 in 0.94 s)
-JERK_PAIR_WINDOW = 0.05  # a jerk message pairs with a setpoint received within 50 ms
+# A jerk message pairs with the setpoint of its time_boot_ms or seq (the identity pairs them) when
+# received within this much simulated time of it: long enough for two datagrams sent together to
+# be read apart by a busy host (a vehicle catching up runs 10 ticks, 0.1 s, between reads), short
+# enough that a stale setpoint never takes a new jerk.
+JERK_PAIR_WINDOW = 0.25
 INT32_MAX_F = float(2**31 - 1)
 BOOT_PARAMS_T = 1.43  # unsolicited PARAM_VALUEs of a first boot (PX4 SITL: 1.43 s)
 BOOT_PARAMS = ("MAV_SYS_ID", "SYS_AUTOSTART")
@@ -108,7 +113,8 @@ class SimVehicle:
         self.rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), 0xE57]))
         self.battery = Battery()
         self.streams = Streams(cfg.stream_rates(), cfg.stream_start, self.d)
-        self.p_offset = np.zeros(3)
+        self.p_offset = np.zeros(3)  # the estimate's position error (fault injection: resets), ENU m
+        self.estimator = EstimatorErrors(cfg.estimator, cfg.seed)
         self.peer: tuple[str, int] | None = None
         self.peer_locked = False
         self.transport = None
@@ -188,7 +194,7 @@ class SimVehicle:
         await loop.run_in_executor(None, physics.compiled, spec)
         # PX4 SIH boots facing north (NED yaw 0).
         self._physics = physics.Physics(spec, yaw0=float(wire.yaw_ned_to_enu(0.0)))
-        self.vehicle.observe(self._physics.out, self.p_offset)
+        self.vehicle.observe(self._physics.out, self.p_offset, 0.0)
         self.telemetry = TelemetryBuilder(self.codec, self.cfg, self.vehicle, self.battery, self)
         self.transport, _ = await loop.create_datagram_endpoint(
             lambda: _Protocol(self), local_addr=(self.cfg.bind, self.cfg.port)
@@ -288,11 +294,16 @@ class SimVehicle:
         veh = self.vehicle
         for off in self.veh_faults.due_resets(t):
             self.p_offset = self.p_offset + off
-            self.telemetry.reset_counter += 1
+            self.estimator.position_reset()
             st.position_resets += 1
+        self.estimator.update(t, veh.took_off_since_arm and not veh.landed)
+        dpsi = self.estimator.yaw_error(t)
+        if len(self.estimator.realignments) != len(st.heading_resets):
+            st.heading_resets = [(tr, math.degrees(j)) for tr, j in self.estimator.realignments]
         r, idle = veh.tick(t, DT)
-        out = self._physics.step(r, self.p_offset, self.veh_faults.thrust_scale(t), idle)
-        veh.observe(out, self.p_offset)
+        est_offset = np.array([*self.p_offset, dpsi])
+        out = self._physics.step(r, est_offset, self.veh_faults.thrust_scale(t), idle)
+        veh.observe(out, self.p_offset, dpsi)
         a = (out[po.V] - self._v_prev) / DT
         self._v_prev = out[po.V].copy()
         self.battery.update(DT, self.telemetry.thrust_frac(), veh.armed)
@@ -671,7 +682,7 @@ class SimVehicle:
 
     def _on_gs_setpoint_jerk(self, m, src, addr, t) -> None:
         """The private jerk message: feed-forward for the setpoint of the same seq / timestamp.
-        It pairs with the last setpoint if that came within 50 ms (same time_boot_ms, or the same
+        It pairs with the last setpoint if that came within JERK_PAIR_WINDOW (same time_boot_ms, or the same
         GS_SETPOINT_SEQ seq), else with the next one carrying its time_boot_ms."""
         j = {
             "t": t,

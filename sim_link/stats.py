@@ -145,6 +145,7 @@ class StatsSnapshot:
     max_tick_s: float  # longest control step itself (state machine + physics + telemetry)
     max_rx_s: float  # longest handling of one incoming datagram
     position_resets: int
+    heading_resets: tuple[tuple[float, float], ...]  # EKF2-like in-flight realignments: (t, jump deg)
     gcs_seen: bool
     process_cpu_s: float  # CPU time of the whole process so far (user + system), s
 
@@ -198,6 +199,7 @@ class Stats:
     max_tick_s: float = 0.0
     max_rx_s: float = 0.0
     position_resets: int = 0
+    heading_resets: list = field(default_factory=list)
     gcs_seen: bool = False
 
     _MAX_LIST = 5000
@@ -255,6 +257,7 @@ class Stats:
             max_tick_s=self.max_tick_s,
             max_rx_s=self.max_rx_s,
             position_resets=self.position_resets,
+            heading_resets=tuple(self.heading_resets),
             gcs_seen=self.gcs_seen,
             process_cpu_s=time.process_time(),
         )

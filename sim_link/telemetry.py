@@ -174,7 +174,6 @@ class TelemetryBuilder:
         self.bat = battery
         self.server = server
         self.est: Estimate | None = None
-        self.reset_counter = 0
         self.ping_seq = 0
         self.home_geo = (cfg.home_lat, cfg.home_lon, cfg.home_alt)
         self._builders: dict = {}  # message name -> bound m_* method (or None), looked up once
@@ -329,7 +328,7 @@ class TelemetryBuilder:
             *map(float, e.rates),
             _ODOM_POSE_COV,
             _ODOM_VEL_COV,
-            self.reset_counter & 0xFF,
+            self.server.estimator.reset_counter & 0xFF,
             0,
             100,
         )

@@ -333,10 +333,16 @@ class Vehicle:
             self.unusable_since = sp.t
 
     # ------------------------------------------------------------------------- estimate
-    def observe(self, out: np.ndarray, p_offset: np.ndarray) -> None:
+    def observe(self, out: np.ndarray, p_offset: np.ndarray, yaw_offset: float) -> None:
+        """The estimate from the true read-out: position error p_offset (ENU, m), heading error
+        yaw_offset (rad, about world z); the velocity is GNSS-aided and taken as true."""
         self.p = out[po.P] + p_offset
         self.v = out[po.V].copy()
-        self.R = out[po.R].reshape(3, 3)
+        R = out[po.R].reshape(3, 3)
+        if yaw_offset:
+            c, s_ = math.cos(yaw_offset), math.sin(yaw_offset)
+            R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+        self.R = R
         self.yaw = math.atan2(self.R[1, 0], self.R[0, 0])
         self.u = out[po.U].copy()
         self.contact = out[po.CONTACT] > 0.5

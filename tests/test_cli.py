@@ -25,7 +25,7 @@ def _one_line(text: str) -> bool:
         [],
         ["bogus"],
         ["plan"],
-        ["fly", str(DEFAULT)],  # --url is required
+        ["fly", str(DEFAULT), "--url", "udp://127.0.0.1"],  # no port
         ["fly", str(DEFAULT), "--url", "tcp://1.2.3.4:5"],
         ["check", "udp://127.0.0.1"],
         ["check", "udp://127.0.0.1:0", "--timeout", "-1"],

@@ -221,20 +221,43 @@ def test_killed_ground_station_makes_the_vehicle_failsafe(tmp_path):
 
 
 def test_estimator_reset_aborts_holds_and_lands(tmp_path):
-    mission = _mission(tmp_path)
-    # The vehicle's estimate jumps 1 m east at sim time 18 s, mid-flight (the flight spans about
-    # 10-33 s of sim time): ODOMETRY's reset_counter increments.
-    with SimLinkProcess(tmp_path / "sim", extra_args=["--position-reset", "18:1.0,0,0"]) as sim:
+    """The heading realignment after take-off is flown through; a real position jump aborts. Also
+    ``fly`` without --url: the mission's link.url; the report written; the pinned failsafe
+    parameters put back on the disarmed vehicle."""
+    # The vehicle's estimate jumps 1 m east at sim time 25 s, mid-flight (the flight spans about
+    # 10-33 s of sim time; EKF2's heading realignment comes 5.75 s after take-off, before it).
+    with SimLinkProcess(tmp_path / "sim", extra_args=["--position-reset", "25:1.0,0,0"]) as sim:
         url = sim.release_gcs_port()
-        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
+        mission = _mission(tmp_path, **{"url: udp://127.0.0.1:14640": f"url: {url}"})
+        gs = GS("fly", str(mission), "--yes", cwd=REPO)
         rc = gs.wait(150)
         out = gs.output()
         time.sleep(1.2)
         stats = sim.stats()
     assert rc == 6, out
-    assert re.search(r"^\[\s*abort_hold\] estimator reset", out, re.M), out
+    assert f"link: {url} (the mission's link.url)" in out
+    assert re.search(r"^\s+estimator reset \(ODOMETRY reset_counter 13 -> 14\): heading;", out, re.M), out
+    assert len(stats["heading_resets"]) == 1
+    assert re.search(r"^\[\s*abort_hold\] estimator reset \(ODOMETRY reset_counter 14 -> 15\): position", out, re.M), (
+        out
+    )
     assert re.search(r"^\[\s*done\] landed and disarmed", out, re.M), out
     assert stats["position_resets"] == 1
+    folder = Path(re.search(r"^log folder: (.+)$", out, re.M).group(1))
+    assert (folder / "report.md").exists() and "13 -> 14" in (folder / "report.md").read_text()
+    summary = json.loads((folder / "summary.json").read_text())
+    assert [r["moved"] for r in summary["estimator_resets"]] == [["heading"], ["position"]]
+    # Every parameter PIN set was set back to the vehicle's own value, after the disarm.
+    sets = stats["params_set"]
+    pinned = summary["params_restored"]["restored"]
+    assert pinned and summary["params_restored"]["failed"] == []
+    assert "failsafe parameters restored" in out
+    disarm_t = stats["arm_events"][-1][0]
+    for item in pinned:
+        name, value = item.split("=")
+        first = next(v for t, n, v in sets if n == name)
+        last_t, last_v = [(t, v) for t, n, v in sets if n == name][-1]
+        assert last_t >= disarm_t and last_v == pytest.approx(float(value)) and first != last_v
     assert _disarmed_on_ground(stats)
     modes = [m["to_mode"] for m in stats["mode_transitions"]]
     assert modes[:3] == ["OFFBOARD", "AUTO.LOITER", "AUTO.LAND"]
@@ -256,9 +279,9 @@ def _state_with(msgs_at):
     return st, codec
 
 
-def _odometry(codec, p_ned=(0.0, 0.0, -1.5), reset=0):
+def _odometry(codec, p_ned=(0.0, 0.0, -1.5), reset=0, time_usec=1000):
     return codec.odometry_encode(
-        1000,
+        time_usec,
         1,
         1,
         *p_ned,
@@ -296,7 +319,7 @@ def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
 
     mon = SafetyMonitor(st, SafetyLimits(3.0, 0.3), fence=m.geofence, to_mission=to_mission, on_trip=trips.append)
     mon.watch_link = mon.watch_fence = True
-    mon.reset_at_check = 3
+    mon.resets_seen = 0  # the state's count of resets at the check
     mon.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})
     assert mon.evaluate(100.1) is None
     # PX4's heartbeat comes every 1.02-1.35 s: one late beat is no loss...
@@ -310,10 +333,18 @@ def test_watchdogs_trip_on_loss_staleness_reset_fence_and_mode():
     st3, _ = _state_with([(104.0, hb), (103.5, _odometry(codec, reset=3))])
     mon.state = st3
     assert mon.evaluate(104.0).kind == "odometry_stale"
-    # An estimator reset.
-    st4, _ = _state_with([(105.0, hb), (105.0, _odometry(codec, reset=4))])
+    # An estimator reset that moved the position 1 m north between two samples 32 ms apart.
+    st4, _ = _state_with(
+        [
+            (105.0, hb),
+            (104.97, _odometry(codec, reset=3, time_usec=1_000_000)),
+            (105.0, _odometry(codec, p_ned=(1.0, 0.0, -1.5), reset=4, time_usec=1_032_000)),
+        ]
+    )
     mon.state = st4
-    assert mon.evaluate(105.0).kind == "estimator_reset"
+    mon.resets_seen = 0
+    trip = mon.evaluate(105.0)
+    assert trip.kind == "estimator_reset" and "position jump 1.000 m" in trip.reason
     # The vehicle 3.5 m north of the origin: outside the 3 m cylinder.
     st5, _ = _state_with([(106.0, hb), (106.0, _odometry(codec, p_ned=(3.5, 0.0, -1.5), reset=3))])
     mon.state = st5

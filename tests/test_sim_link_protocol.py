@@ -33,7 +33,8 @@ def cfg(**kw) -> SimConfig:
 
 
 async def connect(v: SimVehicle, sysid: int = 42, compid: int = 191) -> MavClient:
-    c = await MavClient(sysid, compid, target=(v.cfg.sysid, v.cfg.compid), clock=v.clock).open(("127.0.0.1", v.port))
+    c = MavClient(sysid, compid, target=(v.cfg.sysid, v.cfg.compid), clock=v.clock, sim_speed=v.cfg.speed)
+    c = await c.open(("127.0.0.1", v.port))
     c.heartbeat()
     return c
 
@@ -529,6 +530,48 @@ async def test_takeoff_command_climbs_to_mis_takeoff_alt_then_loiter():
         c.close()
 
 
+async def test_heading_realignment_after_takeoff_like_ekf2():
+    """PX4's EKF2 realigns its heading 5.7-5.8 s after "Takeoff detected" (px4-flights): ODOMETRY's
+    reset_counter goes 13 -> 14, the estimated yaw jumps, the position stays continuous. The ground
+    station's classifier (an independent reading of the same messages) calls it a heading reset."""
+    from groundstation.vehicle.estimator_reset import classify_reset
+
+    async with SimVehicle(cfg(speed=3.0, ready_time=1.0, seed=3)) as v:
+        c = await connect(v)
+        c.start_heartbeats(0.3)
+        await sim_sleep(v, 2.6)
+        s = Streamer(c, v, ned=(0.0, 0.0, -2.0))
+        s.start()
+        await sim_sleep(v, 1.2)
+        assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
+        await sim_sleep(v, 1.5)
+        await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
+        await c.wait_type("EXTENDED_SYS_STATE", 5.0, cond=lambda m: m.landed_state == 2)
+        t_takeoff = [t for t, sev, txt in v.stats().statustexts if txt == "Takeoff detected"][0]
+        await c.wait_type("ODOMETRY", 20.0, cond=lambda m: m.reset_counter == 14)
+        await sim_sleep(v, 0.3)
+        await s.stop()
+        ((t_r, jump_deg),) = v.stats().heading_resets
+        assert abs((t_r - t_takeoff) - 5.75) < 0.05
+        assert 2.0 <= abs(jump_deg) <= 20.0
+        od = c.of_type("ODOMETRY")
+        k = next(i for i, m in enumerate(od) if m.reset_counter == 14)
+        assert all(m.reset_counter == 13 for m in od[:k])
+        m0, m1 = od[k - 1], od[k]
+
+        def yaw(m):  # NED yaw of the FRD body; the ENU yaw is its mirror (the jump flips sign)
+            w, x, y, z = m.q
+            return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+        r = classify_reset(
+            0.0, 13, 14, m0.time_usec, [m0.x, m0.y, m0.z], [m0.vx, m0.vy, m0.vz], yaw(m0), m0.yawspeed,
+            m1.time_usec, [m1.x, m1.y, m1.z], [m1.vx, m1.vy, m1.vz], yaw(m1),
+        )  # fmt: skip
+        assert r.classified and r.moved(0.25) == ("heading",)
+        assert math.degrees(-r.heading_jump_rad) == pytest.approx(jump_deg, abs=1.0)  # NED yaw = -ENU yaw
+        c.close()
+
+
 async def test_faults_link_loss_position_reset_estimator_loss_are_seeded_and_visible():
     faults = FaultConfig(
         loss_tx=0.3, position_reset=(PositionReset(1.0, (2.0, 0.0, 0.0)),), estimator_loss=((2.0, 2.5),)
@@ -540,8 +583,9 @@ async def test_faults_link_loss_position_reset_estimator_loss_are_seeded_and_vis
         sent, dropped = st.tx_messages, st.tx_dropped_by_fault
         assert 0.2 < dropped / (sent + dropped) < 0.4
         od = c.of_type("ODOMETRY")
-        before = [m for m in od if m.reset_counter == 0]
-        after = [m for m in od if m.reset_counter == 1]
+        # PX4's EKF2 counters sum to 13 once it has initialised after boot (px4-flights).
+        before = [m for m in od if m.reset_counter == 13]
+        after = [m for m in od if m.reset_counter == 14]
         assert before and after and st.position_resets == 1
         assert abs(after[-1].y - before[-1].y - 2.0) < 0.01  # +2 m east = NED y
         # estimator loss: no position messages for 0.5 s of sim time

@@ -96,7 +96,7 @@ def test_physics_ground_contact_mismatch_thrust_loss_and_latency():
     assert nominal.substeps == 5 and nominal.dt / nominal.substeps == pytest.approx(0.002)  # 500 Hz
     hover = np.zeros(14)
     hover[2] = 1.0
-    zero = np.zeros(3)
+    zero = np.zeros(4)  # the estimate's error (dp ENU, dpsi): none
 
     def fly(spec, n, scale=1.0, idle=False, p0=(0.0, 0.0, 1.0)):
         ph = physics.Physics(spec, p0=p0)
@@ -129,6 +129,15 @@ def test_physics_ground_contact_mismatch_thrust_loss_and_latency():
     assert buf.shape == (4, 4) and buf[0, 0] == 0.0 and buf[1, 0] > 5.0  # u_1 not applied yet
     ph.step(hover, zero, 1.0, False)
     assert np.asarray(ph.carry.ubuf)[0, 0] > 5.0  # now it is
+    # The controller flies the estimate: with the estimated heading 15 deg ahead of the truth, it
+    # holds the estimate at the setpoint's yaw (0), so the true heading settles 15 deg behind it.
+    ph = physics.Physics(nominal, p0=(0.0, 0.0, 1.0))
+    off = np.array([0.0, 0.0, 0.0, np.radians(15.0)])
+    for _ in range(300):
+        out = ph.step(hover, off, 1.0, False)
+    R = out[po.R].reshape(3, 3)
+    assert np.degrees(np.arctan2(R[1, 0], R[0, 0])) == pytest.approx(-15.0, abs=0.5)
+    assert abs(out[po.P][2] - 1.0) < 0.02
 
 
 def test_takeoff_ramp_limits_the_climb_rate_like_px4():

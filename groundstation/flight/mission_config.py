@@ -70,6 +70,7 @@ Schema (``*`` = required; defaults in the dataclasses below)::
     safety:
       heartbeat_timeout_s: 3.0
       odometry_max_age_s: 0.3
+      reset_position_jump_m: 0.25        # an estimator reset moving the position more than this aborts
       abort_action: land | hold
     logging:
       root: logs                         # relative to the current directory when relative
@@ -368,6 +369,9 @@ class StreamConfig:
 class SafetyConfig:
     heartbeat_timeout_s: float = 3.0
     odometry_max_age_s: float = 0.3
+    # An estimator reset that moves the position by more than this (beyond what the velocity
+    # explains) moved the local frame: abort. A heading or velocity reset alone is flown through.
+    reset_position_jump_m: float = 0.25
     abort_action: str = "land"  # "land" (AUTO.LAND) | "hold" (AUTO.LOITER)
 
 
@@ -980,9 +984,10 @@ def _parse_failsafe(s: _Section) -> FailsafeConfig:
 def _parse_safety(s: _Section) -> SafetyConfig:
     hb = s.number("heartbeat_timeout_s", 3.0, lo=2.0, hi=30.0)
     odo = s.number("odometry_max_age_s", 0.3, lo=0.1, hi=5.0)
+    jump = s.number("reset_position_jump_m", 0.25, lo=0.05, hi=2.0)
     abort = s.choice("abort_action", ("land", "hold"), "land")
     s.done()
-    return SafetyConfig(heartbeat_timeout_s=hb, odometry_max_age_s=odo, abort_action=abort)
+    return SafetyConfig(heartbeat_timeout_s=hb, odometry_max_age_s=odo, reset_position_jump_m=jump, abort_action=abort)
 
 
 def _parse_logging(s: _Section) -> LoggingConfig:

@@ -59,6 +59,8 @@ class MissionResult:
     tracking: dict = field(default_factory=dict)
     failsafe_params: dict = field(default_factory=dict)
     px4_limits: dict = field(default_factory=dict)
+    estimator_resets: list = field(default_factory=list)  # each reset after the check, classified
+    params_restored: dict = field(default_factory=dict)  # the pinned failsafe parameters put back
 
 
 class Journal:

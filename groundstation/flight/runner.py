@@ -113,7 +113,7 @@ class CheckedVehicle:
 
     px4_limits: dict[str, float]
     failsafe_now: dict[str, Param]
-    odometry_reset: int
+    odometry_resets: int  # VehicleState.odometry_resets at the check: later ones are judged
 
 
 class _NoRecorder:
@@ -165,6 +165,7 @@ class MissionRunner:
         self.gc_pauses = GcPauses()
         self._tg: asyncio.TaskGroup | None = None
         self._children: list[asyncio.Task] = []
+        self._pinned: list[Param] = []  # failsafe parameters changed by PIN, with their old values
 
     @property
     def phase(self) -> Phase:
@@ -224,6 +225,7 @@ class MissionRunner:
                         # then nothing of the flight is left running.
                         try:
                             await self.safe.make_safe()
+                            await self._restore_pinned()
                         finally:
                             if self.replanner is not None:
                                 self.replanner.close()
@@ -254,6 +256,36 @@ class MissionRunner:
             }
         res.phase = self.phase
         return res
+
+    async def _restore_pinned(self) -> None:
+        """Put back the failsafe parameters PIN changed, once the vehicle is disarmed (an armed
+        vehicle keeps the mission's failsafes: they are what protects it now). Says which, and what
+        could not be restored; never changes the flight's outcome."""
+        if not self._pinned:
+            return
+        pinned, self._pinned = self._pinned, []
+        names = ", ".join(f"{p.name}={p.value:g}" for p in pinned)
+        if self.link.state.armed:
+            text = f"failsafe parameters left as pinned (vehicle still armed); its own values were {names}"
+            self.result.params_restored = {"restored": [], "left": [p.name for p in pinned], "reason": "armed"}
+            self.journal.fault(text)
+            self.journal.console.line(f"               {text}")
+            return
+        done, failed = [], []
+        for p in pinned:
+            try:
+                got = await asyncio.wait_for(self.cmd.set_param(p.name, p.value, param_type=p.param_type), 3.0)
+                done.append(f"{got.name}={got.value:g}")
+            except (ParamError, TimeoutError, LinkError, OSError) as exc:
+                failed.append(f"{p.name} (wanted {p.value:g}: {exc})")
+        self.result.params_restored = {"restored": done, "failed": failed}
+        if done:
+            self.journal.event("params_restored", {"restored": done})
+            self.journal.console.line(f"               failsafe parameters restored: {', '.join(done)}")
+        if failed:
+            text = "failsafe parameters NOT restored: " + "; ".join(failed)
+            self.journal.fault(text)
+            self.journal.console.line(f"               {text}")
 
     def _streamer_summary(self) -> dict:
         s = self.streamer.stats
@@ -407,7 +439,7 @@ class MissionRunner:
         self.result.failsafe_params = {n: p.value for n, p in fs.items()}
         self.journal.event("params_read", {"failsafe": self.result.failsafe_params, "limits": px4_limits})
         await self._decide_dialect()
-        return CheckedVehicle(px4_limits, fs, st.odometry.reset_counter)
+        return CheckedVehicle(px4_limits, fs, st.odometry_resets)
 
     async def _phase_plan(self, checked: CheckedVehicle) -> np.ndarray:
         """PLAN, offline in a worker thread, from where the vehicle stands; returns the plan's
@@ -467,6 +499,7 @@ class MissionRunner:
             except ParamError as exc:
                 raise MissionFailure(ExitCode.VEHICLE_CHECK, f"cannot pin failsafe: {exc}") from None
             self.result.failsafe_params[name] = p.value
+            self._pinned.append(cur)  # the vehicle's own value, put back once it is disarmed
             self.journal.event("param_pinned", {"name": name, "from": cur.value, "to": p.value})
 
     async def _phase_prestream(self, start_local: np.ndarray) -> None:
@@ -506,7 +539,7 @@ class MissionRunner:
             raise MissionFailure(ExitCode.VEHICLE_CHECK, str(exc)) from None
         self.journal.event("armed", {"attempts": out.attempts})
         # Watch the link and estimator from arming on.
-        self.safety.reset_at_check = checked.odometry_reset
+        self.safety.resets_seen = checked.odometry_resets
         self.safety.watch_link = True
 
     async def _phase_offboard(self) -> None:
@@ -589,10 +622,15 @@ class MissionRunner:
         loop = asyncio.get_running_loop()
         self.safety = SafetyMonitor(
             self.link.state,
-            SafetyLimits(self.mission.safety.heartbeat_timeout_s, self.mission.safety.odometry_max_age_s),
+            SafetyLimits(
+                self.mission.safety.heartbeat_timeout_s,
+                self.mission.safety.odometry_max_age_s,
+                self.mission.safety.reset_position_jump_m,
+            ),
             fence=self.mission.geofence,
             to_mission=self._to_mission,
             on_trip=self._on_trip,
+            on_reset=self._on_estimator_reset,
         )
         self.safety.setpoint_probe = self._setpoint_probe
         self._spawn(self.safety.run(), "safety")
@@ -707,6 +745,22 @@ class MissionRunner:
 
     def _t_plan(self) -> float:
         return self.plan.t_start + (time.monotonic() - self.t_plan0)
+
+    def _on_estimator_reset(self, reset, text: str) -> None:
+        """Every estimator reset after the check: in the log and on the terminal, whether it trips or not."""
+        self.result.estimator_resets.append(
+            {
+                "t": reset.t_recv - (self.rec.t0 or reset.t_recv),  # flight time, as in the log
+                "counter": [reset.counter_before, reset.counter_after],
+                "moved": list(reset.moved(self.mission.safety.reset_position_jump_m)),
+                "position_jump_m": reset.position_jump_m,
+                "heading_jump_deg": math.degrees(reset.heading_jump_rad),
+                "velocity_jump_mps": reset.velocity_jump_mps,
+                "dt_s": reset.dt,
+            }
+        )
+        self.rec.record_event("estimator_reset", text, source="safety", level="warning")
+        self.console.line(f"               {text}")
 
     def _on_trip(self, trip: Trip) -> None:
         self.interrupt("pilot" if trip.is_mode_taken else "safety", trip.reason)

@@ -4,8 +4,11 @@ Checks (each returns a ``Trip`` or None):
 - heartbeat loss: no autopilot HEARTBEAT for ``heartbeat_timeout_s`` (3 s: PX4's beat averages
   1.18 s, up to 1.35 s, so one late beat never trips it);
 - stale odometry: the newest ODOMETRY is older than ``odometry_max_age_s``;
-- estimator reset: ODOMETRY.reset_counter changed since the check (the local frame jumped, so the
-  plan's coordinates no longer mean the same place);
+- estimator reset that moved the position: ODOMETRY.reset_counter changed since the check and the
+  position jumped by more than the velocity explains (the local frame moved, so the plan's
+  coordinates no longer mean the same place). A reset of the heading or the velocity alone (EKF2's
+  in-flight heading realignment after every take-off) is reported and flown through: the position
+  loop's frame did not move (``groundstation.vehicle.estimator_reset``);
 - fence: the vehicle, or the setpoint being sent, outside the mission's geofence;
 - mode taken: the vehicle left the modes the mission expects (pilot RC, another GCS, a failsafe).
 
@@ -21,6 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+
+from groundstation.vehicle.estimator_reset import EstimatorReset
 
 
 @dataclass(frozen=True)
@@ -52,11 +57,10 @@ def check_odometry(odo_t_recv: float | None, now: float, max_age_s: float) -> Tr
     return None
 
 
-def check_estimator_reset(reset_counter: int | None, reset_at_check: int, now: float) -> Trip | None:
-    if reset_counter is not None and reset_counter != reset_at_check:
-        return Trip(
-            "estimator_reset", f"estimator reset (ODOMETRY reset_counter {reset_at_check} -> {reset_counter})", now
-        )
+def check_estimator_reset(reset: EstimatorReset, position_limit_m: float, now: float) -> Trip | None:
+    """A trip when the reset moved the local frame (or when nobody can tell that it did not)."""
+    if reset.frame_moved(position_limit_m):
+        return Trip("estimator_reset", reset.describe(position_limit_m), now)
     return None
 
 
@@ -82,6 +86,7 @@ def check_mode(custom_mode: int | None, expected: frozenset[int], label: str, no
 class SafetyLimits:
     heartbeat_timeout_s: float
     odometry_max_age_s: float
+    reset_position_jump_m: float = 0.25
 
 
 class SafetyMonitor:
@@ -100,6 +105,7 @@ class SafetyMonitor:
         fence=None,
         to_mission: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None,
         on_trip: Callable[[Trip], None],
+        on_reset: Callable[[EstimatorReset, str], None] | None = None,
         rate_hz: float = 20.0,
     ):
         self.state = state
@@ -107,9 +113,11 @@ class SafetyMonitor:
         self.fence = fence
         self.to_mission = to_mission
         self.on_trip = on_trip
+        self.on_reset = on_reset  # every reset after the check, with its description
         self.period = 1.0 / rate_hz
         self.last_beat = time.monotonic()
-        self.reset_at_check: int | None = None
+        # VehicleState.odometry_resets at the check: the resets after it are judged (None: not yet).
+        self.resets_seen: int | None = None
         self.expected_modes: frozenset[int] | None = None  # None: mode not watched
         self.watch_link = False
         self.watch_fence = False
@@ -139,10 +147,9 @@ class SafetyMonitor:
             ) or check_odometry(None if s.odometry is None else s.odometry.t_recv, now, lim.odometry_max_age_s)
             if trip:
                 return trip
-            if self.reset_at_check is not None and s.odometry is not None:
-                trip = check_estimator_reset(s.odometry.reset_counter, self.reset_at_check, now)
-                if trip:
-                    return trip
+            trip = self._judge_resets(now)
+            if trip:
+                return trip
         if self.watch_fence and self.fence is not None and self.to_mission is not None:
             if s.odometry is not None:
                 p_m, alt = self.to_mission(s.odometry.p)
@@ -158,6 +165,25 @@ class SafetyMonitor:
                     if trip:
                         return trip
         return None
+
+    def _judge_resets(self, now: float) -> Trip | None:
+        s = self.state
+        if self.resets_seen is None:
+            return None
+        n_new = s.odometry_resets - self.resets_seen
+        if n_new <= 0:
+            return None
+        self.resets_seen = s.odometry_resets
+        recent = list(s.estimator_resets)[-n_new:]
+        if len(recent) < n_new:  # more resets than the state kept: some were never judged
+            return Trip("estimator_reset", f"{n_new} estimator resets at once (frame unknown)", now)
+        lim = self.limits.reset_position_jump_m
+        first_trip = None
+        for r in recent:
+            if self.on_reset is not None:
+                self.on_reset(r, r.describe(lim))
+            first_trip = first_trip or check_estimator_reset(r, lim, now)
+        return first_trip
 
     async def run(self) -> None:
         while True:

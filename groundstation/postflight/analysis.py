@@ -586,6 +586,11 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
     t_fly0 = min((a for a, _ in flying), default=None)
     t_fly1 = max((b for _, b in flying), default=None)
 
+    # The estimate's resets change what the odometry means: each one, as the safety monitor judged it.
+    for e in log.events:
+        if e.kind == "estimator_reset":
+            notes.append(f"t = {e.t:.2f} s: {e.message}")
+
     # ---- windows ----------------------------------------------------------------------------
     if not log.windows:
         notes.append("no replanning windows in the log (the mission planned none?)")

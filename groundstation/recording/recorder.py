@@ -66,7 +66,7 @@ _MAV_IN, _MAV_OUT, _ODOM, _SETPOINT, _PLAN, _EVENT = (
 _KIND_NAMES = handlers.KIND_NAMES
 
 LEVELS = ("debug", "info", "warning", "error", "fatal")
-EVENT_KINDS = ("mode", "command_ack", "statustext", "operator", "transition", "fault", "info")
+EVENT_KINDS = ("mode", "command_ack", "statustext", "operator", "transition", "fault", "info", "estimator_reset")
 _YIELD_EVERY = 16  # the writer releases the GIL every few records (see _process)
 
 
@@ -271,12 +271,14 @@ class Recorder:
         *,
         link: Mapping | None = None,
         streamer: Mapping | None = None,
+        flight: Mapping | None = None,
     ) -> dict:
         """Stop accepting records, drain the queue, finish flight.mcap and flight.rrd, write
         summary.json and return its content. Idempotent: later calls return the first summary.
         ``tracking``: the caller's tracking figures (e.g. E, U, g, RMS errors), stored as given;
         ``link`` / ``streamer``: the link's and the streamer's counters (messages received and sent
-        per type...), stored as given under those keys, beside the recorder's own counts.
+        per type...), stored as given under those keys, beside the recorder's own counts;
+        ``flight``: further keys of the flight's own account (e.g. its estimator resets), merged in.
 
         Safe from a signal handler: a close() re-entered while one is running on the same thread
         returns at once (the running one finishes); a close() interrupted by an exception (a second
@@ -288,11 +290,11 @@ class Recorder:
                 return {"exit_status": exit_status, "reason": "close() re-entered; the first call finishes"}
             self._closing = True
             try:
-                return self._close(exit_status, reason, tracking, link, streamer)
+                return self._close(exit_status, reason, tracking, link, streamer, flight)
             finally:
                 self._closing = False
 
-    def _close(self, exit_status: int, reason: str, tracking, link=None, streamer=None) -> dict:
+    def _close(self, exit_status: int, reason: str, tracking, link=None, streamer=None, flight=None) -> dict:
         if self._started and self._accepting:
             self._put(
                 (
@@ -326,6 +328,8 @@ class Recorder:
         summary = self._make_summary(exit_status, reason, tracking, writer_hung)
         summary["link"] = jsonio.jsonable(dict(link)) if link is not None else None
         summary["streamer"] = jsonio.jsonable(dict(streamer)) if streamer is not None else None
+        for k, v in (flight or {}).items():
+            summary.setdefault(k, jsonio.jsonable(v))
         log_folder.write_json_atomic(self.folder.summary_json, summary)
         self._summary = summary
         return summary
@@ -416,7 +420,7 @@ class Recorder:
         t: float | None = None,
         t_vehicle: float | None = None,
     ) -> None:
-        """An event: kind one of mode, command_ack, statustext, operator, transition, fault, info;
+        """An event: kind one of EVENT_KINDS;
         level debug | info | warning | error | fatal; t defaults to clock() now. STATUSTEXT,
         COMMAND_ACK and vehicle mode/arming changes (HEARTBEAT) are derived from
         ``record_mavlink_in`` automatically: do not record them twice."""

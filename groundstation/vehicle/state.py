@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from groundstation import wire
+from groundstation.vehicle.estimator_reset import classify_reset
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,8 @@ class Heartbeat:
 class Odometry:
     """ODOMETRY in ENU: position p, velocity v (world), attitude q (ENU from FLU, w x y z), rates w (FLU).
 
-    ``reset_counter`` is the estimator's reset counter: a change means the local frame jumped.
+    ``reset_counter`` is the estimator's reset counter (PX4: the sum of EKF2's position, velocity
+    and heading reset counters): a change means something was reset, ``estimator_reset`` tells what.
     """
 
     t_recv: float
@@ -145,6 +147,9 @@ class VehicleState:
     acks: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
     heartbeat_count: int = 0
     odometry_resets: int = 0
+    # Each change of ODOMETRY.reset_counter, classified by what moved (estimator_reset); the
+    # safety monitor reads the ones after its check by index (odometry_resets counts them all).
+    estimator_resets: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
     _text_chunks: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------------------------------
@@ -187,17 +192,38 @@ class VehicleState:
         if int(m.child_frame_id) == 12:
             v = R_ned_frd @ v
         reset = int(getattr(m, "reset_counter", 0))
-        if self.odometry is not None and reset != self.odometry.reset_counter:
-            self.odometry_resets += 1
-        self.odometry = Odometry(
+        R_enu_flu = wire.rotation_frd_ned_to_flu_enu(R_ned_frd)
+        new = Odometry(
             t_recv=t,
             time_usec=int(m.time_usec),
             p=wire.ned_to_enu(p_ned),
             v=wire.ned_to_enu(v),
-            q=wire.matrix_to_quat_wxyz(wire.rotation_frd_ned_to_flu_enu(R_ned_frd)),
+            q=wire.matrix_to_quat_wxyz(R_enu_flu),
             w=wire.body_rates_frd_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed]),
             reset_counter=reset,
         )
+        old = self.odometry
+        if old is not None and reset != old.reset_counter:
+            self.odometry_resets += 1
+            R_old = wire.quat_wxyz_to_matrix(old.q)
+            yaw_rate = float((R_old @ old.w)[2])  # world-z rate of the body rates
+            self.estimator_resets.append(
+                classify_reset(
+                    t,
+                    old.reset_counter,
+                    reset,
+                    old.time_usec,
+                    old.p,
+                    old.v,
+                    old.yaw,
+                    yaw_rate,
+                    new.time_usec,
+                    new.p,
+                    new.v,
+                    new.yaw,
+                )
+            )
+        self.odometry = new
 
     def _on_local_position(self, m, t):
         self.local_position = (t, wire.ned_to_enu([m.x, m.y, m.z]), wire.ned_to_enu([m.vx, m.vy, m.vz]))
