@@ -6,14 +6,17 @@
 #   make lint        ruff (format check + lint) and the architecture contracts (import-linter)
 #   make format      apply ruff's formatter and safe fixes
 #   make bench       every benchmark in bench/ with --quick (one JSON line each, last line)
+#   make test-px4    fly the shipped PX4 missions against real PX4 SITL (not part of `make test`:
+#                    needs PX4_SITL_BUILD=.../build/px4_sitl_default; FLIGHTS=10 for ten each)
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 MISSION ?= flight_configs/default.yaml
 BENCHES := $(wildcard bench/*.py)
+FLIGHTS ?= 1
 LINT_PATHS := groundstation planner sim_link tests bench
 
-.PHONY: run test test-fast lint format bench install install-test clean
+.PHONY: run test test-fast test-px4 lint format bench install install-test clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +42,9 @@ test: $(VENV)/.installed-test
 
 test-fast: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(PYTEST_ARGS)
+
+test-px4: $(VENV)/.installed-test
+	$(BIN)/python tests/px4_missions.py --flights $(FLIGHTS) $(PX4_ARGS)
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check $(LINT_PATHS)

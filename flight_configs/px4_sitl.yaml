@@ -13,6 +13,10 @@ limits:
   max_tilt_deg: 35.0
   max_body_rate_deg_s: 180.0
   max_yaw_rate_deg_s: 120.0
+  # PX4 v1.16 SIH's yaw authority (px4-flights/full_flight): a reference of 92 deg/s and 225 deg/s^2
+  # gave 26 deg/s RMS yaw rate error (22 deg RMS yaw error, unallocated yaw torque in 6-28 % of
+  # samples); the yaw is the first thing PX4's allocation gives up. Yaw acceleration is the limit.
+  max_yaw_accel_deg_s2: 100.0
 link:
   url: udp://127.0.0.1:14540
   target_sysid: 1
@@ -21,7 +25,7 @@ link:
 trajectory:
   planner: min_jerk
   lissajous:
-    amplitudes: {x_m: 0.4, y_m: 0.4, z_m: 0.25, yaw_deg: 30.0}
+    amplitudes: {x_m: 0.4, y_m: 0.4, z_m: 0.25, yaw_deg: 10.0}  # 30 deg asked 251 deg/s^2
     draw: fixed
     period_s: 3.0
     waypoints_per_period: 5

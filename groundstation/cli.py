@@ -441,7 +441,11 @@ def _fly(
             link=link_stats,
             streamer=streamer_stats,
             flight=(
-                {"estimator_resets": result.estimator_resets, "params_restored": result.params_restored}
+                {
+                    "estimator_resets": result.estimator_resets,
+                    "params_restored": result.params_restored,
+                    "vehicle_clock": result.vehicle_clock,
+                }
                 if result is not None
                 else None
             ),
@@ -458,6 +462,7 @@ def _fly(
         "failsafe_params": result.failsafe_params,
         "estimator_resets": result.estimator_resets,
         "params_restored": result.params_restored,
+        "vehicle_clock": result.vehicle_clock,
         "recorder": {
             k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors") if k in rec_summary
         },

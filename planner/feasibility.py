@@ -98,7 +98,9 @@ class VehicleLimits:
 
     max_speed_xy: horizontal speed. max_speed_up / max_speed_down: vertical speed (both > 0).
     max_accel: |a| of the reference. max_tilt: angle of the thrust axis from vertical.
-    max_body_rate: roll/pitch rate. max_yaw_rate: |psi_dot|. thrust_min / thrust_max: c.
+    max_body_rate: roll/pitch rate. max_yaw_rate: |psi_dot|. max_yaw_accel: |psi_ddot| (a
+    quadrotor's yaw authority is its weakest: PX4 v1.16 SIH reached 136 deg/s, and with a
+    reference asking 225 deg/s^2 its yaw rate error was 26 deg/s RMS). thrust_min / thrust_max: c.
     geofence: optional :class:`Geofence` in plan coordinates.
     """
 
@@ -109,6 +111,7 @@ class VehicleLimits:
     max_tilt: float = math.pi / 2
     max_body_rate: float = math.inf
     max_yaw_rate: float = math.inf
+    max_yaw_accel: float = math.inf
     thrust_min: float = 0.0
     thrust_max: float = math.inf
     geofence: Geofence | None = None
@@ -122,6 +125,7 @@ class VehicleLimits:
             "max_tilt",
             "max_body_rate",
             "max_yaw_rate",
+            "max_yaw_accel",
             "thrust_max",
         ):
             v = float(getattr(self, n))
@@ -193,6 +197,7 @@ class VehicleLimits:
             max_tilt=min(self.max_tilt, other.max_tilt),
             max_body_rate=min(self.max_body_rate, other.max_body_rate),
             max_yaw_rate=min(self.max_yaw_rate, other.max_yaw_rate),
+            max_yaw_accel=min(self.max_yaw_accel, other.max_yaw_accel),
             thrust_min=max(self.thrust_min, other.thrust_min),
             thrust_max=min(self.thrust_max, other.thrust_max),
             geofence=self.geofence if self.geofence is not None else other.geofence,
@@ -380,10 +385,17 @@ def _table_eval(table_rows: np.ndarray, u: float) -> np.ndarray:
     return table_rows @ (u ** np.arange(table_rows.shape[-1]))
 
 
-def _limit_rows(r: np.ndarray, limits: VehicleLimits):
+def _yaw_accel(r: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """|psi_ddot| of sampled references r (n, 14) at times (n,): the yaw rate's derivative."""
+    if r.shape[0] < 2:
+        return np.zeros(r.shape[0])
+    return np.abs(np.gradient(r[:, 13], times))
+
+
+def _limit_rows(r: np.ndarray, limits: VehicleLimits, times: np.ndarray):
     """(quantity, per-sample values, limit, unit, display scale, is-a-lower-limit) for every
-    vehicle limit except the geofence, of sampled references r (n, 14): the one list that both
-    ``check`` and ``within_limits`` read."""
+    vehicle limit except the geofence, of sampled references r (n, 14) at times (n,): the one list
+    that both ``check`` and ``within_limits`` read."""
     q = flatness_quantities(r)
     deg = 180.0 / math.pi
     return (
@@ -396,16 +408,18 @@ def _limit_rows(r: np.ndarray, limits: VehicleLimits):
         ("tilt", q.tilt, limits.max_tilt, "deg", deg, False),
         ("body rate", q.body_rate, limits.max_body_rate, "deg/s", deg, False),
         ("yaw rate", q.yaw_rate, limits.max_yaw_rate, "deg/s", deg, False),
+        ("yaw acceleration", _yaw_accel(r, times), limits.max_yaw_accel, "deg/s^2", deg, False),
     )
 
 
-def within_limits(r: np.ndarray, limits: VehicleLimits) -> bool:
-    """Whether every sample of the reference r (n, 14) respects every limit but the geofence
-    (the same quantities as ``check``, without its report)."""
+def within_limits(r: np.ndarray, limits: VehicleLimits, dt: float = 0.01) -> bool:
+    """Whether every sample of the reference r (n, 14), sampled every dt s, respects every limit
+    but the geofence (the same quantities as ``check``, without its report)."""
     r = np.asarray(r, np.float64)
+    times = np.arange(r.shape[0]) * dt
     return all(
         bool(np.all(values >= limit if below else values <= limit))
-        for _, values, limit, _, _, below in _limit_rows(r, limits)
+        for _, values, limit, _, _, below in _limit_rows(r, limits, times)
     )
 
 
@@ -429,7 +443,7 @@ def check(
         r = own.evaluate(times)
         name = seg.name
         deg = 180.0 / math.pi
-        rows = _limit_rows(r, limits)
+        rows = _limit_rows(r, limits, times)
         v: list[Violation] = []
         for quantity, values, limit, unit, scale, below in rows:
             v += _over(name, times, values, limit, quantity, unit, scale=scale, below=below)

@@ -482,11 +482,12 @@ def rest_to_rest_duration(
     max_accel: float,
     max_yaw_rate: float,
     max_jerk: float = math.inf,
+    max_yaw_accel: float = math.inf,
     margin: float = 0.5,
     min_duration: float = 1.0,
 ) -> float:
     """The shortest duration T of a minimum-jerk rest-to-rest move p0 -> p1 (yaw0 -> yaw1) whose
-    peak speeds, acceleration and yaw rate stay within ``margin`` times the limits:
+    peak speeds, acceleration, yaw rate (and yaw acceleration) stay within ``margin`` times the limits:
     peak speed 15/8 D / T, peak acceleration 10/sqrt(3) D / T^2, peak jerk 60 D / T^3."""
     if not 0.0 < margin <= 1.0:
         raise PlanError(f"margin must be in (0, 1], got {margin}")
@@ -502,6 +503,8 @@ def rest_to_rest_duration(
         math.sqrt(_PEAK_A * dist / (margin * max_accel)),
         _PEAK_V * dyaw / (margin * max_yaw_rate),
     ]
+    if math.isfinite(max_yaw_accel):
+        cands.append(math.sqrt(_PEAK_A * dyaw / (margin * max_yaw_accel)))
     if math.isfinite(max_jerk):
         cands.append((_PEAK_J * dist / (margin * max_jerk)) ** (1.0 / 3.0))
     # round up to the 0.01 s control grid so that segment joins fall on samples

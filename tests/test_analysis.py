@@ -50,7 +50,18 @@ def rehearsal(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("rehearsal")
     mission = _mission_file(tmp)
     out = subprocess.run(
-        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", "--sim-arg=--no-noise"],
+        # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
+        # the planner's model from the state the log shows, which is what the rollout assumes.
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "rehearse",
+            str(mission),
+            "--quiet",
+            "--sim-arg=--no-noise",
+            "--sim-arg=--estimator=perfect",
+        ],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -87,7 +98,7 @@ def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
     assert w["rollout_g"] is not None
     rel = abs(w["g"] - w["rollout_g"]) / w["rollout_g"]
     print(
-        f"\nrehearsal (noise and latency off): measured g {w['g']:.4g}, rollout g {w['rollout_g']:.4g}, "
+        f"\nrehearsal (noise, latency and estimate error off): measured g {w['g']:.4g}, rollout g {w['rollout_g']:.4g}, "
         f"discrepancy {rel * 100:.2f} %"
     )
     assert rel < 0.05

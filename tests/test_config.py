@@ -168,6 +168,8 @@ BAD = [
     ("qgc_identity", [("link.gcs_sysid", 255)], "link.gcs_sysid", "QGroundControl"),
     ("mavsdk_identity", [("link.gcs_sysid", 245)], "link.gcs_sysid", "MAVSDK"),
     ("prestream_too_short", [("timing.prestream_s", 0.5)], "timing.prestream_s", "must be >= 1"),
+    ("negative_yaw_accel", [("limits.max_yaw_accel_deg_s2", -5.0)], "limits.max_yaw_accel_deg_s2", "must be > 0"),
+    ("tiny_reset_jump", [("safety.reset_position_jump_m", 0.01)], "safety.reset_position_jump_m", "must be >= 0.05"),
     (
         "heartbeat_timeout_too_short",
         [("safety.heartbeat_timeout_s", 1.0)],

@@ -139,6 +139,7 @@ def test_a_gentle_plan_passes(gentle):
         ("max_tilt", math.radians(1.0), "tilt"),
         ("max_body_rate", math.radians(5.0), "body rate"),
         ("max_yaw_rate", 0.1, "yaw rate"),
+        ("max_yaw_accel", 0.05, "yaw acceleration"),
         ("thrust_max", 9.9, "thrust"),
     ],
 )
@@ -155,6 +156,7 @@ def test_a_plan_over_a_limit_is_refused_and_the_limit_named(gentle, field, value
                     "max_tilt",
                     "max_body_rate",
                     "max_yaw_rate",
+                    "max_yaw_accel",
                     "thrust_min",
                     "thrust_max",
                 )
@@ -168,7 +170,7 @@ def test_a_plan_over_a_limit_is_refused_and_the_limit_named(gentle, field, value
     assert len(v) == 1, rep.violations
     v = v[0]
     assert v.segment == "mission[0]" and 0.0 <= v.t <= 3.0 and v.value > v.limit
-    shown = math.degrees(value) if field in ("max_tilt", "max_body_rate", "max_yaw_rate") else value
+    shown = math.degrees(value) if field in ("max_tilt", "max_body_rate", "max_yaw_rate", "max_yaw_accel") else value
     assert v.limit == pytest.approx(shown)
     line = v.reason()
     assert "\n" not in line and line.startswith("mission[0] at t=") and quantity in line

@@ -29,7 +29,7 @@ Schema (``*`` = required; defaults in the dataclasses below)::
       overrides: {<QuadParams field>: number, ...}
     limits:                              # what the plan must respect (planner.feasibility)
       max_speed_xy_m_s, max_speed_up_m_s, max_speed_down_m_s, max_accel_m_s2,
-      max_tilt_deg, max_body_rate_deg_s, max_yaw_rate_deg_s,
+      max_tilt_deg, max_body_rate_deg_s, max_yaw_rate_deg_s, max_yaw_accel_deg_s2 (optional),
       thrust_min_m_s2, thrust_max_m_s2   # mass-normalised collective thrust; default: vehicle's
     link*:
       url*: udp://HOST:PORT (bind locally) | udpout://HOST:PORT (send to) |
@@ -207,6 +207,8 @@ class LimitsConfig:
     max_tilt_deg: float = 35.0
     max_body_rate_deg_s: float = 180.0
     max_yaw_rate_deg_s: float = 90.0
+    # None: not limited by the mission (a PX4 quadrotor's yaw authority is small: see px4_sitl.yaml)
+    max_yaw_accel_deg_s2: float | None = None
     thrust_min_m_s2: float | None = None
     thrust_max_m_s2: float | None = None
 
@@ -221,6 +223,10 @@ class LimitsConfig:
     @property
     def max_yaw_rate_rad_s(self) -> float:
         return math.radians(self.max_yaw_rate_deg_s)
+
+    @property
+    def max_yaw_accel_rad_s2(self) -> float:
+        return math.inf if self.max_yaw_accel_deg_s2 is None else math.radians(self.max_yaw_accel_deg_s2)
 
 
 @dataclass(frozen=True)
@@ -649,6 +655,7 @@ def _parse_limits(s: _Section) -> LimitsConfig:
         max_tilt_deg=s.number("max_tilt_deg", d.max_tilt_deg, lo=0, lo_open=True, hi=89),
         max_body_rate_deg_s=s.number("max_body_rate_deg_s", d.max_body_rate_deg_s, lo=0, lo_open=True, hi=2000),
         max_yaw_rate_deg_s=s.number("max_yaw_rate_deg_s", d.max_yaw_rate_deg_s, lo=0, lo_open=True, hi=2000),
+        max_yaw_accel_deg_s2=s.number("max_yaw_accel_deg_s2", None, lo=0, lo_open=True, hi=20000, allow_none=True),
         thrust_min_m_s2=s.number("thrust_min_m_s2", None, lo=0, allow_none=True),
         thrust_max_m_s2=s.number("thrust_max_m_s2", None, lo=0, lo_open=True, allow_none=True),
     )

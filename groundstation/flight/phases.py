@@ -61,6 +61,7 @@ class MissionResult:
     px4_limits: dict = field(default_factory=dict)
     estimator_resets: list = field(default_factory=list)  # each reset after the check, classified
     params_restored: dict = field(default_factory=dict)  # the pinned failsafe parameters put back
+    vehicle_clock: dict = field(default_factory=dict)  # the vehicle's clock rate against ours
 
 
 class Journal:

@@ -213,6 +213,7 @@ def mission_limits(mission: Mission) -> VehicleLimits:
         max_tilt=lim.max_tilt_rad,
         max_body_rate=lim.max_body_rate_rad_s,
         max_yaw_rate=lim.max_yaw_rate_rad_s,
+        max_yaw_accel=lim.max_yaw_accel_rad_s2,
         thrust_min=lim.thrust_min_m_s2 if lim.thrust_min_m_s2 is not None else 0.0,
         thrust_max=lim.thrust_max_m_s2 if lim.thrust_max_m_s2 is not None else math.inf,
         geofence=mission_geofence(mission),
@@ -488,6 +489,7 @@ def plan_mission(
         max_speed_down=limits.max_speed_down,
         max_accel=limits.max_accel,
         max_yaw_rate=limits.max_yaw_rate,
+        max_yaw_accel=limits.max_yaw_accel,
         margin=TAKEOFF_MARGIN,
         min_duration=MIN_TAKEOFF_S,
     )

@@ -86,6 +86,11 @@ HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
 # --------------------------------------------------------------------------------------------
 
 
+# A vehicle clock slower than this fraction of ours is said (PX4 SITL ran at 0.44-0.99 x on a busy
+# 2-core machine; transport jitter moves the 5 s figure by well under 1 %).
+VEHICLE_CLOCK_SLOW = 0.95
+
+
 @dataclass(frozen=True)
 class FlightOptions:
     """How to reach the vehicle and how patient to be (not part of the mission file)."""
@@ -165,6 +170,7 @@ class MissionRunner:
         self.gc_pauses = GcPauses()
         self._tg: asyncio.TaskGroup | None = None
         self._children: list[asyncio.Task] = []
+        self._clock_warned = False
         self._pinned: list[Param] = []  # failsafe parameters changed by PIN, with their old values
 
     @property
@@ -776,9 +782,35 @@ class MissionRunner:
     async def _status_loop(self) -> None:
         while True:
             await asyncio.sleep(self.opt.status_period_s)
+            self._check_vehicle_clock()
             line = self.status_line()
             if line:
                 self.console.status(line)
+
+    def _check_vehicle_clock(self) -> None:
+        """Say so (once per slow spell) when the vehicle's clock runs slower than ours: the plan
+        plays on the ground clock, so a vehicle at 0.6 x real time is asked to fly it 1.7 x faster."""
+        if self.link is None:
+            return
+        r = self.link.state.clock_rate.rate()
+        if r is None:
+            return
+        vc = self.result.vehicle_clock
+        vc["rate"] = round(r.rate, 4)
+        vc["min_rate"] = round(min(vc.get("min_rate", r.rate), r.rate), 4)
+        slow = r.rate < VEHICLE_CLOCK_SLOW
+        if slow and not self._clock_warned:
+            self._clock_warned = True
+            vc["slow_spells"] = vc.get("slow_spells", 0) + 1
+            text = (
+                f"vehicle clock runs at {r.rate:.2f} x the ground station's (last {r.window_s:.0f} s): the plan "
+                f"plays on the ground clock, so the vehicle flies it {1.0 / max(r.rate, 1e-3):.2f} x faster "
+                "than planned (PX4 SITL is not lockstep: is the machine busy?)"
+            )
+            self.rec.record_event("fault", text, source="clock", level="warning", data={"rate": r.rate})
+            self.console.line(f"               {text}")
+        elif not slow and r.rate > VEHICLE_CLOCK_SLOW + 0.02:
+            self._clock_warned = False
 
     def status_line(self) -> str | None:
         if self.link is None or self.streamer is None:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from groundstation import wire
+from groundstation.vehicle.clock_rate import ClockRateMeter
 from groundstation.vehicle.estimator_reset import classify_reset
 
 
@@ -150,6 +151,7 @@ class VehicleState:
     # Each change of ODOMETRY.reset_counter, classified by what moved (estimator_reset); the
     # safety monitor reads the ones after its check by index (odometry_resets counts them all).
     estimator_resets: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
+    clock_rate: ClockRateMeter = field(default_factory=ClockRateMeter)  # vehicle vs ground clock
     _text_chunks: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------------------------------
@@ -224,6 +226,7 @@ class VehicleState:
                 )
             )
         self.odometry = new
+        self.clock_rate.add(t, new.time_usec * 1e-6)
 
     def _on_local_position(self, m, t):
         self.local_position = (t, wire.ned_to_enu([m.x, m.y, m.z]), wire.ned_to_enu([m.vx, m.vy, m.vz]))

@@ -1,0 +1,47 @@
+"""The vehicle's clock rate against the ground station's (PX4 SITL is not lockstep)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.vehicle.clock_rate import ClockRateMeter
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_rate_over_a_window_with_jitter_and_a_clock_reset():
+    rng = np.random.default_rng(0)
+    m = ClockRateMeter(window_s=5.0)
+    for k in range(400):  # 30 Hz for 13 s, vehicle at 0.62 x, 0-4 ms of transport jitter
+        t = k / 30.0
+        m.add(t + rng.uniform(0.0, 0.004), 100.0 + 0.62 * t)
+        if t < 4.9:
+            assert m.rate() is None  # not a full window yet
+    r = m.rate()
+    assert r.rate == pytest.approx(0.62, abs=0.002) and r.window_s >= 5.0
+    assert m.min_rate == pytest.approx(0.62, abs=0.002)
+    m.add(20.0, 1.0)  # the vehicle rebooted: its clock went back
+    assert m.rate() is None
+
+
+@pytest.mark.slow
+def test_a_vehicle_at_0_7_x_real_time_is_said(tmp_path):
+    """sim_link at speed 0.7 is what PX4 SITL does on a busy machine: the flight says so."""
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", "flight_configs/default.yaml", "--no-report"]
+        + ["--log-root", str(tmp_path), "--sim-arg=--speed=0.7"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    text = out.stdout + out.stderr
+    m = re.search(r"vehicle clock runs at (\d\.\d\d) x the ground station's", text)
+    assert m, text[-3000:]
+    assert 0.6 <= float(m.group(1)) <= 0.75
