@@ -445,6 +445,7 @@ def _fly(
                     "estimator_resets": result.estimator_resets,
                     "params_restored": result.params_restored,
                     "vehicle_clock": result.vehicle_clock,
+                    "anchor": result.anchor,
                 }
                 if result is not None
                 else None

@@ -68,7 +68,8 @@ class _Protocol(asyncio.DatagramProtocol):
 
 
 class _ControlProtocol(asyncio.DatagramProtocol):
-    """Text control hook: ``rc_mode MODE`` (a pilot's RC mode switch), ``rc_loss``."""
+    """Text control hook: ``rc_mode MODE`` (a pilot's RC mode switch), ``rc_loss``,
+    ``position_reset DX,DY,DZ`` (the estimate jumps by that ENU offset now, as a scheduled one does)."""
 
     def __init__(self, owner: SimVehicle):
         self.owner = owner
@@ -86,8 +87,14 @@ class _ControlProtocol(asyncio.DatagramProtocol):
             elif words == ["rc_loss"]:
                 self.owner.trigger_rc_loss()
                 reply = "ok"
+            elif len(words) == 2 and words[0] == "position_reset":
+                off = [float(x) for x in words[1].split(",")]
+                if len(off) != 3 or not all(math.isfinite(x) for x in off):
+                    raise ValueError("position_reset needs DX,DY,DZ (finite metres, ENU)")
+                self.owner.trigger_position_reset(off)
+                reply = "ok"
             else:
-                reply = "error: commands are 'rc_mode MODE' and 'rc_loss'"
+                reply = "error: commands are 'rc_mode MODE', 'rc_loss' and 'position_reset DX,DY,DZ'"
         except ValueError as e:
             reply = f"error: {e}"
         self.transport.sendto(reply.encode(), addr)
@@ -170,6 +177,12 @@ class SimVehicle:
         self.stats_.state_changing["rc_mode_switch"] += 1
         self._drain_vehicle()
         return ok
+
+    def trigger_position_reset(self, offset) -> None:
+        """The estimate jumps by ``offset`` (ENU, m) now: EKF2 resetting its position (a GNSS glitch)."""
+        self.p_offset = self.p_offset + np.asarray(offset, dtype=float)
+        self.estimator.position_reset()
+        self.stats_.position_resets += 1
 
     def trigger_rc_loss(self) -> None:
         self.vehicle.rc_lost(self.clock())

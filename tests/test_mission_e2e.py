@@ -177,6 +177,30 @@ def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
     assert stats["failsafes"] == []
 
 
+def test_takeoff_point_is_read_again_at_arming(tmp_path):
+    """The estimate jumps 0.3 m east on the ground after the plan was made (PX4's estimate wanders
+    there): the frame is read again at arming, the reset is reported and does not abort, and the
+    vehicle takes off from where it now is."""
+    mission = _mission(tmp_path)
+    with SimLinkProcess(tmp_path / "sim") as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
+        gs.wait_line(r"^\[\s*prestream\]", 120)  # planned; arming comes after 1.5 s of setpoints
+        assert sim.position_reset(0.3, 0.0, 0.0) == "ok"
+        rc = gs.wait(150)
+        out = gs.output()
+    assert rc == 0, out
+    # 0.3 m, give or take the telemetry's noise in the two samples (sigma 0.01 m per axis)
+    assert re.search(r"take-off point read again at arming: moved 0\.(2[7-9]|3[0-3]) m since planning", out), out
+    assert "(on the ground, before the frame was read)" in out
+    folder = Path(re.search(r"^log folder: (.+)$", out, re.M).group(1))
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["anchor"]["moved_m"] == pytest.approx(0.3, abs=0.03)
+    east = summary["anchor"]["origin_at_arming"][0] - summary["anchor"]["origin_at_plan"][0]
+    assert east == pytest.approx(0.3, abs=0.03)
+    assert [r["moved"] for r in summary["estimator_resets"]][0] == ["position"]
+
+
 def test_pilot_mode_switch_ends_the_mission(tmp_path):
     mission = _mission(tmp_path)
     with SimLinkProcess(tmp_path / "sim") as sim:

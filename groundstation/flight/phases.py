@@ -62,6 +62,7 @@ class MissionResult:
     estimator_resets: list = field(default_factory=list)  # each reset after the check, classified
     params_restored: dict = field(default_factory=dict)  # the pinned failsafe parameters put back
     vehicle_clock: dict = field(default_factory=dict)  # the vehicle's clock rate against ours
+    anchor: dict = field(default_factory=dict)  # the take-off point at planning and at arming
 
 
 class Journal:

@@ -41,7 +41,8 @@ class SimLinkError(Exception):
 
 class SimLinkProcess:
     """One sim_link vehicle process (context manager). ``gcs_sock`` is the bound UDP socket the
-    ground station adopts; ``url`` its address; ``rc_mode(MODE)`` a pilot's RC mode switch."""
+    ground station adopts; ``url`` its address; ``rc_mode(MODE)`` a pilot's RC mode switch;
+    ``position_reset(dx, dy, dz)`` a jump of the estimate."""
 
     def __init__(
         self,
@@ -183,12 +184,20 @@ class SimLinkProcess:
 
     def rc_mode(self, mode: str, timeout_s: float = 2.0) -> str:
         """A pilot flips the RC mode switch (sim_link's control hook). Returns its reply."""
+        return self.control(f"rc_mode {mode}", timeout_s)
+
+    def position_reset(self, dx: float, dy: float, dz: float, timeout_s: float = 2.0) -> str:
+        """The vehicle's estimate jumps by (dx, dy, dz) ENU metres now (sim_link's control hook)."""
+        return self.control(f"position_reset {dx:g},{dy:g},{dz:g}", timeout_s)
+
+    def control(self, command: str, timeout_s: float = 2.0) -> str:
+        """One text command to sim_link's control hook; returns its reply."""
         if self.control_port is None:
             raise SimLinkError("sim_link has no control port")
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             s.settimeout(timeout_s)
-            s.sendto(f"rc_mode {mode}".encode(), ("127.0.0.1", self.control_port))
+            s.sendto(command.encode(), ("127.0.0.1", self.control_port))
             return s.recv(1024).decode()
         finally:
             s.close()

@@ -89,6 +89,9 @@ HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
 # A vehicle clock slower than this fraction of ours is said (PX4 SITL ran at 0.44-0.99 x on a busy
 # 2-core machine; transport jitter moves the 5 s figure by well under 1 %).
 VEHICLE_CLOCK_SLOW = 0.95
+# The take-off point may move this much between planning and arming (the estimate's wander on the
+# ground: tens of centimetres on SIH); more and the flight stops before take-off.
+ANCHOR_MAX_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -544,9 +547,48 @@ class MissionRunner:
             await self.safe.stop_streaming("arming refused")
             raise MissionFailure(ExitCode.VEHICLE_CHECK, str(exc)) from None
         self.journal.event("armed", {"attempts": out.attempts})
+        self._anchor_at_arming(checked)
         # Watch the link and estimator from arming on.
-        self.safety.resets_seen = checked.odometry_resets
         self.safety.watch_link = True
+
+    def _anchor_at_arming(self, checked: CheckedVehicle) -> None:
+        """The mission frame read again where the vehicle stands now that it is armed. On the
+        ground PX4's estimate wanders (SIH: z -0.32 -> -0.40 m between two checks,
+        ../shared/px4-sitl.md) and the frame was taken when the plan was made, seconds earlier.
+        The plan is in mission coordinates, so a new origin moves the whole reference with the
+        take-off point. A move beyond ANCHOR_MAX_M is not wander (the vehicle was carried, or the
+        estimate reset): the flight stops on the ground. Estimator resets between the check and
+        now are reported and no longer matter (the frame is read after them)."""
+        from groundstation.flight.planning import mission_frame
+
+        st = self.link.state
+        odo = st.odometry
+        old = self.frame
+        new = mission_frame(self.mission, odo.p, old.heading) if self.mission.frame.origin == "takeoff_point" else old
+        moved = float(np.linalg.norm(np.subtract(new.origin, old.origin)))
+        if self.safety is not None:
+            lim = self.mission.safety.reset_position_jump_m
+            n_new = st.odometry_resets - checked.odometry_resets
+            for r in list(st.estimator_resets)[-n_new:] if n_new > 0 else []:
+                self._on_estimator_reset(r, r.describe(lim) + " (on the ground, before the frame was read)")
+            self.safety.resets_seen = st.odometry_resets
+        self.result.anchor = {
+            "moved_m": moved,
+            "origin_at_plan": list(old.origin),
+            "origin_at_arming": list(new.origin),
+        }
+        if moved > ANCHOR_MAX_M:
+            raise MissionFailure(
+                ExitCode.VEHICLE_CHECK,
+                f"the take-off point moved {moved:.2f} m between planning and arming (limit {ANCHOR_MAX_M} m): "
+                "not flying a plan made for another place",
+            )
+        self.frame = new
+        if self.replanner is not None:
+            self.replanner.frame = new
+        self.journal.event("frame_anchored", {"origin": list(new.origin), "moved_m": moved})
+        if moved >= 0.01:
+            self.console.line(f"               take-off point read again at arming: moved {moved:.2f} m since planning")
 
     async def _phase_offboard(self) -> None:
         """OFFBOARD: the real (second) ACK, then the heartbeat showing it; the plan clock starts at
