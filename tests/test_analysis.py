@@ -45,33 +45,63 @@ def _mission_file(tmp: Path) -> Path:
     return path
 
 
+# The comparison with the model holds for a rehearsal that flew the plan as planned. A starved host
+# breaks that by itself: sim_link's clock falls behind the ground station's (which plays the plan on
+# its own clock, as with a slow PX4) and setpoints are skipped, so the vehicle flies another
+# reference (a starved CI run measured 24-74 % against 0.3 % here). Such a flight is not evidence about
+# the analysis: it is flown again, at most ATTEMPTS times, and the test fails if none is clean.
+ATTEMPTS = 3
+MIN_CLOCK_RATE = 0.97  # the vehicle's slowest 5 s against the ground station's clock
+MAX_SKIPPED_FRACTION = 0.01  # of the setpoints sent
+
+
+def _clean(folder: Path) -> str | None:
+    """Why the rehearsal in folder did not fly the plan as planned (None: it did)."""
+    s = json.loads((folder / "summary.json").read_text())
+    clock = (s.get("vehicle_clock") or {}).get("min_rate")
+    st = s.get("streamer") or {}
+    sent, skipped = st.get("sent") or 0, st.get("skipped") or 0
+    if clock is None or clock < MIN_CLOCK_RATE:
+        return f"vehicle clock at {clock} x the ground station's (< {MIN_CLOCK_RATE})"
+    if skipped > MAX_SKIPPED_FRACTION * max(sent, 1):
+        return f"{skipped} of {sent} setpoint deadlines skipped"
+    return None
+
+
 @pytest.fixture(scope="module")
 def rehearsal(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("rehearsal")
     mission = _mission_file(tmp)
-    out = subprocess.run(
-        # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
-        # the planner's model from the state the log shows, which is what the rollout assumes.
-        [
-            sys.executable,
-            "-m",
-            "groundstation",
-            "rehearse",
-            str(mission),
-            "--quiet",
-            "--sim-arg=--no-noise",
-            "--sim-arg=--estimator=perfect",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
-    assert m, out.stdout
-    return Path(m.group(1))
+    why = []
+    for _ in range(ATTEMPTS):
+        out = subprocess.run(
+            # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
+            # the planner's model from the state the log shows, which is what the rollout assumes.
+            [
+                sys.executable,
+                "-m",
+                "groundstation",
+                "rehearse",
+                str(mission),
+                "--quiet",
+                "--sim-arg=--no-noise",
+                "--sim-arg=--estimator=perfect",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+        m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
+        assert m, out.stdout
+        folder = Path(m.group(1))
+        reason = _clean(folder)
+        if reason is None:
+            return folder
+        why.append(reason)
+    raise AssertionError(f"no clean rehearsal in {ATTEMPTS} attempts (the host starved them): {why}")
 
 
 def _args(fn, *argv):

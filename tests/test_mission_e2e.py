@@ -132,9 +132,13 @@ def test_rehearse_default_mission_from_ground_to_ground(tmp_path):
     assert stats["failsafes"] == []
     modes = [m["to_mode"] for m in stats["mode_transitions"]]
     assert modes[:2] == ["OFFBOARD", "AUTO.LAND"]
-    # The failsafe the mission pins reached the vehicle (COM_OBL_RC_ACT = 4 Land).
-    pinned = {n: v for _, n, v in stats["params_set"]}
-    assert pinned.get("COM_OBL_RC_ACT") == 4 and pinned.get("NAV_RCL_ACT") == 3
+    # The failsafe the mission pins reached the vehicle (COM_OBL_RC_ACT = 4 Land), and the vehicle's
+    # own values (0, 2) were put back after the disarm.
+    sets = {}
+    for _, n, v in stats["params_set"]:
+        sets.setdefault(n, []).append(v)
+    assert sets.get("COM_OBL_RC_ACT") == [4, 0] and sets.get("NAV_RCL_ACT") == [3, 2]
+    assert summary["params_restored"]["restored"] == ["COM_OBL_RC_ACT=0", "NAV_RCL_ACT=2"]
 
 
 def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):
