@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import sys
 import time
 from collections import deque
@@ -62,6 +63,7 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         self.owner._on_datagram(data, addr)
+        self.owner._drain_socket()
 
     def error_received(self, exc):  # e.g. ICMP port unreachable when the GCS is gone
         self.owner.stats_.bad["send_error"] += 1
@@ -125,6 +127,7 @@ class SimVehicle:
         self.peer: tuple[str, int] | None = None
         self.peer_locked = False
         self.transport = None
+        self._sock: socket.socket | None = None
         self.control_transport = None
         self.control_port: int | None = None
         self._t0 = None
@@ -209,9 +212,15 @@ class SimVehicle:
         self._physics = physics.Physics(spec, yaw0=float(wire.yaw_ned_to_enu(0.0)))
         self.vehicle.observe(self._physics.out, self.p_offset, 0.0)
         self.telemetry = TelemetryBuilder(self.codec, self.cfg, self.vehicle, self.battery, self)
-        self.transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Protocol(self), local_addr=(self.cfg.bind, self.cfg.port)
-        )
+        family = socket.getaddrinfo(self.cfg.bind, self.cfg.port, type=socket.SOCK_DGRAM)[0][0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.cfg.bind, self.cfg.port))
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         if self.cfg.control_port is not None:
             self.control_transport, _ = await loop.create_datagram_endpoint(
                 lambda: _ControlProtocol(self), local_addr=(self.cfg.bind, self.cfg.control_port)
@@ -443,6 +452,22 @@ class SimVehicle:
                 print(f"sim_link: cannot write stats file {path}: {e}", file=sys.stderr)
 
     # ----------------------------------------------------------------------------- input
+    def _drain_socket(self) -> None:
+        """Read every datagram already waiting. asyncio's transport reads one per loop iteration, and
+        with the control loop catching up on a busy host a GCS's setpoints queued for seconds and
+        were flown late (PX4 reads its link promptly): 72 setpoints arrived 2 s after the GCS had
+        stopped streaming."""
+        sock = self._sock
+        for _ in range(1000):
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable when the GCS is gone
+                self.stats_.bad["send_error"] += 1
+                return
+            self._on_datagram(data, addr)
+
     def _on_datagram(self, data: bytes, addr) -> None:
         t = self.clock()
         if self.link_faults.drop("rx", t):

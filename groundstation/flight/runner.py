@@ -586,7 +586,8 @@ class MissionRunner:
         self.frame = new
         if self.replanner is not None:
             self.replanner.frame = new
-        self.journal.event("frame_anchored", {"origin": list(new.origin), "moved_m": moved})
+        # The flight's frame is the last "frame" event (postflight.flight_log reads it so).
+        self.journal.event("frame", {"origin": list(new.origin), "heading": new.heading, "anchored_at_arming": moved})
         if moved >= 0.01:
             self.console.line(f"               take-off point read again at arming: moved {moved:.2f} m since planning")
 
