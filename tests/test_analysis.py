@@ -52,7 +52,7 @@ def _mission_file(tmp: Path) -> Path:
 # the analysis: it is flown again, at most ATTEMPTS times, and the test fails if none is clean.
 ATTEMPTS = 3
 MIN_CLOCK_RATE = 0.97  # the vehicle's slowest 5 s against the ground station's clock
-MAX_SKIPPED_FRACTION = 0.01  # of the setpoints sent
+MAX_SKIPPED_FRACTION = 0.05  # of the setpoints sent (an idle 2-core host skips 1-3 %; the starved CI run 18 %)
 
 
 def _clean(folder: Path) -> str | None:
