@@ -568,8 +568,7 @@ class MissionRunner:
         moved = float(np.linalg.norm(np.subtract(new.origin, old.origin)))
         if self.safety is not None:
             lim = self.mission.safety.reset_position_jump_m
-            n_new = st.odometry_resets - checked.odometry_resets
-            for r in list(st.estimator_resets)[-n_new:] if n_new > 0 else []:
+            for r in st.resets_after(checked.odometry_resets) or []:
                 self._on_estimator_reset(r, r.describe(lim) + " (on the ground, before the frame was read)")
             self.safety.resets_seen = st.odometry_resets
         self.result.anchor = {
@@ -835,12 +834,13 @@ class MissionRunner:
         plays on the ground clock, so a vehicle at 0.6 x real time is asked to fly it 1.7 x faster."""
         if self.link is None:
             return
-        r = self.link.state.clock_rate.rate()
+        meter = self.link.state.clock_rate
+        r = meter.rate()
         if r is None:
             return
         vc = self.result.vehicle_clock
         vc["rate"] = round(r.rate, 4)
-        vc["min_rate"] = round(min(vc.get("min_rate", r.rate), r.rate), 4)
+        vc["min_rate"] = round(meter.min_rate, 4)
         slow = r.rate < VEHICLE_CLOCK_SLOW
         if slow and not self._clock_warned:
             self._clock_warned = True

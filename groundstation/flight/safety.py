@@ -168,14 +168,12 @@ class SafetyMonitor:
 
     def _judge_resets(self, now: float) -> Trip | None:
         s = self.state
-        if self.resets_seen is None:
+        if self.resets_seen is None or s.odometry_resets == self.resets_seen:
             return None
         n_new = s.odometry_resets - self.resets_seen
-        if n_new <= 0:
-            return None
+        recent = s.resets_after(self.resets_seen)
         self.resets_seen = s.odometry_resets
-        recent = list(s.estimator_resets)[-n_new:]
-        if len(recent) < n_new:  # more resets than the state kept: some were never judged
+        if recent is None:  # more resets than the state kept: some were never judged
             return Trip("estimator_reset", f"{n_new} estimator resets at once (frame unknown)", now)
         lim = self.limits.reset_position_jump_m
         first_trip = None

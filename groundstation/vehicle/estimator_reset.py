@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from groundstation import wire
+
 # What the vehicle may do between two samples without a reset: the position's prediction error
 # with an acceleration of up to A_MAX (1/2 a dt^2) and the velocity's change (a dt). 15 m/s^2
 # is beyond any mission's limits; a PX4 ODOMETRY arrives every ~32 ms.
@@ -83,10 +85,6 @@ class EstimatorReset:
         )
 
 
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
 def classify_reset(
     t_recv: float,
     counter_before: int,
@@ -109,7 +107,7 @@ def classify_reset(
     p0, v0, p1, v1 = (np.asarray(x, float) for x in (p0, v0, p1, v1))
     dp = float(np.linalg.norm(p1 - (p0 + v0 * dtc)))
     dv = max(0.0, float(np.linalg.norm(v1 - v0)) - A_MAX * dtc)
-    dpsi = _wrap(float(yaw1) - (float(yaw0) + float(yaw_rate0) * dtc))
+    dpsi = float(wire.wrap_pi(float(yaw1) - (float(yaw0) + float(yaw_rate0) * dtc)))
     return EstimatorReset(
         t_recv=float(t_recv),
         counter_before=int(counter_before),

@@ -154,6 +154,15 @@ class VehicleState:
     clock_rate: ClockRateMeter = field(default_factory=ClockRateMeter)  # vehicle vs ground clock
     _text_chunks: dict = field(default_factory=dict)
 
+    def resets_after(self, count: int) -> list | None:
+        """The classified estimator resets after the first ``count`` (``odometry_resets`` then);
+        None when more came than ``estimator_resets`` keeps (some can no longer be judged)."""
+        n_new = self.odometry_resets - count
+        if n_new <= 0:
+            return []
+        recent = list(self.estimator_resets)[-n_new:]
+        return recent if len(recent) == n_new else None
+
     # ------------------------------------------------------------------------------------------
     @property
     def armed(self) -> bool:
