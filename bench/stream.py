@@ -1,12 +1,18 @@
 """Setpoint timing measured at the RECEIVER, during a rehearsal flight with logging on.
 
-    .venv/bin/python bench/stream.py            # 60 s flight
-    .venv/bin/python bench/stream.py --quick    # 15 s flight
+    .venv/bin/python bench/stream.py                      # every case, long flights
+    .venv/bin/python bench/stream.py --quick              # the plain case, 15 s flight
+    .venv/bin/python bench/stream.py --quick --case all   # every case, short flights
+
+Cases (``--case``): ``plain`` (flight_configs/default.yaml, minimum jerk: nothing is planned in
+flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
+planning process while the stream runs) and ``hog`` (the plain flight with one busy process
+beside it). Each case has its own bare sender in the same run, under the same load.
 
 Set-up (all on 127.0.0.1, ephemeral ports):
 
     groundstation fly (own process)  <->  tap (this process)  <->  sim_link (own process)
-    bare sender (thread, this process) ->  tap
+    bare sender (own process)          ->  tap
 
 The tap forwards every datagram both ways and timestamps each SET_POSITION_TARGET_LOCAL_NED (84)
 with the KERNEL's receive time (SO_TIMESTAMPNS), so that the receiver's own scheduling does not
@@ -17,7 +23,9 @@ Figures (ms; the period's deviation from nominal 1/rate): p50_ms, p99_ms, max_ms
 longest interval), skipped (deadlines the streamer itself counted as skipped), bursts (intervals
 shorter than a quarter period: a burst after a stall), and bare_p50_ms, bare_p99_ms, bare_max_ms,
 bare_max_gap_ms, p99_ratio = p99_ms / bare_p99_ms. Targets: p99 within 1.25 x bare, no gap over
-250 ms, no burst. The LAST line is one JSON object.
+250 ms, no burst. The LAST line is one JSON object: the first case's figures at its top level
+(the keys above), each further case's under its name, and ``cases``: p99, bare p99, ratio and
+skipped of every case.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -149,31 +158,43 @@ def figures(t: list[float], rate: float) -> dict:
     }
 
 
-def mission_yaml(windows: int, log_root: Path) -> str:
-    text = (REPO / "flight_configs" / "default.yaml").read_text()
-    text = text.replace("name: default", "name: bench_stream")
-    text = text.replace("windows: 2", f"windows: {windows}")
-    text = text.replace("sim_link_dialect: auto", "sim_link_dialect: on")
-    text = text.replace("root: logs", f"root: {log_root}")
+#: The cases: the mission flown, and whether a CPU hog runs beside the flight.
+CASES = {
+    # minimum jerk, nothing planned in flight
+    "plain": ("default.yaml", False),
+    # dynamics-aware with the shipped PX4 penalty: every window re-solved in flight by the
+    # planning process (groundstation.flight.replan_worker) while the stream runs
+    "replanning": ("long_figure.yaml", False),
+    # the plain flight with one busy process beside it (a browser tab, a video decoder)
+    "hog": ("default.yaml", True),
+}
+HOG = "import time\nwhile True:\n    pass\n"
+
+
+def mission_yaml(base: str, windows: int, log_root: Path) -> str:
+    raw = yaml.safe_load((REPO / "flight_configs" / base).read_text())
+    raw["name"] = "bench_stream"
+    raw["trajectory"]["lissajous"]["windows"] = windows
+    raw.setdefault("link", {})["sim_link_dialect"] = "on"
+    logging = raw.setdefault("logging", {})
+    logging["root"] = str(log_root)
     # A looser odometry watchdog (1 s): on a loaded 2-core machine sim_link's own control loop
     # was seen to stall 0.3-0.6 s, which aborts the flight (rightly) and cuts the measurement short.
-    text = text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 1.0")
-    assert "rerun: true" in text and "mcap: true" in text  # logging on
-    return text
+    raw.setdefault("safety", {})["odometry_max_age_s"] = 1.0
+    assert logging.get("rerun", True) and logging.get("mcap", True)  # logging on
+    return yaml.safe_dump(raw, sort_keys=False)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="15 s flight instead of 60 s")
-    a = ap.parse_args(argv)
-    # SIGTERM: unwind (the finally below stops the vehicle and the ground station).
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+def run_case(case: str, quick: bool) -> dict:
+    """One flight of the case, measured at the receiver beside the bare sender."""
+    base, hog = CASES[case]
     # Flight length = take-off 5.75 s + windows x 3 s + landing 7.6 s (+ AUTO.LAND).
-    windows = 1 if a.quick else 16
+    windows = (2 if case == "replanning" else 1) if quick else (8 if case == "replanning" else 16)
     rate = 100.0
-    work = Path(tempfile.mkdtemp(prefix="bench_stream_"))
+    work = Path(tempfile.mkdtemp(prefix=f"bench_stream_{case}_"))
     mission = work / "bench_stream.yaml"
-    mission.write_text(mission_yaml(windows, work / "logs"))
+    mission.write_text(mission_yaml(base, windows, work / "logs"))
+    hog_proc = subprocess.Popen([sys.executable, "-c", HOG]) if hog else None
     tap = Tap()
     tap.start()
     # sim_link sends to the tap's vehicle side instead of a ground-station socket.
@@ -188,7 +209,6 @@ def main(argv=None) -> int:
         text=True,
         env=env,
     )
-    stop_bare = threading.Event()
     bare = None
     out_lines: list[str] = []
     reader = threading.Thread(target=lambda: out_lines.extend(gs.stdout), daemon=True)
@@ -197,14 +217,20 @@ def main(argv=None) -> int:
         t_limit = time.monotonic() + 300
         while not tap.t84 and gs.poll() is None and time.monotonic() < t_limit:
             time.sleep(0.05)
-        bare = threading.Thread(target=bare_sender, args=(tap.bare_side.getsockname()[1], rate, stop_bare), daemon=True)
-        bare.start()
+        # The bare sender is a process of its own (it used to be a thread of this process and
+        # shared the GIL with the tap, which made the baseline depend on the traffic).
+        bare = subprocess.Popen([sys.executable, __file__, "--bare-sender", str(tap.bare_side.getsockname()[1])])
         rc = gs.wait(timeout=300)
     finally:
-        stop_bare.set()
+        if bare is not None:
+            bare.terminate()
+            bare.wait(10)
         if gs.poll() is None:
             gs.send_signal(signal.SIGINT)
             gs.wait(60)
+        if hog_proc is not None:
+            hog_proc.kill()
+            hog_proc.wait()
         sim.stop()
         tap.stop.set()
         reader.join(5)
@@ -231,6 +257,10 @@ def main(argv=None) -> int:
     f = figures(t84, rate)
     b = figures(tb, rate)
     result = {
+        "case": case,
+        "mission": base,
+        "windows": windows,
+        "cpu_hog": hog,
         "flight_s": round(t84[-1] - t84[0], 2),
         "rate_hz": rate,
         "n": f["n"],
@@ -253,6 +283,13 @@ def main(argv=None) -> int:
     g = re.search(r"longest GC pause ([\d.]+) ms \((\d+) collections\)", out)
     if g:
         result["gs_gc_max_pause_ms"] = float(g.group(1))
+    try:
+        folder = Path(re.search(r"^log folder: (.+)$", out, re.M).group(1))
+        summary = json.loads((folder / "summary.json").read_text())
+        result["gs_cpu"] = summary.get("cpu")
+        result["replanning_outcomes"] = _replanning_outcomes(folder)
+    except (AttributeError, OSError, ValueError):
+        pass
     result["targets_met"] = bool(
         result["p99_ratio"] is not None
         and result["p99_ratio"] <= 1.25
@@ -260,14 +297,61 @@ def main(argv=None) -> int:
         and result["bursts"] == 0
     )
     print(
-        f"streamer (receiver, kernel timestamps): n={f['n']} p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms, "
-        f"max {f['max_ms']:.2f} ms, max gap {f['max_gap_ms']:.2f} ms, skipped {result['skipped']}, bursts {f['bursts']}"
+        f"[{case}] streamer (receiver, kernel timestamps): n={f['n']} p50 {f['p50_ms']:.3f} ms, "
+        f"p99 {f['p99_ms']:.3f} ms, max {f['max_ms']:.2f} ms, max gap {f['max_gap_ms']:.2f} ms, "
+        f"skipped {result['skipped']}, bursts {f['bursts']}"
     )
     print(
-        f"bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, p99 {b['p99_ms']:.3f} ms, "
-        f"max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms"
+        f"[{case}] bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, "
+        f"p99 {b['p99_ms']:.3f} ms, max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms"
     )
-    print(json.dumps(result))
+    return result
+
+
+def _replanning_outcomes(folder: Path) -> dict | None:
+    """{"spliced": n, "kept": n} of the flight's in-flight re-solves, from its MCAP events."""
+    from groundstation.postflight import flight_log
+
+    log = flight_log.load_flight(folder)
+    outs = [e for e in log.events if e.message.startswith("replan mission[")]
+    if not outs:
+        return None
+    return {
+        "spliced": sum(bool(e.data.get("spliced")) for e in outs),
+        "kept": sum(not e.data.get("spliced") for e in outs),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short flights (the plain case only, unless --case)")
+    ap.add_argument(
+        "--case",
+        choices=[*CASES, "all"],
+        default=None,
+        help="which flight(s): plain, replanning, hog, or all (default: all; --quick: plain)",
+    )
+    ap.add_argument("--bare-sender", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.bare_sender:  # the baseline's own process (run_case starts it)
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        bare_sender(a.bare_sender, 100.0, stop)
+        return 0
+    # SIGTERM: unwind (the finally in run_case stops the vehicle and the ground station).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    which = a.case or ("plain" if a.quick else "all")
+    cases = list(CASES) if which == "all" else [which]
+    results = {case: run_case(case, a.quick) for case in cases}
+    # The stream's own keys are the first case's (plain, when it ran); every case in full below.
+    first = results[cases[0]]
+    out = {k: v for k, v in first.items() if k not in ("gs_cpu", "replanning_outcomes")}
+    for case in cases[1:]:
+        out[case] = results[case]
+    if len(cases) > 1 or cases[0] != "plain":
+        out["cases"] = {c: {k: results[c][k] for k in ("p99_ms", "bare_p99_ms", "p99_ratio", "skipped")} for c in cases}
+    out["targets_met"] = all(r["targets_met"] for r in results.values())
+    print(json.dumps(out))
     return 0
 
 

@@ -446,6 +446,7 @@ def _fly(
                     "params_restored": result.params_restored,
                     "vehicle_clock": result.vehicle_clock,
                     "anchor": result.anchor,
+                    "cpu": result.cpu,
                 }
                 if result is not None
                 else None
@@ -464,6 +465,7 @@ def _fly(
         "estimator_resets": result.estimator_resets,
         "params_restored": result.params_restored,
         "vehicle_clock": result.vehicle_clock,
+        "cpu": result.cpu,
         "recorder": {
             k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors") if k in rec_summary
         },
@@ -488,6 +490,8 @@ def _print_summary(summary: dict) -> None:
             f"worst lateness {s.get('max_late_ms')} ms, longest GC pause {s.get('gc_max_pause_ms')} ms "
             f"({s.get('gc_collections')} collections), stopped: {s.get('stop_reason')}"
         )
+        if s.get("thread_priority"):
+            print(f"streamer thread priority: {s['thread_priority']}")
     if t:
         print(f"tracking (setpoint vs odometry, 2 Hz samples): RMS {t['rms_m']:.3f} m, max {t['max_m']:.3f} m")
     if lk:

@@ -16,7 +16,8 @@ class ExitCode(enum.IntEnum):
     #: the mission config is invalid (the message names file, key and reason); nothing was sent
     CONFIG = 3
     #: the plan is infeasible for the vehicle's limits, or the penalty is outside its training
-    #: domain (``trust``: no trust radius beats minimum jerk); nothing was sent
+    #: domain, or in-flight replanning cannot be set up (``trust``: no trust radius beats minimum
+    #: jerk); nothing was sent
     INFEASIBLE = 4
     #: the vehicle check failed (link, preflight, parameters); the vehicle was not armed
     VEHICLE_CHECK = 5

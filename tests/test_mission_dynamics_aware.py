@@ -183,6 +183,15 @@ def test_rehearsal_replans_windows_in_flight_and_splices_them_or_says_why(tmp_pa
     assert ev and ev[0][1] is True and ev[-1][1] is False and ev[-1][2] == "landing"
     assert stats["failsafes"] == []
     check_replanning_log(folder, out.stdout)
+    # the re-solves ran in the planning process, not in the ground station's (whose CPU the
+    # summary splits by thread: the streamer's share is the streamer's)
+    summary = json.loads((folder / "summary.json").read_text())
+    cpu = summary["cpu"]
+    assert cpu["planner_pid"] != cpu["pid"] and cpu["planner_process_pct"] > 0
+    assert cpu["by_thread_pct"]["streamer"] > 0 and cpu["by_thread_pct"]["event_loop_and_link"] > 0
+    assert re.search(r"in-flight replanning: planning process (\d+) \(nice 10\)", out.stdout).group(1) == str(
+        cpu["planner_pid"]
+    )
 
 
 def check_replanning_log(folder: Path, stdout: str) -> None:

@@ -10,7 +10,11 @@
 - ``recovery``: the safe-state path (hold, land and wait, disarm, hand over to the pilot);
 - ``streamer``: 100 Hz setpoints on absolute deadlines, its own thread;
 - ``safety``: the watchdogs (heartbeat, odometry, estimator reset, geofence, mode);
-- ``live_plan``: in-flight receding-horizon replanning, spliced into the plan the streamer flies;
+- ``live_plan``: the plan the streamer flies and the arithmetic of splicing a re-solved window in;
+- ``replanner``: in-flight receding-horizon replanning: when a window is re-solved, whether it is
+  spliced;
+- ``replan_worker``: the planning process (spawned, niced) that does the re-solve's computing;
+- ``cpu_meter``: the ground station's CPU per thread and the planning process's, per flight minute;
 - ``console``: the operator's lines and the 2 Hz status line;
 - ``rehearsal``: sim_link started as a separate process on ephemeral ports, then the same flight.
 

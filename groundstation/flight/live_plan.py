@@ -7,18 +7,20 @@ starts with. In flight, window k is re-solved shortly before it is flown, from w
 actually does:
 
 1. At plan time t_k - ``lead_s`` (t_k = the start of ``mission[k]``; with the default lead this
-   is while window k-1 flies, or the take-off / hover for k = 0), ``FlightReplanner.tick`` (called
-   by the mission's flight loop, never blocking) takes the latest ODOMETRY and hands it to a
-   worker thread.
-2. The worker builds the planner state x_meas = (p, v, R, c, w) from it in mission coordinates
-   (:func:`planner_state`) and predicts the state at the splice time t_k by rolling the planner's
-   closed loop (system, policy) from x_meas along the reference being flown
+   is while window k-1 flies, or the take-off / hover for k = 0),
+   ``groundstation.flight.replanner.FlightReplanner.tick`` (called by the mission's flight loop,
+   never blocking) takes the latest ODOMETRY and sends it, with the Plan being flown, to the
+   planning process (``groundstation.flight.replan_worker``: its own process, niced, so that a
+   solve takes neither the streamer's core nor its GIL).
+2. There, the planner state x_meas = (p, v, R, c, w) is built from it in mission coordinates
+   (:func:`planner_state`) and the state at the splice time t_k predicted by rolling the
+   planner's closed loop (system, policy) from x_meas along the reference being flown
    (:func:`predict_at`: ``planner.replan.predict_state`` over the remaining reference, as one
    fixed-length program so that flight never compiles). That prediction is window k's x_0.
-3. ``planner.replan.Replanner.submit(k, x_0)`` solves window k in its own worker thread
-   (boundary conditions: the previous window's end, ``end="anchored"``, exactly as offline),
-   and its model check flies minimum jerk under the same boundary conditions instead when the
-   planner's closed loop from x_0 finds the learned window worse (the outcome says so).
+3. ``planner.replan.Replanner.submit(k, x_0)`` solves window k (boundary conditions: the
+   previous window's end, ``end="anchored"``, exactly as offline), and its model check flies
+   minimum jerk under the same boundary conditions instead when the planner's closed loop from
+   x_0 finds the learned window worse (the outcome says so).
 4. The result is spliced into the Plan the streamer reads (:class:`LivePlan`, one atomic
    reference swap under a lock) only if ALL hold: it is ready ``guard_s`` before t_k, the
    penalty's input stayed in its training domain, the whole new plan passes
@@ -31,14 +33,14 @@ Every re-solved window is recorded (``recorder.record_plan(kind="window", ...)``
 ``replanned`` / ``spliced`` / ``reason`` in its diagnostics), spliced or not. The 100 Hz stream
 never waits: the streamer's program reads ``LivePlan.plan`` (one attribute read) and a swap only
 ever replaces a segment that starts at least ``guard_s`` in the future.
+
+This module holds the plan being flown and the arithmetic of a splice (pure functions, used by
+the planning process); ``replanner`` decides, ``replan_worker`` computes.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import dataclasses
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -48,8 +50,6 @@ __all__ = [
     "ReplanConfig",
     "ReplanError",
     "LivePlan",
-    "WindowOutcome",
-    "FlightReplanner",
     "planner_state",
     "predict_at",
     "join_jumps",
@@ -225,312 +225,6 @@ def predict_at(system, policy, x_meas, plan, t_meas: float, t_target: float, n_s
     ref = jnp.asarray(plan.evaluate(times), jnp.float32)
     xs = _rollout_jit()(system, policy, x_meas, ref)
     return jax.tree_util.tree_map(lambda a: a[n], xs), n
-
-
-# --------------------------------------------------------------------------------------------
-# The flight replanner
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class WindowOutcome:
-    """What happened to the in-flight re-solve of window k (times are plan times, s)."""
-
-    k: int
-    spliced: bool
-    reason: str  # "spliced" or why the pre-planned window was kept
-    t_measured: float | None = None
-    t_submitted: float | None = None
-    t_decided: float | None = None
-    prediction_steps: int | None = None
-    solve_time_s: float | None = None
-    iterations: int | None = None
-    converged: bool | None = None
-    in_domain: bool | None = None
-    jumps: dict | None = None
-    method: str | None = None  # of the spliced window: dynamics_aware, or min_jerk when the
-    # model check (planner.replan) turned the learned one down
-
-    def message(self) -> str:
-        if self.spliced:
-            what = " minimum jerk (the model check found the learned window worse)" if self.method == "min_jerk" else ""
-            return (
-                f"replan mission[{self.k}]: spliced{what} (solve {self.solve_time_s:.3f} s, "
-                f"{self.iterations} iterations, x_0 from odometry at t={self.t_measured:.2f} s "
-                f"+ {self.prediction_steps} predicted steps)"
-            )
-        return f"replan mission[{self.k}] {self.reason}: kept the pre-planned window"
-
-
-class FlightReplanner:
-    """Re-solve a dynamics-aware mission's windows in flight (see the module docstring).
-
-    mission: groundstation.flight.mission_config.Mission; setup: groundstation.flight.planning.DynamicsAwareSetup
-    (the same penalty, model and problem form as the offline plan); live: the LivePlan the
-    streamer reads (initially the offline plan); frame: its MissionFrame; limits: the
-    planner.feasibility.VehicleLimits a plan must respect (mission's and PX4's); t_plan_fn(): the
-    plan time now; odometry_fn(): the latest Odometry; recorder: the flight recorder;
-    notify(text): a thread-safe one-line report of each outcome (console)."""
-
-    def __init__(
-        self,
-        mission,
-        setup,
-        live: LivePlan,
-        *,
-        frame,
-        limits,
-        t_plan_fn,
-        odometry_fn,
-        recorder=None,
-        notify: Callable[[str], None] | None = None,
-        config: ReplanConfig = ReplanConfig(),
-    ):
-        from groundstation.flight.planning import mission_windows
-        from planner import replan as rp
-
-        self.mission, self.setup, self.live, self.frame = mission, setup, live, frame
-        self.limits, self.config = limits, config
-        self.t_plan_fn, self.odometry_fn = t_plan_fn, odometry_fn
-        self.rec, self.notify = recorder, notify
-        self.n_steps = int(mission.trajectory.window_steps)
-        self.dt = float(mission.trajectory.dt_s)
-        if config.lead_s > self.n_steps * self.dt + 1e-9:
-            raise ReplanError(f"lead_s {config.lead_s:g} s exceeds the window ({self.n_steps * self.dt:g} s)")
-        windows = mission_windows(mission)
-        plan = live.plan
-        names = [s.name for s in plan.mission_segments]
-        if names != [f"mission[{k}]" for k in range(len(windows))]:
-            raise ReplanError(f"the plan's windows {names} are not the mission's {len(windows)}")
-        self.t_splice = [plan.segment(f"mission[{k}]").t0 for k in range(len(windows))]
-        self.shift = self.t_splice[0] - float(np.asarray(windows[0].t)[0])
-        # The solves run in a worker of our own (so that close() never waits for one).
-        self._solver = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan-solve")
-        self.replanner = rp.Replanner(
-            windows,
-            setup.config,
-            penalty=setup.penalty,
-            system=setup.system,
-            policy=setup.policy,
-            end="anchored",
-            executor=self._solver,
-        )
-        self._jobs = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan-flight")
-        self._next = 0
-        self._stopped = False
-        self._lock = threading.Lock()
-        self.outcomes: list[WindowOutcome] = []
-
-    @property
-    def n_windows(self) -> int:
-        return len(self.t_splice)
-
-    # -- before flight -------------------------------------------------------------------------
-    def warmup(self) -> float:
-        """Compile what flight needs (the prediction rollout; the solve was compiled by the
-        offline plan in this process, or loads from planner.compile_cache), so no compilation
-        happens in flight. Returns the seconds it took."""
-        import jax
-
-        t0 = time.perf_counter()
-        x = self.setup.hover_state(np.zeros(3), 0.0)
-        xk, _ = predict_at(
-            self.setup.system,
-            self.setup.policy,
-            x,
-            self.live.plan,
-            self.t_splice[0] - self.config.lead_s,
-            self.t_splice[0],
-            self.n_steps,
-            self.dt,
-        )
-        jax.block_until_ready(xk)
-        self.setup.penalty.domain_report(x, _window_ref(self.live.plan, self.t_splice[0], self.n_steps, self.dt))
-        return time.perf_counter() - t0
-
-    # -- in flight (event loop) ----------------------------------------------------------------
-    def tick(self) -> None:
-        """Submit the next window whose time has come (non-blocking; call it every few tens of
-        ms from the flight loop)."""
-        if self._stopped or self._next >= self.n_windows:
-            return
-        k = self._next
-        t_now = self.t_plan_fn()
-        if t_now < self.t_splice[k] - self.config.lead_s:
-            return
-        self._next += 1
-        odo = self.odometry_fn()
-        self._jobs.submit(self._job, k, odo, t_now)
-
-    def close(self) -> None:
-        """Stop: no further submissions; queued work is dropped (a solve already running ends on
-        its own in its worker and is recorded, never spliced after the mission ended)."""
-        self._stopped = True
-        self._jobs.shutdown(wait=False, cancel_futures=True)
-        self._solver.shutdown(wait=False, cancel_futures=True)
-
-    # -- the worker ----------------------------------------------------------------------------
-    def _t_meas(self, odo, t_now: float) -> float:
-        """Plan time of an odometry sample (its receive time on the ground station's clock)."""
-        return t_now - (time.monotonic() - float(odo.t_recv))
-
-    def _job(self, k: int, odo, t_submit: float) -> None:
-        try:
-            self._solve_and_splice(k, odo, t_submit)
-        except Exception as exc:
-            self._finish(
-                WindowOutcome(
-                    k, False, f"failed ({type(exc).__name__}: {exc})", t_submitted=t_submit, t_decided=self._now()
-                )
-            )
-
-    def _now(self) -> float:
-        return float(self.t_plan_fn())
-
-    def _solve_and_splice(self, k: int, odo, t_submit: float) -> None:
-        cfg, s = self.config, self.setup
-        t_k = self.t_splice[k]
-        if odo is None:
-            self._finish(
-                WindowOutcome(k, False, "impossible (no odometry)", t_submitted=t_submit, t_decided=self._now())
-            )
-            self._stopped = True  # later windows need this one submitted first
-            return
-        t_meas = self._t_meas(odo, self._now())
-        plan = self.live.plan
-        a_ref = plan.setpoint(t_meas)[6:9]
-        x_meas = planner_state(odo, self.frame, a_ref, s.vehicle.gravity)
-        x0, n_pred = predict_at(s.system, s.policy, x_meas, plan, t_meas, t_k, self.n_steps, self.dt)
-        fut = self.replanner.submit(k, x0)
-        base = dict(t_measured=t_meas, t_submitted=t_submit, prediction_steps=n_pred)
-        wait = (t_k - cfg.guard_s) - self._now()
-        try:
-            sol = fut.result(timeout=max(wait, 0.0))
-        except cf.TimeoutError:
-            self._finish(
-                WindowOutcome(
-                    k,
-                    False,
-                    f"late (not solved {cfg.guard_s:g} s before the splice at t={t_k:.2f} s)",
-                    t_decided=self._now(),
-                    **base,
-                )
-            )
-            fut.add_done_callback(lambda f, k=k: self._record_late(k, f))
-            return
-        seg = self.replanner.segment(k).shifted(self.shift)
-        d = seg.diagnostics
-        base.update(
-            solve_time_s=sol.solve_time_s, iterations=sol.iterations, converged=sol.converged, method=seg.method
-        )
-        report = s.penalty.domain_report(x0, _window_ref_from(sol.ref))
-        base["in_domain"] = bool(report.in_domain)
-        reason = None
-        if not report.in_domain:
-            reason = f"infeasible ({report.message()})"
-        cand = replace_segment(plan, seg)
-        jumps = join_jumps(cand, seg.name)
-        base["jumps"] = jumps
-        if reason is None and (jumps["p"] > cfg.tol_p or jumps["v"] > cfg.tol_v or jumps["a"] > cfg.tol_a):
-            reason = (
-                f"infeasible (does not splice: jumps p {jumps['p']:.2e} m, v {jumps['v']:.2e} "
-                f"m/s, a {jumps['a']:.2e} m/s^2)"
-            )
-        if reason is None:
-            from planner.feasibility import check
-
-            rep = check(cand, self.limits, dt=self.dt)
-            if not rep.ok:
-                reason = f"infeasible ({rep.first_violation()})"
-        spliced = False
-        if reason is None:
-
-            def in_time() -> bool:
-                return not self._stopped and self._now() < t_k - 0.5 * cfg.guard_s
-
-            spliced = self.live.swap(lambda current: replace_segment(current, seg), in_time)
-            if not spliced:
-                reason = (
-                    "late (checked after the swap deadline)"
-                    if not self._stopped
-                    else "late (the mission left its nominal flight)"
-                )
-        out = WindowOutcome(k, spliced, "spliced" if spliced else reason, t_decided=self._now(), **base)
-        self._record(seg, d, out)
-        self._finish(out)
-
-    # -- reports -------------------------------------------------------------------------------
-    def _record(self, seg, diag, out: WindowOutcome) -> None:
-        if self.rec is None:
-            return
-        times = np.round(seg.t0 + self.dt * np.arange(int(round((seg.t1 - seg.t0) / self.dt)) + 1), 9)
-        times = np.minimum(times, seg.t1)
-        from planner.plan import Plan
-
-        refs = Plan.from_segments([seg], diag).evaluate(times)
-        info = dataclasses.asdict(diag) if diag is not None else {}
-        # The polynomial itself: the log then says exactly what was (or would have been) flown.
-        info.update(
-            replanned=True,
-            spliced=out.spliced,
-            reason=out.reason,
-            t_measured=out.t_measured,
-            prediction_steps=out.prediction_steps,
-            poly={
-                "breaks": np.asarray(seg.poly.breaks, float).tolist(),
-                "coefficients": np.asarray(seg.poly.coefficients, float).tolist(),
-            },
-        )
-        try:
-            self.rec.record_plan(
-                time.monotonic(),
-                times,
-                refs,
-                kind="window",
-                name=seg.name,
-                method=seg.method,
-                waypoints=seg.waypoints,
-                diagnostics=info,
-            )
-        except Exception:
-            pass
-
-    def _record_late(self, k: int, fut) -> None:
-        """A late solve that finished after its deadline: recorded (never spliced)."""
-        if fut.cancelled() or fut.exception() is not None:
-            return
-        try:
-            seg = self.replanner.segment(k).shifted(self.shift)
-        except Exception:
-            return
-        self._record(seg, seg.diagnostics, WindowOutcome(k, False, "late"))
-
-    def _finish(self, out: WindowOutcome) -> None:
-        with self._lock:
-            self.outcomes.append(out)
-        if self.rec is not None:
-            data = {k: v for k, v in dataclasses.asdict(out).items() if v is not None}
-            try:
-                self.rec.record_event(
-                    "info", out.message(), level="info" if out.spliced else "warning", source="replan", data=data
-                )
-            except Exception:
-                pass
-        if self.notify is not None:
-            try:
-                self.notify(out.message())
-            except Exception:
-                pass
-
-    def summary(self) -> dict:
-        """{"windows": n, "spliced": [k...], "kept": {k: reason}} for the flight summary."""
-        with self._lock:
-            outs = list(self.outcomes)
-        return {
-            "windows": self.n_windows,
-            "spliced": [o.k for o in outs if o.spliced],
-            "kept": {str(o.k): o.reason for o in outs if not o.spliced},
-        }
 
 
 def _window_ref(plan, t0: float, n_steps: int, dt: float):

@@ -63,6 +63,7 @@ class MissionResult:
     params_restored: dict = field(default_factory=dict)  # the pinned failsafe parameters put back
     vehicle_clock: dict = field(default_factory=dict)  # the vehicle's clock rate against ours
     anchor: dict = field(default_factory=dict)  # the take-off point at planning and at arming
+    cpu: dict = field(default_factory=dict)  # groundstation.flight.cpu_meter report of the flight
 
 
 class Journal:

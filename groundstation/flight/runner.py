@@ -56,6 +56,7 @@ import numpy as np
 from groundstation import wire
 from groundstation.exit_codes import ExitCode
 from groundstation.flight.console import Console
+from groundstation.flight.cpu_meter import CpuMeter
 from groundstation.flight.phases import Journal, MissionFailure, MissionResult, Phase
 from groundstation.flight.recovery import FlightTasks, SafeState, hold_setpoint
 from groundstation.flight.safety import SafetyLimits, SafetyMonitor, Trip
@@ -161,7 +162,8 @@ class MissionRunner:
         self.plan = None
         self.report = None
         self.frame = None  # groundstation.flight.planning.MissionFrame
-        self.replanner = None  # groundstation.flight.live_plan.FlightReplanner
+        self.replanner = None  # groundstation.flight.replanner.FlightReplanner
+        self.cpu = CpuMeter()  # from OFFBOARD to the plan's end (or the flight's end)
         self.t_plan0: float | None = None  # monotonic time of plan time t_start
         self._private = False  # the vehicle reads the private setpoint dialect
         self._segname: str | None = None  # the plan segment being flown
@@ -236,6 +238,8 @@ class MissionRunner:
                             await self.safe.make_safe()
                             await self._restore_pinned()
                         finally:
+                            if self.cpu.started and not self.result.cpu:
+                                self._report_cpu("OFFBOARD to the flight's end (cut short)")
                             if self.replanner is not None:
                                 self.replanner.close()
                             self._cancel_children()
@@ -307,6 +311,7 @@ class MissionRunner:
             "max_late_ms": round(s.max_late_s * 1e3, 3),
             "rate_hz": round(s.rate(), 2),
             "stop_reason": s.stop_reason,
+            "thread_priority": s.priority,
             "gc_max_pause_ms": round(self.gc_pauses.max_s * 1e3, 2),
             "gc_collections": self.gc_pauses.count,
         }
@@ -604,6 +609,7 @@ class MissionRunner:
             )
         self.t_plan0 = time.monotonic()
         self.streamer.set_program(self._plan_program())
+        self.cpu.start(self._planner_pid())
         if not await self.safe.wait_mode({wire.PX4Mode.OFFBOARD.custom_mode}, 3.0):
             raise MissionFailure(ExitCode.ABORTED, "OFFBOARD accepted but the heartbeat never showed it")
         self.safety.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})
@@ -626,6 +632,7 @@ class MissionRunner:
             if self.replanner is not None:
                 self.replanner.tick()  # never blocks: the solve runs in a worker
             await asyncio.sleep(0.05)
+        self._report_cpu("OFFBOARD to the plan's end")
         if self.replanner is not None:
             self.replanner.close()
             self.journal.event("replanning", self.replanner.summary())
@@ -751,10 +758,14 @@ class MissionRunner:
         return program
 
     def _make_replanner(self, px4_limits: dict, loop):
-        """The flight's groundstation.flight.live_plan.FlightReplanner (runs in a worker thread): the
-        offline plan's penalty and model, the mission's limits AND PX4's, warmed up."""
-        from groundstation.flight.live_plan import FlightReplanner, LivePlan
-        from groundstation.flight.planning import dynamics_aware_setup, mission_limits
+        """The flight's groundstation.flight.replanner.FlightReplanner: the offline plan's
+        penalty and model (rebuilt from the mission in the planning process), the mission's
+        limits AND PX4's, warmed up before arming. A planning process that cannot plan stops the
+        mission here (exit 4): nothing has been sent to the vehicle."""
+        from groundstation.flight.live_plan import LivePlan, ReplanError
+        from groundstation.flight.planning import mission_limits
+        from groundstation.flight.replanner import FlightReplanner
+        from planner import compile_cache
         from planner.feasibility import VehicleLimits
 
         limits = mission_limits(self.mission)
@@ -764,9 +775,9 @@ class MissionRunner:
         def notify(text: str) -> None:
             loop.call_soon_threadsafe(self.console.line, "               " + text)
 
+        cache = compile_cache.enabled()
         rp = FlightReplanner(
             self.mission,
-            dynamics_aware_setup(self.mission),
             LivePlan(self.plan),
             frame=self.frame,
             limits=limits,
@@ -774,17 +785,32 @@ class MissionRunner:
             odometry_fn=lambda: self.link.state.odometry,
             recorder=self.rec,
             notify=notify,
+            compile_cache=str(cache) if cache is not None else None,
         )
+        try:
+            warm = rp.warmup()
+        except ReplanError as exc:
+            rp.close()
+            raise MissionFailure(ExitCode.INFEASIBLE, str(exc)) from None
         self.journal.event(
             "replanner_ready",
-            {
-                "windows": rp.n_windows,
-                "warmup_s": rp.warmup(),
-                "lead_s": rp.config.lead_s,
-                "guard_s": rp.config.guard_s,
-            },
+            {"windows": rp.n_windows, "lead_s": rp.config.lead_s, "guard_s": rp.config.guard_s, **warm},
+        )
+        notify(
+            f"in-flight replanning: planning process {warm['pid']} (nice {warm['nice']}), "
+            f"ready in {warm['warmup_s']:.1f} s"
         )
         return rp
+
+    def _planner_pid(self) -> int | None:
+        return self.replanner.worker.pid if self.replanner is not None else None
+
+    def _report_cpu(self, span: str) -> None:
+        """The flight's CPU (groundstation.flight.cpu_meter): in the result, the log, the console."""
+        rep = self.cpu.report(span, self._planner_pid())
+        self.result.cpu = rep
+        self.journal.event("cpu", rep)
+        self.console.line("               " + CpuMeter.line(rep))
 
     def _to_mission(self, p_local):
         """(mission-frame position, height above the origin's ground) for the fence checks."""

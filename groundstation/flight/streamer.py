@@ -43,14 +43,44 @@ OnSent = Callable[[float, float, int, np.ndarray, dict, float], None]
 PREPARED_MAX_AGE_S = 0.001
 
 
+#: The streamer thread's nice value. Woken at its deadline, the thread competes for a core with
+#: everything else on the laptop (the autopilot's SITL, the viewer, a browser); at nice -10 the
+#: kernel's scheduler (CFS) weighs it 9.3 x a nice-0 thread, and the thread still sleeps 99 % of
+#: the time, so it takes nothing from the others that they would use. Raising it needs
+#: CAP_SYS_NICE (root, or ``setcap cap_sys_nice+ep`` on the interpreter): without it the thread
+#: stays at nice 0 and the flight's summary says so.
+STREAMER_NICE = -10
+
+
 @dataclass(frozen=True)
 class StreamerConfig:
     rate_hz: float = 100.0
     send_private: bool = False  # GS_SETPOINT_JERK + GS_SETPOINT_SEQ (sim_link dialect)
+    thread_nice: int | None = STREAMER_NICE  # None: leave the thread's priority alone
 
     def __post_init__(self):
         if not (1.0 <= self.rate_hz <= 1000.0):
             raise ValueError(f"stream rate {self.rate_hz} Hz outside 1..1000")
+        if self.thread_nice is not None and not (-20 <= self.thread_nice <= 19):
+            raise ValueError(f"thread nice {self.thread_nice} outside -20..19")
+
+
+def raise_thread_priority(nice: int | None) -> str:
+    """Set the CALLING thread's nice value (Linux: setpriority on its thread id acts on that
+    thread alone). Returns what was done, for the flight's summary: "nice -10", or why not."""
+    import os
+
+    if nice is None:
+        return "unchanged (not asked)"
+    if not hasattr(os, "setpriority"):
+        return "unchanged (no setpriority on this system)"
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except PermissionError:
+        return f"nice {os.getpriority(os.PRIO_PROCESS, threading.get_native_id())} (nice {nice} needs CAP_SYS_NICE)"
+    except OSError as exc:
+        return f"unchanged ({exc.strerror})"
+    return f"nice {os.getpriority(os.PRIO_PROCESS, threading.get_native_id())}"
 
 
 @dataclass
@@ -66,6 +96,7 @@ class StreamerStats:
     t_first: float | None = None
     t_last: float | None = None
     stop_reason: str | None = None
+    priority: str | None = None  # the thread's priority as raise_thread_priority left it
 
     def rate(self) -> float:
         if self.t_first is None or self.t_last is None or self.t_last <= self.t_first:
@@ -228,6 +259,7 @@ class Streamer:
     # ------------------------------------------------------------------------------------------
     def _run(self) -> None:
         reason = "stopped"
+        self.stats.priority = raise_thread_priority(self.config.thread_nice)
         try:
             reason = self._loop_body()
         except BaseException as exc:  # a bug: stop streaming, say why

@@ -1,0 +1,145 @@
+"""What the ground station costs the laptop in flight: CPU per flight minute, by thread.
+
+    .venv/bin/python bench/flight_cpu.py            # 3 flights of each mission
+    .venv/bin/python bench/flight_cpu.py --quick    # 1 flight of each
+
+Flies ``groundstation rehearse`` (its own process, against the sim_link it starts, logging on)
+with two missions and reads each flight's ``cpu`` report from summary.json
+(groundstation.flight.cpu_meter: Linux per-thread accounting, from OFFBOARD to the plan's end):
+
+- steady flight: flight_configs/default.yaml (minimum jerk, no in-flight planning);
+- replanning: flight_configs/long_figure.yaml (dynamics-aware, shipped PX4 penalty, each of its
+  4 windows re-solved in flight by the planning process).
+
+Baseline, in the same run: a bare 100 Hz sender in a process of its own (message 84 on absolute
+deadlines with time.sleep, nothing else: bench/stream.py's), whose CPU is the least any Python
+ground station streaming at 100 Hz can cost on this machine. Figures (medians over the flights):
+cpu_pct_one_core (the ground station process in steady flight; target <= 15), its split
+steady_by_thread_pct, cpu_pct_replanning (the ground station process AND its planning process in
+the replanning flight), replanning_gs_pct and replanning_planner_pct, cpu_s_per_flight_minute,
+bare_sender_pct, ratio = cpu_pct_one_core / bare_sender_pct. The LAST line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+MISSIONS = {
+    "steady": REPO / "flight_configs" / "default.yaml",
+    "replanning": REPO / "flight_configs" / "long_figure.yaml",
+}
+#: The bare sender's process: its CPU is counted over its sending loop only (not its start-up).
+BARE = (
+    "import json, sys, threading, time, socket; sys.path.insert(0, {bench!r}); from stream import bare_sender; "
+    "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(('127.0.0.1', 0)); stop = threading.Event(); "
+    "threading.Timer({secs}, stop.set).start(); c0, t0 = time.process_time(), time.monotonic(); "
+    "bare_sender(s.getsockname()[1], 100.0, stop); "
+    "print(json.dumps([time.process_time() - c0, time.monotonic() - t0]))"
+)
+
+
+def mission_file(case: str, quick: bool, work: Path) -> Path:
+    """The case's mission; --quick shortens it (hovers of 1 s, 2 windows for the replanning
+    case) so that both flights fit in about a minute."""
+    if not quick:
+        return MISSIONS[case]
+    raw = yaml.safe_load(MISSIONS[case].read_text())
+    raw["timing"] = {**raw.get("timing", {}), "hover_before_s": 1.0, "hover_after_s": 1.0}
+    if case == "replanning":
+        raw["trajectory"]["lissajous"]["windows"] = 2
+    path = work / f"{case}.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def fly(mission: Path, root: Path) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--log-root", str(root), "--quiet"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
+    if m is None:
+        raise SystemExit(f"bench: {mission.name} wrote no log folder (exit {out.returncode}): {out.stdout[-800:]}")
+    summary = json.loads((Path(m.group(1)) / "summary.json").read_text())
+    cpu = summary.get("cpu") or {}
+    if out.returncode != 0 or "process_pct_one_core" not in cpu:
+        raise SystemExit(f"bench: {mission.name} exit {out.returncode}, cpu report {cpu!r}")
+    skipped = (summary.get("streamer") or {}).get("skipped")
+    return {**cpu, "skipped": skipped}
+
+
+def bare_sender_pct(seconds: float) -> float:
+    """CPU of a bare 100 Hz sender process over `seconds` s, in % of one core."""
+    out = subprocess.run(
+        [sys.executable, "-c", BARE.format(bench=str(REPO / "bench"), secs=seconds)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    cpu, wall = json.loads(out.stdout.strip().splitlines()[-1])
+    return 100.0 * cpu / wall
+
+
+def median(xs):
+    return round(statistics.median(xs), 2) if xs else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one flight of each mission")
+    ap.add_argument("--flights", type=int, default=None, help="flights of each mission (default 3, --quick 1)")
+    a = ap.parse_args(argv)
+    n = a.flights or (1 if a.quick else 3)
+    root = Path(tempfile.mkdtemp(prefix="bench_flight_cpu_"))
+    runs: dict[str, list[dict]] = {"steady": [], "replanning": []}
+    bare: list[float] = []
+    for i in range(n):
+        for case in MISSIONS:
+            rep = fly(mission_file(case, a.quick, root), root / case)
+            runs[case].append(rep)
+            print(f"{case} flight {i + 1}: " + json.dumps(rep), flush=True)
+        bare.append(bare_sender_pct(10.0 if a.quick else 20.0))
+        print(f"bare sender: {bare[-1]:.2f} % of one core", flush=True)
+    steady, repl = runs["steady"], runs["replanning"]
+    groups = sorted({g for r in steady for g in (r.get("by_thread_pct") or {})})
+    result = {
+        "flights_per_mission": n,
+        "cpu_pct_one_core": median([r["process_pct_one_core"] for r in steady]),
+        "steady_by_thread_pct": {
+            g: median([(r.get("by_thread_pct") or {}).get(g, 0.0) for r in steady]) for g in groups
+        },
+        "steady_cpu_s_per_flight_minute": median([r["cpu_s_per_flight_minute"] for r in steady]),
+        "cpu_pct_replanning": median([r["total_pct_one_core"] for r in repl]),
+        "replanning_gs_pct": median([r["process_pct_one_core"] for r in repl]),
+        "replanning_planner_pct": median([r.get("planner_process_pct", 0.0) for r in repl]),
+        "replanning_cpu_s_per_flight_minute": median([r["cpu_s_per_flight_minute"] for r in repl]),
+        "steady_skipped": [r["skipped"] for r in steady],
+        "replanning_skipped": [r["skipped"] for r in repl],
+        "bare_sender_pct": median(bare),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
+    b = result["bare_sender_pct"]
+    result["ratio"] = round(result["cpu_pct_one_core"] / b, 2) if b else None
+    result["replanning_ratio"] = round(result["replanning_gs_pct"] / b, 2) if b else None
+    result["target_met"] = bool(result["cpu_pct_one_core"] <= 15.0)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

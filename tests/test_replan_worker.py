@@ -1,0 +1,116 @@
+"""The planning process (groundstation.flight.replan_worker) and the CPU meter, for real: a
+spawned child that builds the shipped PX4 penalty's planner, answers, dies, or cannot start;
+and per-thread CPU read from the kernel's accounting."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from groundstation.flight import planning as mp
+from groundstation.flight.cpu_meter import CpuMeter
+from groundstation.flight.mission_config import load_mission
+from groundstation.flight.replan_worker import ReplanWorker, SolveRequest, WorkerDied, WorkerInit
+from groundstation.flight.streamer import raise_thread_priority
+
+REPO = Path(__file__).resolve().parents[1]
+LONG = REPO / "flight_configs" / "long_figure.yaml"
+
+
+def _mission(tmp_path: Path, **edits):
+    raw = yaml.safe_load(LONG.read_text())
+    raw["trajectory"]["lissajous"]["windows"] = 2
+    for key, value in edits.items():
+        node = raw
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return load_mission(path)
+
+
+def test_a_planning_process_that_cannot_build_its_planner_says_why(tmp_path):
+    m = _mission(tmp_path)
+    # the checkpoint is checked when the child builds its planner: point it at nothing
+    broken = dataclasses.replace(m, penalty=dataclasses.replace(m.penalty, shipped=False, checkpoint=tmp_path / "none"))
+    w = ReplanWorker(WorkerInit(broken, mp.mission_limits(m), 0.0))
+    w.start()
+    with pytest.raises(WorkerDied, match="could not start: .*none"):
+        w.wait_ready(120)
+    w.close()
+    assert w.join(10) is not None
+
+
+def test_a_planning_process_killed_mid_solve_fails_the_call_and_later_calls(tmp_path):
+    m = _mission(tmp_path)
+    plan, _ = mp.plan_mission(m)
+    frame = mp.mission_frame(m, np.zeros(3), 0.0)
+    w = ReplanWorker(WorkerInit(m, mp.mission_limits(m), plan.segment("mission[0]").t0))
+    w.start()
+    info = w.wait_ready(120)
+    assert info["pid"] == w.pid != os.getpid() and info["nice"] >= 10
+    t_k = plan.segment("mission[0]").t0
+    req = SolveRequest(0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), t_k - 1.5, t_k, plan, frame)
+    fut = w.call("solve", req)
+    os.kill(w.pid, signal.SIGKILL)
+    with pytest.raises(WorkerDied, match=r"ended \(exit -9\)"):
+        fut.result(timeout=30)
+    with pytest.raises(WorkerDied):
+        w.call("solve", req).result(timeout=5)
+    w.close()
+
+
+def test_cpu_meter_charges_each_thread_and_the_planning_process_with_what_they_used():
+    meter = CpuMeter()
+    hog = subprocess.Popen([sys.executable, "-c", "import time\nt=time.monotonic()\nwhile time.monotonic()-t<3: pass"])
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    t = threading.Thread(target=spin, name="setpoint-streamer-test")
+    meter.start(planner_pid=hog.pid)
+    t.start()
+    time.sleep(1.0)
+    rep = meter.report("test", planner_pid=hog.pid)  # while the thread runs: a thread that ended
+    stop.set()  # is in the process total only (ended_threads_pct)
+    t.join()
+    hog.kill()
+    hog.wait()
+    by = rep["by_thread_pct"]
+    # the spinning thread (named as the streamer) held about one core; the main thread slept.
+    # Bounds leave room for a busy 2-core host (the GIL is shared with nothing else here).
+    assert by["streamer"] > 40, rep
+    assert by.get("event_loop_and_link", 0.0) < 20, rep
+    assert rep["planner_process_pct"] > 25, rep
+    assert rep["total_pct_one_core"] >= rep["process_pct_one_core"] + rep["planner_process_pct"] - 1
+    assert "CPU: ground station" in CpuMeter.line(rep)
+
+
+def test_streamer_priority_is_raised_or_the_reason_is_given(monkeypatch):
+    got = []
+    t = threading.Thread(target=lambda: got.append(raise_thread_priority(-10)))
+    t.start()
+    t.join()
+    # root (or CAP_SYS_NICE): raised; otherwise the summary says what it needs
+    assert got[0] == "nice -10" or "needs CAP_SYS_NICE" in got[0], got
+    assert raise_thread_priority(None) == "unchanged (not asked)"
+
+    def refuse(*_):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(os, "setpriority", refuse)
+    assert "nice -10 needs CAP_SYS_NICE" in raise_thread_priority(-10)
