@@ -8,7 +8,7 @@ prints:
   * flight.mcap and flight.rrd bytes per flight-minute,
   * how late the event loop wakes for the 100 Hz setpoint deadlines with and without recording,
   * Rerun: one flight-minute of the recorder's entities logged row by row with rr.log vs in columns
-    with send_columns (batches of flush_period_s = 0.5 s, as the writer does).
+    with send_columns (batches of rerun_batch_s = 2 s, as the writer does).
 The LAST line is one JSON object with all figures.
 
     .venv/bin/python bench/recorder_micro.py [--seconds 60] [--baseline-seconds 20]
@@ -160,7 +160,7 @@ def rerun_row_vs_columns(flight, tmp: Path) -> dict:
     rec = new("columns")
     t_all = time.perf_counter()
     batch_s = []
-    period = RecorderConfig().flush_period_s  # the writer sends its Rerun columns once per flush
+    period = RecorderConfig().rerun_batch_s  # the writer sends its Rerun columns once per batch
     edges = np.arange(0.0, t_sp[-1] + period, period)
     for lo, hi in zip(edges[:-1], edges[1:]):
         t = time.perf_counter()

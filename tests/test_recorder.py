@@ -580,7 +580,11 @@ def test_missing_mcap_is_one_line_error(tmp_path):
 
 def test_full_queue_drops_and_counts(tmp_path):
     """Beyond max_queue records are dropped, never silently: summary.json counts them."""
-    rec = Recorder(tmp_path, "full", config=RecorderConfig(max_queue=10, drain_period_s=30.0, flush_period_s=30.0))
+    rec = Recorder(
+        tmp_path,
+        "full",
+        config=RecorderConfig(max_queue=10, drain_period_s=30.0, flush_period_s=30.0, rerun_batch_s=30.0),
+    )
     rec.start()  # enqueues "recording started": 9 places left until the writer's first drain (30 s)
     for k in range(100):
         rec.record_event("info", f"event {k}")

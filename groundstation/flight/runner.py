@@ -126,7 +126,11 @@ class CheckedVehicle:
 
 
 class _NoRecorder:
-    """Used only when the caller passes no recorder (unit use); the CLI always records."""
+    """Used only when the caller passes no recorder (unit use, bench/recorder.py's flight without
+    recording); the CLI always records. Every method is a no-op; its attributes are those a
+    recorder has before it starts."""
+
+    t0 = None  # read as a value (the flight-time origin), not called
 
     def __getattr__(self, name):
         return lambda *a, **k: None

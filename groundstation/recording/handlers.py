@@ -11,6 +11,14 @@ for each. A handler turns its plain inputs (a pymavlink message, ENU arrays, flo
 
 Times: ``t`` is the ground station's monotonic clock [s]; records store the flight time t - t0 and
 MCAP log times epoch_start + (t - t0) in ns (``TimeBase``). Frames are converted nowhere here.
+
+Numbers are written as short as they are exact (a third of the bytes of Python's float64 repr,
+which printed every MAVLink float32 with 17 digits): a MAVLink ``float`` field as the shortest
+decimal that reads back as the same float32 (:func:`f32`, lossless); the flight time rounded to
+the nanosecond (the monotonic clock's resolution) and the vehicle time to its field's unit (ms or
+us); values computed in float64 from float32 inputs or sent as float32 (odometry's quaternion and
+yaw, the tracking error, the setpoint) to 9 significant digits (:func:`sig9`: 1e-9 relative,
+60 x finer than the float32 they came from or went to).
 ``groundstation.wire`` loads pymavlink only when a codec is made, so importing this module costs
 numpy only.
 """
@@ -66,8 +74,8 @@ class TimeBase:
     epoch_ns: int
 
     def flight(self, t: float) -> float:
-        """Flight time t - t0 [s]."""
-        return t - self.t0
+        """Flight time t - t0 [s], to the nanosecond (the monotonic clock's resolution)."""
+        return round(t - self.t0, 9)
 
     def ns(self, t: float) -> int:
         """MCAP / Rerun log time [ns]: epoch_start + (t - t0)."""
@@ -189,18 +197,47 @@ class Target:
     cols: Columns
 
 
-def _vec(a) -> dict:
-    return {"x": float(a[0]), "y": float(a[1]), "z": float(a[2])}
+def f32(v: float) -> float:
+    """The shortest decimal that reads back as the float32 ``v`` is (v: a value decoded from a
+    MAVLink float field; non-finite values pass through): lossless, and 7-9 digits instead of 17."""
+    return float(str(np.float32(v))) if math.isfinite(v) else v
+
+
+def sig9(v: float) -> float:
+    """``v`` to 9 significant digits (non-finite values pass through)."""
+    return float(f"{v:.9g}") if math.isfinite(v) else v
+
+
+def _vec(a, fmt=sig9) -> dict:
+    return {"x": fmt(float(a[0])), "y": fmt(float(a[1])), "z": fmt(float(a[2]))}
+
+
+_FLOAT32_FIELDS: dict[str, tuple[str, ...]] = {}
+
+
+def _compact_float32(msg, fields: dict) -> None:
+    """Every MAVLink ``float`` field of ``fields`` (scalars and arrays) through :func:`f32`."""
+    mtype = msg.get_type()
+    names = _FLOAT32_FIELDS.get(mtype)
+    if names is None:
+        names = tuple(n for n, ty in zip(msg.fieldnames, msg.fieldtypes) if ty == "float")
+        _FLOAT32_FIELDS[mtype] = names
+    for n in names:
+        v = fields.get(n)
+        if isinstance(v, float):
+            fields[n] = f32(v)
+        elif isinstance(v, list):
+            fields[n] = [f32(x) if isinstance(x, float) else x for x in v]
 
 
 def _vehicle_time(fields: Mapping) -> float | None:
     """Vehicle time [s] of a MAVLink message: time_boot_ms, else time_usec, else None."""
     ms = fields.get("time_boot_ms")
     if isinstance(ms, (int, float)):
-        return ms * 1e-3
+        return round(ms * 1e-3, 3)
     us = fields.get("time_usec")
     if isinstance(us, (int, float)):
-        return us * 1e-6
+        return round(us * 1e-6, 6)
     return None
 
 
@@ -218,6 +255,8 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
     mc = target.mcap
     if mc is None:  # no flight.mcap: only the derived events (and the counts) remain
         return fields
+    if getattr(msg, "fieldtypes", None):
+        _compact_float32(msg, fields)
     topic = prefix + mtype
     if not mc.has_json_channel(topic):
         types = dict(zip(getattr(msg, "fieldnames", ()), getattr(msg, "fieldtypes", ())))
@@ -323,8 +362,8 @@ def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w)
             "t_vehicle": tv,
             "p": _vec(p),
             "v": _vec(v),
-            "yaw": yaw,
-            "q": {"w": float(q[0]), "x": float(q[1]), "y": float(q[2]), "z": float(q[3])},
+            "yaw": sig9(yaw),
+            "q": {"w": sig9(float(q[0])), "x": sig9(float(q[1])), "y": sig9(float(q[2])), "z": sig9(float(q[3]))},
         }
         if w is not None:
             body["w_body"] = _vec(w)
@@ -344,10 +383,10 @@ def odometry(target: Target, t: float, tv: float | None, p, v, yaw: float, q, w)
                 "t": ft,
                 "t_vehicle": tv,
                 "e": _vec(e),
-                "norm": norm,
-                "yaw_error": yaw_err if math.isfinite(yaw_err) else None,
+                "norm": sig9(norm),
+                "yaw_error": sig9(yaw_err) if math.isfinite(yaw_err) else None,
                 "setpoint_seq": int(seq),
-                "setpoint_age": t - t_sp,
+                "setpoint_age": round(t - t_sp, 9),
             }
             mc.write_json(mcap_file.TOPIC_TRACKING, mcap_file.json_payload(rec), ns)
         cols.track.append((ft, tvv, e[0], e[1], e[2], norm, yaw_err))
@@ -374,18 +413,18 @@ def setpoint(
         body = {
             "t": ft,
             "t_vehicle": None,
-            "t_plan": float(t_plan),
+            "t_plan": round(float(t_plan), 9),
             "seq": int(seq),
-            "lateness": None if lateness is None else float(lateness),
+            "lateness": None if lateness is None else round(float(lateness), 9),
             "p": _vec(r[0:3]),
             "v": _vec(r[3:6]),
             "a": _vec(r[6:9]),
             "j": _vec(r[9:12]),
-            "yaw": float(r[12]),
-            "yaw_rate": float(r[13]),
+            "yaw": sig9(float(r[12])),
+            "yaw_rate": sig9(float(r[13])),
         }
         if ned is not None:
-            on_wire = {k: float(ned[k]) for k in mcap_file.NED_KEYS if k in ned}
+            on_wire = {k: sig9(float(ned[k])) for k in mcap_file.NED_KEYS if k in ned}
             if type_mask is not None:
                 on_wire["type_mask"] = int(type_mask)
             body["ned"] = on_wire

@@ -72,14 +72,18 @@ _YIELD_EVERY = 16  # the writer releases the GIL every few records (see _process
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    """drain_period_s: writer wake-up period [s]; flush_period_s: MCAP/RRD flush period [s] (the most
-    a SIGKILL loses is about their sum); max_queue: records held before new ones are dropped (and
+    """drain_period_s: writer wake-up period [s]; flush_period_s: MCAP flush period [s] (the most
+    a SIGKILL loses of flight.mcap, the log of record, is about their sum); rerun_batch_s: how
+    often the gathered Rerun columns are sent to flight.rrd [s]: every send makes one chunk per
+    entity, each with its own Arrow schema (~0.5-1 KB), which at 0.5 s was half of the .rrd's
+    bytes; at 2 s a SIGKILL loses up to ~2 s of the .rrd (the MCAP keeps them); max_queue: records held before new ones are dropped (and
     counted in summary.json: never silently); mcap / rerun: write flight.mcap / flight.rrd (the
     mission's ``logging.mcap`` / ``logging.rerun``; with both off only the side files and
     summary.json are written, the records are still counted); mcap_sink: the MCAP writer's options."""
 
     drain_period_s: float = 0.1
     flush_period_s: float = 0.5
+    rerun_batch_s: float = 2.0
     max_queue: int = 200_000
     mcap: bool = True
     rerun: bool = True
@@ -88,8 +92,8 @@ class RecorderConfig:
     close_timeout_s: float = 20.0
 
     def __post_init__(self):
-        if not (0 < self.drain_period_s <= self.flush_period_s):
-            raise ValueError("RecorderConfig needs 0 < drain_period_s <= flush_period_s")
+        if not (0 < self.drain_period_s <= self.flush_period_s <= self.rerun_batch_s):
+            raise ValueError("RecorderConfig needs 0 < drain_period_s <= flush_period_s <= rerun_batch_s")
         if self.max_queue < 1:
             raise ValueError("RecorderConfig.max_queue must be positive")
         if not isinstance(self.mcap, bool) or not isinstance(self.rerun, bool):
@@ -440,12 +444,12 @@ class Recorder:
             )
 
     def _run(self) -> None:
-        """Drain every drain_period_s into MCAP (+ Rerun columns); every flush_period_s send the
-        gathered Rerun columns (one chunk per entity: fewer, larger chunks keep the .rrd small) and
-        flush both files."""
+        """Drain every drain_period_s into MCAP (+ Rerun columns); every flush_period_s flush the
+        MCAP; every rerun_batch_s send the gathered Rerun columns (one chunk per entity: fewer,
+        larger chunks keep the .rrd small) and flush the .rrd."""
         cpu0 = time.thread_time()
         period = self.config.drain_period_s
-        last_flush = time.monotonic()
+        last_flush = last_rrd = time.monotonic()
         cols = handlers.Columns()
         while True:
             stopping = self._stop.wait(period)
@@ -456,6 +460,8 @@ class Recorder:
                     last_flush = now
                     if self._mcap is not None:
                         self._mcap.flush()
+                if stopping or now - last_rrd >= self.config.rerun_batch_s:
+                    last_rrd = now
                     batch, cols = cols, handlers.Columns()  # (without Rerun the columns are dropped)
                     if self._rrd is not None:
                         self._flown_last = batch.send(self._rrd, self._flown_last)
