@@ -272,6 +272,10 @@ class ReplanWorker:
         self._ids = itertools.count()
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
+        # Process.join / .exitcode reap the child with waitpid: from two threads at once (the
+        # reader at EOF, a caller of join) one of them gets ECHILD and reads the exit code as
+        # None. Every reaping call holds this lock; close() only signals, so it never waits on it.
+        self._proc_lock = threading.Lock()
         self._closed = False
         self.cpu_s = 0.0  # the child's process CPU time at its last answer
         self.cpu_s_at_ready = None  # ... at the end of the warm-up (set by the caller)
@@ -323,21 +327,25 @@ class ReplanWorker:
             if self._closed:
                 return
             self._closed = True
-        if self._proc is not None and self._proc.is_alive():
+        if self._proc is not None:
             try:
                 with self._send_lock:
                     self._conn.send(("stop",))
             except (BrokenPipeError, OSError, ValueError):
                 pass
-            self._proc.terminate()  # SIGTERM: a solve in progress is not waited for
+            try:
+                self._proc.terminate()  # SIGTERM: a solve in progress is not waited for
+            except OSError:
+                pass  # already gone
         self._fail_pending("the planning process was closed")
 
     def join(self, timeout_s: float = 5.0) -> int | None:
         """Reap the child (after close); its exit code, or None if it is still running."""
         if self._proc is None:
             return None
-        self._proc.join(timeout_s)
-        return self._proc.exitcode
+        with self._proc_lock:
+            self._proc.join(timeout_s)
+            return self._proc.exitcode
 
     # -- the reader thread ---------------------------------------------------------------------
     def _read(self) -> None:
@@ -366,10 +374,11 @@ class ReplanWorker:
                 _set(fut, value)
             else:
                 _fail(fut, WorkerCallFailed(value))
-        code = self._proc.exitcode if self._proc is not None else None
-        if code is None and self._proc is not None:
-            self._proc.join(1.0)
-            code = self._proc.exitcode
+        code = None
+        if self._proc is not None:
+            with self._proc_lock:
+                self._proc.join(1.0)  # EOF: the child is exiting, or has
+                code = self._proc.exitcode
         why = f"the planning process ended (exit {code})"
         _fail(self._ready, WorkerDied(why))
         self._fail_pending(why)
