@@ -69,6 +69,18 @@ SUBCOMMANDS = {
         "add_review_arguments",
         "run_review",
     ),
+    "logs": (
+        "the log book: every flight folder under ROOT as a table, newest first (--json)",
+        "groundstation.postflight.logbook",
+        "add_logs_arguments",
+        "run_logs",
+    ),
+    "compare": (
+        "two or more flights of one mission side by side (table, PNG, Rerun recording)",
+        "groundstation.postflight.compare",
+        "add_compare_arguments",
+        "run_compare",
+    ),
     "dataset": (
         "turn flight folders into training samples for the penalty",
         "groundstation.research.flight_data",

@@ -211,3 +211,55 @@ def test_model_rollout_of_a_synthetic_se3_flight_matches_its_truth(tmp_path):
         E, U, _ = window_truth(truth, w.name)
         assert w.rollout_E == pytest.approx(E, rel=0.02)
         assert w.E == pytest.approx(E, rel=0.01)
+
+
+# --------------------------------------------------------------------------------------------
+# Flights side by side (groundstation compare)
+# --------------------------------------------------------------------------------------------
+
+
+def test_compare_two_rehearsals_shows_each_flights_own_analysis(analysed, tmp_path, capsys):
+    from groundstation.cli import main
+    from groundstation.postflight import compare
+
+    first, first_json = analysed
+    # a second flight of the same mission, with sim_link's sensor noise on (another flight)
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(_mission_file(tmp_path)), "--quiet"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    second = Path(re.search(r"^log folder: (.+)$", out.stdout, re.M).group(1))
+    second_json = json.loads((second / report.JSON_NAME).read_text())
+    dest = tmp_path / "cmp"
+    capsys.readouterr()
+    assert main(["compare", str(first), str(second), "--out", str(dest)]) == 0
+    result = json.loads((dest / "compare.json").read_text())
+    for f, own in zip(result["flights"], (first_json, second_json)):
+        for w in own["windows"]:
+            got = f["windows"][w["name"]]
+            for key in ("g", "E", "U", "rms_position_m"):
+                assert got[key] == pytest.approx(w[key], rel=1e-9), (w["name"], key)
+        assert f["overall"]["g"] == pytest.approx(own["overall"]["g"], rel=1e-9)
+    g0, g1 = first_json["overall"]["g"], second_json["overall"]["g"]
+    assert result["flights"][1]["overall"]["g_ratio"] == pytest.approx(g1 / g0)
+    assert result["flights"][0]["overall"]["g_ratio"] == pytest.approx(1.0)
+    table = (dest / "compare.md").read_text()
+    assert f"{g0:.2f}" in table and f"{g1:.2f}" in table
+    assert (dest / "compare.png").stat().st_size > 10_000
+    from groundstation.recording import rrd_file
+
+    rows = rrd_file.rrd_rows(dest / "compare.rrd")
+    assert any(e.startswith("/flights/0_") for e in rows) and any(e.startswith("/error/1_") for e in rows)
+
+    # a flight of another mission is refused, with the first difference named
+    other = synthetic_flight(tmp_path / "other", simulate("px4_cascade"))
+    assert main(["compare", str(first), str(other), "--out", str(tmp_path / "no")]) == ExitCode.USAGE
+    err = capsys.readouterr().err
+    assert "is not a flight of" in err and "--allow-different-missions" in err
+    assert not (tmp_path / "no").exists()
+    assert compare.mission_difference(flight_log.load_flight(first), flight_log.load_flight(second)) is None

@@ -8,6 +8,7 @@ groundstation.postflight.analysis and turned into training data; plus the TIMESY
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import shutil
 from pathlib import Path
@@ -426,3 +427,54 @@ def test_dataset_flags_windows_without_input_cost(truth_px4, tmp_path):
         assert np.all(np.isnan(z["U"])) and np.all(z["family_has_U"] == 0) and np.all(np.isfinite(z["E"]))
     with pytest.raises(flight_data.FlightDatasetError, match="no usable replanning window"):
         flight_data.build_dataset([folder], tmp_path / "none.npz", skip_e_only=True)
+
+
+# --------------------------------------------------------------------------------------------
+# The log book (groundstation logs)
+# --------------------------------------------------------------------------------------------
+
+
+def test_log_book_lists_each_folder_with_its_own_analysis_and_says_what_a_broken_one_lacks(
+    flight_px4, tmp_path, capsys
+):
+    from groundstation.cli import main
+
+    root = tmp_path / "logs"
+    root.mkdir()
+    good = root / flight_px4.name
+    shutil.copytree(flight_px4, good)
+    assert main(["analyze", str(good)]) == 0  # analysis.json and report.md, as after a flight
+    a = json.loads((good / "analysis.json").read_text())
+    summary = json.loads((good / "summary.json").read_text())
+    # killed mid-flight: the MCAP cut where a SIGKILL leaves it, no summary.json, never analysed
+    killed = root / "20991231T235959Z_killed"
+    shutil.copytree(flight_px4, killed)
+    (killed / "summary.json").unlink()
+    for name in ("analysis.json", "report.md"):
+        (killed / name).unlink(missing_ok=True)
+    mc = killed / "flight.mcap"
+    mc.write_bytes(mc.read_bytes()[: mc.stat().st_size // 2])
+    broken = root / "20000101T000000Z_broken"
+    shutil.copytree(flight_px4, broken)
+    (broken / "summary.json").write_text("{not json")
+    (root / "notes").mkdir()  # not a flight folder: not listed
+    capsys.readouterr()
+
+    assert main(["logs", str(root), "--json"]) == 0
+    entries = json.loads(capsys.readouterr().out)
+    assert [Path(e["folder"]).name for e in entries] == [killed.name, good.name, broken.name]  # newest first
+    k, g, b = entries
+    assert g["problem"] is None and g["report"] is True
+    assert g["g"] == pytest.approx(a["overall"]["g"]) and g["rms_m"] == pytest.approx(a["overall"]["rms_position_m"])
+    assert g["exit_status"] == summary["exit_status"] and g["mission"] == summary["mission"]
+    assert g["vehicle"] == "px4_sih/px4_cascade" and g["planner"] == "min_jerk"
+    assert "no summary.json" in k["problem"] and k["g"] is None and k["report"] is False
+    assert k["mission"] == summary["mission"]  # from its mission.yaml
+    assert "summary.json unreadable" in b["problem"] and b["exit_status"] is None
+
+    assert main(["logs", str(root)]) == 0
+    table = capsys.readouterr().out
+    assert f"{killed.name}: no summary.json" in table and f"{a['overall']['g']:.1f}" in table
+    assert "notes" not in table
+    assert main(["logs", str(tmp_path / "none")]) == 8
+    assert "no such folder" in capsys.readouterr().err

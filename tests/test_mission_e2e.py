@@ -194,14 +194,15 @@ def test_takeoff_point_is_read_again_at_arming(tmp_path):
         rc = gs.wait(150)
         out = gs.output()
     assert rc == 0, out
-    # 0.3 m, give or take the telemetry's noise in the two samples (sigma 0.01 m per axis)
-    assert re.search(r"take-off point read again at arming: moved 0\.(2[7-9]|3[0-3]) m since planning", out), out
+    # 0.3 m, give or take the telemetry's noise: sigma 0.01 m per axis in each of the two samples,
+    # so sigma 0.014 m per axis of their difference; 4 sigma is 0.057 m (CI once measured 0.333)
+    assert re.search(r"take-off point read again at arming: moved 0\.(2[4-9]|3[0-6]) m since planning", out), out
     assert "(on the ground, before the frame was read)" in out
     folder = Path(re.search(r"^log folder: (.+)$", out, re.M).group(1))
     summary = json.loads((folder / "summary.json").read_text())
-    assert summary["anchor"]["moved_m"] == pytest.approx(0.3, abs=0.03)
+    assert summary["anchor"]["moved_m"] == pytest.approx(0.3, abs=0.06)
     east = summary["anchor"]["origin_at_arming"][0] - summary["anchor"]["origin_at_plan"][0]
-    assert east == pytest.approx(0.3, abs=0.03)
+    assert east == pytest.approx(0.3, abs=0.06)
     assert [r["moved"] for r in summary["estimator_resets"]][0] == ["position"]
 
 
