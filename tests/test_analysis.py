@@ -68,35 +68,31 @@ def _clean(folder: Path) -> str | None:
     return None
 
 
+def _rehearse(mission: Path, *args: str) -> Path:
+    """``groundstation rehearse MISSION --quiet ARGS`` (exit 0 asserted); its log folder."""
+    out = subprocess.run(
+        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
+    assert m, out.stdout
+    return Path(m.group(1))
+
+
 @pytest.fixture(scope="module")
 def rehearsal(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("rehearsal")
     mission = _mission_file(tmp)
     why = []
     for _ in range(ATTEMPTS):
-        out = subprocess.run(
-            # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
-            # the planner's model from the state the log shows, which is what the rollout assumes.
-            [
-                sys.executable,
-                "-m",
-                "groundstation",
-                "rehearse",
-                str(mission),
-                "--quiet",
-                "--sim-arg=--no-noise",
-                "--sim-arg=--estimator=perfect",
-            ],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=300,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-        m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
-        assert m, out.stdout
-        folder = Path(m.group(1))
+        # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
+        # the planner's model from the state the log shows, which is what the rollout assumes.
+        folder = _rehearse(mission, "--sim-arg=--no-noise", "--sim-arg=--estimator=perfect")
         reason = _clean(folder)
         if reason is None:
             return folder
@@ -224,16 +220,7 @@ def test_compare_two_rehearsals_shows_each_flights_own_analysis(analysed, tmp_pa
 
     first, first_json = analysed
     # a second flight of the same mission, with sim_link's sensor noise on (another flight)
-    out = subprocess.run(
-        [sys.executable, "-m", "groundstation", "rehearse", str(_mission_file(tmp_path)), "--quiet"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    second = Path(re.search(r"^log folder: (.+)$", out.stdout, re.M).group(1))
+    second = _rehearse(_mission_file(tmp_path))
     second_json = json.loads((second / report.JSON_NAME).read_text())
     dest = tmp_path / "cmp"
     capsys.readouterr()

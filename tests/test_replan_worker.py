@@ -19,6 +19,7 @@ import yaml
 
 from groundstation.flight import planning as mp
 from groundstation.flight.cpu_meter import CpuMeter
+from groundstation.flight.live_plan import ReplanConfig
 from groundstation.flight.mission_config import load_mission
 from groundstation.flight.replan_worker import ReplanWorker, SolveRequest, WorkerDied, WorkerInit
 from groundstation.flight.streamer import raise_thread_priority
@@ -45,7 +46,7 @@ def test_a_planning_process_that_cannot_build_its_planner_says_why(tmp_path):
     m = _mission(tmp_path)
     # the checkpoint is checked when the child builds its planner: point it at nothing
     broken = dataclasses.replace(m, penalty=dataclasses.replace(m.penalty, shipped=False, checkpoint=tmp_path / "none"))
-    w = ReplanWorker(WorkerInit(broken, mp.mission_limits(m), 0.0))
+    w = ReplanWorker(WorkerInit(broken, mp.mission_limits(m), 0.0, ReplanConfig()))
     w.start()
     with pytest.raises(WorkerDied, match="could not start: .*none"):
         w.wait_ready(120)
@@ -57,7 +58,7 @@ def test_a_planning_process_killed_mid_solve_fails_the_call_and_later_calls(tmp_
     m = _mission(tmp_path)
     plan, _ = mp.plan_mission(m)
     frame = mp.mission_frame(m, np.zeros(3), 0.0)
-    w = ReplanWorker(WorkerInit(m, mp.mission_limits(m), plan.segment("mission[0]").t0))
+    w = ReplanWorker(WorkerInit(m, mp.mission_limits(m), plan.segment("mission[0]").t0, ReplanConfig()))
     w.start()
     info = w.wait_ready(120)
     assert info["pid"] == w.pid != os.getpid() and info["nice"] >= 10

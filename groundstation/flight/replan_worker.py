@@ -66,12 +66,14 @@ class WorkerInit:
     mission: groundstation.flight.mission_config.Mission (the child rebuilds the
     DynamicsAwareSetup from it: same checkpoint, same checks); limits: the
     planner.feasibility.VehicleLimits a spliced plan must respect (the mission's and PX4's);
-    shift: plan time minus mission-window time (s); compile_cache: the parent's persistent JAX
+    shift: plan time minus mission-window time (s); config: the flight's live_plan.ReplanConfig
+    (its continuity tolerances are checked here); compile_cache: the parent's persistent JAX
     compilation cache folder (None: off), so the child loads the offline plan's programs."""
 
     mission: object
     limits: object
     shift: float
+    config: object
     compile_cache: str | None = None
     nice: int = WORKER_NICE
 
@@ -169,7 +171,7 @@ class _Child:
         reason = None if report.in_domain else f"infeasible ({report.message()})"
         cand = lp.replace_segment(plan, seg)
         jumps = lp.join_jumps(cand, seg.name)
-        tol = lp.ReplanConfig()
+        tol = self.init.config
         if reason is None and (jumps["p"] > tol.tol_p or jumps["v"] > tol.tol_v or jumps["a"] > tol.tol_a):
             reason = (
                 f"infeasible (does not splice: jumps p {jumps['p']:.2e} m, v {jumps['v']:.2e} "

@@ -110,7 +110,7 @@ class FlightReplanner:
             raise ReplanError(f"the plan's windows {names} are not the mission's {len(windows)}")
         self.t_splice = [plan.segment(f"mission[{k}]").t0 for k in range(len(windows))]
         shift = self.t_splice[0] - float(np.asarray(windows[0].t)[0])
-        self.worker = ReplanWorker(WorkerInit(mission, limits, shift, compile_cache=compile_cache))
+        self.worker = ReplanWorker(WorkerInit(mission, limits, shift, config, compile_cache=compile_cache))
         self._jobs = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="replan-flight")
         self._next = 0
         self._stopped = False

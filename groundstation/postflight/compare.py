@@ -143,20 +143,28 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _paths(log: flight_log.FlightLog, a: analysis.Analysis):
-    """(plan times, reference xyz, flown xyz at those times, error norm) in the mission frame."""
-    sp = log.setpoints
+@dataclass(frozen=True)
+class FlightPaths:
+    """What the PNG and the recording draw of one flight (mission frame): the reference as sent,
+    the flown positions under it, and the position error over plan time."""
+
+    ref: np.ndarray
+    flown: np.ndarray
+    t_err: np.ndarray | None
+    e_norm: np.ndarray | None
+
+
+def flight_paths(log: flight_log.FlightLog, a: analysis.Analysis) -> FlightPaths:
+    sp, od = log.setpoints, log.odometry
     ref = analysis.to_mission_frame(log.frame, sp.r[:, 0:3])
-    od = log.odometry
     flown = analysis.to_mission_frame(log.frame, od.p)
     t_err = a.series.get("t_err")
-    e = a.series.get("e_norm")
     t_plan_err = np.interp(t_err, sp.t, sp.t_plan) if t_err is not None and len(sp.t) else None
     inside = (od.t_rx >= sp.t[0]) & (od.t_rx <= sp.t[-1]) if len(sp.t) else np.zeros(len(od.t_rx), bool)
-    return sp.t_plan, ref, flown[inside], t_plan_err, e
+    return FlightPaths(ref, flown[inside], t_plan_err, a.series.get("e_norm"))
 
 
-def write_png(path: Path, logs, analyses, result: dict) -> None:
+def write_png(path: Path, paths: list[FlightPaths], result: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,8 +172,8 @@ def write_png(path: Path, logs, analyses, result: dict) -> None:
 
     fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 5))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for i, (lg, a, f) in enumerate(zip(logs, analyses, result["flights"])):
-        _, ref, flown, t_e, e = _paths(lg, a)
+    for i, (fp, f) in enumerate(zip(paths, result["flights"])):
+        ref, flown, t_e, e = fp.ref, fp.flown, fp.t_err, fp.e_norm
         c = colors[i % len(colors)]
         if i == 0:
             ax0.plot(ref[:, 0], ref[:, 1], color="black", lw=1.2, ls="--", label="reference")
@@ -190,13 +198,13 @@ def write_png(path: Path, logs, analyses, result: dict) -> None:
     plt.close(fig)
 
 
-def write_rrd(path: Path, logs, analyses, result: dict) -> None:
+def write_rrd(path: Path, paths: list[FlightPaths], result: dict) -> None:
     import rerun as rr
 
     rec = rr.RecordingStream("groundstation_compare")
     rec.save(str(path))
-    for i, (lg, a, f) in enumerate(zip(logs, analyses, result["flights"])):
-        t_plan, ref, flown, t_e, e = _paths(lg, a)
+    for i, (fp, f) in enumerate(zip(paths, result["flights"])):
+        ref, flown, t_e, e = fp.ref, fp.flown, fp.t_err, fp.e_norm
         if i == 0:
             rec.log("/world/reference", rr.LineStrips3D([ref], colors=[[20, 20, 20]], radii=[0.01]), static=True)
         ent = f"/flights/{i}_{f['label']}"
@@ -254,9 +262,10 @@ def run_compare(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "compare.json").write_text(json.dumps(jsonio.jsonable(result), indent=1))
         (out / "compare.md").write_text(markdown(result))
-        write_png(out / "compare.png", logs, analyses, result)
+        paths = [flight_paths(lg, a) for lg, a in zip(logs, analyses)]
+        write_png(out / "compare.png", paths, result)
         if not args.no_rerun:
-            write_rrd(out / "compare.rrd", logs, analyses, result)
+            write_rrd(out / "compare.rrd", paths, result)
     except OSError as exc:
         print(f"compare: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
         return ExitCode.BAD_FILE

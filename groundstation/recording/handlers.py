@@ -208,8 +208,8 @@ def sig9(v: float) -> float:
     return float(f"{v:.9g}") if math.isfinite(v) else v
 
 
-def _vec(a, fmt=sig9) -> dict:
-    return {"x": fmt(float(a[0])), "y": fmt(float(a[1])), "z": fmt(float(a[2]))}
+def _vec(a) -> dict:
+    return {"x": sig9(float(a[0])), "y": sig9(float(a[1])), "z": sig9(float(a[2]))}
 
 
 _FLOAT32_FIELDS: dict[str, tuple[str, ...]] = {}
