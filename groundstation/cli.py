@@ -435,7 +435,7 @@ def _fly(
     try:
         result = asyncio.run(go())
     finally:
-        code = int(result.exit_code) if result is not None else 1
+        code = int(result.exit_code) if result is not None else int(ExitCode.INTERNAL)
         reason = result.reason if result is not None else "internal error"
         tracking = result.tracking if result is not None else None
         # The link's and the streamer's counters (received / sent per message type) go into

@@ -11,6 +11,9 @@ import enum
 
 class ExitCode(enum.IntEnum):
     OK = 0
+    #: a bug in the ground station (its traceback on stderr, "internal error" in summary.json); a
+    #: flight is made safe first (held, then landed and disarmed) and its logs are closed
+    INTERNAL = 1
     #: bad command-line usage (argparse's own code), or a review that could not be shown
     USAGE = 2
     #: the mission config is invalid (the message names file, key and reason); nothing was sent

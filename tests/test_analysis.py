@@ -46,25 +46,27 @@ def _mission_file(tmp: Path) -> Path:
 
 
 # The comparison with the model holds for a rehearsal that flew the plan as planned. A starved host
-# breaks that by itself: sim_link's clock falls behind the ground station's (which plays the plan on
-# its own clock, as with a slow PX4) and setpoints are skipped, so the vehicle flies another
-# reference (a starved CI run measured 24-74 % against 0.3 % here). Such a flight is not evidence about
-# the analysis: it is flown again, at most ATTEMPTS times, and the test fails if none is clean.
+# breaks that by itself when sim_link's clock falls behind the ground station's (which plays the plan
+# on its own clock, as with a slow PX4): the vehicle flies another reference (a starved CI run
+# measured 24-74 % against 0.3 % here). Late sends do not: each setpoint is the plan at its send
+# time, and the vehicle holds the last one until the next. With emulated hypervisor steal (a
+# SCHED_FIFO burst of 9 ms every ~16 ms on each core) 262 of 1990 deadlines were skipped, the longest
+# gap was 27 ms, and the discrepancy was 1.6 % against 1.2 % on the same host without it. Only the
+# comparison needs such a flight: it is flown again, at most ATTEMPTS times, when the first is not.
 ATTEMPTS = 3
 MIN_CLOCK_RATE = 0.97  # the vehicle's slowest 5 s against the ground station's clock
-MAX_SKIPPED_FRACTION = 0.05  # of the setpoints sent (an idle 2-core host skips 1-3 %; the starved CI run 18 %)
+MAX_GAP_MS = 50.0  # the longest hold of one setpoint in flight (5 periods)
 
 
-def _clean(folder: Path) -> str | None:
-    """Why the rehearsal in folder did not fly the plan as planned (None: it did)."""
+def _clean(folder: Path, a: dict) -> str | None:
+    """Why the rehearsal in folder (analysis a) did not fly the plan as planned (None: it did)."""
     s = json.loads((folder / "summary.json").read_text())
     clock = (s.get("vehicle_clock") or {}).get("min_rate")
-    st = s.get("streamer") or {}
-    sent, skipped = st.get("sent") or 0, st.get("skipped") or 0
     if clock is None or clock < MIN_CLOCK_RATE:
         return f"vehicle clock at {clock} x the ground station's (< {MIN_CLOCK_RATE})"
-    if skipped > MAX_SKIPPED_FRACTION * max(sent, 1):
-        return f"{skipped} of {sent} setpoint deadlines skipped"
+    gap = ((a.get("setpoint_timing") or {}).get("in_flight") or {}).get("longest_gap_ms")
+    if gap is None or gap > MAX_GAP_MS:
+        return f"a setpoint held for {gap} ms (> {MAX_GAP_MS})"
     return None
 
 
@@ -84,20 +86,10 @@ def _rehearse(mission: Path, *args: str) -> Path:
     return Path(m.group(1))
 
 
-@pytest.fixture(scope="module")
-def rehearsal(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("rehearsal")
-    mission = _mission_file(tmp)
-    why = []
-    for _ in range(ATTEMPTS):
-        # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies
-        # the planner's model from the state the log shows, which is what the rollout assumes.
-        folder = _rehearse(mission, "--sim-arg=--no-noise", "--sim-arg=--estimator=perfect")
-        reason = _clean(folder)
-        if reason is None:
-            return folder
-        why.append(reason)
-    raise AssertionError(f"no clean rehearsal in {ATTEMPTS} attempts (the host starved them): {why}")
+def _rehearse_model_flight(mission: Path) -> Path:
+    # No sensor noise and a perfect estimate (no EKF2 heading realignment): the vehicle flies the
+    # planner's model from the state the log shows, which is what the rollout assumes.
+    return _rehearse(mission, "--sim-arg=--no-noise", "--sim-arg=--estimator=perfect")
 
 
 def _args(fn, *argv):
@@ -106,15 +98,45 @@ def _args(fn, *argv):
     return p.parse_args(list(argv))
 
 
+def _analyse(folder: Path) -> dict:
+    code = report.run_analyze(_args(report.add_analyze_arguments, str(folder), "--quiet"))
+    assert code == 0
+    return json.loads((folder / report.JSON_NAME).read_text())
+
+
+@pytest.fixture(scope="module")
+def mission_file(tmp_path_factory) -> Path:
+    return _mission_file(tmp_path_factory.mktemp("rehearsal"))
+
+
+@pytest.fixture(scope="module")
+def rehearsal(mission_file) -> Path:
+    return _rehearse_model_flight(mission_file)
+
+
 @pytest.fixture(scope="module")
 def analysed(rehearsal):
-    code = report.run_analyze(_args(report.add_analyze_arguments, str(rehearsal), "--quiet"))
-    assert code == 0
-    return rehearsal, json.loads((rehearsal / report.JSON_NAME).read_text())
+    return rehearsal, _analyse(rehearsal)
 
 
-def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(analysed):
+@pytest.fixture(scope="module")
+def clean_analysed(analysed, mission_file):
+    """The module's rehearsal if it flew the plan as planned, else the first re-flight that did."""
     folder, a = analysed
+    why = []
+    for attempt in range(ATTEMPTS):
+        if attempt:
+            folder = _rehearse_model_flight(mission_file)
+            a = _analyse(folder)
+        reason = _clean(folder, a)
+        if reason is None:
+            return folder, a
+        why.append(reason)
+    raise AssertionError(f"no clean rehearsal in {ATTEMPTS} attempts (the host starved them): {why}")
+
+
+def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(clean_analysed):
+    folder, a = clean_analysed
     assert a["time_alignment"]["aligned"] is True
     (w,) = a["windows"]
     assert w["usable"], w["reason"]

@@ -30,6 +30,38 @@ def test_rate_over_a_window_with_jitter_and_a_clock_reset():
     assert m.rate() is None
 
 
+def test_a_backlog_read_late_does_not_move_the_rate():
+    """The ground station's loop stalled for 0.9 s at the window's start and then read the backlog in
+    one burst: the receive times are late, the vehicle's clock is not. Taking the window's end points
+    at face value reads 0.7 x as 0.83 x (what a starved CI run printed: 0.86)."""
+    rng = np.random.default_rng(1)
+    m = ClockRateMeter(window_s=5.0)
+    naive = []
+    for k in range(300):  # 30 Hz for 10 s, vehicle at 0.70 x
+        t = k / 30.0
+        t_recv = t + rng.uniform(0.0, 0.003)
+        if 5.0 <= t < 5.9:
+            t_recv = 5.9 + rng.uniform(0.0, 0.003)  # the stall: all read at 5.9 s
+        m.add(t_recv, 0.70 * t)
+        naive.append((t_recv, 0.70 * t))
+    # End points at face value: the first sample read in the burst (vehicle 5.0 s, read at 5.9 s)
+    # against the last one.
+    first = naive[150]
+    assert (naive[-1][1] - first[1]) / (naive[-1][0] - first[0]) > 0.83  # fooled
+    r = m.rate()
+    assert r.rate == pytest.approx(0.70, abs=0.003)
+    assert m.min_rate == pytest.approx(0.70, abs=0.003)
+    assert (naive[-1][1] - first[1]) / (naive[-1][0] - first[0]) > 0.75  # the end points are fooled
+
+
+def test_a_duplicate_vehicle_time_is_ignored():
+    m = ClockRateMeter(window_s=1.0)
+    for k in range(40):
+        m.add(k / 20.0, 0.5 * k / 20.0)
+        m.add(k / 20.0 + 0.001, 0.5 * k / 20.0)  # the same ODOMETRY again
+    assert m.rate().rate == pytest.approx(0.5, abs=1e-3)
+
+
 @pytest.mark.slow
 def test_a_vehicle_at_0_7_x_real_time_is_said(tmp_path):
     """sim_link at speed 0.7 is what PX4 SITL does on a busy machine: the flight says so."""
