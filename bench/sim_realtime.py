@@ -108,8 +108,9 @@ async def bench(duration: float, speed: float) -> dict:
         ticks = b["control_ticks"] - a["control_ticks"]
         hb = [m for m in c.of_type("HEARTBEAT")]
         # Drift = rate error of the simulated clock: least-squares slope of sim time against wall
-        # time over every snapshot (a momentary lag at either end of the window, when the host
-        # starves the process and it then catches up on its absolute deadlines, is not drift).
+        # time over every snapshot. sim_link does not make up a step that starts more than a
+        # period late (PX4 SITL does not either): the time lost is drift, and clock_lost_ms says
+        # how much of it came from such steps.
         n = len(samples)
         mw = sum(w for w, _ in samples) / n
         ms = sum(x for _, x in samples) / n
@@ -119,6 +120,7 @@ async def bench(duration: float, speed: float) -> dict:
             "clock_drift_pct": round(100.0 * (slope / speed - 1.0), 3),
             "endpoint_drift_pct": round(100.0 * (d_sim / speed - d_wall) / d_wall, 3),
             "max_lag_ms": round(1000 * lag / speed, 1),
+            "clock_lost_ms": round(1000 * (b["clock_lost_s"] - a["clock_lost_s"]), 1),
             "cpu_pct_one_core": round(100.0 * d_cpu / d_wall, 2),
             "window_wall_s": round(d_wall, 3),
             "speed": speed,

@@ -49,7 +49,7 @@ STATUSTEXT_QUEUE = 8  # PX4's uORB queue of mavlink_log messages
 PARAMS_PER_TICK = 10  # PARAM_REQUEST_LIST streamed at ~1000/s (PX4: 905 in 0.94 s)
 # A jerk message pairs with the setpoint of its time_boot_ms or seq (the identity pairs them) when
 # received within this much simulated time of it: long enough for two datagrams sent together to
-# be read apart by a busy host (a vehicle catching up runs 10 ticks, 0.1 s, between reads), short
+# be read apart by a busy host (back-to-back late steps run up to 10 ticks, 0.1 s, between reads), short
 # enough that a stale setpoint never takes a new jerk.
 JERK_PAIR_WINDOW = 0.25
 INT32_MAX_F = float(2**31 - 1)
@@ -228,6 +228,7 @@ class SimVehicle:
             self.control_port = self.control_transport.get_extra_info("sockname")[1]
         self.peer = self.cfg.remote
         self._t0 = time.monotonic()
+        self._sched0 = self._t0  # the pacing's anchor: moves when a step was lost (_run)
         self._tick_wall = self._t0
         self._task = asyncio.create_task(self._run())
 
@@ -281,22 +282,31 @@ class SimVehicle:
 
     # ----------------------------------------------------------------------------- main loop
     async def _run(self) -> None:
+        """Control steps on absolute deadlines, each DT of simulated time. A step that starts more
+        than one period late is not made up: the schedule moves to now and the simulated clock
+        stays behind the wall clock by the time lost, as PX4 SITL's does on a starved host (its
+        clock ran at 0.44-0.99 x real time there, without bursts). Making the steps up would fly
+        seconds of physics in a burst under setpoints that could not change meanwhile, and send
+        their telemetry at once, stamped seconds in the past."""
         speed = self.cfg.speed
         period = DT / speed
+        st = self.stats_
         try:
             while not self._stopping:
                 k = self._tick_k + 1
-                deadline = self._t0 + k * period
+                deadline = self._sched0 + k * period
                 delay = deadline - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
                 else:
                     late = -delay
+                    st.max_lateness_s = max(st.max_lateness_s, late)
                     if late > period:
-                        self.stats_.late_ticks += 1
-                    self.stats_.max_lateness_s = max(self.stats_.max_lateness_s, late)
-                    if k % 10 == 0:
-                        await asyncio.sleep(0)  # let datagrams in while catching up
+                        st.late_ticks += 1
+                        st.clock_lost_s += late * speed  # simulated seconds never simulated
+                        self._sched0 += late
+                    elif k % 10 == 0:
+                        await asyncio.sleep(0)  # let datagrams in between back-to-back steps
                 self._tick_k = k
                 self._tick_wall = time.monotonic()
                 self._tick(k * DT)
@@ -454,8 +464,8 @@ class SimVehicle:
     # ----------------------------------------------------------------------------- input
     def _drain_socket(self) -> None:
         """Read every datagram already waiting. asyncio's transport reads one per loop iteration, and
-        with the control loop catching up on a busy host a GCS's setpoints queued for seconds and
-        were flown late (PX4 reads its link promptly): 72 setpoints arrived 2 s after the GCS had
+        with the control loop running late steps back to back on a busy host a GCS's setpoints queued
+        for seconds and were flown late (PX4 reads its link promptly): 72 setpoints arrived 2 s after the GCS had
         stopped streaming."""
         sock = self._sock
         for _ in range(1000):

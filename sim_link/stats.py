@@ -141,6 +141,7 @@ class StatsSnapshot:
     params_set: tuple[tuple[float, str, float], ...]
     control_ticks: int
     late_ticks: int  # control steps that started more than one period late
+    clock_lost_s: float  # simulated time lost to late steps: how far the clock fell behind the wall
     max_lateness_s: float  # worst start delay of a control step behind its deadline (host load)
     max_tick_s: float  # longest control step itself (state machine + physics + telemetry)
     max_rx_s: float  # longest handling of one incoming datagram
@@ -195,6 +196,7 @@ class Stats:
     params_set: list = field(default_factory=list)
     control_ticks: int = 0
     late_ticks: int = 0
+    clock_lost_s: float = 0.0
     max_lateness_s: float = 0.0
     max_tick_s: float = 0.0
     max_rx_s: float = 0.0
@@ -253,6 +255,7 @@ class Stats:
             params_set=tuple(self.params_set),
             control_ticks=self.control_ticks,
             late_ticks=self.late_ticks,
+            clock_lost_s=self.clock_lost_s,
             max_lateness_s=self.max_lateness_s,
             max_tick_s=self.max_tick_s,
             max_rx_s=self.max_rx_s,

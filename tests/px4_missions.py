@@ -12,6 +12,14 @@ exits 0 and wrote report.md.
     PX4_SITL_BUILD=/path/to/build/px4_sitl_default python tests/px4_missions.py [--flights N]
         [--mission flight_configs/px4_sitl.yaml ...] [--log-root logs/px4]
 
+PX4's scheduling (``--px4-scheduling``): PX4 SITL asks for SCHED_FIFO for each of its tasks and
+gets it when it may (root, or CAP_SYS_NICE); run without that right (a developer's usual account)
+it falls back to the normal scheduler. Real-time PX4 threads preempt every normal thread of the
+machine, the ground station's streamer at nice -10 included, as a hypervisor's steal would.
+``as-launched`` (default) keeps whatever this process may do; ``no-realtime`` drops CAP_SYS_NICE
+for PX4 (util-linux ``setpriv``), which is PX4 as a non-root user runs it. Each flight records
+how many of PX4's threads ran under which policy.
+
 Prints one line per flight (exit, reason, setpoints skipped, worst lateness, tracking RMS) and a
 table per mission; the LAST line is one JSON object with every flight. Exit 0 when every flight
 passed, 1 when one failed, 2 when PX4 is not available (the variable unset or no binary there).
@@ -51,13 +59,18 @@ def _px4_binary() -> tuple[Path, Path]:
     return b, px4
 
 
-def _start_px4(build: Path, px4: Path, rundir: Path, instance: int) -> subprocess.Popen:
+SCHEDULING = ("as-launched", "no-realtime")
+_NO_REALTIME = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice", "--"]
+
+
+def _start_px4(build: Path, px4: Path, rundir: Path, instance: int, scheduling: str) -> subprocess.Popen:
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", HEADLESS="1")
     out = open(rundir / "px4_console.log", "wb")  # the child holds it; ours is closed below
+    prefix = _NO_REALTIME if scheduling == "no-realtime" else []
     # Its own session: PX4's shell must not see our terminal (stdin from /dev/null) nor our Ctrl-C.
     try:
         return subprocess.Popen(
-            [str(px4), "-d", str(build / "etc"), "-w", str(rundir), "-i", str(instance)],
+            [*prefix, str(px4), "-d", str(build / "etc"), "-w", str(rundir), "-i", str(instance)],
             cwd=rundir,
             env=env,
             stdin=subprocess.DEVNULL,
@@ -81,6 +94,19 @@ def _wait_ready(rundir: Path, proc: subprocess.Popen, timeout_s: float) -> float
     raise RuntimeError(f"PX4 not {READY!r} within {timeout_s:.0f} s")
 
 
+def _thread_policies(pid: int) -> dict[str, int]:
+    """How many of the process's threads run under each scheduling policy (from /proc)."""
+    names = {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}
+    out: dict[str, int] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            policy = names.get(os.sched_getscheduler(int(tid)), "other_policy")
+        except OSError:  # the thread ended meanwhile
+            continue
+        out[policy] = out.get(policy, 0) + 1
+    return out
+
+
 def _stop_px4(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGTERM)
@@ -100,12 +126,15 @@ def _summary(folder: Path | None) -> dict:
         return {}
 
 
-def fly_once(mission: str, build: Path, px4: Path, log_root: Path, instance: int, timeout_s: float) -> dict:
+def fly_once(
+    mission: str, build: Path, px4: Path, log_root: Path, instance: int, timeout_s: float, scheduling: str
+) -> dict:
     rundir = Path(tempfile.mkdtemp(prefix="px4_run_"))
-    proc = _start_px4(build, px4, rundir, instance)
-    rec: dict = {"mission": mission}
+    proc = _start_px4(build, px4, rundir, instance, scheduling)
+    rec: dict = {"mission": mission, "px4_scheduling": scheduling}
     try:
         rec["px4_ready_s"] = round(_wait_ready(rundir, proc, 90.0), 1)
+        rec["px4_thread_policies"] = _thread_policies(proc.pid)
         t0 = time.monotonic()
         gs = subprocess.run(
             [sys.executable, "-m", "groundstation", "fly", str(REPO / mission), "--yes", "--quiet"]
@@ -146,6 +175,8 @@ def fly_once(mission: str, build: Path, px4: Path, log_root: Path, instance: int
             tracking_rms_m=tr.get("rms_m"),
             estimator_resets=[r.get("moved") for r in s.get("estimator_resets") or []],
             params_restored=(s.get("params_restored") or {}).get("restored"),
+            vehicle_clock_min=(s.get("vehicle_clock") or {}).get("min_rate"),
+            gs_cpu_pct=(s.get("cpu") or {}).get("process_pct_one_core"),
         )
         shutil.rmtree(rundir, ignore_errors=True)
     else:
@@ -161,6 +192,12 @@ def main(argv=None) -> int:
     ap.add_argument("--log-root", default="logs/px4", help="where the flight folders go (default logs/px4)")
     ap.add_argument("--instance", type=int, default=0, help="PX4 instance (its ports: 14540+i; default 0)")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds one flight may take (default 300)")
+    ap.add_argument(
+        "--px4-scheduling",
+        choices=SCHEDULING,
+        default="as-launched",
+        help="as-launched: PX4 takes SCHED_FIFO where it may (root); no-realtime: without CAP_SYS_NICE (default as-launched)",
+    )
     a = ap.parse_args(argv)
     try:
         build, px4 = _px4_binary()
@@ -176,13 +213,14 @@ def main(argv=None) -> int:
     flights = []
     for mission in missions:
         for i in range(1, a.flights + 1):
-            r = fly_once(mission, build, px4, log_root, a.instance, a.timeout)
+            r = fly_once(mission, build, px4, log_root, a.instance, a.timeout, a.px4_scheduling)
             r["n"] = i
             flights.append(r)
             print(
                 f"{mission} flight {i}/{a.flights}: {'PASS' if r['passed'] else 'FAIL'} exit {r.get('exit')}"
                 f" in {r.get('duration_s')} s; skipped {r.get('skipped')}, worst lateness {r.get('max_late_ms')} ms,"
-                f" tracking RMS {r.get('tracking_rms_m')}; resets {r.get('estimator_resets')}"
+                f" tracking RMS {r.get('tracking_rms_m')}; resets {r.get('estimator_resets')};"
+                f" PX4 threads {r.get('px4_thread_policies')}, clock min {r.get('vehicle_clock_min')}"
                 + (f"; {r.get('reason')}" if r.get("reason") else ""),
                 flush=True,
             )

@@ -70,6 +70,46 @@ async def test_port_in_use_is_a_link_error():
         s.close()
 
 
+async def test_receive_times_are_arrival_times_not_read_times():
+    """A datagram that waits while the event loop is blocked is timed when it arrived: the clock
+    rate, TIMESYNC's round trip and the odometry age must not carry the ground station's own
+    lateness (a rehearsal's first second looked 0.06-1.0 s "in transport" when timed at read)."""
+    pkts = list(tlog_packets("main/px4_to_gcs.tlog"))[:400]
+    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191), target_system=8, target_component=1) as link:
+        times = []
+        link.on_receive.append(lambda msg, t: times.append(t))
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        dest = ("127.0.0.1", link.local_port)
+        for pkt in pkts[:200]:
+            tx.sendto(pkt, dest)
+        t_sent = time.monotonic()
+        time.sleep(0.4)  # the event loop is blocked: nothing is read for 0.4 s
+        t_unblocked = time.monotonic()
+        for _ in range(200):
+            await asyncio.sleep(0.005)
+            if link.stats.rx_datagrams >= 200:
+                break
+        tx.close()
+    assert link.stats.rx_datagrams == 200 and link.stats.rx_time_source == "kernel"
+    assert link.stats.rx_unstamped == 0
+    assert times and max(times) <= t_sent + 0.05  # arrived before the block ended, and said so
+    assert link.stats.rx_read_delay_max_s >= 0.8 * (t_unblocked - t_sent)
+
+
+def test_arrival_time_moves_a_realtime_stamp_to_the_monotonic_clock():
+    import struct
+
+    from groundstation.vehicle.link import SO_TIMESTAMPNS, arrival_time
+
+    def anc(t_real):
+        return [(socket.SOL_SOCKET, SO_TIMESTAMPNS, struct.pack("@ll", int(t_real), int((t_real % 1) * 1e9)))]
+
+    assert arrival_time(anc(1000.0 - 0.25), 50.0, 1000.0) == pytest.approx(49.75, abs=1e-6)
+    assert arrival_time(anc(1000.0 - 3600.0), 50.0, 1000.0) is None  # the wall clock stepped
+    assert arrival_time(anc(1000.5), 50.0, 1000.0) is None  # a stamp from the future
+    assert arrival_time([], 50.0, 1000.0) is None
+
+
 # ---------------------------------------------------------------------------------------------
 # Real PX4 traffic (the v1.16 SITL capture), replayed datagram by datagram over UDP
 # ---------------------------------------------------------------------------------------------

@@ -653,3 +653,23 @@ async def test_fuzzed_input_never_crashes_the_vehicle():
         od = c.of_type("LOCAL_POSITION_NED")[-1]
         assert all(math.isfinite(x) for x in (od.x, od.y, od.z, od.vx, od.vy, od.vz))
         c.close()
+
+
+async def test_a_stalled_vehicle_loses_the_time_instead_of_making_it_up():
+    """PX4 SITL on a starved host: its clock falls behind real time (0.44-0.99 x seen) and stays
+    behind. sim_link did the opposite: it made the missed control steps up on its absolute
+    deadlines, flying the backlog's physics at once (under setpoints that could not change
+    meanwhile) and sending its telemetry in one burst stamped in the past. A 0.5 s stall of the
+    vehicle's own loop must now cost 0.5 s of simulated time, said in its stats."""
+    async with SimVehicle(cfg(speed=1.0, ready_time=0.5)) as v:
+        c = await connect(v)
+        await c.wait_type("HEARTBEAT", 5.0)
+        await asyncio.sleep(0.5)
+        lag0, lost0, late0 = v.wall_elapsed() - v.clock(), v.stats().clock_lost_s, v.stats().late_ticks
+        time.sleep(0.5)  # the vehicle's event loop (this one) is blocked: no control step runs
+        await asyncio.sleep(1.0)
+        lag1, st = v.wall_elapsed() - v.clock(), v.stats()
+        assert st.clock_lost_s - lost0 == pytest.approx(0.5, abs=0.1)
+        assert lag1 - lag0 == pytest.approx(0.5, abs=0.1)
+        assert st.late_ticks - late0 >= 1
+        c.close()

@@ -24,6 +24,8 @@ import threading
 import time
 from pathlib import Path
 
+from groundstation.vehicle.link import RCVBUF_BYTES, enable_arrival_stamps
+
 _READY = re.compile(r"SIM_LINK_READY port=(\d+) sysid=(\d+) compid=(\d+)(?: control_port=(\d+))? pid=(\d+)")
 
 
@@ -95,7 +97,11 @@ class SimLinkProcess:
             self.gcs_sock.bind(("127.0.0.1", 0))
             # sim_link streams from 0.5 s after boot, while this process may still be starting
             # its recorder: keep those datagrams rather than let the kernel drop them.
-            self.gcs_sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            self.gcs_sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+            # Stamped on arrival from the start: a datagram that arrives before the option is on
+            # is stamped when it is read (Linux), and the ground station reads those after its
+            # start-up (26 ODOMETRY of a rehearsal's first second looked 0.06-1.0 s "in transport").
+            enable_arrival_stamps(self.gcs_sock)
             gcs_port = self.gcs_sock.getsockname()[1]
         else:
             gcs_port = self.remote_port

@@ -925,6 +925,11 @@ class MissionRunner:
             "link_quality": ls.link_quality(),
             "timesync_rtt_ms": None if ts.rtt_s is None else ts.rtt_s * 1e3,
             "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns * 1e-6,
+            # receive times: the kernel's arrival stamps, or the read (serial, non-Linux)
+            "rx_time_source": ls.rx_time_source,
+            "rx_unstamped": ls.rx_unstamped,
+            "rx_read_delay_max_ms": round(ls.rx_read_delay_max_s * 1e3, 3),
+            "rx_before_open": ls.rx_before_open,
         }
 
 

@@ -22,6 +22,8 @@ import math
 import os
 import re
 import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +33,19 @@ from groundstation import wire
 from groundstation.vehicle.state import StatusText, VehicleState
 
 RCVBUF_BYTES = 4 << 20
+
+# Receive times are the kernel's, not the moment Python reads the datagram: a busy ground station
+# reads a backlog late (16 ODOMETRY of a rehearsal's first second were read 0.4-0.66 s after they
+# arrived, which the report called transport), and everything timed from a receive time (the
+# vehicle's clock rate, TIMESYNC's round trip, the odometry age, the watchdogs) would carry that.
+# Linux stamps each datagram on arrival (SO_TIMESTAMPNS, CLOCK_REALTIME; Python's socket module does
+# not name the option: 35 is its value in asm-generic, which x86_64 and arm64 use).
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")  # struct timespec: tv_sec, tv_nsec (native longs)
+_ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+RECV_BATCH = 64  # datagrams read per readiness callback: a backlog never holds the loop for long
+#: a kernel stamp older than this (a wall-clock step between arrival and read) is not believed
+ARRIVAL_MAX_AGE_S = 30.0
 
 
 class LinkError(Exception):
@@ -118,6 +133,13 @@ class LinkStats:
     rx_messages: int = 0
     rx_other_source: int = 0  # messages from other systems / components (not our vehicle)
     rx_foreign_peer: int = 0  # datagrams from an address other than the learned peer
+    #: where receive times come from: "kernel" (SO_TIMESTAMPNS on arrival) or "read" (when read)
+    rx_time_source: str = "read"
+    rx_unstamped: int = 0  # UDP datagrams without a usable kernel stamp (timed at read instead)
+    #: longest wait of a datagram between arrival and read, of those that arrived after open()
+    #: (the event loop's own lateness; those that waited for open() are rx_before_open)
+    rx_read_delay_max_s: float = 0.0
+    rx_before_open: int = 0  # datagrams that arrived before the link was opened (a start-up backlog)
     tx_messages: int = 0
     tx_bytes: int = 0
     tx_dropped: int = 0  # no peer yet, or the socket buffer was full
@@ -168,16 +190,30 @@ class TimeSync:
 # --------------------------------------------------------------------------------------------
 
 
-class _UDPProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: Link):
-        self.link = link
+def enable_arrival_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram on arrival (Linux); False where it cannot."""
+    if not sys.platform.startswith("linux") or not _ANCILLARY:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
-    def datagram_received(self, data, addr):
-        self.link._on_datagram(data, addr)
 
-    def error_received(self, exc):
-        # ICMP port unreachable (vehicle not up yet) arrives here on Linux: not fatal.
-        self.link.last_error = repr(exc)
+def arrival_time(ancillary, now_mono: float, now_real: float) -> float | None:
+    """The monotonic time at which the kernel stamped a datagram (from recvmsg's ancillary data),
+    or None when it carries no plausible stamp. The stamp is CLOCK_REALTIME: it is moved to the
+    monotonic clock by the two clocks' difference read now (exact unless the wall clock stepped
+    between arrival and read, which the age bound catches)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            age = now_real - (sec + nsec * 1e-9)
+            if -0.001 <= age <= ARRIVAL_MAX_AGE_S:
+                return now_mono - max(age, 0.0)
+            return None
+    return None
 
 
 def _configure_tty(fd: int, baud: int) -> None:
@@ -241,7 +277,6 @@ class Link:
         self._pack_lock = threading.Lock()
         self._subs: list[Subscriber] = []
         self._text_subs: list[Callable[[StatusText], None]] = []
-        self._transport = None
         self._sock: socket.socket | None = None
         self._serial_fd: int | None = None
         self._serial_out = bytearray()
@@ -275,6 +310,7 @@ class Link:
         self._loop = asyncio.get_running_loop()
         self._heartbeat_event = asyncio.Event()
         u = self.url
+        self.t_open = time.monotonic()  # before the first read: what arrived earlier waited for us
         try:
             if u.kind in ("udpin", "udpout"):
                 # Our own socket object: the streamer thread writes to it directly (asyncio's
@@ -283,6 +319,7 @@ class Link:
                     raw = self._adopt_sock
                 else:
                     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    enable_arrival_stamps(raw)  # before bind: every datagram is stamped on arrival
                     try:
                         if u.kind == "udpin":
                             raw.bind((u.host, u.port))
@@ -295,18 +332,17 @@ class Link:
                 # A deep receive buffer: PX4 bursts (905 PARAM_VALUEs in 0.94 s, telemetry while
                 # the ground station is still starting) must not overflow the kernel's default.
                 raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+                if enable_arrival_stamps(raw):
+                    self.stats.rx_time_source = "kernel"
                 self._sock = raw
-                transport, _ = await self._loop.create_datagram_endpoint(lambda: _UDPProtocol(self), sock=raw)
                 if u.kind == "udpout":
                     infos = await self._loop.getaddrinfo(u.host, u.port, family=socket.AF_INET, type=socket.SOCK_DGRAM)
                     self.peer = infos[0][4]
+                self._loop.add_reader(raw.fileno(), self._on_udp_readable)
             else:
-                transport = None
                 self._open_serial()
         except OSError as exc:
             raise LinkError(f"cannot open {u}: {exc.strerror or exc}") from exc
-        self._transport = transport
-        self.t_open = time.monotonic()
         spawn = self._task_group.create_task if self._task_group is not None else asyncio.create_task
         self._tasks = [
             spawn(self._heartbeat_loop(), name="gcs-heartbeat"),
@@ -334,8 +370,12 @@ class Link:
                 await t
             except (asyncio.CancelledError, Exception):
                 pass
-        if self._transport is not None:
-            self._transport.close()
+        if self._sock is not None:
+            try:
+                self._loop.remove_reader(self._sock.fileno())
+            except (ValueError, OSError):  # already closed
+                pass
+            self._sock.close()
         if self._serial_fd is not None:
             self._loop.remove_reader(self._serial_fd)
             try:
@@ -364,10 +404,36 @@ class Link:
             self.last_error = repr(exc)
             return
         if data:
-            self._on_datagram(data, None)
+            self._on_datagram(data, None, time.monotonic())
 
-    def _on_datagram(self, data: bytes, addr) -> None:
-        t = time.monotonic()
+    def _on_udp_readable(self) -> None:
+        """Read what has arrived (at most RECV_BATCH datagrams), each timed by its arrival."""
+        sock, st = self._sock, self.stats
+        stamped = st.rx_time_source == "kernel"
+        for _ in range(RECV_BATCH):
+            try:
+                data, anc, _flags, addr = sock.recvmsg(65535, _ANCILLARY if stamped else 0)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                # ICMP port unreachable (the vehicle not up yet) surfaces here on Linux: not fatal.
+                self.last_error = repr(exc)
+                if self._closed:
+                    return
+                continue
+            now = time.monotonic()
+            t = arrival_time(anc, now, time.time()) if stamped else None
+            if t is None:
+                t = now
+                if stamped:
+                    st.rx_unstamped += 1
+            elif t < self.t_open:
+                st.rx_before_open += 1
+            elif now - t > st.rx_read_delay_max_s:
+                st.rx_read_delay_max_s = now - t
+            self._on_datagram(data, addr, t)
+
+    def _on_datagram(self, data: bytes, addr, t: float) -> None:
         st = self.stats
         if self.url.kind == "udpin":
             if self.peer is None:
@@ -427,7 +493,7 @@ class Link:
             if ts not in (0, self.identity.sysid) or tc not in (0, self.identity.compid):
                 return
         if kind == "TIMESYNC":
-            self._on_timesync(msg)
+            self._on_timesync(msg, t)
         if src_comp == self.target_component:
             if kind == "HEARTBEAT" and msg.autopilot == wire.MAV_AUTOPILOT_INVALID:
                 pass
@@ -460,13 +526,14 @@ class Link:
             st.seq_lost += gap
         st._last_seq = seq
 
-    def _on_timesync(self, msg) -> None:
-        now_ns = time.monotonic_ns()
+    def _on_timesync(self, msg, t_arrival: float) -> None:
         if msg.tc1 == 0:
-            # The vehicle asks: answer with our time (PX4 estimates its own offset from it).
-            self.send(self.codec.timesync_encode(now_ns, msg.ts1))
+            # The vehicle asks: answer with our time now, at the reply (PX4 takes tc1 as the
+            # midpoint of its round trip).
+            self.send(self.codec.timesync_encode(time.monotonic_ns(), msg.ts1))
         else:
-            self.timesync.add(int(msg.ts1), int(msg.tc1), now_ns)
+            # Our round trip ends when the answer arrived, not when we got round to reading it.
+            self.timesync.add(int(msg.ts1), int(msg.tc1), int(t_arrival * 1e9))
 
     async def wait_heartbeat(self, timeout: float) -> bool:
         """Wait for the first autopilot HEARTBEAT; False on timeout."""
@@ -517,11 +584,18 @@ class Link:
         st = self.stats
         if self._serial_fd is not None:
             self._serial_write(buf)
-        elif self.peer is None or self._transport is None or self._transport.is_closing():
+        elif self.peer is None or self._sock is None or self._closed:
             st.tx_dropped += 1
             return False
         else:
-            self._transport.sendto(buf, self.peer)
+            try:
+                self._sock.sendto(buf, self.peer)
+            except (BlockingIOError, InterruptedError, OSError) as exc:
+                # A full send buffer (or an ICMP error reported on this call): the datagram is
+                # dropped and counted, never queued behind fresher ones.
+                self.last_error = repr(exc)
+                st.tx_dropped += 1
+                return False
         st.tx_messages += 1
         st.tx_bytes += len(buf)
         return True
