@@ -177,6 +177,8 @@ def fly_once(
             params_restored=(s.get("params_restored") or {}).get("restored"),
             vehicle_clock_min=(s.get("vehicle_clock") or {}).get("min_rate"),
             gs_cpu_pct=(s.get("cpu") or {}).get("process_pct_one_core"),
+            host=(s.get("cpu") or {}).get("host"),
+            streamer_run_queue_wait_pct=((s.get("cpu") or {}).get("run_queue_wait_pct") or {}).get("streamer"),
         )
         shutil.rmtree(rundir, ignore_errors=True)
     else:
@@ -220,7 +222,8 @@ def main(argv=None) -> int:
                 f"{mission} flight {i}/{a.flights}: {'PASS' if r['passed'] else 'FAIL'} exit {r.get('exit')}"
                 f" in {r.get('duration_s')} s; skipped {r.get('skipped')}, worst lateness {r.get('max_late_ms')} ms,"
                 f" tracking RMS {r.get('tracking_rms_m')}; resets {r.get('estimator_resets')};"
-                f" PX4 threads {r.get('px4_thread_policies')}, clock min {r.get('vehicle_clock_min')}"
+                f" PX4 threads {r.get('px4_thread_policies')}, clock min {r.get('vehicle_clock_min')};"
+                f" machine {r.get('host')}, streamer waited for a core {r.get('streamer_run_queue_wait_pct')} %"
                 + (f"; {r.get('reason')}" if r.get("reason") else ""),
                 flush=True,
             )

@@ -99,6 +99,13 @@ def test_cpu_meter_charges_each_thread_and_the_planning_process_with_what_they_u
     assert rep["planner_process_pct"] > 25, rep
     assert rep["total_pct_one_core"] >= rep["process_pct_one_core"] + rep["planner_process_pct"] - 1
     assert "CPU: ground station" in CpuMeter.line(rep)
+    # The machine: what this process and the hog used is part of what all the cores did (steal is
+    # time a vCPU wanted to run and its host did not let it).
+    host = rep["host"]
+    used = (by["streamer"] + rep["planner_process_pct"]) / host["cores"]
+    assert host["busy_pct_of_all_cores"] + host["steal_pct_of_all_cores"] >= 0.8 * used, rep
+    assert 0.0 <= host["steal_pct_of_all_cores"] <= 100.0 and "hypervisor" in CpuMeter.line(rep)
+    assert set(rep["run_queue_wait_pct"]) >= {"streamer", "event_loop_and_link"}, rep
 
 
 def test_streamer_priority_is_raised_or_the_reason_is_given(monkeypatch):

@@ -8,6 +8,14 @@ the streamer's share is the streamer's, not an estimate. Python threads are name
 library's) by the kernel's thread name. Threads that ended inside the span are in the process
 total but in no thread's share (``ended_threads_pct``). Where there is no /proc (not Linux),
 the report says so instead of inventing figures: only the process total is given.
+
+The machine around it, over the same span: ``host`` from /proc/stat, the share of all its cores
+that was busy and the share its hypervisor took (steal: a virtual machine's vCPU not run by the
+host; PX4 SITL's clock and the streamer's deadlines both suffer from it, and nothing inside the
+guest can prevent it), and ``run_queue_wait`` per thread group from /proc/self/task/<tid>/schedstat
+(the time the kernel kept a runnable thread waiting for a core; a thread woken at its deadline
+that waits there is starved by the scheduler, one that does not but is still late waited for the
+GIL).
 """
 
 from __future__ import annotations
@@ -17,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-__all__ = ["CpuMeter", "thread_cpu_s", "process_cpu_s", "THREAD_GROUPS"]
+__all__ = ["CpuMeter", "thread_cpu_s", "process_cpu_s", "host_cpu_s", "run_queue_wait_s", "THREAD_GROUPS"]
 
 #: The groups of the report: (thread-name prefix, group). The event loop (which also runs the
 #: link's I/O, the safety checks and the status line) is the main thread.
@@ -60,6 +68,38 @@ def thread_cpu_s() -> dict[int, tuple[str, float]] | None:
     return out
 
 
+def host_cpu_s() -> dict[str, float] | None:
+    """Seconds of all cores since boot from /proc/stat's first line: busy (user, nice, system, irq,
+    softirq), idle (idle, iowait) and steal; None without /proc."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != b"cpu":
+        return None
+    v = [int(x) * _TICK for x in fields[1:9]]
+    user, nice, system, idle, iowait, irq, softirq, steal = v
+    return {"busy": user + nice + system + irq + softirq, "idle": idle + iowait, "steal": steal}
+
+
+def run_queue_wait_s() -> dict[int, float] | None:
+    """{tid: seconds the thread spent runnable but waiting for a core} (schedstat), or None."""
+    root = Path("/proc/self/task")
+    try:
+        tids = [int(t) for t in os.listdir(root)]
+    except OSError:
+        return None
+    out = {}
+    for tid in tids:
+        try:
+            parts = (root / str(tid) / "schedstat").read_text().split()
+            out[tid] = int(parts[1]) * 1e-9
+        except (OSError, IndexError, ValueError):
+            continue
+    return out or None
+
+
 def process_cpu_s(pid: int) -> float | None:
     """CPU s (user + system) of another process so far, or None (gone, or no /proc)."""
     got = _stat_cpu_s(Path(f"/proc/{pid}/stat"))
@@ -83,6 +123,8 @@ class CpuMeter:
         self._proc0 = 0.0
         self._threads0: dict[int, tuple[str, float]] | None = None
         self._planner0: float | None = None
+        self._host0: dict[str, float] | None = None
+        self._wait0: dict[int, float] | None = None
 
     @property
     def started(self) -> bool:
@@ -93,6 +135,8 @@ class CpuMeter:
         self._proc0 = time.process_time()
         self._threads0 = thread_cpu_s()
         self._planner0 = process_cpu_s(planner_pid) if planner_pid is not None else None
+        self._host0 = host_cpu_s()
+        self._wait0 = run_queue_wait_s()
 
     def report(self, span: str, planner_pid: int | None = None) -> dict:
         """The span's figures: wall_s, process_pct_one_core (this process), by_thread_pct (the
@@ -135,6 +179,23 @@ class CpuMeter:
         total = proc + (planner or 0.0)
         out["total_pct_one_core"] = pct(total)
         out["cpu_s_per_flight_minute"] = round(60.0 * total / wall, 2)
+        host = host_cpu_s()
+        if host is not None and self._host0 is not None:
+            d = {k: max(host[k] - self._host0[k], 0.0) for k in host}
+            all_s = max(sum(d.values()), 1e-9)
+            out["host"] = {
+                "cores": os.cpu_count(),
+                "busy_pct_of_all_cores": round(100.0 * d["busy"] / all_s, 2),
+                "steal_pct_of_all_cores": round(100.0 * d["steal"] / all_s, 2),
+            }
+        wait = run_queue_wait_s()
+        if wait is not None and self._wait0 is not None:
+            names = {t.native_id: t.name for t in threading.enumerate()}
+            groups: dict[str, float] = {}
+            for tid, w in wait.items():
+                g = _group(names.get(tid), "")
+                groups[g] = groups.get(g, 0.0) + max(w - self._wait0.get(tid, 0.0), 0.0)
+            out["run_queue_wait_pct"] = {g: pct(w) for g, w in sorted(groups.items(), key=lambda kv: -kv[1])}
         return out
 
     @staticmethod
@@ -147,4 +208,10 @@ class CpuMeter:
         if "planner_process_pct" in rep:
             parts.append(f"planning process {rep['planner_process_pct']:.1f} %")
         parts.append(f"{rep['cpu_s_per_flight_minute']:.1f} CPU-s per flight minute ({rep['span']})")
+        host = rep.get("host")
+        if host:
+            parts.append(
+                f"machine {host['busy_pct_of_all_cores']:.0f} % busy, {host['steal_pct_of_all_cores']:.1f} % "
+                f"taken by its hypervisor (steal) of {host['cores']} cores"
+            )
         return "CPU: " + "; ".join(parts)
