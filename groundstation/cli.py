@@ -142,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="extra argument passed to `python -m sim_link` (repeatable)",
     )
     sp.add_argument("--stats-file", help="where sim_link writes its JSON counters (default: in the log folder)")
+    _add_signing_argument(sp, " (the rehearsal's vehicle is given the same key and requires it)")
     sp.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     sp.add_argument(
         "--no-report",
@@ -165,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--yes", action="store_true", help="do not ask for the typed confirmation (never skips a check)")
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
+    _add_signing_argument(sp, "")
     sp.add_argument("--quiet", action="store_true")
     sp.add_argument(
         "--no-report",
@@ -185,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--backend", choices=("native", "mavsdk"), default="native")
     sp.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for readiness (default 20)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_signing_argument(sp, " (native backend: MAVSDK cannot sign)")
 
     sp = sub.add_parser(
         "kill",
@@ -194,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("url")
     sp.add_argument("--confirm", metavar="WORD", help="give the confirmation word (KILL) non-interactively")
+    _add_signing_argument(sp, "")
 
     for name, (text, module, add_fn, _) in SUBCOMMANDS.items():
         hp = sub.add_parser(name, help=text, description=text)
@@ -522,11 +526,35 @@ def _print_summary(summary: dict) -> None:
     print(f"log folder: {summary['log_folder']}")
 
 
+def _add_signing_argument(sp, extra: str) -> None:
+    sp.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="sign every MAVLink message sent with this MAVLink 2 signing key (32 bytes or 64 hex "
+        "digits, mode 600; never in the mission file); signed messages from the vehicle are checked" + extra,
+    )
+
+
+def _signing(args):
+    """The link's signing from --signing-key, loaded before anything is sent; a bad key file is a
+    one-line error and exit 8 (SystemExitCode), with nothing sent."""
+    if not getattr(args, "signing_key", None):
+        return None
+    from groundstation.wire import signing
+
+    try:
+        return signing.SigningConfig(signing.load_key(args.signing_key), link_id=0)
+    except signing.SigningKeyError as exc:
+        print(f"groundstation {args.command}: {exc}", file=sys.stderr)
+        raise SystemExitCode(ExitCode.BAD_FILE) from None
+
+
 @_guard
 def cmd_rehearse(args) -> int:
     from groundstation.flight.rehearsal import rehearse
 
     mission = _load(args.mission)
+    sign = _signing(args)
     code, summary = rehearse(
         mission,
         log_root=args.log_root,
@@ -535,6 +563,8 @@ def cmd_rehearse(args) -> int:
         stats_file=args.stats_file,
         quiet=args.quiet,
         fly=_fly,
+        signing=sign,
+        signing_key_file=args.signing_key if sign is not None else None,
     )
     if summary:
         _print_summary(summary)
@@ -565,8 +595,12 @@ def cmd_fly(args) -> int:
     url = args.url or mission.link.url
     if not _url_ok("fly", url):
         return ExitCode.USAGE
+    sign = _signing(args)
     if not args.quiet:
         print(f"link: {url}" + ("" if args.url else " (the mission's link.url)"))
+    exposed = _exposed_bind(url)
+    if exposed:
+        print(f"link: {exposed}")  # said even with --quiet: an explicit choice, never a default
     confirm = None if args.yes else _typed_confirmation
     options = FlightOptions(
         url=url,
@@ -574,6 +608,7 @@ def cmd_fly(args) -> int:
         target_sysid=mission.link.target_sysid,
         confirm=confirm,
         private_dialect=mission.link.sim_link_dialect,
+        signing=sign,
     )
     code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet)
     if summary:
@@ -590,6 +625,25 @@ def _typed_confirmation(question: str) -> bool:
         return False
     answer = input(f"{question} Type 'fly' to arm: ").strip()
     return answer == "fly"
+
+
+def _exposed_bind(url: str) -> str | None:
+    """What to say when the link listens on more than loopback (udpin on 0.0.0.0 or a LAN address)."""
+    import ipaddress
+
+    from groundstation.vehicle.link import parse_url
+
+    u = parse_url(url)
+    if u.kind != "udpin":
+        return None
+    try:
+        if ipaddress.ip_address(u.host).is_loopback:
+            return None
+    except ValueError:  # a host name: whatever it resolves to
+        if u.host == "localhost":
+            return None
+    where = "every interface" if u.host in ("0.0.0.0", "::") else u.host
+    return f"listening on {where} (UDP {u.port}): reachable from other machines, not only this one"
 
 
 def _url_ok(command: str, url: str) -> bool:
@@ -611,11 +665,21 @@ def cmd_check(args) -> int:
     if args.timeout <= 0:
         print("groundstation check: error: --timeout must be > 0", file=sys.stderr)
         return ExitCode.USAGE
+    sign = _signing(args)
     if args.backend == "mavsdk":
-        from groundstation.vehicle.mavsdk_check import mavsdk_check as check_fn
+        if sign is not None:
+            print(
+                "groundstation check: error: --signing-key needs --backend native (MAVSDK has no signing)",
+                file=sys.stderr,
+            )
+            return ExitCode.USAGE
+        from groundstation.vehicle.mavsdk_check import mavsdk_check
+
+        report = asyncio.run(mavsdk_check(args.url, timeout_s=args.timeout))
     else:
-        from groundstation.vehicle.preflight import native_check as check_fn
-    report = asyncio.run(check_fn(args.url, timeout_s=args.timeout))
+        from groundstation.vehicle.preflight import native_check
+
+        report = asyncio.run(native_check(args.url, timeout_s=args.timeout, signing=sign))
     if args.json:
         print(json.dumps(report.to_dict()))
     else:
@@ -639,9 +703,10 @@ def cmd_kill(args) -> int:
     if word != "KILL":
         print("not confirmed: nothing sent", file=sys.stderr)
         return ExitCode.USAGE
+    sign = _signing(args)
 
     async def go() -> int:
-        async with Link(args.url) as link:
+        async with Link(args.url, signing=sign) as link:
             if not await link.wait_heartbeat(10.0):
                 print("no heartbeat: nothing sent", file=sys.stderr)
                 return ExitCode.VEHICLE_CHECK

@@ -28,7 +28,7 @@ class ExitCode(enum.IntEnum):
     ABORTED = 6
     #: the pilot or another GCS took the vehicle out of OFFBOARD; it flies in their mode
     PILOT = 7
-    #: a bad or missing file (log folder, checkpoint, dataset)
+    #: a bad or missing file (log folder, checkpoint, dataset, signing key)
     BAD_FILE = 8
     #: Ctrl-C; the vehicle was landed and disarmed first
     SIGINT = 130

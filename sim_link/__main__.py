@@ -84,6 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=VALUE",
         help="boot-time parameter value (repeatable)",
     )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing key (32 bytes or 64 hex digits, mode 600): sign all, require signed input",
+    )
     p.add_argument("--stats-file", metavar="PATH", help="write the stats as JSON here (every second and at exit)")
     p.add_argument(
         "--control-port",
@@ -117,6 +122,10 @@ def config_from_args(a: argparse.Namespace) -> SimConfig:
             kw[k] = v
     if a.ready_time is not None:
         kw["ready_time"] = a.ready_time
+    if a.signing_key:
+        from groundstation.wire import signing
+
+        kw["signing_key"] = signing.load_key(a.signing_key)
     if a.remote:
         kw["remote"] = parse_hostport(a.remote)
     if a.rc:
@@ -146,6 +155,15 @@ def config_from_args(a: argparse.Namespace) -> SimConfig:
     return dataclasses.replace(cfg, **kw)
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
 async def _serve(cfg: SimConfig) -> int:
     from sim_link.server import SimVehicle
 
@@ -155,6 +173,8 @@ async def _serve(cfg: SimConfig) -> int:
         loop.add_signal_handler(sig, stop.set)
     v = SimVehicle(cfg)
     await v.start()
+    if not _is_loopback(cfg.bind):
+        print(f"sim_link: listening on {cfg.bind} (UDP {v.port}): reachable from other machines", file=sys.stderr)
     extra = f" control_port={v.control_port}" if v.control_port is not None else ""
     print(f"SIM_LINK_READY port={v.port} sysid={cfg.sysid} compid={cfg.compid}{extra} pid={os.getpid()}", flush=True)
     waiter = asyncio.create_task(stop.wait())

@@ -184,6 +184,11 @@ class SimConfig:
     stats_file: str | None = None
     stats_interval: float = 1.0
     control_port: int | None = None
+    #: MAVLink 2 signing (groundstation.wire.signing): with a key, the vehicle signs what it sends
+    #: and takes only packets signed with that key (unsigned RADIO_STATUS excepted), as PX4 with
+    #: MAV_SIGN_CFG "always" would; what it refuses is counted in stats.bad["signing_..."]
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_link_id: int = 1
     # Boot timeline (simulated seconds), as observed on PX4 SITL.
     stream_start: float = 0.5  # first telemetry
     first_heartbeat: float = 1.65  # first HEARTBEAT (PX4 SITL: 1.54-1.65 s)

@@ -26,7 +26,7 @@ from collections import deque
 import numpy as np
 
 from groundstation import wire
-from groundstation.wire import PX4Mode, Result
+from groundstation.wire import PX4Mode, Result, signing
 from sim_link import physics_out as po
 from sim_link.config import SimConfig
 from sim_link.estimator import EstimatorErrors
@@ -110,7 +110,11 @@ class SimVehicle:
         cfg = self.cfg
         self.d = wire.dialect()
         self.codec = wire.make_codec(cfg.sysid, cfg.compid)
-        self.rx_codec = wire.make_codec(cfg.sysid, cfg.compid)
+        self.rx_codec = wire.make_codec(cfg.sysid, cfg.compid)  # never keyed: signatures are checked here
+        self._verifier: signing.Verifier | None = None
+        if cfg.signing_key is not None:
+            signing.enable(self.codec, cfg.signing_key, cfg.signing_link_id)
+            self._verifier = signing.Verifier(cfg.signing_key)
         try:
             self.params = ParamStore(dict(cfg.params), sysid=cfg.sysid, compid=cfg.compid)
         except ParamStoreError as e:
@@ -369,6 +373,7 @@ class SimVehicle:
         dest = addr or self.peer
         if dest is None or self.transport is None:
             return
+        signing.before_pack(self.codec)
         buf = msg.pack(self.codec)
         self.codec.seq = (self.codec.seq + 1) % 256
         t = self.clock()
@@ -511,9 +516,19 @@ class SimVehicle:
                 self.stats_.bad["bad_crc" if "CRC" in reason.upper() else "garbage"] += 1
             elif typ.startswith("UNKNOWN"):
                 self.stats_.bad["unknown_id"] += 1
-            else:
+            elif self._verifier is None or self._signature_ok(m, typ):
                 out.append(m)
         return out
+
+    def _signature_ok(self, m, typ: str) -> bool:
+        """Signing required: a packet goes on only with a valid, fresh signature (or unsigned, of a
+        type the spec lets through); anything else is counted and dropped before it can act."""
+        verdict = self._verifier.check(m.get_msgbuf(), m.get_srcSystem(), m.get_srcComponent())
+        if verdict == "signed" or (verdict == "unsigned" and typ in signing.UNSIGNED_ALLOWED):
+            self.stats_.signed_accepted += verdict == "signed"
+            return True
+        self.stats_.bad[f"signing_{verdict}"] += 1
+        return False
 
     def _process(self, data: bytes, addr) -> None:
         t_start = time.monotonic()

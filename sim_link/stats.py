@@ -142,6 +142,7 @@ class StatsSnapshot:
     control_ticks: int
     late_ticks: int  # control steps that started more than one period late
     clock_lost_s: float  # simulated time lost to late steps: how far the clock fell behind the wall
+    signed_accepted: int  # packets taken with a valid signature (0 unless signing is required)
     max_lateness_s: float  # worst start delay of a control step behind its deadline (host load)
     max_tick_s: float  # longest control step itself (state machine + physics + telemetry)
     max_rx_s: float  # longest handling of one incoming datagram
@@ -197,6 +198,7 @@ class Stats:
     control_ticks: int = 0
     late_ticks: int = 0
     clock_lost_s: float = 0.0
+    signed_accepted: int = 0  # packets whose signature was checked and valid (signing required)
     max_lateness_s: float = 0.0
     max_tick_s: float = 0.0
     max_rx_s: float = 0.0
@@ -256,6 +258,7 @@ class Stats:
             control_ticks=self.control_ticks,
             late_ticks=self.late_ticks,
             clock_lost_s=self.clock_lost_s,
+            signed_accepted=self.signed_accepted,
             max_lateness_s=self.max_lateness_s,
             max_tick_s=self.max_tick_s,
             max_rx_s=self.max_rx_s,

@@ -87,3 +87,12 @@ def test_console_script_entry_point():
     exe = Path(sys.executable).with_name("groundstation")
     r = subprocess.run([str(exe), "plan", "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "usage: groundstation plan" in r.stdout
+
+
+def test_a_link_that_listens_beyond_loopback_is_said():
+    from groundstation.cli import _exposed_bind
+
+    assert _exposed_bind("udp://127.0.0.1:14540") is None and _exposed_bind("udp://localhost:14540") is None
+    assert _exposed_bind("udpout://10.0.0.2:14550") is None  # sends to a known address
+    assert "every interface" in _exposed_bind("udp://:14540")
+    assert "192.168.1.5" in _exposed_bind("udpin://192.168.1.5:14540")

@@ -260,11 +260,23 @@ def vehicle_summary(stats: dict) -> dict:
 
 
 def rehearse(
-    mission, *, log_root=None, vehicle_config=None, sim_args=(), stats_file=None, quiet=False, fly, on_started=None
+    mission,
+    *,
+    log_root=None,
+    vehicle_config=None,
+    sim_args=(),
+    stats_file=None,
+    quiet=False,
+    fly,
+    on_started=None,
+    signing=None,
+    signing_key_file=None,
 ) -> tuple[int, dict]:
     """Start sim_link, fly ``mission`` against it with ``fly`` (``groundstation.cli._fly``), stop it.
 
     ``sim_link_dialect: auto`` resolves to ``on`` here: the vehicle is sim_link, started by us.
+    ``signing`` (a ``wire.signing.SigningConfig`` loaded from ``signing_key_file``): the ground
+    station signs all it sends and the vehicle, given the same file, requires it.
     """
     from groundstation.exit_codes import ExitCode
     from groundstation.flight.runner import FlightOptions
@@ -274,7 +286,7 @@ def rehearse(
     # log, the analysis and any training samples drawn from it are labelled truthfully.
     sim = SimLinkProcess(
         vehicle_config=vehicle_config,
-        extra_args=sim_args,
+        extra_args=[*sim_args, *(["--signing-key", str(signing_key_file)] if signing_key_file else [])],
         stats_file=stats_file,
         sysid=mission.link.target_sysid,
         preset=mission.vehicle.preset,
@@ -296,6 +308,7 @@ def rehearse(
             target_sysid=mission.link.target_sysid,
             private_dialect=dialect,
             sock=sim.gcs_sock,
+            signing=signing,
         )
 
         async def started(runner):

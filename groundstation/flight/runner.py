@@ -113,6 +113,7 @@ class FlightOptions:
     confirm: Callable[[str], bool] | None = None  # typed confirmation before arming (fly)
     status_period_s: float = 0.5  # terminal status line at ~2 Hz
     sock: object = None  # an already bound UDP socket to adopt (rehearse)
+    signing: object = None  # wire.signing.SigningConfig: sign all we send (--signing-key)
 
 
 @dataclass(frozen=True)
@@ -215,6 +216,7 @@ class MissionRunner:
                     target_component=compid,
                     sock=self.opt.sock,
                     task_group=tg,
+                    signing=self.opt.signing,
                 ) as link:
                     self.link = link
                     self.cmd = Commands(link, on_event=self.journal.event)
@@ -930,6 +932,10 @@ class MissionRunner:
             "rx_unstamped": ls.rx_unstamped,
             "rx_read_delay_max_ms": round(ls.rx_read_delay_max_s * 1e3, 3),
             "rx_before_open": ls.rx_before_open,
+            # MAVLink 2 signing (--signing-key): whether we signed, and the vehicle's messages by verdict
+            "signing": (
+                None if self.link.signing is None else {"link_id": self.link.signing.link_id, "rx": dict(ls.rx_signing)}
+            ),
         }
 
 

@@ -191,7 +191,7 @@ def encode_setpoint(
 class Streamer:
     """One streaming session (start once; once stopped it never restarts).
 
-    ``link`` needs ``pack(msg)``, ``send_threadsafe(bytes)``, ``codec``, ``target`` and
+    ``link`` needs ``send_threadsafe(msg)``, ``codec``, ``target`` and
     ``time_boot_ms(t)`` (``groundstation.vehicle.link.Link``). ``stall_hook(k)`` is called every tick before
     the deadline check (tests inject a blocking sleep there).
     """
@@ -340,7 +340,7 @@ class Streamer:
                     return prepared
             t_plan, r, msgs, ned = prepared
             for msg in msgs:
-                if link.send_threadsafe(link.pack(msg)):
+                if link.send_threadsafe(msg):
                     kind = msg.get_type()
                     by_type[kind] = by_type.get(kind, 0) + 1
                 else:

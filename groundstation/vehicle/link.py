@@ -11,8 +11,11 @@ treat as QGroundControl), sends its own 1 Hz HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPI
 and sends TIMESYNC (clock offset and round-trip estimate), keeps ``VehicleState`` up to date from
 the autopilot's messages and hands every message to its subscribers. Unknown message ids are
 skipped quietly (``wire.parse_datagram``); nothing here blocks the event loop. ``send_threadsafe``
-is the streamer thread's path: it packs under a lock (the codec's sequence number) and writes the
-datagram directly to the socket.
+is the streamer thread's path: it packs and writes the datagram directly to the socket under the
+lock that every send holds (the codec's sequence number and signing timestamp reach the wire in
+order). With ``signing`` (``wire.signing.SigningConfig``, from ``--signing-key``) every message sent
+is signed, and the vehicle's signed messages are checked (wrong key, replay, stale: dropped and
+counted in ``stats.rx_signing``); unsigned ones are taken, since PX4 v1.16 cannot sign.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from dataclasses import dataclass, field
 
 from groundstation import wire
 from groundstation.vehicle.state import StatusText, VehicleState
+from groundstation.wire import signing as mavsign
 
 RCVBUF_BYTES = 4 << 20
 
@@ -140,6 +144,9 @@ class LinkStats:
     #: (the event loop's own lateness; those that waited for open() are rx_before_open)
     rx_read_delay_max_s: float = 0.0
     rx_before_open: int = 0  # datagrams that arrived before the link was opened (a start-up backlog)
+    #: with signing: the vehicle's messages by verdict (signed, unsigned, bad_signature, replayed,
+    #: stale); the last three are dropped before anything sees them
+    rx_signing: dict[str, int] = field(default_factory=dict)
     tx_messages: int = 0
     tx_bytes: int = 0
     tx_dropped: int = 0  # no peer yet, or the socket buffer was full
@@ -147,7 +154,7 @@ class LinkStats:
     #: ``on_receive`` hook sees, one for one)
     rx_by_type: dict[str, int] = field(default_factory=dict)
     #: messages sent from the event loop (``send``), per type; the streamer's setpoints go through
-    #: ``send_threadsafe`` as bytes and are counted by the streamer itself
+    #: ``send_threadsafe`` and are counted by the streamer itself
     tx_by_type: dict[str, int] = field(default_factory=dict)
     #: autopilot HEARTBEATs of the target system from a component other than the pinned one
     rx_other_autopilot: int = 0
@@ -262,12 +269,22 @@ class Link:
         target_component: int | None = None,
         sock: socket.socket | None = None,
         task_group: asyncio.TaskGroup | None = None,
+        signing: mavsign.SigningConfig | None = None,
     ):
         self.url = parse_url(url) if isinstance(url, str) else url
         self.identity = identity
         self.target_system = target_system
         self.target_component: int | None = target_component
-        self.codec = wire.make_codec(identity.sysid, identity.compid)
+        self.codec = wire.make_codec(identity.sysid, identity.compid)  # what we send
+        # What we receive is parsed by a codec of its own that holds no key: signatures are checked
+        # by mavsign.Verifier (pymavlink's own check moves a stream's timestamp before it has
+        # compared the signature).
+        self._rx_codec = wire.make_codec(identity.sysid, identity.compid)
+        self.signing = signing
+        self._verifier: mavsign.Verifier | None = None
+        if signing is not None:
+            mavsign.enable(self.codec, signing.key, signing.link_id)
+            self._verifier = mavsign.Verifier(signing.key)
         self.dialect = wire.dialect()
         self.state = VehicleState()
         self.stats = LinkStats()
@@ -444,10 +461,10 @@ class Link:
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
         try:
-            msgs = self.codec.parse_buffer(data) or []
+            msgs = self._rx_codec.parse_buffer(data) or []
         except Exception:
             # A malformed packet the robust parser still chokes on: drop the datagram, count it.
-            self.codec.total_receive_errors += 1
+            self._rx_codec.total_receive_errors += 1
             return
         for msg in msgs:
             kind = msg.get_type()
@@ -458,6 +475,11 @@ class Link:
                 if len(buf) >= 7 and buf[0] == 0xFD and buf[5] == self.target_system:
                     self._count_seq_raw(buf[6], buf[4])  # pymavlink leaves its header empty
                 continue
+            if self._verifier is not None:
+                verdict = self._verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent())
+                st.rx_signing[verdict] = st.rx_signing.get(verdict, 0) + 1
+                if verdict not in ("signed", "unsigned"):
+                    continue  # a wrong key, a replay or a stale stream: never seen by anyone
             self._dispatch(msg, t)
 
     def _dispatch(self, msg, t: float) -> None:
@@ -564,13 +586,18 @@ class Link:
     # ------------------------------------------------------------------------------------------
     # Send
     # ------------------------------------------------------------------------------------------
-    def pack(self, msg) -> bytes:
-        with self._pack_lock:
-            return msg.pack(self.codec)
+    def _pack(self, msg) -> bytes:
+        """Pack with our codec (sequence number, signature). The caller holds ``_pack_lock`` until
+        the bytes are on the wire: two threads send, and a message packed first but sent second
+        would reach the vehicle with an older sequence number and an older signing timestamp,
+        which a vehicle that requires signing refuses as a replay (it did, once in 6720)."""
+        mavsign.before_pack(self.codec)
+        return msg.pack(self.codec)
 
     def send(self, msg) -> bool:
         """Send one message (event-loop thread). False if it could not be sent (no peer yet)."""
-        ok = self.send_bytes(self.pack(msg))
+        with self._pack_lock:
+            ok = self.send_bytes(self._pack(msg))
         if ok:
             kind = msg.get_type()
             self.stats.tx_by_type[kind] = self.stats.tx_by_type.get(kind, 0) + 1
@@ -600,12 +627,17 @@ class Link:
         st.tx_bytes += len(buf)
         return True
 
-    def send_threadsafe(self, buf: bytes) -> bool:
-        """Send packed bytes from another thread (the streamer): straight to the socket, never queued.
+    def send_threadsafe(self, msg) -> bool:
+        """Send one message from another thread (the streamer): packed and written straight to the
+        socket under the link's lock, never queued.
 
         A full socket buffer drops the datagram (counted) rather than blocking or queueing a stale
         setpoint behind fresh ones.
         """
+        with self._pack_lock:
+            return self._write_threadsafe(self._pack(msg))
+
+    def _write_threadsafe(self, buf: bytes) -> bool:
         st = self.stats
         if self._serial_fd is not None:
             try:

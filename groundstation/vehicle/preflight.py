@@ -94,11 +94,12 @@ async def native_check(
     identity: GCSIdentity = GCSIdentity(),
     heartbeat_timeout_s: float = 3.0,
     odometry_max_age_s: float = 0.3,
+    signing=None,
 ) -> CheckReport:
     """Preflight checks over our own link, read-only (requests, parameter reads, heartbeats)."""
     facts: list = []
     try:
-        async with Link(url, identity) as link:
+        async with Link(url, identity, signing=signing) as link:
             cmd = Commands(link)
             if not await link.wait_heartbeat(timeout_s):
                 return CheckReport("native", url, False, (f"no heartbeat within {timeout_s:g} s",), ())
