@@ -96,6 +96,36 @@ async def test_receive_times_are_arrival_times_not_read_times():
     assert link.stats.rx_read_delay_max_s >= 0.8 * (t_unblocked - t_sent)
 
 
+async def test_a_second_vehicle_that_speaks_first_is_not_taken_for_ours():
+    """The link sends everything to the address it learns its peer from. A second vehicle (sysid 2)
+    sending first must not become the peer: the peer is the first sender of OUR vehicle's messages,
+    and the other one is counted, never answered."""
+    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191), target_system=1) as link:
+        dest = ("127.0.0.1", link.local_port)
+        impostor, ours = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+        for s in (impostor, ours):
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+        c2, c1 = wire.make_codec(2, 1), wire.make_codec(1, 1)
+        for _ in range(5):
+            impostor.sendto(c2.heartbeat_encode(2, 12, 157, 393216, 4, 3).pack(c2), dest)
+        await asyncio.sleep(0.2)
+        assert link.peer is None and link.stats.rx_before_peer == 5 and link.stats.rx_other_systems == {2: 5}
+        ours.sendto(c1.heartbeat_encode(2, 12, 157, 393216, 4, 3).pack(c1), dest)
+        assert await link.wait_heartbeat(3.0)
+        assert link.peer == ours.getsockname()
+        link.send(link.codec.ping_encode(1, 2, 0, 0))
+        await asyncio.sleep(0.2)
+        assert len(ours.recv(4096)) > 0
+        with pytest.raises(BlockingIOError):
+            impostor.recv(4096)  # nothing ever went to the other vehicle
+        impostor.sendto(c2.heartbeat_encode(2, 12, 157, 393216, 4, 3).pack(c2), dest)
+        await asyncio.sleep(0.2)
+        assert link.stats.rx_foreign_peer == 1 and link.state.sysid == 1
+        impostor.close()
+        ours.close()
+
+
 def test_arrival_time_moves_a_realtime_stamp_to_the_monotonic_clock():
     import struct
 

@@ -164,6 +164,22 @@ def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):
     assert stats["arm_events"] == [] and stats["params_set"] == []
 
 
+def test_a_vehicle_of_another_identity_is_not_flown(tmp_path):
+    """The mission flies system 1 (link.target_sysid); the only vehicle on the link is system 2.
+    The ground station never takes it for its own: exit 5, the other system named, and the
+    vehicle's own counters show that nothing reached it that could change its state."""
+    with SimLinkProcess(tmp_path / "sim", sysid=2) as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(_mission(tmp_path)), "--url", url, "--yes", cwd=REPO)
+        rc = gs.wait(90)
+        out = gs.output()
+        time.sleep(1.2)  # one more stats period
+        stats = sim.stats()
+    assert rc == 5, out
+    assert "heard only system 2" in out and "target_sysid" in out, out
+    assert stats["state_changing_total"] == 0 and stats["arm_events"] == [] and stats["params_set"] == []
+
+
 def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
     gs = GS("rehearse", str(_mission(tmp_path)), "--log-root", str(tmp_path / "logs"), cwd=REPO)
     gs.wait_line(r"^\[\s*takeoff\]", 120)

@@ -410,9 +410,16 @@ class MissionRunner:
         link = self.link
         self.journal.transition(Phase.CONNECT, f"{link.url} as {self.opt.identity.sysid}/{self.opt.identity.compid}")
         if not await link.wait_heartbeat(self.opt.connect_timeout_s):
+            others = link.stats.rx_other_systems
+            heard = (
+                f"; heard only system {', '.join(str(k) for k in sorted(others))}, and the mission flies "
+                f"system {link.target_system} (link.target_sysid): is this the right vehicle?"
+                if others and link.target_system is not None
+                else ""
+            )
             raise MissionFailure(
                 ExitCode.VEHICLE_CHECK,
-                f"no heartbeat from the vehicle within {self.opt.connect_timeout_s:g} s on {link.url}",
+                f"no heartbeat from the vehicle within {self.opt.connect_timeout_s:g} s on {link.url}{heard}",
             )
         hb = link.state.heartbeat
         self.journal.event(
@@ -932,6 +939,8 @@ class MissionRunner:
             "rx_unstamped": ls.rx_unstamped,
             "rx_read_delay_max_ms": round(ls.rx_read_delay_max_s * 1e3, 3),
             "rx_before_open": ls.rx_before_open,
+            "rx_before_peer": ls.rx_before_peer,
+            "rx_other_systems": {str(k): v for k, v in sorted(ls.rx_other_systems.items())},
             # MAVLink 2 signing (--signing-key): whether we signed, and the vehicle's messages by verdict
             "signing": (
                 None if self.link.signing is None else {"link_id": self.link.signing.link_id, "rx": dict(ls.rx_signing)}

@@ -137,6 +137,11 @@ class LinkStats:
     rx_messages: int = 0
     rx_other_source: int = 0  # messages from other systems / components (not our vehicle)
     rx_foreign_peer: int = 0  # datagrams from an address other than the learned peer
+    #: datagrams read before the peer was learned that held nothing of our vehicle (udpin): the
+    #: peer is learned only from a datagram of the target system, never from whoever sends first
+    rx_before_peer: int = 0
+    #: messages of other systems, by sysid (a second vehicle, another GCS): never flown, never obeyed
+    rx_other_systems: dict[int, int] = field(default_factory=dict)
     #: where receive times come from: "kernel" (SO_TIMESTAMPNS on arrival) or "read" (when read)
     rx_time_source: str = "read"
     rx_unstamped: int = 0  # UDP datagrams without a usable kernel stamp (timed at read instead)
@@ -452,12 +457,10 @@ class Link:
 
     def _on_datagram(self, data: bytes, addr, t: float) -> None:
         st = self.stats
-        if self.url.kind == "udpin":
-            if self.peer is None:
-                self.peer = addr  # learn the peer from the first packet, as PX4 does
-            elif addr != self.peer:
-                st.rx_foreign_peer += 1
-                return
+        learning = self.url.kind == "udpin" and self.peer is None
+        if self.url.kind == "udpin" and not learning and addr != self.peer:
+            st.rx_foreign_peer += 1
+            return
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
         try:
@@ -466,6 +469,15 @@ class Link:
             # A malformed packet the robust parser still chokes on: drop the datagram, count it.
             self._rx_codec.total_receive_errors += 1
             return
+        if learning:
+            # The peer (where every command and setpoint goes) is the address of the first
+            # datagram that holds a message of our vehicle. Learnt from the first datagram of
+            # anyone, a second vehicle or a stray sender that spoke first would have been sent
+            # the flight, and our vehicle's own datagrams dropped as foreign.
+            if any(self._from_our_vehicle(m) for m in msgs):
+                self.peer = addr
+            else:
+                st.rx_before_peer += 1
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA" or kind.startswith("UNKNOWN"):
@@ -482,6 +494,15 @@ class Link:
                     continue  # a wrong key, a replay or a stale stream: never seen by anyone
             self._dispatch(msg, t)
 
+    def _from_our_vehicle(self, msg) -> bool:
+        kind = msg.get_type()
+        if kind == "BAD_DATA" or kind.startswith("UNKNOWN"):
+            return False
+        if self.target_system is not None:
+            comp_ok = self.target_component is None or msg.get_srcComponent() == self.target_component
+            return msg.get_srcSystem() == self.target_system and comp_ok
+        return kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID and msg.type != wire.MAV_TYPE_GCS
+
     def _dispatch(self, msg, t: float) -> None:
         st = self.stats
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
@@ -494,6 +515,7 @@ class Link:
                 return
         if src_sys != self.target_system:
             st.rx_other_source += 1
+            st.rx_other_systems[src_sys] = st.rx_other_systems.get(src_sys, 0) + 1
             return
         if kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID:
             if self.target_component is None:
