@@ -245,6 +245,21 @@ def test_base_of_the_table_is_valid(tmp_path):
     assert (m.link.gcs_sysid, m.link.gcs_compid) == (217, 190)
 
 
+def test_yaml_aliases_and_huge_files_are_refused_before_they_cost_anything(tmp_path):
+    levels = ['a: &a ["x", "x", "x", "x", "x", "x", "x", "x", "x"]']
+    levels += [f"{k}: &{k} [{', '.join(['*' + p] * 9)}]" for p, k in zip("abcdefg", "bcdefgh", strict=True)]
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join(levels) + "\nname: t\n")  # 9^8 = 43 million items through aliases
+    with pytest.raises(
+        ConfigError, match=r"bomb\.yaml: line 2, column \d+: invalid YAML: aliases \(\*name\) are not allowed"
+    ):
+        load_mission(bomb)
+    huge = tmp_path / "huge.yaml"
+    huge.write_bytes(b"name: t\nk: " + b"a" * (2 << 20))
+    with pytest.raises(ConfigError, match=r"huge\.yaml: \d+ bytes: not a mission file"):
+        load_mission(huge)
+
+
 def test_duplicate_key_invalid_yaml_missing_and_empty_file(tmp_path):
     f = tmp_path / "dup.yaml"
     f.write_text("name: a\nname: b\n")

@@ -436,14 +436,32 @@ class Mission:
     def to_yaml(self) -> str:
         """:meth:`to_dict` as YAML, for the log folder (``mission.yaml``)."""
         header = f"# Resolved mission {self.name!r} (from {self.source}); all defaults filled in.\n"
-        return header + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
+        return header + yaml.dump(self.to_dict(), Dumper=_NoAliasDumper, sort_keys=False, default_flow_style=None)
 
 
 # --------------------------------------------------------------------------------------------
-# Reading: a YAML loader that refuses duplicate keys, and a checked view of one mapping
+# Reading: a YAML loader that refuses duplicate keys and aliases, and a checked view of one mapping
 # --------------------------------------------------------------------------------------------
+#: A mission file is a few kB; anything this large is not one (a 60 MB file took 24 s and 227 MB to
+#: be refused for a missing key), and is refused before it is read.
+MAX_MISSION_BYTES = 1 << 20
+
+
+class _NoAliasDumper(yaml.SafeDumper):
+    """Writes a value used twice twice: the reader refuses aliases."""
+
+    def ignore_aliases(self, data) -> bool:
+        return True
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    pass
+    def compose_node(self, parent, index):
+        # No aliases (*name): a mission needs none, and nine levels of nine aliases each are 43
+        # million list items to whatever walks the data (a "billion laughs" file of 300 bytes).
+        if self.check_event(yaml.events.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a mission file", mark)
+        return super().compose_node(parent, index)
 
 
 def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
@@ -1159,6 +1177,9 @@ def load_mission(path: str | Path) -> Mission:
     path = Path(path)
     source = str(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_MISSION_BYTES:
+            raise ConfigError(source, "", f"{size} bytes: not a mission file (at most {MAX_MISSION_BYTES} bytes)")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
