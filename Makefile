@@ -37,8 +37,9 @@ install-test: $(VENV)/.installed-test
 run: $(VENV)/.installed
 	$(BIN)/groundstation rehearse $(MISSION)
 
+# --durations: every run says where its time went (issue 15: the suite's time on a fresh machine)
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=30 $(PYTEST_ARGS)
 
 test-fast: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(PYTEST_ARGS)
