@@ -14,14 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from rehearsing import rehearse as _rehearse
 from test_logdata import simulate, synthetic_flight, window_truth
 
 from groundstation.exit_codes import ExitCode
@@ -68,22 +66,6 @@ def _clean(folder: Path, a: dict) -> str | None:
     if gap is None or gap > MAX_GAP_MS:
         return f"a setpoint held for {gap} ms (> {MAX_GAP_MS})"
     return None
-
-
-def _rehearse(mission: Path, *args: str) -> Path:
-    """``groundstation rehearse MISSION --quiet ARGS`` (exit 0 asserted); its log folder."""
-    out = subprocess.run(
-        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    m = re.search(r"^log folder: (.+)$", out.stdout, re.M)
-    assert m, out.stdout
-    return Path(m.group(1))
 
 
 def _rehearse_model_flight(mission: Path) -> Path:

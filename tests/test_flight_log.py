@@ -31,14 +31,13 @@ from __future__ import annotations
 import collections
 import gc
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from rehearsing import rehearse
 
 from groundstation import cli, wire
 from groundstation.flight.mission_config import load_mission
@@ -78,18 +77,9 @@ def flight(tmp_path_factory):
     assert "odometry_max_age_s: 0.3" in text
     mission = tmp / "default.yaml"
     mission.write_text(text.replace("odometry_max_age_s: 0.3", "odometry_max_age_s: 2.0"))
-    out = subprocess.run(
-        [sys.executable, "-m", "groundstation", "rehearse", str(mission), "--quiet", "--log-root", str(tmp / "logs")],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    folder = rehearse(mission, "--log-root", str(tmp / "logs"))
     folders = list((tmp / "logs").iterdir())
     assert len(folders) == 1, folders
-    folder = folders[0]
     summary = json.loads((folder / "summary.json").read_text())
     vehicle = json.loads((folder / "vehicle_stats.json").read_text())
     by_topic = collections.defaultdict(list)

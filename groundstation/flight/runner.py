@@ -943,7 +943,9 @@ class MissionRunner:
             "rx_other_systems": {str(k): v for k, v in sorted(ls.rx_other_systems.items())},
             # MAVLink 2 signing (--signing-key): whether we signed, and the vehicle's messages by verdict
             "signing": (
-                None if self.link.signing is None else {"link_id": self.link.signing.link_id, "rx": dict(ls.rx_signing)}
+                None
+                if self.link.signing is None
+                else {"link_id": self.link.signing.link_id, "rx": self.link.signing_verdicts}
             ),
         }
 

@@ -15,7 +15,7 @@ is the streamer thread's path: it packs and writes the datagram directly to the 
 lock that every send holds (the codec's sequence number and signing timestamp reach the wire in
 order). With ``signing`` (``wire.signing.SigningConfig``, from ``--signing-key``) every message sent
 is signed, and the vehicle's signed messages are checked (wrong key, replay, stale: dropped and
-counted in ``stats.rx_signing``); unsigned ones are taken, since PX4 v1.16 cannot sign.
+counted in ``signing_verdicts``); unsigned ones are taken, since PX4 v1.16 cannot sign.
 """
 
 from __future__ import annotations
@@ -149,9 +149,6 @@ class LinkStats:
     #: (the event loop's own lateness; those that waited for open() are rx_before_open)
     rx_read_delay_max_s: float = 0.0
     rx_before_open: int = 0  # datagrams that arrived before the link was opened (a start-up backlog)
-    #: with signing: the vehicle's messages by verdict (signed, unsigned, bad_signature, replayed,
-    #: stale); the last three are dropped before anything sees them
-    rx_signing: dict[str, int] = field(default_factory=dict)
     tx_messages: int = 0
     tx_bytes: int = 0
     tx_dropped: int = 0  # no peer yet, or the socket buffer was full
@@ -226,6 +223,13 @@ def arrival_time(ancillary, now_mono: float, now_real: float) -> float | None:
                 return now_mono - max(age, 0.0)
             return None
     return None
+
+
+def _is_autopilot_heartbeat(msg) -> bool:
+    """A vehicle's HEARTBEAT: not a GCS's, not a component's without an autopilot."""
+    return (
+        msg.get_type() == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID and msg.type != wire.MAV_TYPE_GCS
+    )
 
 
 def _configure_tty(fd: int, baud: int) -> None:
@@ -339,9 +343,10 @@ class Link:
                 # TransportSocket wrapper has no sendto).
                 if self._adopt_sock is not None:
                     raw = self._adopt_sock
+                    stamped = enable_arrival_stamps(raw)  # its creator enabled them before bind
                 else:
                     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                    enable_arrival_stamps(raw)  # before bind: every datagram is stamped on arrival
+                    stamped = enable_arrival_stamps(raw)  # before bind: every datagram stamped on arrival
                     try:
                         if u.kind == "udpin":
                             raw.bind((u.host, u.port))
@@ -354,7 +359,7 @@ class Link:
                 # A deep receive buffer: PX4 bursts (905 PARAM_VALUEs in 0.94 s, telemetry while
                 # the ground station is still starting) must not overflow the kernel's default.
                 raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-                if enable_arrival_stamps(raw):
+                if stamped:
                     self.stats.rx_time_source = "kernel"
                 self._sock = raw
                 if u.kind == "udpout":
@@ -489,10 +494,15 @@ class Link:
                 continue
             if self._verifier is not None:
                 verdict = self._verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent())
-                st.rx_signing[verdict] = st.rx_signing.get(verdict, 0) + 1
                 if verdict not in ("signed", "unsigned"):
                     continue  # a wrong key, a replay or a stale stream: never seen by anyone
             self._dispatch(msg, t)
+
+    @property
+    def signing_verdicts(self) -> dict[str, int]:
+        """With signing: the vehicle's messages by verdict (signed, unsigned, bad_signature,
+        replayed, stale; the last three were dropped before anything saw them)."""
+        return dict(self._verifier.counts) if self._verifier is not None else {}
 
     def _from_our_vehicle(self, msg) -> bool:
         kind = msg.get_type()
@@ -501,14 +511,14 @@ class Link:
         if self.target_system is not None:
             comp_ok = self.target_component is None or msg.get_srcComponent() == self.target_component
             return msg.get_srcSystem() == self.target_system and comp_ok
-        return kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID and msg.type != wire.MAV_TYPE_GCS
+        return _is_autopilot_heartbeat(msg)
 
     def _dispatch(self, msg, t: float) -> None:
         st = self.stats
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         kind = msg.get_type()
         if self.target_system is None:
-            if kind == "HEARTBEAT" and msg.autopilot != wire.MAV_AUTOPILOT_INVALID and msg.type != wire.MAV_TYPE_GCS:
+            if _is_autopilot_heartbeat(msg):
                 self.target_system = src_sys
             else:
                 st.rx_other_source += 1
@@ -629,10 +639,21 @@ class Link:
                 fn(msg, t)
         return ok
 
-    def send_bytes(self, buf: bytes) -> bool:
+    def send_bytes(self, buf: bytes, *, on_loop: bool = True) -> bool:
+        """Write packed bytes (the caller holds ``_pack_lock``). A full socket buffer drops the
+        datagram (counted) rather than blocking or queueing it behind fresher ones. A serial line
+        queues what it cannot write at once on the event loop; off the loop (the streamer) it
+        drops it instead, since only the loop may wait for the line to drain."""
         st = self.stats
         if self._serial_fd is not None:
-            self._serial_write(buf)
+            if on_loop:
+                self._serial_write(buf)
+            else:
+                try:
+                    os.write(self._serial_fd, buf)
+                except (BlockingIOError, OSError):
+                    st.tx_dropped += 1
+                    return False
         elif self.peer is None or self._sock is None or self._closed:
             st.tx_dropped += 1
             return False
@@ -640,8 +661,7 @@ class Link:
             try:
                 self._sock.sendto(buf, self.peer)
             except (BlockingIOError, InterruptedError, OSError) as exc:
-                # A full send buffer (or an ICMP error reported on this call): the datagram is
-                # dropped and counted, never queued behind fresher ones.
+                # A full send buffer (or an ICMP error reported on this call).
                 self.last_error = repr(exc)
                 st.tx_dropped += 1
                 return False
@@ -651,35 +671,9 @@ class Link:
 
     def send_threadsafe(self, msg) -> bool:
         """Send one message from another thread (the streamer): packed and written straight to the
-        socket under the link's lock, never queued.
-
-        A full socket buffer drops the datagram (counted) rather than blocking or queueing a stale
-        setpoint behind fresh ones.
-        """
+        socket under the link's lock, never queued."""
         with self._pack_lock:
-            return self._write_threadsafe(self._pack(msg))
-
-    def _write_threadsafe(self, buf: bytes) -> bool:
-        st = self.stats
-        if self._serial_fd is not None:
-            try:
-                os.write(self._serial_fd, buf)
-            except (BlockingIOError, OSError):
-                st.tx_dropped += 1
-                return False
-        else:
-            peer, sock = self.peer, self._sock
-            if peer is None or sock is None or self._closed:
-                st.tx_dropped += 1
-                return False
-            try:
-                sock.sendto(buf, peer)
-            except (BlockingIOError, InterruptedError, OSError):
-                st.tx_dropped += 1
-                return False
-        st.tx_messages += 1
-        st.tx_bytes += len(buf)
-        return True
+            return self.send_bytes(self._pack(msg), on_loop=False)
 
     def _serial_write(self, buf: bytes) -> None:
         if self._serial_out:
