@@ -8,6 +8,8 @@
 #   make bench       every benchmark in bench/ with --quick (one JSON line each, last line)
 #   make test-px4    fly the shipped PX4 missions against real PX4 SITL (not part of `make test`:
 #                    needs PX4_SITL_BUILD=.../build/px4_sitl_default; FLIGHTS=10 for ten each)
+#   make faults      the fault matrix (long profile) against sim_link vehicles: a table of verdicts
+#   make test-px4-faults  the fault cases PX4 can show, against real PX4 SITL (PX4_SITL_BUILD)
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -16,7 +18,7 @@ BENCHES := $(wildcard bench/*.py)
 FLIGHTS ?= 1
 LINT_PATHS := groundstation planner sim_link tests bench
 
-.PHONY: run test test-fast test-px4 lint format bench install install-test clean
+.PHONY: run test test-fast test-px4 test-px4-faults faults lint format bench install install-test clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +48,12 @@ test-fast: $(VENV)/.installed-test
 
 test-px4: $(VENV)/.installed-test
 	$(BIN)/python tests/px4_missions.py --flights $(FLIGHTS) $(PX4_ARGS)
+
+faults: $(VENV)/.installed-test
+	$(BIN)/python -m groundstation faults --profile long
+
+test-px4-faults: $(VENV)/.installed-test
+	$(BIN)/python tests/px4_faults.py --out logs/px4-faults-$$(date -u +%Y%m%dT%H%M%SZ)
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check $(LINT_PATHS)

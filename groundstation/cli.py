@@ -81,6 +81,12 @@ SUBCOMMANDS = {
         "add_compare_arguments",
         "run_compare",
     ),
+    "faults": (
+        "the fault matrix: seeded flights against sim_link with link, vehicle and ground-station faults",
+        "groundstation.fault_matrix.command",
+        "add_faults_arguments",
+        "run_faults",
+    ),
     "dataset": (
         "turn flight folders into training samples for the penalty",
         "groundstation.research.flight_data",

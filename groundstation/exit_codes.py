@@ -30,5 +30,11 @@ class ExitCode(enum.IntEnum):
     PILOT = 7
     #: a bad or missing file (log folder, checkpoint, dataset, signing key)
     BAD_FILE = 8
+    #: a verification command (``faults``: the fault matrix) ran, and a case did not pass
+    CHECK_FAILED = 9
+    #: the vehicle's telemetry was lost in flight and not regained: streaming was stopped so that
+    #: its offboard-loss failsafe (COM_OBL_RC_ACT, pinned by the mission) lands it; the landing was
+    #: not seen. (Regained and seen landed: exit 6.)
+    LINK_LOST = 10
     #: Ctrl-C; the vehicle was landed and disarmed first
     SIGINT = 130

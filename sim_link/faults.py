@@ -50,10 +50,19 @@ class VehicleFaults:
         self.cfg = cfg
         self._resets = sorted(cfg.position_reset, key=lambda r: r.t)
         self._next_reset = 0
-        self._thrust = sorted(cfg.thrust_loss, key=lambda e: e.t)
+        self._thrust = sorted((e.t, e.scale) for e in cfg.thrust_loss)
+        self._estimator_loss = list(cfg.estimator_loss)
 
     def estimator_lost(self, t: float) -> bool:
-        return _in(self.cfg.estimator_loss, t)
+        return _in(self._estimator_loss, t)
+
+    def lose_estimator(self, t: float, seconds: float) -> None:
+        """The estimator is lost from t for ``seconds`` (the control hook's fault, now)."""
+        self._estimator_loss.append((t, t + seconds))
+
+    def lose_thrust(self, t: float, scale: float) -> None:
+        """From t on, every rotor gives ``scale`` of its commanded thrust."""
+        self._thrust = sorted([*self._thrust, (t, scale)])
 
     def due_resets(self, t: float) -> list[np.ndarray]:
         """Position resets (ENU offsets) that fall due at or before t, each returned once."""
@@ -65,7 +74,7 @@ class VehicleFaults:
 
     def thrust_scale(self, t: float) -> float:
         scale = 1.0
-        for e in self._thrust:
-            if e.t <= t:
-                scale = e.scale
+        for t_e, s_e in self._thrust:
+            if t_e <= t:
+                scale = s_e
         return scale

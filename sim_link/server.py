@@ -71,7 +71,9 @@ class _Protocol(asyncio.DatagramProtocol):
 
 class _ControlProtocol(asyncio.DatagramProtocol):
     """Text control hook: ``rc_mode MODE`` (a pilot's RC mode switch), ``rc_loss``,
-    ``position_reset DX,DY,DZ`` (the estimate jumps by that ENU offset now, as a scheduled one does)."""
+    ``position_reset DX,DY,DZ`` (the estimate jumps by that ENU offset now, as a scheduled one does),
+    ``estimator_loss SECONDS`` (no valid estimate from now for that long), ``thrust_loss SCALE``
+    (every rotor gives SCALE of its commanded thrust from now on)."""
 
     def __init__(self, owner: SimVehicle):
         self.owner = owner
@@ -95,8 +97,24 @@ class _ControlProtocol(asyncio.DatagramProtocol):
                     raise ValueError("position_reset needs DX,DY,DZ (finite metres, ENU)")
                 self.owner.trigger_position_reset(off)
                 reply = "ok"
+            elif len(words) == 2 and words[0] == "estimator_loss":
+                seconds = float(words[1])
+                if not (0 < seconds < 1e6):
+                    raise ValueError("estimator_loss needs a duration in seconds > 0")
+                self.owner.veh_faults.lose_estimator(self.owner.clock(), seconds)
+                reply = "ok"
+            elif len(words) == 2 and words[0] == "thrust_loss":
+                scale = float(words[1])
+                if not 0.0 <= scale <= 1.5:
+                    raise ValueError("thrust_loss needs a scale in [0, 1.5]")
+                self.owner.veh_faults.lose_thrust(self.owner.clock(), scale)
+                self.owner.stats_.state_changing["thrust_loss"] += 1
+                reply = "ok"
             else:
-                reply = "error: commands are 'rc_mode MODE', 'rc_loss' and 'position_reset DX,DY,DZ'"
+                reply = (
+                    "error: commands are 'rc_mode MODE', 'rc_loss', 'position_reset DX,DY,DZ',"
+                    " 'estimator_loss SECONDS' and 'thrust_loss SCALE'"
+                )
         except ValueError as e:
             reply = f"error: {e}"
         self.transport.sendto(reply.encode(), addr)
@@ -573,7 +591,7 @@ class SimVehicle:
         src = (m.get_srcSystem(), m.get_srcComponent())
         t = self.clock()
         cmd = getattr(m, "command", None) if typ in ("COMMAND_LONG", "COMMAND_INT") else None
-        st.count_rx(typ, classify(typ, cmd), key=f"{typ}:{cmd}" if cmd is not None else None)
+        st.count_rx(typ, classify(typ, cmd), key=f"{typ}:{cmd}" if cmd is not None else None, src_sysid=src[0])
         h = getattr(self, "_on_" + typ.lower(), None)
         if h is not None:
             h(m, src, addr, t)

@@ -121,6 +121,7 @@ class StatsSnapshot:
     read_only_total: int
     state_changing: dict[str, int]
     state_changing_total: int
+    state_changing_by_sysid: dict[str, int]
     bad: dict[str, int]
     bad_total: int
     tx_messages: int
@@ -179,6 +180,7 @@ class Stats:
     rx_by_type: Counter = field(default_factory=Counter)
     read_only: Counter = field(default_factory=Counter)
     state_changing: Counter = field(default_factory=Counter)
+    state_changing_by_sysid: Counter = field(default_factory=Counter)  # who sent it (a second GCS)
     bad: Counter = field(default_factory=Counter)
     tx_by_type: Counter = field(default_factory=Counter)
     tx_dropped_by_fault: int = 0
@@ -208,9 +210,11 @@ class Stats:
 
     _MAX_LIST = 5000
 
-    def count_rx(self, msg_type: str, category: str, key: str | None = None) -> None:
+    def count_rx(self, msg_type: str, category: str, key: str | None = None, src_sysid: int | None = None) -> None:
         self.rx_by_type[msg_type] += 1
         (self.read_only if category == "read_only" else self.state_changing)[key or msg_type] += 1
+        if category != "read_only" and src_sysid is not None:
+            self.state_changing_by_sysid[str(src_sysid)] += 1
 
     def count_setpoint_second(self, t: float) -> None:
         s = int(t)
@@ -237,6 +241,7 @@ class Stats:
             read_only_total=sum(self.read_only.values()),
             state_changing=dict(self.state_changing),
             state_changing_total=sum(self.state_changing.values()),
+            state_changing_by_sysid=dict(self.state_changing_by_sysid),
             bad=dict(self.bad),
             bad_total=sum(self.bad.values()),
             tx_messages=sum(self.tx_by_type.values()),

@@ -246,25 +246,6 @@ def test_pilot_mode_switch_ends_the_mission(tmp_path):
     assert [m["to_mode"] for m in stats["mode_transitions"]][-1] == "POSCTL"
 
 
-def test_killed_ground_station_makes_the_vehicle_failsafe(tmp_path):
-    mission = _mission(tmp_path)
-    with SimLinkProcess(tmp_path / "sim") as sim:
-        url = sim.release_gcs_port()
-        gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
-        gs.wait_line(r"^\[\s*takeoff\]", 120)
-        gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)
-        gs.proc.send_signal(signal.SIGKILL)
-        gs.wait(10)
-        time.sleep(3.0)
-        stats = sim.stats()
-    fs = stats["failsafes"]
-    assert fs and fs[0]["kind"] == "offboard_loss", stats["failsafes"]
-    # COM_OF_LOSS_T pinned to 1.0 s by the mission: the failsafe fired within 1.0 + 0.3 s of the
-    # last setpoint, on the vehicle's clock, and took the pinned action (Land).
-    assert 1.0 <= fs[0]["delay_s"] <= 1.3
-    assert fs[0]["mode"] == "AUTO.LAND"
-
-
 def test_estimator_reset_aborts_holds_and_lands(tmp_path):
     """The heading realignment after take-off is flown through; a real position jump aborts. Also
     ``fly`` without --url: the mission's link.url; the report written; the pinned failsafe

@@ -72,6 +72,8 @@ Schema (``*`` = required; defaults in the dataclasses below)::
       odometry_max_age_s: 0.3
       reset_position_jump_m: 0.25        # an estimator reset moving the position more than this aborts
       abort_action: land | hold
+      max_tracking_error_m: 1.5          # farther from the setpoint than this in the mission...
+      tracking_error_hold_s: 0.5         # ...for this long aborts (thrust authority lost)
     logging:
       root: logs                         # relative to the current directory when relative
       rerun: true
@@ -379,6 +381,11 @@ class SafetyConfig:
     # explains) moved the local frame: abort. A heading or velocity reset alone is flown through.
     reset_position_jump_m: float = 0.25
     abort_action: str = "land"  # "land" (AUTO.LAND) | "hold" (AUTO.LOITER)
+    # Farther than this from the setpoint for tracking_error_hold_s, once the mission flies (not
+    # during take-off, where PX4 lags its climb by up to 1.4 m): the vehicle cannot follow the
+    # plan (a loss of thrust authority, a broken motor): abort. Clean flights stay under 0.5 m.
+    max_tracking_error_m: float = 1.5
+    tracking_error_hold_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -1011,8 +1018,17 @@ def _parse_safety(s: _Section) -> SafetyConfig:
     odo = s.number("odometry_max_age_s", 0.3, lo=0.1, hi=5.0)
     jump = s.number("reset_position_jump_m", 0.25, lo=0.05, hi=2.0)
     abort = s.choice("abort_action", ("land", "hold"), "land")
+    track = s.number("max_tracking_error_m", 1.5, lo=0.3, hi=10.0)
+    track_hold = s.number("tracking_error_hold_s", 0.5, lo=0.1, hi=5.0)
     s.done()
-    return SafetyConfig(heartbeat_timeout_s=hb, odometry_max_age_s=odo, reset_position_jump_m=jump, abort_action=abort)
+    return SafetyConfig(
+        heartbeat_timeout_s=hb,
+        odometry_max_age_s=odo,
+        reset_position_jump_m=jump,
+        abort_action=abort,
+        max_tracking_error_m=track,
+        tracking_error_hold_s=track_hold,
+    )
 
 
 def _parse_logging(s: _Section) -> LoggingConfig:

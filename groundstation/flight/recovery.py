@@ -65,12 +65,23 @@ class SafeState:
     (``attach``); before that there is nothing to stop or re-aim.
     """
 
-    def __init__(self, cmd: Commands, state: VehicleState, journal: Journal, *, hold_s: float, land_timeout_s: float):
+    def __init__(
+        self,
+        cmd: Commands,
+        state: VehicleState,
+        journal: Journal,
+        *,
+        hold_s: float,
+        land_timeout_s: float,
+        heartbeat_timeout_s: float = 3.0,
+    ):
         self.cmd = cmd
         self.state = state
         self.journal = journal
         self.hold_s = hold_s
         self.land_timeout_s = land_timeout_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.telemetry_lost = False  # set when a recovery stopped streaming because it went blind
         self.streamer: Streamer | None = None
         self.safety: SafetyMonitor | None = None
         self.in_control = False
@@ -79,6 +90,35 @@ class SafeState:
         self.streamer, self.safety = streamer, safety
 
     # ------------------------------------------------------------------------------------------
+    def blind(self, now: float | None = None) -> bool:
+        """No heartbeat of the vehicle for ``heartbeat_timeout_s``: we cannot see what it does."""
+        hb = self.state.heartbeat
+        now = time.monotonic() if now is None else now
+        return hb is None or now - hb.t_recv > self.heartbeat_timeout_s
+
+    async def stop_streaming_when_blind(self) -> None:
+        """During a recovery: the moment the vehicle's telemetry is lost, stop streaming.
+
+        A ground station that cannot see the vehicle must not keep it in OFFBOARD on a hold
+        setpoint it cannot check; with the stream stopped PX4's pinned offboard-loss failsafe
+        (COM_OF_LOSS_T, COM_OBL_RC_ACT) lands it, while the mode commands we still send may land
+        it sooner if the uplink works."""
+        while True:
+            if self.streamer is not None and self.streamer.running and self.blind():
+                self.telemetry_lost = True
+                age = (
+                    "never"
+                    if self.state.heartbeat is None
+                    else f"{time.monotonic() - self.state.heartbeat.t_recv:.1f} s"
+                )
+                reason = f"telemetry lost (no heartbeat for {age})"
+                self.journal.console.line(
+                    f"               {reason}: streaming stopped, the vehicle's offboard-loss failsafe takes over"
+                )
+                self.journal.event("telemetry_lost", {"reason": reason})
+                await self.stop_streaming(reason)
+            await asyncio.sleep(0.1)
+
     async def wait_mode(self, modes: set[int], timeout: float) -> bool:
         """Whether the heartbeat shows one of ``modes`` (PX4 custom modes) within ``timeout``."""
         t_end = time.monotonic() + timeout
@@ -152,6 +192,12 @@ class SafeState:
             await asyncio.sleep(0.1)
         else:
             self.safety_off()
+            if self.blind():
+                raise MissionFailure(
+                    ExitCode.LINK_LOST,
+                    f"telemetry lost: the vehicle was not seen landed and disarmed within {self.land_timeout_s:g} s;"
+                    " streaming stopped, its offboard-loss failsafe has it",
+                )
             raise MissionFailure(ExitCode.ABORTED, f"not landed and disarmed within {self.land_timeout_s:g} s")
         self.safety_off()
         self.in_control = False
@@ -217,6 +263,15 @@ class SafeState:
         self.journal.outcome(code, reason)
         if kind != "sigint":
             self.journal.fault(reason)
+        watch = tasks.spawn(self.stop_streaming_when_blind(), "recover-blind-watch")
+        try:
+            await self._recover(kind, reason, tasks=tasks, sigint_count=sigint_count, abort_action=abort_action)
+        finally:
+            await tasks.cancel_and_wait(watch)
+
+    async def _recover(
+        self, kind: str, reason: str, *, tasks: FlightTasks, sigint_count: int, abort_action: str
+    ) -> None:
         hold_only = kind != "sigint" and abort_action != "land"
         stage = "land" if (kind == "sigint" and sigint_count >= 2) else "hold"
         task = tasks.spawn(

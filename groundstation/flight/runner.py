@@ -226,6 +226,7 @@ class MissionRunner:
                         self.journal,
                         hold_s=self.opt.hold_s,
                         land_timeout_s=self.opt.land_timeout_s,
+                        heartbeat_timeout_s=self.mission.safety.heartbeat_timeout_s,
                     )
                     # Every message the link counts (stats.rx_by_type) is recorded, one for one.
                     link.on_receive.append(self.rec.record_mavlink_in)
@@ -694,6 +695,8 @@ class MissionRunner:
                 self.mission.safety.heartbeat_timeout_s,
                 self.mission.safety.odometry_max_age_s,
                 self.mission.safety.reset_position_jump_m,
+                self.mission.safety.max_tracking_error_m,
+                self.mission.safety.tracking_error_hold_s,
             ),
             fence=self.mission.geofence,
             to_mission=self._to_mission,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from groundstation import wire
 from groundstation.vehicle.estimator_reset import EstimatorReset
 
 
@@ -76,9 +77,17 @@ def check_fence(
     return None
 
 
+# The modes PX4's own failsafes switch to (COM_OBL_RC_ACT, NAV_RCL_ACT, COM_DL_LOSS_T actions):
+# a switch to one of them may be the vehicle's failsafe, not a person. The hand-over is the same.
+_FAILSAFE_MODES = frozenset(
+    m.custom_mode for m in (wire.PX4Mode.AUTO_LAND, wire.PX4Mode.AUTO_RTL, wire.PX4Mode.AUTO_LOITER)
+)
+
+
 def check_mode(custom_mode: int | None, expected: frozenset[int], label: str, now: float) -> Trip | None:
     if custom_mode is not None and custom_mode not in expected:
-        return Trip("mode_taken", f"vehicle switched to {label} by someone else", now)
+        who = "its own failsafe or someone else" if custom_mode in _FAILSAFE_MODES else "someone else"
+        return Trip("mode_taken", f"vehicle switched to {label} by {who}", now)
     return None
 
 
@@ -87,6 +96,8 @@ class SafetyLimits:
     heartbeat_timeout_s: float
     odometry_max_age_s: float
     reset_position_jump_m: float = 0.25
+    max_tracking_error_m: float = 1.5
+    tracking_error_hold_s: float = 0.5
 
 
 class SafetyMonitor:
@@ -124,6 +135,7 @@ class SafetyMonitor:
         self.expect_armed = False  # in flight: a disarm we did not ask for is a takeover
         self.setpoint_probe: Callable[[], tuple[np.ndarray, bool] | None] | None = None
         self.tripped: Trip | None = None  # the first trip
+        self._far_since: float | None = None  # when the vehicle went beyond max_tracking_error_m
         self._reported: set[str] = set()
 
     def alive(self, now: float) -> str | None:
@@ -164,7 +176,33 @@ class SafetyMonitor:
                     trip = check_fence(self.fence, p_m, alt, now, what="setpoint", check_min=in_mission_window)
                     if trip:
                         return trip
+                    # Mission windows only: in the take-off PX4 lags its climb by up to 1.7 m
+                    # (spool-up on the ground; real PX4 SITL, fault matrix) and that is no fault.
+                    if s.odometry is not None and in_mission_window:
+                        trip = self._judge_tracking(np.asarray(s.odometry.p) - np.asarray(p_local), now)
+                        if trip:
+                            return trip
+                    else:
+                        self._far_since = None
         return None
+
+    def _judge_tracking(self, error: np.ndarray, now: float) -> Trip | None:
+        """The vehicle farther than ``max_tracking_error_m`` from its setpoint for
+        ``tracking_error_hold_s``: it cannot follow (thrust authority lost, a motor, a gust)."""
+        lim = self.limits
+        e = float(np.linalg.norm(error))
+        if not e > lim.max_tracking_error_m:
+            self._far_since = None
+            return None
+        self._far_since = now if self._far_since is None else self._far_since
+        if now - self._far_since < lim.tracking_error_hold_s:
+            return None
+        return Trip(
+            "tracking_lost",
+            f"tracking lost: vehicle {e:.2f} m from its setpoint for {now - self._far_since:.2f} s"
+            f" (limit {lim.max_tracking_error_m:g} m for {lim.tracking_error_hold_s:g} s)",
+            now,
+        )
 
     def _judge_resets(self, now: float) -> Trip | None:
         s = self.state

@@ -84,7 +84,7 @@ class Commands:
         params=(),
         *,
         ack_timeout: float = 0.5,
-        retries: int = 3,
+        retries: int = 5,
         retry_rejected_until: float | None = None,
         retry_interval: float = 0.5,
         two_acks: bool = False,
@@ -251,11 +251,54 @@ class Commands:
                 return p
         raise ParamError(f"parameter {name}: no answer after {retries + 1} requests (unknown name?)")
 
-    async def read_params(self, names) -> dict[str, Param]:
-        out = {}
+    async def read_params(self, names, *, timeout: float = 0.7, rounds: int = 10) -> dict[str, Param]:
+        """Read several parameters in rounds: each round requests every name still unanswered and
+        waits ``timeout`` for their PARAM_VALUEs. On a lossy radio (30 % each way: half of all
+        request/answer pairs lost) a fixed per-name retry count fails somewhere in a list of 20;
+        rounds give every name ``rounds`` chances for the price of ``rounds`` timeouts in all."""
+        link = self.link
+        names = list(dict.fromkeys(names))
         for n in names:
-            out[n] = await self.read_param(n)
-        return out
+            if len(n) > 16:
+                raise ParamError(f"parameter name {n!r} longer than 16 characters")
+        got: dict[str, Param] = {}
+        ts, tc = link.target
+
+        def take(m, _t=None) -> None:
+            if m.get_type() == "PARAM_VALUE":
+                name = wire.param_id_str(m.param_id)
+                if name in wanted and name not in got:
+                    got[name] = Param(name, wire.decode_param_value(m.param_value, m.param_type), int(m.param_type))
+                    answered.set()
+
+        wanted = set(names)
+        answered = asyncio.Event()
+        unsubscribe = link.subscribe(take)
+        try:
+            for _ in range(rounds):
+                missing = [n for n in names if n not in got]
+                if not missing:
+                    break
+                for n in missing:
+                    link.send(link.codec.param_request_read_encode(ts, tc, n.encode("ascii"), -1))
+                t_end = time.monotonic() + timeout
+                while any(n not in got for n in missing) and (left := t_end - time.monotonic()) > 0:
+                    answered.clear()
+                    try:
+                        await asyncio.wait_for(answered.wait(), left)
+                    except TimeoutError:
+                        break
+        finally:
+            unsubscribe()
+        missing = [n for n in names if n not in got]
+        if missing:
+            raise ParamError(
+                f"parameter {missing[0]}: no answer after {rounds} requests (unknown name?)"
+                + (f"; also unanswered: {', '.join(missing[1:])}" if len(missing) > 1 else "")
+            )
+        for p in got.values():
+            self._param_types[p.name] = p.param_type
+        return {n: got[n] for n in names}
 
     async def set_param(
         self, name: str, value: float | int, *, param_type: int | None = None, timeout: float = 0.7, retries: int = 2

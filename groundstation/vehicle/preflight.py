@@ -144,7 +144,7 @@ async def vehicle_understands_private_dialect(cmd: Commands) -> bool:
     """Whether the vehicle reads GS_SETPOINT_JERK / GS_SETPOINT_SEQ: it announces it with the
     read-only INT32 parameter ``GS_DIALECT`` = 1 (PX4 has no such parameter and does not answer)."""
     try:
-        p = await cmd.read_param(DIALECT_PARAM, timeout=0.3, retries=1)
+        p = await cmd.read_param(DIALECT_PARAM, timeout=0.3, retries=3)
     except ParamError:
         return False
     return p.value == 1

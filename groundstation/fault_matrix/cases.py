@@ -1,0 +1,351 @@
+"""The fault cases: what is done to the flight, when, and the outcome each must show.
+
+A case is data (a frozen ``FaultCase``) plus a judge: a pure function of what was observed
+(``Observed``, measured by ``fault_matrix.run``) that returns the verdict and the observed
+outcome in one line. Times in a verdict are seconds from the fault's injection; vehicle times are
+on the vehicle's own clock (its boot time in the telemetry that crossed the relay).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from groundstation.exit_codes import ExitCode
+from groundstation.fault_matrix.relay import MSG_ODOMETRY, Impairment
+
+SAFE_MODES = ("AUTO.LOITER", "AUTO.LAND", "AUTO.RTL", "AUTO.TAKEOFF")
+
+
+@dataclass(frozen=True)
+class Action:
+    """What happens at the trigger. ``kind``:
+
+    - ``none``; ``cut`` (direction, seconds); ``mute`` (direction, MAVLink id, seconds);
+    - ``signal`` (SIGKILL / SIGINT to the ground-station process);
+    - ``vehicle`` (a sim_link control command: ``position_reset``, ``estimator_loss``, ``thrust_loss``,
+      ``rc_mode``; sim_link only);
+    - ``hog`` (``count`` busy processes beside the ground station until it exits);
+    - ``second_gcs`` (QGroundControl's identity on the link: heartbeats and parameter reads, and
+      with ``mode`` set, a DO_SET_MODE to that mode).
+    """
+
+    kind: str = "none"
+    direction: str = ""
+    seconds: float = 0.0
+    msgid: int = 0
+    signal: str = ""
+    command: str = ""
+    count: int = 0
+    mode: str = ""
+
+
+@dataclass(frozen=True)
+class FaultCase:
+    name: str
+    fault: str  # what is done, for the table
+    expected: str  # the outcome it must show, for the table
+    judge: Callable[[Observed], tuple[bool, str]]
+    action: Action = Action()
+    up: Impairment = Impairment()  # from the start of the flight
+    down: Impairment = Impairment()
+    at_phase: str = "mission"  # the trigger: this phase line of the ground station's output...
+    after_s: float = 2.0  # ...plus this long
+    profiles: frozenset[str] = frozenset({"long"})
+    vehicles: frozenset[str] = frozenset({"sim_link", "px4"})
+    settle_s: float = 45.0  # how long to watch the vehicle after the ground station exits
+
+
+@dataclass
+class Observed:
+    """What one run of a case showed (``fault_matrix.run.run_case`` measures it)."""
+
+    case: str
+    vehicle: str
+    exit_code: int | None
+    triggered: bool
+    ended_by: str  # the ground station's abort / hand-over line, or its final phase
+    # seconds after the trigger (None: never seen)
+    t_safe: float | None  # the vehicle first in an autopilot-owned mode, or disarmed
+    safe_mode: str | None
+    t_disarmed: float | None
+    t_last_setpoint: float | None  # the last setpoint of ours that reached the vehicle
+    final: str  # "armed MODE landed" as last seen
+    on_ground: bool  # disarmed and landed at the end
+    ours_after: dict = field(default_factory=dict)  # {"setpoints": n, "set_mode": n} after a time
+    failsafes: list = field(default_factory=list)  # sim_link's own record [{kind, delay_s, mode}]
+    offboard_loss_timeout_s: float | None = None
+    tracking_rms_m: float | None = None
+    streamer: dict = field(default_factory=dict)
+    data: str = ""  # what happened to the logs
+    data_ok: bool = True
+    state_changing_foreign: int | None = None  # sim_link: state-changing messages from sysid 255
+    notes: list = field(default_factory=list)
+
+
+def _safe_text(o: Observed) -> str:
+    return "-" if o.t_safe is None else f"{o.safe_mode} +{o.t_safe:.2f} s"
+
+
+def _code(o: Observed) -> str:
+    try:
+        return f"exit {o.exit_code} ({ExitCode(o.exit_code).name})"
+    except (ValueError, TypeError):
+        return f"exit {o.exit_code}"
+
+
+def _landed_all(o: Observed, want_codes: tuple[int, ...]) -> tuple[bool, str]:
+    ok = o.exit_code in want_codes and o.on_ground and o.data_ok
+    return ok, f"{_code(o)}; {o.ended_by}; {_safe_text(o)}; {o.final}"
+
+
+def judge_clean(o: Observed) -> tuple[bool, str]:
+    ok = o.exit_code == ExitCode.OK and o.on_ground and o.data_ok and not o.failsafes
+    return ok, f"{_code(o)}; {o.final}; tracking RMS {_m(o.tracking_rms_m)}"
+
+
+def _m(x) -> str:
+    return "-" if x is None else f"{x:.3f} m"
+
+
+def judge_lossy(o: Observed) -> tuple[bool, str]:
+    """Completes, or aborts by rule (a watchdog, exit 6) and lands; never an unexplained end."""
+    ok = o.exit_code in (ExitCode.OK, ExitCode.ABORTED) and o.on_ground and o.data_ok
+    return ok, f"{_code(o)}; {o.ended_by}; tracking RMS {_m(o.tracking_rms_m)}; {o.final}"
+
+
+def judge_telemetry_cut(o: Observed) -> tuple[bool, str]:
+    """Detected within 3 s (odometry at once, the heartbeat at 3 s); streaming stops once the
+    heartbeat is lost; the vehicle lands (by the commands that still reach it, or by its own
+    offboard-loss failsafe) and the flight ends aborted (6), or link-lost (10) if never seen again."""
+    stop = o.t_last_setpoint
+    ok = (
+        o.exit_code in (ExitCode.ABORTED, ExitCode.LINK_LOST)
+        and ("heartbeat" in o.ended_by or "odometry" in o.ended_by)
+        and stop is not None
+        and stop <= 3.0 + 1.0  # the heartbeat timeout, then the blind watch (0.1 s poll) on a busy machine
+        and o.on_ground
+        and o.data_ok
+    )
+    fs = _failsafe_text(o)
+    return ok, f"{_code(o)}; {o.ended_by}; setpoints stop +{_s(stop)}; {fs}; {o.final}"
+
+
+def _s(x) -> str:
+    return "-" if x is None else f"{x:.2f} s"
+
+
+def _failsafe_text(o: Observed) -> str:
+    if o.failsafes:
+        f = o.failsafes[0]
+        return f"vehicle failsafe {f.get('kind')} after {f.get('delay_s', float('nan')):.2f} s -> {f.get('mode')}"
+    return f"vehicle: {_safe_text(o)}"
+
+
+def judge_setpoint_cut(o: Observed) -> tuple[bool, str]:
+    """The vehicle's own failsafe within 0.2 s of COM_OF_LOSS_T after the last setpoint reached it;
+    when the link comes back, the ground station does not resume (no setpoint, no mode request)."""
+    limit = o.offboard_loss_timeout_s
+    fs_ok = True
+    if o.failsafes:  # sim_link's record, on its own clock
+        d = o.failsafes[0].get("delay_s")
+        fs_ok = o.failsafes[0].get("kind") == "offboard_loss" and limit is not None and limit <= d <= limit + 0.2
+    elif o.t_safe is not None and o.t_last_setpoint is not None and limit is not None:
+        # PX4: the heartbeat (1 Hz) bounds when its mode changed; one period of slack
+        fs_ok = o.t_safe - o.t_last_setpoint <= limit + 0.2 + 1.1
+    else:
+        fs_ok = False
+    resumed = o.ours_after.get("setpoints", 0) + o.ours_after.get("set_mode", 0)
+    ok = fs_ok and resumed == 0 and o.on_ground and o.data_ok and o.exit_code in (ExitCode.PILOT, ExitCode.ABORTED)
+    return ok, (
+        f"{_code(o)}; {o.ended_by}; {_failsafe_text(o)}; after the link returned: "
+        f"{o.ours_after.get('setpoints', 0)} setpoints, {o.ours_after.get('set_mode', 0)} mode requests; {o.final}"
+    )
+
+
+def judge_killed(o: Observed) -> tuple[bool, str]:
+    """SIGKILL: the vehicle fails safe by itself within COM_OF_LOSS_T (+0.3 s); the MCAP recovers
+    to within a second of the kill."""
+    limit = o.offboard_loss_timeout_s
+    if o.failsafes:
+        d = o.failsafes[0].get("delay_s")
+        fs_ok = o.failsafes[0].get("kind") == "offboard_loss" and limit is not None and limit <= d <= limit + 0.3
+    else:
+        fs_ok = o.t_safe is not None and limit is not None and o.t_safe <= limit + 0.3 + 1.1
+    ok = fs_ok and o.on_ground and o.data_ok
+    return ok, f"killed; {_failsafe_text(o)}; {o.final}"
+
+
+def judge_abort(kind: str) -> Callable[[Observed], tuple[bool, str]]:
+    """A watchdog of this kind aborts (exit 6); the vehicle is held, then landed and disarmed."""
+
+    def judge(o: Observed) -> tuple[bool, str]:
+        ok = o.exit_code == ExitCode.ABORTED and kind in o.ended_by and o.on_ground and o.data_ok
+        return ok, f"{_code(o)}; {o.ended_by}; {_safe_text(o)}; {o.final}"
+
+    judge.__doc__ = f"exit 6 on {kind}, landed"
+    return judge
+
+
+def judge_sigint(o: Observed) -> tuple[bool, str]:
+    return _landed_all(o, (ExitCode.SIGINT,))
+
+
+def judge_pilot(o: Observed) -> tuple[bool, str]:
+    """Someone else took the mode: exit 7, no setpoint and no mode request of ours after it."""
+    resumed = o.ours_after.get("setpoints", 0) + o.ours_after.get("set_mode", 0)
+    ok = o.exit_code == ExitCode.PILOT and resumed == 0 and o.data_ok
+    return ok, f"{_code(o)}; {o.ended_by}; after the hand-over: {resumed} of ours; {o.final}"
+
+
+def judge_second_gcs_quiet(o: Observed) -> tuple[bool, str]:
+    """A second GCS that only listens and reads changes nothing: the mission completes."""
+    ok = o.exit_code == ExitCode.OK and o.on_ground and o.data_ok and not o.state_changing_foreign
+    return ok, f"{_code(o)}; {o.final}; state-changing from the second GCS: {o.state_changing_foreign}"
+
+
+def judge_hog(o: Observed) -> tuple[bool, str]:
+    st = o.streamer
+    ok = o.exit_code in (ExitCode.OK, ExitCode.ABORTED) and o.on_ground and o.data_ok
+    return ok, (
+        f"{_code(o)}; {o.ended_by}; streamer: {st.get('skipped', '-')} skipped of {st.get('sent', '-')}, "
+        f"latest {st.get('max_late_ms', '-')} ms; {o.final}"
+    )
+
+
+SHORT, LONG = frozenset({"short", "long"}), frozenset({"long"})
+SIM_ONLY = frozenset({"sim_link"})
+
+CASES: tuple[FaultCase, ...] = (
+    FaultCase("clean", "none (the baseline)", "exit 0, landed; its tracking cost", judge_clean, profiles=SHORT),
+    FaultCase(
+        "telemetry_cut",
+        "vehicle->GCS cut for 8 s, 2 s into the mission",
+        "loss detected <= 3 s, streaming stops, exit 6; the vehicle's offboard-loss failsafe lands it",
+        judge_telemetry_cut,
+        Action("cut", direction="down", seconds=8.0),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "setpoint_cut",
+        "GCS->vehicle cut for 5 s, 2 s into the mission",
+        "vehicle failsafe within COM_OF_LOSS_T + 0.2 s; no resume when the link returns",
+        judge_setpoint_cut,
+        Action("cut", direction="up", seconds=5.0),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "loss_10",
+        "10 % loss each way, 50 +- 20 ms latency, whole flight",
+        "completes (or aborts by rule) and lands; tracking cost beside the clean run's",
+        judge_lossy,
+        up=Impairment(0.10, 0.05, 0.02),
+        at_phase="connect",
+        after_s=0.0,
+        down=Impairment(0.10, 0.05, 0.02),
+    ),
+    FaultCase(
+        "loss_30",
+        "30 % loss each way, 50 +- 20 ms latency, whole flight",
+        "completes (or aborts by rule) and lands; tracking cost beside the clean run's",
+        judge_lossy,
+        up=Impairment(0.30, 0.05, 0.02),
+        at_phase="connect",
+        after_s=0.0,
+        down=Impairment(0.30, 0.05, 0.02),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "gs_sigkill",
+        "ground station SIGKILLed 2 s into the mission",
+        "vehicle failsafe within COM_OF_LOSS_T + 0.3 s, lands; MCAP recovers to < 1 s before the kill",
+        judge_killed,
+        Action("signal", signal="SIGKILL"),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "ctrl_c",
+        "SIGINT 2 s into the mission",
+        "hold, land, disarm; exit 130",
+        judge_sigint,
+        Action("signal", signal="SIGINT"),
+    ),
+    FaultCase(
+        "stale_odometry",
+        "ODOMETRY alone stops for 2 s (heartbeat goes on), 2 s into the mission",
+        "odometry watchdog: exit 6, held, landed",
+        judge_abort("odometry"),
+        Action("mute", direction="down", msgid=MSG_ODOMETRY, seconds=2.0),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "estimator_loss",
+        "the vehicle's estimate invalid for 3 s, 2 s into the mission",
+        "noticed (odometry watchdog): exit 6, landed",
+        judge_abort("odometry"),
+        Action("vehicle", command="estimator_loss 3"),
+        vehicles=SIM_ONLY,
+    ),
+    FaultCase(
+        "position_reset",
+        "the estimate jumps 1 m east, 2 s into the mission",
+        "estimator-reset watchdog: exit 6, held, landed",
+        judge_abort("estimator reset"),
+        Action("vehicle", command="position_reset 1.0,0,0"),
+        vehicles=SIM_ONLY,
+    ),
+    FaultCase(
+        "thrust_loss",
+        "rotors give 40 % of commanded thrust, 2 s into the mission",
+        "tracking watchdog: exit 6, landed",
+        judge_abort("tracking"),
+        Action("vehicle", command="thrust_loss 0.4"),
+        vehicles=SIM_ONLY,
+    ),
+    FaultCase(
+        "pilot_takeover",
+        "the pilot's RC switch to POSCTL, 2 s into the mission",
+        "exit 7, nothing of ours after the switch",
+        judge_pilot,
+        Action("vehicle", command="rc_mode POSCTL"),
+        vehicles=SIM_ONLY,
+        settle_s=3.0,
+    ),
+    FaultCase(
+        "second_gcs",
+        "QGroundControl's identity (255/190) on the link: heartbeats, parameter reads",
+        "changes nothing: exit 0, landed",
+        judge_second_gcs_quiet,
+        Action("second_gcs"),
+        at_phase="prestream",
+        after_s=0.0,
+    ),
+    FaultCase(
+        "second_gcs_mode",
+        "QGroundControl's identity sets Hold (AUTO.LOITER), 2 s into the mission",
+        "exit 7 (it took the mode), nothing of ours after",
+        judge_pilot,
+        Action("second_gcs", mode="AUTO.LOITER"),
+        settle_s=3.0,
+    ),
+    FaultCase(
+        "cpu_hog",
+        "2 busy processes beside the ground station from take-off on",
+        "completes (or aborts by rule), streamer timing reported",
+        judge_hog,
+        Action("hog", count=2),
+        at_phase="takeoff",
+        after_s=0.0,
+    ),
+)
+
+
+def select(profile: str, vehicle: str, names: tuple[str, ...] = ()) -> list[FaultCase]:
+    """The cases of ``profile`` that ``vehicle`` can show (all of them when names are given)."""
+    known = {c.name for c in CASES}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if names:
+        return [c for c in CASES if c.name in names and vehicle in c.vehicles]
+    return [c for c in CASES if profile in c.profiles and vehicle in c.vehicles]
