@@ -30,6 +30,7 @@ import importlib
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
 from groundstation.exit_codes import ExitCode
@@ -174,6 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
     _add_signing_argument(sp, "")
     sp.add_argument("--quiet", action="store_true")
+    sp.add_argument(
+        "--drill",
+        metavar="loop_stall=SECONDS",
+        type=_drill,
+        help="fault-matrix drill: on SIGUSR1 the event loop blocks for SECONDS (a blocking call on it)",
+    )
     sp.add_argument(
         "--no-report",
         action="store_true",
@@ -404,6 +411,34 @@ def _recorder_for(mission, log_root: str | None):
     )
 
 
+def _drill(text: str) -> float:
+    """``loop_stall=SECONDS`` (0 < SECONDS <= 5): what SIGUSR1 does to a flight (fault matrix)."""
+    kind, _, value = text.partition("=")
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if kind != "loop_stall" or not 0 < seconds <= 5:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected loop_stall=SECONDS with 0 < SECONDS <= 5")
+    return seconds
+
+
+def _penalty_refusal(mission):
+    """The dynamics-aware mission's penalty checkpoint, loaded and checked against the mission now
+    (the file, its system, policy, vehicle, rho, N, dt): the refusal (``PenaltyRefused``, with its
+    exit code 3 or 8) or None. A min_jerk mission needs no checkpoint and is not checked."""
+    if mission.trajectory.planner != "dynamics_aware":
+        return None
+    from groundstation.flight import planning
+
+    _, policy, q = planning.mission_system_policy(mission)
+    try:
+        planning.load_mission_penalty(mission, policy, q)
+    except planning.PenaltyRefused as exc:
+        return exc
+    return None
+
+
 def _fly(
     mission,
     options: FlightOptions,
@@ -412,6 +447,7 @@ def _fly(
     quiet: bool,
     extra_summary: dict | None = None,
     on_started=None,
+    loop_stall_s: float | None = None,
 ) -> tuple[int, dict]:
     """Fly with a recorder and signal handling; returns (exit code, summary dict)."""
     from groundstation.flight.runner import MissionRunner
@@ -419,6 +455,11 @@ def _fly(
 
     console = Console(quiet=quiet)
     _enable_compile_cache()
+    refusal = _penalty_refusal(mission)
+    if refusal is not None:
+        # before the link opens: a mission whose penalty cannot be loaded never talks to a vehicle
+        print(f"penalty refused: {refusal}", file=sys.stderr)
+        return refusal.exit_code, {}
     # The streamer thread must get the GIL promptly when its deadline comes.
     sys.setswitchinterval(0.0005)
     try:
@@ -434,6 +475,9 @@ def _fly(
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGINT, runner.on_sigint)
         loop.add_signal_handler(signal.SIGTERM, runner.on_sigint)
+        if loop_stall_s is not None:
+            # The drill blocks the loop on purpose: a blocking call where none may be.
+            loop.add_signal_handler(signal.SIGUSR1, time.sleep, loop_stall_s)
         try:
             if on_started is not None:
                 await on_started(runner)
@@ -441,6 +485,8 @@ def _fly(
         finally:
             loop.remove_signal_handler(signal.SIGINT)
             loop.remove_signal_handler(signal.SIGTERM)
+            if loop_stall_s is not None:
+                loop.remove_signal_handler(signal.SIGUSR1)
 
     try:
         result = asyncio.run(go())
@@ -616,7 +662,7 @@ def cmd_fly(args) -> int:
         private_dialect=mission.link.sim_link_dialect,
         signing=sign,
     )
-    code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet)
+    code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet, loop_stall_s=args.drill)
     if summary:
         _print_summary(summary)
         if not args.no_report and summary.get("log_folder"):

@@ -191,12 +191,33 @@ def test_tracking_watchdog_needs_the_error_held():
 
 def test_case_selection():
     short = {c.name for c in select("short", "sim_link")}
-    assert {"clean", "telemetry_cut", "setpoint_cut", "gs_sigkill", "loss_30", "stale_odometry"} <= short
+    assert {
+        "clean",
+        "telemetry_cut",
+        "setpoint_cut",
+        "gs_sigkill",
+        "loss_30",
+        "stale_odometry",
+        "process_freeze",
+    } <= short
     px4 = {c.name for c in select("long", "px4")}
     assert "thrust_loss" not in px4 and "gs_sigkill" in px4  # PX4 has no thrust-loss hook here
     assert len({c.name for c in CASES}) == len(CASES)
     with pytest.raises(ValueError, match="unknown case"):
         select("short", "sim_link", ("nope",))
+
+
+def test_the_drill_option_is_checked():
+    """``fly --drill`` takes only loop_stall=SECONDS (0 < SECONDS <= 5): anything else is usage (2)."""
+    for bad in ("loop_stall=0", "loop_stall=9", "stall=0.5", "loop_stall=x"):
+        out = subprocess.run(
+            [sys.executable, "-m", "groundstation", "fly", "flight_configs/default.yaml", "--drill", bad],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert out.returncode == 2 and "loop_stall=SECONDS" in out.stderr, (bad, out.stderr)
 
 
 @pytest.mark.slow

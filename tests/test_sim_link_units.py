@@ -201,3 +201,18 @@ def test_rc_loss_takes_nav_rcl_act(act, mode):
     veh2.rc_mode_switch(0.5, PX4Mode.POSCTL)
     veh2.rc_lost(1.0)
     assert not veh2.armed and veh2.arm_events[-1][2] == "failsafe"
+
+
+def test_faults_injected_now_through_the_control_hook():
+    """``estimator_loss SECONDS`` and ``thrust_loss SCALE`` (sim_link's control hook) act from the
+    moment they are given, on top of the scheduled faults of the config."""
+    from sim_link.config import FaultConfig, ThrustLoss
+    from sim_link.faults import VehicleFaults
+
+    f = VehicleFaults(FaultConfig(estimator_loss=((1.0, 2.0),), thrust_loss=(ThrustLoss(t=10.0, scale=0.9),)))
+    assert f.estimator_lost(1.5) and not f.estimator_lost(5.0)
+    f.lose_estimator(5.0, 3.0)
+    assert f.estimator_lost(5.0) and f.estimator_lost(7.9) and not f.estimator_lost(8.0)
+    assert f.thrust_scale(4.0) == 1.0
+    f.lose_thrust(4.0, 0.4)
+    assert f.thrust_scale(3.9) == 1.0 and f.thrust_scale(4.0) == 0.4 and f.thrust_scale(10.0) == 0.9

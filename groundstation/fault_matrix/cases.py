@@ -27,7 +27,11 @@ class Action:
       ``rc_mode``; sim_link only);
     - ``hog`` (``count`` busy processes beside the ground station until it exits);
     - ``second_gcs`` (QGroundControl's identity on the link: heartbeats and parameter reads, and
-      with ``mode`` set, a DO_SET_MODE to that mode).
+      with ``mode`` set, a DO_SET_MODE to that mode);
+    - ``freeze`` (SIGSTOP the ground station for ``seconds``, then SIGCONT: every thread stops);
+    - ``loop_stall`` (the ground station's ``--drill loop_stall=SECONDS``, fired by SIGUSR1: a
+      blocking call on its event loop while the streamer thread runs on);
+    - ``kill_planner`` (SIGKILL the ground station's planning process, mid-flight).
     """
 
     kind: str = "none"
@@ -54,6 +58,7 @@ class FaultCase:
     profiles: frozenset[str] = frozenset({"long"})
     vehicles: frozenset[str] = frozenset({"sim_link", "px4"})
     settle_s: float = 45.0  # how long to watch the vehicle after the ground station exits
+    mission: str | None = None  # a flight_configs/ file instead of the matrix's mission
 
 
 @dataclass
@@ -80,6 +85,8 @@ class Observed:
     data: str = ""  # what happened to the logs
     data_ok: bool = True
     state_changing_foreign: int | None = None  # sim_link: state-changing messages from sysid 255
+    max_setpoint_gap_s: float | None = None  # longest wait between our setpoints at the vehicle, in flight
+    replanning: str | None = None  # the ground station's replanning line, if it replanned
     notes: list = field(default_factory=list)
 
 
@@ -205,12 +212,33 @@ def judge_second_gcs_quiet(o: Observed) -> tuple[bool, str]:
 
 
 def judge_hog(o: Observed) -> tuple[bool, str]:
+    """Completes, or aborts by rule and lands; the streamer's timing and the longest wait for a
+    setpoint at the vehicle are reported."""
     st = o.streamer
     ok = o.exit_code in (ExitCode.OK, ExitCode.ABORTED) and o.on_ground and o.data_ok
+    gap = "-" if o.max_setpoint_gap_s is None else f"{o.max_setpoint_gap_s * 1000:.0f} ms"
     return ok, (
         f"{_code(o)}; {o.ended_by}; streamer: {st.get('skipped', '-')} skipped of {st.get('sent', '-')}, "
-        f"latest {st.get('max_late_ms', '-')} ms; {o.final}"
+        f"latest {st.get('max_late_ms', '-')} ms; longest setpoint gap at the vehicle {gap}; "
+        f"setpoints stop +{_s(o.t_last_setpoint)}; {o.final}"
     )
+
+
+def judge_stall(o: Observed) -> tuple[bool, str]:
+    """A stalled ground station: no stale setpoint keeps the vehicle flying. The vehicle saw a gap
+    shorter than 1 s, never reached its offboard-loss failsafe, and the flight ended by rule:
+    completed, or aborted by the stream's health check (exit 6)."""
+    ok, text = judge_hog(o)
+    gap_ok = o.max_setpoint_gap_s is not None and o.max_setpoint_gap_s < 1.0
+    return ok and gap_ok and not o.failsafes, text
+
+
+def judge_planner_killed(o: Observed) -> tuple[bool, str]:
+    """The planning process dies in flight: the windows planned before take-off are flown, the
+    mission completes, and the replanning record says which windows could not be re-solved."""
+    ok = o.exit_code == ExitCode.OK and o.on_ground and o.data_ok and o.replanning is not None
+    ok = ok and "failed" in o.replanning
+    return ok, f"{_code(o)}; {o.replanning}; {o.final}"
 
 
 SHORT, LONG = frozenset({"short", "long"}), frozenset({"long"})
@@ -327,6 +355,31 @@ CASES: tuple[FaultCase, ...] = (
         judge_pilot,
         Action("second_gcs", mode="AUTO.LOITER"),
         settle_s=3.0,
+    ),
+    FaultCase(
+        "process_freeze",
+        "the ground station frozen (SIGSTOP) for 0.5 s, 2 s into the mission",
+        "no stale setpoint keeps it flying: gap < 1 s at the vehicle, no failsafe; completes or aborts by rule",
+        judge_stall,
+        Action("freeze", seconds=0.5),
+        profiles=SHORT,
+    ),
+    FaultCase(
+        "loop_stall",
+        "a 0.5 s blocking call on the ground station's event loop, 2 s into the mission",
+        "the stream's loop check stops the stream (loop silent > 0.5 s): aborts by rule, or completes",
+        judge_stall,
+        Action("loop_stall", seconds=0.5),
+    ),
+    FaultCase(
+        "planner_killed",
+        "the planning process SIGKILLed 1 s into a replanned mission (long_figure)",
+        "the pre-planned windows are flown: exit 0; the windows not re-solved are named",
+        judge_planner_killed,
+        Action("kill_planner"),
+        after_s=1.0,
+        mission="long_figure.yaml",
+        vehicles=SIM_ONLY,
     ),
     FaultCase(
         "cpu_hog",

@@ -67,6 +67,14 @@ def run_faults(args) -> int:
     return ExitCode.OK if all(r["passed"] for r in table) else ExitCode.CHECK_FAILED
 
 
+def _case_mission(case):
+    """A case that needs a mission of its own (a replanned one): flight_configs/<case.mission>."""
+    from groundstation.fault_matrix.run import mission_facts
+
+    path = REPO / "flight_configs" / case.mission
+    return path, mission_facts(path)
+
+
 async def _run_all(cases, mission, facts, out, seed, jobs):
     from groundstation.fault_matrix.run import CaseError, SimLinkVehicle, run_case
 
@@ -75,14 +83,11 @@ async def _run_all(cases, mission, facts, out, seed, jobs):
     async def one(i, case):
         async with gate:
             folder = out / case.name
-            veh = SimLinkVehicle(
-                folder / "vehicle", seed + i, preset=facts.preset, policy=facts.policy, sysid=facts.target_sysid
-            )
+            path, f = (mission, facts) if case.mission is None else _case_mission(case)
+            veh = SimLinkVehicle(folder / "vehicle", seed + i, preset=f.preset, policy=f.policy, sysid=f.target_sysid)
             t0 = time.monotonic()
             try:
-                obs = await run_case(
-                    case, mission_path=mission, vehicle=veh, out_dir=folder, seed=seed + i, facts=facts
-                )
+                obs = await run_case(case, mission_path=path, vehicle=veh, out_dir=folder, seed=seed + i, facts=f)
             except CaseError as exc:
                 return exc
             print(f"  {case.name}: flown in {time.monotonic() - t0:.0f} s", flush=True)

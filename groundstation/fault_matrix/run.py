@@ -289,6 +289,12 @@ def _observe(
     if stats is not None:
         foreign = int(stats.get("state_changing_by_sysid", {}).get(str(QGC_SYSID), 0))
     tr = summary.get("tracking") or {}
+    gap = None
+    if t_trig is not None:
+        ts = [t for t in ours if t >= t_trig - 1.0]
+        if len(ts) >= 2:
+            gap = max(b - a for a, b in zip(ts, ts[1:], strict=False))
+    replans = [re.sub(r"\s+", " ", ln.strip()) for ln in gs.lines if re.search(r"replan mission\[\d+\]", ln)]
     return Observed(
         case=case.name,
         vehicle=vehicle_name,
@@ -309,6 +315,8 @@ def _observe(
         data=data,
         data_ok=data_ok,
         state_changing_foreign=foreign,
+        max_setpoint_gap_s=gap,
+        replanning="; ".join(replans) if replans else None,
     )
 
 
@@ -351,6 +359,7 @@ async def run_case(
     gcs_task = None
     t_trig = t_kill = None
     folder = None
+    gs = None
     try:
         await relay.start()
         relay.impair(UP, case.up)
@@ -364,6 +373,7 @@ async def run_case(
                 "--yes",
                 "--log-root",
                 str(out_dir / "logs"),
+                *(["--drill", f"loop_stall={case.action.seconds:g}"] if case.action.kind == "loop_stall" else []),
             ],
             out_dir / "groundstation.out",
         )
@@ -395,6 +405,10 @@ async def run_case(
     finally:
         for h in hogs:
             h.kill()
+        if gs is not None and gs.proc.returncode is None:  # the case failed to run: end the flight
+            gs.proc.send_signal(signal.SIGCONT)
+            gs.proc.kill()
+            await gs.proc.wait()
         relay.close()
         await loop.run_in_executor(None, vehicle.stop)
     stats = vehicle.stats() if vehicle.name == "sim_link" else None
@@ -435,4 +449,40 @@ async def _act(case, gs, relay, vehicle, facts, hogs, stop_gcs) -> float | None:
             raise CaseError(f"vehicle refused {a.command!r}: {reply}")
     elif a.kind == "hog":
         hogs.extend(_start_hogs(a.count))
+    elif a.kind == "freeze":
+        gs.proc.send_signal(signal.SIGSTOP)
+        try:
+            await asyncio.sleep(a.seconds)
+        finally:
+            gs.proc.send_signal(signal.SIGCONT)
+    elif a.kind == "loop_stall":
+        gs.proc.send_signal(signal.SIGUSR1)
+    elif a.kind == "kill_planner":
+        pids = _planning_processes(gs.proc.pid)
+        if not pids:
+            raise CaseError("the ground station has no planning process to kill (does the mission replan?)")
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
     return None
+
+
+def _planning_processes(pid: int) -> list[int]:
+    """The ground station's multiprocessing children (the planning process), from /proc."""
+    out = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            children = open(f"/proc/{pid}/task/{tid}/children").read().split()
+        except OSError:
+            continue
+        for c in children:
+            try:
+                cmd = open(f"/proc/{c}/cmdline", "rb").read().replace(b"\0", b" ")
+            except OSError:
+                continue
+            if b"spawn_main" in cmd:
+                out.append(int(c))
+    return out

@@ -120,11 +120,16 @@ class SafeState:
             await asyncio.sleep(0.1)
 
     async def wait_mode(self, modes: set[int], timeout: float) -> bool:
-        """Whether the heartbeat shows one of ``modes`` (PX4 custom modes) within ``timeout``."""
-        t_end = time.monotonic() + timeout
+        """Whether a heartbeat received from now on shows one of ``modes`` (PX4 custom modes)
+        within ``timeout``. A heartbeat from before the call does not count: on a lossy link the
+        last one heard may be seconds old and show the mode the vehicle left (the fault matrix's
+        30 % loss case took an old AUTO.LOITER beat for a confirmed hold, then called the vehicle's
+        OFFBOARD a takeover)."""
+        t_start = time.monotonic()
+        t_end = t_start + timeout
         while time.monotonic() < t_end:
             hb = self.state.heartbeat
-            if hb is not None and hb.custom_mode in modes:
+            if hb is not None and hb.t_recv >= t_start and hb.custom_mode in modes:
                 return True
             await asyncio.sleep(0.05)
         return False

@@ -294,7 +294,7 @@ class MissionRunner:
         done, failed = [], []
         for p in pinned:
             try:
-                got = await asyncio.wait_for(self.cmd.set_param(p.name, p.value, param_type=p.param_type), 3.0)
+                got = await asyncio.wait_for(self.cmd.set_param(p.name, p.value, param_type=p.param_type), 10.0)
                 done.append(f"{got.name}={got.value:g}")
             except (ParamError, TimeoutError, LinkError, OSError) as exc:
                 failed.append(f"{p.name} (wanted {p.value:g}: {exc})")
@@ -525,6 +525,9 @@ class MissionRunner:
             try:
                 p = await self.cmd.set_param(name, value, param_type=cur.param_type)
             except ParamError as exc:
+                # The set may have reached the vehicle with only its echo lost (fault matrix, 30 %
+                # loss: NAV_RCL_ACT was left at 3): put the vehicle's own value back all the same.
+                self._pinned.append(cur)
                 raise MissionFailure(ExitCode.VEHICLE_CHECK, f"cannot pin failsafe: {exc}") from None
             self.result.failsafe_params[name] = p.value
             self._pinned.append(cur)  # the vehicle's own value, put back once it is disarmed

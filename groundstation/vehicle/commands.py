@@ -230,7 +230,7 @@ class Commands:
     # ------------------------------------------------------------------------------------------
     # Parameters
     # ------------------------------------------------------------------------------------------
-    async def read_param(self, name: str, *, timeout: float = 0.7, retries: int = 2) -> Param:
+    async def read_param(self, name: str, *, timeout: float = 0.7, retries: int = 6) -> Param:
         """PARAM_REQUEST_READ by name; the PARAM_VALUE decoded (bytewise ints). ParamError on no answer."""
         link = self.link
         if len(name) > 16:
@@ -301,7 +301,7 @@ class Commands:
         return {n: got[n] for n in names}
 
     async def set_param(
-        self, name: str, value: float | int, *, param_type: int | None = None, timeout: float = 0.7, retries: int = 2
+        self, name: str, value: float | int, *, param_type: int | None = None, timeout: float = 0.7, retries: int = 6
     ) -> Param:
         """PARAM_SET with PX4's encoding; confirmed only by the echoed PARAM_VALUE carrying the value."""
         link = self.link
