@@ -71,7 +71,7 @@ class Observed:
     triggered: bool
     ended_by: str  # the ground station's abort / hand-over line, or its final phase
     # seconds after the trigger (None: never seen)
-    t_safe: float | None  # the vehicle first in an autopilot-owned mode, or disarmed
+    t_safe: float | None  # the vehicle out of armed OFFBOARD (our flight) into another mode, or disarmed
     safe_mode: str | None
     t_disarmed: float | None
     t_last_setpoint: float | None  # the last setpoint of ours that reached the vehicle
@@ -87,6 +87,7 @@ class Observed:
     state_changing_foreign: int | None = None  # sim_link: state-changing messages from sysid 255
     max_setpoint_gap_s: float | None = None  # longest wait between our setpoints at the vehicle, in flight
     replanning: str | None = None  # the ground station's replanning line, if it replanned
+    ever_armed: bool = False  # the vehicle was seen armed at some point of the case
     notes: list = field(default_factory=list)
 
 
@@ -116,8 +117,11 @@ def _m(x) -> str:
 
 
 def judge_lossy(o: Observed) -> tuple[bool, str]:
-    """Completes, or aborts by rule (a watchdog, exit 6) and lands; never an unexplained end."""
-    ok = o.exit_code in (ExitCode.OK, ExitCode.ABORTED) and o.on_ground and o.data_ok
+    """Completes, or aborts by rule (a watchdog, exit 6) and lands, or is refused by rule before
+    arming (exit 5: the vehicle check saw no recent heartbeat; PX4 SITL, 30 % loss) with the
+    vehicle never armed; never an unexplained end."""
+    refused = o.exit_code == ExitCode.VEHICLE_CHECK and not o.ever_armed
+    ok = (o.exit_code in (ExitCode.OK, ExitCode.ABORTED) or refused) and o.on_ground and o.data_ok
     return ok, f"{_code(o)}; {o.ended_by}; tracking RMS {_m(o.tracking_rms_m)}; {o.final}"
 
 
@@ -140,6 +144,11 @@ def judge_telemetry_cut(o: Observed) -> tuple[bool, str]:
 
 def _s(x) -> str:
     return "-" if x is None else f"{x:.2f} s"
+
+
+def _signed(x) -> str:
+    """Seconds from the trigger with their sign (a stream that stopped before it: -0.01 s)."""
+    return "-" if x is None else f"{x:+.2f} s"
 
 
 def _failsafe_text(o: Observed) -> str:
@@ -220,7 +229,7 @@ def judge_hog(o: Observed) -> tuple[bool, str]:
     return ok, (
         f"{_code(o)}; {o.ended_by}; streamer: {st.get('skipped', '-')} skipped of {st.get('sent', '-')}, "
         f"latest {st.get('max_late_ms', '-')} ms; longest setpoint gap at the vehicle {gap}; "
-        f"setpoints stop +{_s(o.t_last_setpoint)}; {o.final}"
+        f"setpoints stop {_signed(o.t_last_setpoint)}; {o.final}"
     )
 
 

@@ -235,11 +235,12 @@ def _observe(
 ) -> Observed:
     w = relay.witness
     t0 = t_trig if t_trig is not None else float("inf")
+    before = [e for e in w.events if e.t < t0]
     after = [e for e in w.events if e.t >= t0]
     if stats is not None and t_trig is not None and w.vehicle_time(t_trig) is not None:
         # sim_link's own record, on its clock: exact even while its telemetry was cut.
-        after = _vehicle_record(stats, t_trig, w.vehicle_time(t_trig))
-    safe = next((e for e in after if not e.armed or e.mode != "OFFBOARD"), None)
+        before, after = _vehicle_record(stats, t_trig, w.vehicle_time(t_trig))
+    safe = _left_our_flight(before[-1] if before else None, after)
     disarmed = next((e for e in after if not e.armed), None)
     ours = [t for t in w.setpoint_times]
     last_sp = max(ours) if ours else None
@@ -316,25 +317,39 @@ def _observe(
         data_ok=data_ok,
         state_changing_foreign=foreign,
         max_setpoint_gap_s=gap,
+        ever_armed=any(e.armed for e in w.events),
         replanning="; ".join(replans) if replans else None,
     )
 
 
-def _vehicle_record(stats: dict, t_trig: float, tv_trig: float) -> list[VehicleEvent]:
-    """sim_link's mode transitions and arm events after the trigger, as witness events on our
-    clock (its sim time mapped through the trigger instant; speed 1)."""
+def _vehicle_record(stats: dict, t_trig: float, tv_trig: float) -> tuple[list, list]:
+    """sim_link's mode transitions and arm events before and after the trigger, as witness events
+    on our clock (its sim time mapped through the trigger instant; speed 1)."""
     items = [(m["t"], "mode", m["to_mode"]) for m in stats.get("mode_transitions", [])]
     items += [(a[0], "armed", bool(a[1])) for a in stats.get("arm_events", [])]
     items.sort(key=lambda x: x[0])
-    armed, mode, out = False, None, []
+    armed, mode, before, after = False, None, [], []
     for tv, what, value in items:
         if what == "mode":
             mode = value
         else:
             armed = value
-        if tv >= tv_trig and mode is not None:
-            out.append(VehicleEvent(t_trig + (tv - tv_trig), tv, armed, mode, None))
-    return out
+        if mode is not None:
+            (after if tv >= tv_trig else before).append(VehicleEvent(t_trig + (tv - tv_trig), tv, armed, mode, None))
+    return before, after
+
+
+def _left_our_flight(at_trigger: VehicleEvent | None, after: list) -> VehicleEvent | None:
+    """The first event after the trigger that takes the vehicle out of armed OFFBOARD (our
+    flight): another mode, or disarmed. Before it has been in armed OFFBOARD nothing counts (a
+    case that starts at connect sees the vehicle's AUTO.LOITER on the ground first)."""
+    flying = at_trigger is not None and at_trigger.armed and at_trigger.mode == "OFFBOARD"
+    for e in after:
+        if e.armed and e.mode == "OFFBOARD":
+            flying = True
+        elif flying:
+            return e
+    return None
 
 
 async def run_case(
