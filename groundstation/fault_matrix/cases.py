@@ -158,6 +158,16 @@ def _failsafe_text(o: Observed) -> str:
     return f"vehicle: {_safe_text(o)}"
 
 
+def judge_telemetry_lost(o: Observed) -> tuple[bool, str]:
+    """Telemetry gone for good (longer than the landing timeout): streaming stops once the
+    heartbeat is lost, the flight ends with exit 10 (LINK_LOST), and the vehicle (seen again only
+    after the ground station gave up) is on the ground, landed by the commands that still went up
+    or by its own failsafe."""
+    stop = o.t_last_setpoint
+    ok = o.exit_code == ExitCode.LINK_LOST and stop is not None and stop <= 4.0 and o.on_ground and o.data_ok
+    return ok, f"{_code(o)}; {o.ended_by}; setpoints stop {_signed(stop)}; {o.final}"
+
+
 def judge_setpoint_cut(o: Observed) -> tuple[bool, str]:
     """The vehicle's own failsafe within 0.2 s of COM_OF_LOSS_T after the last setpoint reached it;
     when the link comes back, the ground station does not resume (no setpoint, no mode request)."""
@@ -262,6 +272,14 @@ CASES: tuple[FaultCase, ...] = (
         judge_telemetry_cut,
         Action("cut", direction="down", seconds=8.0),
         profiles=SHORT,
+    ),
+    FaultCase(
+        "telemetry_lost",
+        "vehicle->GCS cut for 70 s (past the 40 s landing wait after the land requests), 2 s into the mission",
+        "streaming stops <= 4 s; exit 10 (link lost); the vehicle lands without us seeing it",
+        judge_telemetry_lost,
+        Action("cut", direction="down", seconds=70.0),
+        settle_s=30.0,
     ),
     FaultCase(
         "setpoint_cut",
