@@ -114,7 +114,9 @@ async def _replay(run: str) -> tuple[list, list, list, SimVehicle, dict]:
                 await asyncio.sleep(wait)
             client.send_raw(pkt)
             sent.append((v.clock(), msg))
-        await asyncio.sleep(max(0.0, (end - v.clock()) / SPEED))
+        # until the vehicle's own clock reaches the capture's end (it lags the wall under load)
+        while v.clock() < end:
+            await asyncio.sleep(max(0.005, min(0.1, (end - v.clock()) / SPEED)))
     finally:
         await v.stop()
         client.close()

@@ -55,7 +55,14 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_lands_and_sees_disa
             except ActionError:
                 refused = True
             assert refused and not await tel.armed()
-            await asyncio.sleep((cfg.ready_time - v.clock() + 0.2) / SPEED)
+            # Wait on the vehicle's own clock, not on ours: under load the simulated clock runs
+            # behind the wall (sim_link never catches up late steps), and a wall-time sleep then
+            # ends before the health checks pass (CI: "Arming denied: Resolve system health failures").
+
+            async def ready():
+                return v.clock() >= cfg.ready_time + 0.2
+
+            assert await _until(ready, 60.0, step=0.05)
 
             await act.arm()
             assert await _until(tel.armed, 3.0)
