@@ -426,14 +426,15 @@ def _drill(text: str) -> float:
 def _penalty_refusal(mission):
     """The dynamics-aware mission's penalty checkpoint, loaded and checked against the mission now
     (the file, its system, policy, vehicle, rho, N, dt): the refusal (``PenaltyRefused``, with its
-    exit code 3 or 8) or None. A min_jerk mission needs no checkpoint and is not checked."""
+    exit code 3 or 8) or None. A min_jerk mission needs no checkpoint and is not checked. The
+    setup is the process's cached one (``planning.dynamics_aware_setup``): the plan phase reuses
+    it rather than reading the checkpoint again."""
     if mission.trajectory.planner != "dynamics_aware":
         return None
     from groundstation.flight import planning
 
-    _, policy, q = planning.mission_system_policy(mission)
     try:
-        planning.load_mission_penalty(mission, policy, q)
+        planning.dynamics_aware_setup(mission)
     except planning.PenaltyRefused as exc:
         return exc
     return None

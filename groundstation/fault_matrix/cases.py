@@ -102,11 +102,6 @@ def _code(o: Observed) -> str:
         return f"exit {o.exit_code}"
 
 
-def _landed_all(o: Observed, want_codes: tuple[int, ...]) -> tuple[bool, str]:
-    ok = o.exit_code in want_codes and o.on_ground and o.data_ok
-    return ok, f"{_code(o)}; {o.ended_by}; {_safe_text(o)}; {o.final}"
-
-
 def judge_clean(o: Observed) -> tuple[bool, str]:
     ok = o.exit_code == ExitCode.OK and o.on_ground and o.data_ok and not o.failsafes
     return ok, f"{_code(o)}; {o.final}; tracking RMS {_m(o.tracking_rms_m)}"
@@ -139,11 +134,7 @@ def judge_telemetry_cut(o: Observed) -> tuple[bool, str]:
         and o.data_ok
     )
     fs = _failsafe_text(o)
-    return ok, f"{_code(o)}; {o.ended_by}; setpoints stop +{_s(stop)}; {fs}; {o.final}"
-
-
-def _s(x) -> str:
-    return "-" if x is None else f"{x:.2f} s"
+    return ok, f"{_code(o)}; {o.ended_by}; setpoints stop {_signed(stop)}; {fs}; {o.final}"
 
 
 def _signed(x) -> str:
@@ -156,6 +147,26 @@ def _failsafe_text(o: Observed) -> str:
         f = o.failsafes[0]
         return f"vehicle failsafe {f.get('kind')} after {f.get('delay_s', float('nan')):.2f} s -> {f.get('mode')}"
     return f"vehicle: {_safe_text(o)}"
+
+
+def _failsafe_in_time(o: Observed, slack_s: float) -> bool:
+    """The vehicle's offboard-loss failsafe within COM_OF_LOSS_T + ``slack_s`` of the last
+    setpoint: sim_link's own record (its clock), or for PX4 the mode change the relay saw, which
+    the 1 Hz heartbeat delays by up to one period (1.1 s more)."""
+    limit = o.offboard_loss_timeout_s
+    if limit is None:
+        return False
+    if o.failsafes:
+        f = o.failsafes[0]
+        return f.get("kind") == "offboard_loss" and limit <= f.get("delay_s") <= limit + slack_s
+    if o.t_safe is None or o.t_last_setpoint is None:
+        return False
+    return o.t_safe - o.t_last_setpoint <= limit + slack_s + 1.1
+
+
+def _ours_after(o: Observed) -> int:
+    """Setpoints and mode requests of ours that reached the vehicle when none should have."""
+    return o.ours_after.get("setpoints", 0) + o.ours_after.get("set_mode", 0)
 
 
 def judge_telemetry_lost(o: Observed) -> tuple[bool, str]:
@@ -171,18 +182,13 @@ def judge_telemetry_lost(o: Observed) -> tuple[bool, str]:
 def judge_setpoint_cut(o: Observed) -> tuple[bool, str]:
     """The vehicle's own failsafe within 0.2 s of COM_OF_LOSS_T after the last setpoint reached it;
     when the link comes back, the ground station does not resume (no setpoint, no mode request)."""
-    limit = o.offboard_loss_timeout_s
-    fs_ok = True
-    if o.failsafes:  # sim_link's record, on its own clock
-        d = o.failsafes[0].get("delay_s")
-        fs_ok = o.failsafes[0].get("kind") == "offboard_loss" and limit is not None and limit <= d <= limit + 0.2
-    elif o.t_safe is not None and o.t_last_setpoint is not None and limit is not None:
-        # PX4: the heartbeat (1 Hz) bounds when its mode changed; one period of slack
-        fs_ok = o.t_safe - o.t_last_setpoint <= limit + 0.2 + 1.1
-    else:
-        fs_ok = False
-    resumed = o.ours_after.get("setpoints", 0) + o.ours_after.get("set_mode", 0)
-    ok = fs_ok and resumed == 0 and o.on_ground and o.data_ok and o.exit_code in (ExitCode.PILOT, ExitCode.ABORTED)
+    ok = (
+        _failsafe_in_time(o, 0.2)
+        and _ours_after(o) == 0
+        and o.on_ground
+        and o.data_ok
+        and o.exit_code in (ExitCode.PILOT, ExitCode.ABORTED)
+    )
     return ok, (
         f"{_code(o)}; {o.ended_by}; {_failsafe_text(o)}; after the link returned: "
         f"{o.ours_after.get('setpoints', 0)} setpoints, {o.ours_after.get('set_mode', 0)} mode requests; {o.final}"
@@ -192,13 +198,7 @@ def judge_setpoint_cut(o: Observed) -> tuple[bool, str]:
 def judge_killed(o: Observed) -> tuple[bool, str]:
     """SIGKILL: the vehicle fails safe by itself within COM_OF_LOSS_T (+0.3 s); the MCAP recovers
     to within a second of the kill."""
-    limit = o.offboard_loss_timeout_s
-    if o.failsafes:
-        d = o.failsafes[0].get("delay_s")
-        fs_ok = o.failsafes[0].get("kind") == "offboard_loss" and limit is not None and limit <= d <= limit + 0.3
-    else:
-        fs_ok = o.t_safe is not None and limit is not None and o.t_safe <= limit + 0.3 + 1.1
-    ok = fs_ok and o.on_ground and o.data_ok
+    ok = _failsafe_in_time(o, 0.3) and o.on_ground and o.data_ok
     return ok, f"killed; {_failsafe_text(o)}; {o.final}"
 
 
@@ -214,12 +214,13 @@ def judge_abort(kind: str) -> Callable[[Observed], tuple[bool, str]]:
 
 
 def judge_sigint(o: Observed) -> tuple[bool, str]:
-    return _landed_all(o, (ExitCode.SIGINT,))
+    ok = o.exit_code == ExitCode.SIGINT and o.on_ground and o.data_ok
+    return ok, f"{_code(o)}; {o.ended_by}; {_safe_text(o)}; {o.final}"
 
 
 def judge_pilot(o: Observed) -> tuple[bool, str]:
     """Someone else took the mode: exit 7, no setpoint and no mode request of ours after it."""
-    resumed = o.ours_after.get("setpoints", 0) + o.ours_after.get("set_mode", 0)
+    resumed = _ours_after(o)
     ok = o.exit_code == ExitCode.PILOT and resumed == 0 and o.data_ok
     return ok, f"{_code(o)}; {o.ended_by}; after the hand-over: {resumed} of ours; {o.final}"
 
@@ -260,7 +261,7 @@ def judge_planner_killed(o: Observed) -> tuple[bool, str]:
     return ok, f"{_code(o)}; {o.replanning}; {o.final}"
 
 
-SHORT, LONG = frozenset({"short", "long"}), frozenset({"long"})
+SHORT = frozenset({"short", "long"})
 SIM_ONLY = frozenset({"sim_link"})
 
 CASES: tuple[FaultCase, ...] = (

@@ -34,13 +34,7 @@ import numpy as np
 from groundstation import wire
 
 UP, DOWN = "up", "down"
-MSG_HEARTBEAT = 0
-MSG_SYSTEM_TIME = 2
-MSG_ATTITUDE = 30
-MSG_COMMAND_LONG = 76
-MSG_SET_POSITION_TARGET_LOCAL_NED = 84
-MSG_EXTENDED_SYS_STATE = 245
-MSG_ODOMETRY = 331
+MSG_ODOMETRY = wire.dialect().MAVLINK_MSG_ID_ODOMETRY  # the one id the relay mutes
 
 
 @dataclass(frozen=True)
@@ -101,7 +95,6 @@ class Witness:
     events: list[VehicleEvent] = field(default_factory=list)
     setpoint_times: list[float] = field(default_factory=list)  # up, forwarded (monotonic s)
     commands: list[tuple[float, int, int, int]] = field(default_factory=list)  # t, cmd, src sysid, compid
-    foreign_up: int = 0  # up messages not from the ground station under test (injected)
     _boot: tuple[float, float] | None = None  # (monotonic at receipt, vehicle boot time s)
     _armed: bool | None = None
     _mode: str | None = None
@@ -122,14 +115,14 @@ class Witness:
         for m in wire.parse_datagram(self._down, data):
             if m.get_srcSystem() != self.target_sysid:
                 continue
-            mid = m.get_msgId()
-            if mid == MSG_ATTITUDE or mid == MSG_SYSTEM_TIME:
+            kind = m.get_type()
+            if kind in ("ATTITUDE", "SYSTEM_TIME"):
                 self._boot = (t, m.time_boot_ms / 1000.0)
-            elif mid == MSG_ODOMETRY:
+            elif kind == "ODOMETRY":
                 self._boot = (t, m.time_usec / 1e6)
-            elif mid == MSG_HEARTBEAT and m.get_srcComponent() == 1:
+            elif kind == "HEARTBEAT" and m.get_srcComponent() == 1:
                 self._change(t, armed=bool(m.base_mode & 0x80), mode=wire.mode_label(m.custom_mode))
-            elif mid == MSG_EXTENDED_SYS_STATE:
+            elif kind == "EXTENDED_SYS_STATE":
                 try:
                     landed = wire.LandedState(m.landed_state).name
                 except ValueError:
@@ -137,13 +130,13 @@ class Witness:
                 self._change(t, landed=landed)
 
     def on_up(self, data: bytes, t: float, *, foreign: bool = False) -> None:
+        """``foreign``: injected by another system (a second GCS): its commands count, with their
+        source, but no setpoint of it is taken for ours."""
         for m in wire.parse_datagram(self._up, data):
-            mid = m.get_msgId()
-            if foreign:
-                self.foreign_up += 1
-            if mid == MSG_SET_POSITION_TARGET_LOCAL_NED and not foreign:
+            kind = m.get_type()
+            if kind == "SET_POSITION_TARGET_LOCAL_NED" and not foreign:
                 self.setpoint_times.append(t)
-            elif mid == MSG_COMMAND_LONG:
+            elif kind == "COMMAND_LONG":
                 self.commands.append((t, int(m.command), m.get_srcSystem(), m.get_srcComponent()))
 
     def _change(self, t: float, **kw) -> None:
@@ -237,9 +230,6 @@ class FaultRelay:
         if self.vehicle_addr is not None:
             self.witness.on_up(data, time.monotonic(), foreign=True)
             self._t[DOWN].sendto(data, self.vehicle_addr)
-
-    def cut_active(self, direction: str, t: float | None = None) -> bool:
-        return (time.monotonic() if t is None else t) < self._cut_until[direction]
 
     # --- forwarding ------------------------------------------------------------------------
     def _received(self, side: str, data: bytes, addr) -> None:

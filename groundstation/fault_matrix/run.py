@@ -22,7 +22,6 @@ from groundstation.fault_matrix.relay import DOWN, UP, FaultRelay, VehicleEvent
 from groundstation.flight.rehearsal import SimLinkError, SimLinkProcess
 from groundstation.postflight.flight_log import FlightLogError, resolve_mcap
 
-CMD_DO_SET_MODE = 176
 QGC_SYSID, QGC_COMPID = 255, 190
 
 
@@ -198,16 +197,14 @@ async def _second_gcs(relay: FaultRelay, target_sysid: int, mode: str, stop: asy
     DO_SET_MODE to it (what an operator's click in QGC sends)."""
     codec = wire.make_codec(QGC_SYSID, QGC_COMPID)
     sent_mode = False
-    k = 0
     while not stop.is_set():
         relay.inject_up(codec.heartbeat_encode(6, 8, 0, 0, 4).pack(codec))
         relay.inject_up(codec.param_request_read_encode(target_sysid, 1, b"COM_OF_LOSS_T", -1).pack(codec))
         if mode and not sent_mode:
             px4 = wire.PX4Mode.from_label(mode)
-            msg = codec.command_long_encode(target_sysid, 1, CMD_DO_SET_MODE, 0, 1, px4.main, px4.sub, 0, 0, 0, 0)
+            msg = codec.command_long_encode(target_sysid, 1, wire.CMD_DO_SET_MODE, 0, 1, px4.main, px4.sub, 0, 0, 0, 0)
             relay.inject_up(msg.pack(codec))
             sent_mode = True
-        k += 1
         try:
             await asyncio.wait_for(stop.wait(), 1.0)
         except TimeoutError:
@@ -242,7 +239,7 @@ def _observe(
         before, after = _vehicle_record(stats, t_trig, w.vehicle_time(t_trig))
     safe = _left_our_flight(before[-1] if before else None, after)
     disarmed = next((e for e in after if not e.armed), None)
-    ours = [t for t in w.setpoint_times]
+    ours = w.setpoint_times
     last_sp = max(ours) if ours else None
     last = w.events[-1] if w.events else None
     final = "-" if last is None else f"{'armed' if last.armed else 'disarmed'} {last.mode} {last.landed or ''}".strip()
@@ -255,7 +252,7 @@ def _observe(
         t_quiet = safe.t + 1.0
     else:
         t_quiet = float("inf")
-    set_mode = [c for c in w.commands if c[0] > t_quiet and c[1] == CMD_DO_SET_MODE and c[2] == facts.gcs_sysid]
+    set_mode = [c for c in w.commands if c[0] > t_quiet and c[1] == wire.CMD_DO_SET_MODE and c[2] == facts.gcs_sysid]
     ours_after = {"setpoints": sum(1 for t in ours if t > t_quiet), "set_mode": len(set_mode)}
     ended = (
         gs.first(r"^\[\s*(abort_hold|abort_land|ended_by_pilot|aborted)\]")
@@ -370,8 +367,8 @@ async def run_case(
     vsock = await loop.run_in_executor(None, vehicle.start)
     relay = FaultRelay(vsock, _free_udp_port(), seed=seed, target_sysid=facts.target_sysid)
     hogs: list = []
+    background: list[asyncio.Task] = []  # the second GCS, while the flight lasts
     stop_gcs = asyncio.Event()
-    gcs_task = None
     t_trig = t_kill = None
     folder = None
     gs = None
@@ -397,9 +394,7 @@ async def run_case(
             await asyncio.sleep(case.after_s)
             if gs.proc.returncode is None:
                 t_trig = time.monotonic()
-                t_kill = await _act(case, gs, relay, vehicle, facts, hogs, stop_gcs)
-                if case.action.kind == "second_gcs":
-                    gcs_task = asyncio.ensure_future(_second_gcs(relay, facts.target_sysid, case.action.mode, stop_gcs))
+                t_kill = await _act(case, gs, relay, vehicle, facts, hogs, background, stop_gcs)
         code = await gs.wait(flight_timeout_s)
         for h in hogs:
             h.kill()
@@ -408,12 +403,12 @@ async def run_case(
         while time.monotonic() < t_end and not (relay.witness.armed is False and relay.witness.landed == "ON_GROUND"):
             await asyncio.sleep(0.2)
         stop_gcs.set()
-        if gcs_task is not None:
-            await gcs_task
-        m = re.search(r"^log folder: (.+)$", "\n".join(gs.lines), re.M)
+        for task in background:
+            await task
+        printed = gs.first(r"^log folder: ")
         folders = sorted(p for p in (out_dir / "logs").glob("*") if p.is_dir())
         # A killed ground station never printed its folder: the one folder of this case's root.
-        folder = Path(m.group(1)) if m else (folders[-1] if len(folders) == 1 else None)
+        folder = Path(printed.split(": ", 1)[1]) if printed else (folders[-1] if len(folders) == 1 else None)
         if code == -signal.SIGKILL:
             code = None  # killed by the case, not an exit
         await asyncio.sleep(1.2)  # one more stats period of the vehicle
@@ -426,7 +421,7 @@ async def run_case(
             await gs.proc.wait()
         relay.close()
         await loop.run_in_executor(None, vehicle.stop)
-    stats = vehicle.stats() if vehicle.name == "sim_link" else None
+    stats = vehicle.stats()
     obs = _observe(
         case,
         vehicle.name,
@@ -447,8 +442,9 @@ async def run_case(
     return obs
 
 
-async def _act(case, gs, relay, vehicle, facts, hogs, stop_gcs) -> float | None:
-    """Do the case's action now; returns the wall time of a kill (for the data-loss check)."""
+async def _act(case, gs, relay, vehicle, facts, hogs, background, stop_gcs) -> float | None:
+    """Do the case's action now; returns the wall time of a kill (for the data-loss check). Hog
+    processes go to ``hogs``, the second GCS's task to ``background`` (it runs until ``stop_gcs``)."""
     a = case.action
     if a.kind == "cut":
         relay.cut(a.direction, a.seconds)
@@ -464,6 +460,8 @@ async def _act(case, gs, relay, vehicle, facts, hogs, stop_gcs) -> float | None:
             raise CaseError(f"vehicle refused {a.command!r}: {reply}")
     elif a.kind == "hog":
         hogs.extend(_start_hogs(a.count))
+    elif a.kind == "second_gcs":
+        background.append(asyncio.ensure_future(_second_gcs(relay, facts.target_sysid, a.mode, stop_gcs)))
     elif a.kind == "freeze":
         gs.proc.send_signal(signal.SIGSTOP)
         try:

@@ -29,7 +29,7 @@ import numpy as np
 from groundstation import wire
 from groundstation.exit_codes import ExitCode
 from groundstation.flight.phases import Journal, MissionFailure, Phase
-from groundstation.flight.safety import SafetyMonitor
+from groundstation.flight.safety import SafetyMonitor, check_heartbeat
 from groundstation.flight.streamer import Streamer
 from groundstation.vehicle.commands import Commands
 from groundstation.vehicle.state import VehicleState
@@ -94,7 +94,7 @@ class SafeState:
         """No heartbeat of the vehicle for ``heartbeat_timeout_s``: we cannot see what it does."""
         hb = self.state.heartbeat
         now = time.monotonic() if now is None else now
-        return hb is None or now - hb.t_recv > self.heartbeat_timeout_s
+        return check_heartbeat(None if hb is None else hb.t_recv, now, self.heartbeat_timeout_s) is not None
 
     async def stop_streaming_when_blind(self) -> None:
         """During a recovery: the moment the vehicle's telemetry is lost, stop streaming.

@@ -231,25 +231,9 @@ class Commands:
     # Parameters
     # ------------------------------------------------------------------------------------------
     async def read_param(self, name: str, *, timeout: float = 0.7, retries: int = 6) -> Param:
-        """PARAM_REQUEST_READ by name; the PARAM_VALUE decoded (bytewise ints). ParamError on no answer."""
-        link = self.link
-        if len(name) > 16:
-            raise ParamError(f"parameter name {name!r} longer than 16 characters")
-        ts, tc = link.target
-        for _ in range(retries + 1):
-            waiter = asyncio.ensure_future(
-                link.wait_for(
-                    lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout
-                )
-            )
-            await asyncio.sleep(0)  # subscribe before the request goes out
-            link.send(link.codec.param_request_read_encode(ts, tc, name.encode("ascii"), -1))
-            msg = await waiter
-            if msg is not None:
-                p = Param(name, wire.decode_param_value(msg.param_value, msg.param_type), int(msg.param_type))
-                self._param_types[name] = p.param_type
-                return p
-        raise ParamError(f"parameter {name}: no answer after {retries + 1} requests (unknown name?)")
+        """PARAM_REQUEST_READ by name; the PARAM_VALUE decoded (bytewise ints). ParamError on no answer
+        after ``retries + 1`` requests (``read_params`` of one name)."""
+        return (await self.read_params([name], timeout=timeout, rounds=retries + 1))[name]
 
     async def read_params(self, names, *, timeout: float = 0.7, rounds: int = 10) -> dict[str, Param]:
         """Read several parameters in rounds: each round requests every name still unanswered and
