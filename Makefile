@@ -10,6 +10,8 @@
 #                    needs PX4_SITL_BUILD=.../build/px4_sitl_default; FLIGHTS=10 for ten each)
 #   make faults      the fault matrix (long profile) against sim_link vehicles: a table of verdicts
 #   make test-px4-faults  the fault cases PX4 can show, against real PX4 SITL (PX4_SITL_BUILD)
+#   make screenshot  rehearse the default mission and regenerate docs/rerun_view.png (needs Vulkan)
+#   make foxglove-layout  regenerate flight_configs/foxglove_layout.json
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -18,7 +20,7 @@ BENCHES := $(wildcard bench/*.py)
 FLIGHTS ?= 1
 LINT_PATHS := groundstation planner sim_link tests bench
 
-.PHONY: run test test-fast test-px4 test-px4-faults faults lint format bench install install-test clean
+.PHONY: run test test-fast test-px4 test-px4-faults faults lint format bench install install-test clean screenshot foxglove-layout
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +56,14 @@ faults: $(VENV)/.installed-test
 
 test-px4-faults: $(VENV)/.installed-test
 	$(BIN)/python tests/px4_faults.py --out logs/px4-faults-$$(date -u +%Y%m%dT%H%M%SZ)
+
+screenshot: $(VENV)/.installed
+	rm -rf logs/screenshot
+	$(BIN)/groundstation rehearse flight_configs/default.yaml --log-root logs/screenshot --quiet --no-report
+	$(BIN)/groundstation review $$(ls -d logs/screenshot/*/ | head -1) --screenshot docs/rerun_view.png
+
+foxglove-layout: $(VENV)/.installed
+	$(BIN)/python -m groundstation.recording.foxglove_layout flight_configs/foxglove_layout.json
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check $(LINT_PATHS)

@@ -3,11 +3,15 @@
     .venv/bin/python bench/stream.py                      # every case, long flights
     .venv/bin/python bench/stream.py --quick              # the plain case, 15 s flight
     .venv/bin/python bench/stream.py --quick --case all   # every case, short flights
+    .venv/bin/python bench/stream.py --quick --case plain,live   # with and without --live
 
 Cases (``--case``): ``plain`` (flight_configs/default.yaml, minimum jerk: nothing is planned in
 flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
-planning process while the stream runs) and ``hog`` (the plain flight with one busy process
-beside it). Each case has its own bare sender in the same run, under the same load.
+planning process while the stream runs), ``hog`` (the plain flight with one busy process
+beside it) and ``live`` (the plain flight with ``--live``: the Rerun recording also streamed to a
+viewer process on loopback, ``rerun --save``, which receives it as a viewer does without drawing
+it; the case also checks that the viewer got every row of flight.rrd). Each case has its own bare
+sender in the same run, under the same load.
 
 Set-up (all on 127.0.0.1, ephemeral ports):
 
@@ -158,15 +162,17 @@ def figures(t: list[float], rate: float) -> dict:
     }
 
 
-#: The cases: the mission flown, and whether a CPU hog runs beside the flight.
+#: The cases: the mission flown, whether a CPU hog runs beside the flight, whether it is live.
 CASES = {
     # minimum jerk, nothing planned in flight
-    "plain": ("default.yaml", False),
+    "plain": ("default.yaml", False, False),
     # dynamics-aware with the shipped PX4 penalty: every window re-solved in flight by the
     # planning process (groundstation.flight.replan_worker) while the stream runs
-    "replanning": ("long_figure.yaml", False),
+    "replanning": ("long_figure.yaml", False, False),
     # the plain flight with one busy process beside it (a browser tab, a video decoder)
-    "hog": ("default.yaml", True),
+    "hog": ("default.yaml", True, False),
+    # the plain flight streamed live to a viewer process (--live)
+    "live": ("default.yaml", False, True),
 }
 HOG = "import time\nwhile True:\n    pass\n"
 
@@ -187,7 +193,7 @@ def mission_yaml(base: str, windows: int, log_root: Path) -> str:
 
 def run_case(case: str, quick: bool) -> dict:
     """One flight of the case, measured at the receiver beside the bare sender."""
-    base, hog = CASES[case]
+    base, hog, live = CASES[case]
     # Flight length = take-off 5.75 s + windows x 3 s + landing 7.6 s (+ AUTO.LAND).
     windows = (2 if case == "replanning" else 1) if quick else (8 if case == "replanning" else 16)
     rate = 100.0
@@ -202,8 +208,13 @@ def run_case(case: str, quick: bool) -> dict:
     sim.start()
     gs_url = f"udpout://127.0.0.1:{tap.gs_side.getsockname()[1]}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    viewer = None
+    live_args: list[str] = []
+    if live:
+        viewer, live_url = _viewer(work)
+        live_args = ["--live", live_url]
     gs = subprocess.Popen(
-        [sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes", "--quiet"],
+        [sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes", "--quiet", *live_args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -231,6 +242,9 @@ def run_case(case: str, quick: bool) -> dict:
         if hog_proc is not None:
             hog_proc.kill()
             hog_proc.wait()
+        if viewer is not None:
+            viewer.terminate()
+            viewer.wait(10)
         sim.stop()
         tap.stop.set()
         reader.join(5)
@@ -288,6 +302,10 @@ def run_case(case: str, quick: bool) -> dict:
         summary = json.loads((folder / "summary.json").read_text())
         result["gs_cpu"] = summary.get("cpu")
         result["replanning_outcomes"] = _replanning_outcomes(folder)
+        result["recorder_dropped"] = summary.get("dropped_records")
+        result["recorder_writer_errors"] = summary.get("writer_errors")
+        if live:
+            result["live_view"] = _live_check(folder, work / "live.rrd", summary)
     except (AttributeError, OSError, ValueError):
         pass
     result["targets_met"] = bool(
@@ -306,6 +324,47 @@ def run_case(case: str, quick: bool) -> dict:
         f"p99 {b['p99_ms']:.3f} ms, max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms"
     )
     return result
+
+
+def _viewer(work: Path) -> tuple[subprocess.Popen, str]:
+    """A viewer process on loopback that receives the live recording (and saves it, for the check)."""
+    from groundstation.recording.rrd_file import rerun_cli
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = open(work / "viewer.log", "wb")  # the viewer process keeps it
+    proc = subprocess.Popen(
+        [rerun_cli(), "--port", str(port), "--bind", "127.0.0.1", "--save", str(work / "live.rrd")],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            break
+        except OSError:
+            time.sleep(0.1)
+    return proc, f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def _live_check(folder: Path, live_rrd: Path, summary: dict) -> dict:
+    """Did the viewer get the whole recording? Rows per entity, viewer against flight.rrd."""
+    from groundstation.recording import rrd_file
+
+    try:
+        got = rrd_file.rrd_rows(live_rrd)
+    except rrd_file.RrdFileError as exc:
+        return {"error": str(exc)}
+    want = rrd_file.rrd_rows(folder / "flight.rrd")
+    missing = {k: want[k] - got.get(k, 0) for k in want if got.get(k, 0) != want[k]}
+    return {
+        "rows_file": sum(want.values()),
+        "rows_viewer": sum(got.values()),
+        "entities_short": missing,
+        "live_summary": summary.get("live"),
+    }
 
 
 def _replanning_outcomes(folder: Path) -> dict | None:
@@ -327,9 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="short flights (the plain case only, unless --case)")
     ap.add_argument(
         "--case",
-        choices=[*CASES, "all"],
         default=None,
-        help="which flight(s): plain, replanning, hog, or all (default: all; --quick: plain)",
+        help="which flight(s), comma-separated: plain, replanning, hog, live, or all (default: all; --quick: plain)",
     )
     ap.add_argument("--bare-sender", type=int, metavar="PORT", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -341,7 +399,10 @@ def main(argv=None) -> int:
     # SIGTERM: unwind (the finally in run_case stops the vehicle and the ground station).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     which = a.case or ("plain" if a.quick else "all")
-    cases = list(CASES) if which == "all" else [which]
+    cases = list(CASES) if which == "all" else which.split(",")
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        ap.error(f"--case: unknown {', '.join(unknown)} (known: {', '.join(CASES)}, all)")
     results = {case: run_case(case, a.quick) for case in cases}
     # The stream's own keys are the first case's (plain, when it ran); every case in full below.
     first = results[cases[0]]
@@ -350,6 +411,9 @@ def main(argv=None) -> int:
         out[case] = results[case]
     if len(cases) > 1 or cases[0] != "plain":
         out["cases"] = {c: {k: results[c][k] for k in ("p99_ms", "bare_p99_ms", "p99_ratio", "skipped")} for c in cases}
+    if "plain" in results and "live" in results:
+        # --live against no live view, same run: what streaming to a viewer costs the 100 Hz path
+        out["live_p99_ratio_to_plain"] = round(results["live"]["p99_ms"] / results["plain"]["p99_ms"], 3)
     out["targets_met"] = all(r["targets_met"] for r in results.values())
     print(json.dumps(out))
     return 0

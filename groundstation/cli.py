@@ -150,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--stats-file", help="where sim_link writes its JSON counters (default: in the log folder)")
     _add_signing_argument(sp, " (the rehearsal's vehicle is given the same key and requires it)")
+    _add_live_arguments(sp)
     sp.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     sp.add_argument(
         "--no-report",
@@ -174,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--yes", action="store_true", help="do not ask for the typed confirmation (never skips a check)")
     sp.add_argument("--log-root", help="folder for the flight folder (default: the mission's logging.root)")
     _add_signing_argument(sp, "")
+    _add_live_arguments(sp)
     sp.add_argument("--quiet", action="store_true")
     sp.add_argument(
         "--drill",
@@ -288,7 +290,8 @@ def cmd_plan(args) -> int:
     mission = _load(args.mission)
     _enable_compile_cache()
     try:
-        plan, report = plan_for_vehicle(mission, {})
+        # a line per solved window, on stderr: stdout keeps the result (one JSON object with --json)
+        plan, report = plan_for_vehicle(mission, {}, progress=lambda line: print(line, file=sys.stderr, flush=True))
     except MissionFailure as exc:
         if args.json:
             print(json.dumps({"mission": mission.name, "feasible": False, "reason": str(exc)}))
@@ -338,9 +341,15 @@ def cmd_plan(args) -> int:
 # --------------------------------------------------------------------------------------------
 def recorder_config(mission):
     """The recorder's configuration from the mission's ``logging`` section (both switches)."""
+    from groundstation.recording.live_view import LiveTarget
     from groundstation.recording.recorder import RecorderConfig
 
-    return RecorderConfig(mcap=mission.logging.mcap, rerun=mission.logging.rerun)
+    live = mission.logging.live
+    return RecorderConfig(
+        mcap=mission.logging.mcap,
+        rerun=mission.logging.rerun,
+        live=None if live is None else LiveTarget(kind=live.kind, port=live.port, url=live.url, bind=live.bind),
+    )
 
 
 def penalty_checkpoint_record(mission) -> dict | None:
@@ -463,12 +472,20 @@ def _fly(
         return refusal.exit_code, {}
     # The streamer thread must get the GIL promptly when its deadline comes.
     sys.setswitchinterval(0.0005)
+    from groundstation.recording import live_view
+
     try:
         rec = _recorder_for(mission, log_root)
         folder = rec.start()
+    except live_view.LiveViewError as exc:
+        # the recorder starts before the link opens: nothing was sent to the vehicle
+        print(f"{exc} (nothing was sent to the vehicle)", file=sys.stderr)
+        return exc.exit_code, {}
     except (FlightFolderError, OSError) as exc:
         print(f"cannot create the flight folder: {exc}", file=sys.stderr)
         return ExitCode.BAD_FILE, {}
+    if rec.live is not None and (not quiet or rec.live.target.bind != live_view.LOOPBACK):
+        print(rec.live.description)  # another interface is always said: an explicit choice
     runner = MissionRunner(mission, options, recorder=rec, console=console)
     result = None
 
@@ -579,6 +596,48 @@ def _print_summary(summary: dict) -> None:
     print(f"log folder: {summary['log_folder']}")
 
 
+def _add_live_arguments(sp) -> None:
+    sp.add_argument(
+        "--live",
+        nargs="?",
+        const="spawn",
+        metavar="TARGET",
+        help="also stream the Rerun recording live (overrides the mission's logging.live): spawn (the "
+        "default: a local viewer), serve[:PORT] (a gRPC server on loopback:9876 that a viewer connects "
+        "to), a viewer's URL rerun+http://HOST:PORT/proxy, or off",
+    )
+    sp.add_argument(
+        "--live-bind",
+        metavar="ADDR",
+        help="where spawn and serve listen (default: the mission's logging.live_bind, 127.0.0.1)",
+    )
+
+
+def _with_live(mission, args):
+    """The mission with --live / --live-bind applied (checked as the mission's logging.live is): a
+    bad target is a one-line usage error, before anything starts."""
+    if args.live is None and args.live_bind is None:
+        return mission
+    from groundstation.flight.mission_config import parse_live_view
+
+    current = mission.logging.live
+    text = args.live if args.live is not None else (current.text if current is not None else "off")
+    bind = args.live_bind or (current.bind if current is not None else "127.0.0.1")
+    try:
+        live = parse_live_view(text, bind)
+    except ValueError as exc:
+        print(f"groundstation {args.command}: error: --live: {exc}", file=sys.stderr)
+        raise SystemExitCode(ExitCode.USAGE) from None
+    if live is not None and not mission.logging.rerun:
+        print(
+            f"groundstation {args.command}: error: --live streams the Rerun recording, and the mission "
+            "has logging.rerun: false",
+            file=sys.stderr,
+        )
+        raise SystemExitCode(ExitCode.USAGE)
+    return dataclasses.replace(mission, logging=dataclasses.replace(mission.logging, live=live))
+
+
 def _add_signing_argument(sp, extra: str) -> None:
     sp.add_argument(
         "--signing-key",
@@ -606,7 +665,7 @@ def _signing(args):
 def cmd_rehearse(args) -> int:
     from groundstation.flight.rehearsal import rehearse
 
-    mission = _load(args.mission)
+    mission = _with_live(_load(args.mission), args)
     sign = _signing(args)
     code, summary = rehearse(
         mission,
@@ -644,7 +703,7 @@ def _report(folder: Path) -> None:
 def cmd_fly(args) -> int:
     from groundstation.vehicle.link import GCSIdentity
 
-    mission = _load(args.mission)
+    mission = _with_live(_load(args.mission), args)
     url = args.url or mission.link.url
     if not _url_ok("fly", url):
         return ExitCode.USAGE

@@ -36,5 +36,8 @@ class ExitCode(enum.IntEnum):
     #: its offboard-loss failsafe (COM_OBL_RC_ACT, pinned by the mission) lands it; the landing was
     #: not seen. (Regained and seen landed: exit 6.)
     LINK_LOST = 10
+    #: the live view asked for (``--live``, ``logging.live``) could not be set up: no display for a
+    #: viewer, the viewer exited, nobody answers at the URL, the port is taken; nothing was sent
+    LIVE_VIEW = 11
     #: Ctrl-C; the vehicle was landed and disarmed first
     SIGINT = 130

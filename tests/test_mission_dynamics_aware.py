@@ -56,8 +56,14 @@ def _two_windows(tmp_path: Path, name: str = "two_windows", **edits) -> Path:
 def test_every_window_is_planned_offline_and_the_plan_is_c2_at_every_join(tmp_path):
     m = load_mission(_two_windows(tmp_path))
     assert m.trajectory.planner == "dynamics_aware" and m.penalty.shipped
-    plan, report = mp.plan_mission(m)
+    said: list[str] = []
+    plan, report = mp.plan_mission(m, progress=said.append)
     assert plan.names == ("takeoff", "mission[0]", "mission[1]", "land")
+    # a line per window as it is solved (what fly, rehearse and plan print), with its own figures
+    assert len(said) == 3 and said[0].startswith("planning 2 window(s)")
+    for k, line in enumerate(said[1:]):
+        d = plan.segment(f"mission[{k}]").diagnostics
+        assert line.startswith(f"planning mission[{k}] ({k + 1}/2): {d.iterations} iterations"), line
     # the windows were shaped with the mission's limits in the objective (the check still decides)
     assert mp.dynamics_aware_setup(m).config.limits == mp.mission_limits(m)
     # each window was optimised with the learned penalty, inside its training domain, and then

@@ -381,6 +381,13 @@ def _strict_json(data: bytes):
     return json.loads(data, parse_constant=no_constant)
 
 
+def _but_trail(counts: dict) -> dict:
+    """The counts without /vehicle/trail, which the writer sends once per batch (as many as the
+    writer's batches, not the records: at least one once there was odometry)."""
+    assert counts.get("/vehicle/trail", 0) >= 1
+    return {k: v for k, v in counts.items() if k != "/vehicle/trail"}
+
+
 def test_folder_layout_and_side_files(recorded):
     flight, rec, summary = recorded
     folder = rec.folder.path
@@ -397,7 +404,7 @@ def test_folder_layout_and_side_files(recorded):
     assert on_disk["exit_status"] == 0 and on_disk["reason"] == "landed"
     assert on_disk["tracking"] == {"E": 1.25, "rms_m": 0.3}
     assert on_disk["dropped_records"] == 0 and on_disk["writer_errors"] == 0
-    assert on_disk["mcap_counts"] == flight.counts
+    assert _but_trail(on_disk["mcap_counts"]) == flight.counts
     # the recorder's own tracking figures: the vehicle lags the circle by 0.3 s -> |e| = 2 sin(w*0.3/2)
     lag_err = 2 * math.sin(2 * math.pi / 8 * 0.3 / 2)
     assert on_disk["tracking_recorded"]["rms_position_error_m"] == pytest.approx(lag_err, rel=0.05)
@@ -406,7 +413,7 @@ def test_folder_layout_and_side_files(recorded):
 def test_mcap_counts_per_channel(recorded):
     flight, rec, _ = recorded
     counts, metadata = read_summary(rec.folder.mcap)
-    assert counts == flight.counts
+    assert _but_trail(counts) == flight.counts
     assert counts["/mavlink/in/ATTITUDE"] == 1000 and counts["/mavlink/in/ODOMETRY"] == 300
     assert counts["/setpoint"] == 1000
     meta = metadata["flight"]
@@ -427,7 +434,7 @@ def test_mcap_messages_decode_with_both_times(recorded):
             assert "t" in m.data and "t_vehicle" in m.data, m.topic
             # the body's ground-station time and the MCAP log time are one clock
             assert m.log_time_ns == pytest.approx(epoch_ns + m.data["t"] * 1e9, abs=2000)
-    assert n == flight.counts
+    assert _but_trail(n) == flight.counts
     att = list(read_messages(rec.folder.mcap, topics=["/mavlink/in/ATTITUDE"]))
     first = att[0].data
     assert first["t"] == pytest.approx(0.37 / 100)

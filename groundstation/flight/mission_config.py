@@ -78,6 +78,9 @@ Schema (``*`` = required; defaults in the dataclasses below)::
       root: logs                         # relative to the current directory when relative
       rerun: true
       mcap: true
+      live: off                          # the recording live to a viewer too: off | spawn | serve
+                                         # | serve:PORT | rerun+http://HOST:PORT/proxy (needs rerun)
+      live_bind: 127.0.0.1               # where spawn and serve listen; another address is printed
     timing:
       prestream_s: 1.5                   # >= 1.0: PX4 needs a stream before OFFBOARD
       hover_before_s: 2.0
@@ -86,12 +89,14 @@ Schema (``*`` = required; defaults in the dataclasses below)::
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 import yaml
@@ -389,10 +394,58 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class LiveViewConfig:
+    """The live view (groundstation.recording.live_view): kind spawn | serve | connect; port for
+    serve (spawn: 0, a free one); url for connect; bind: where spawn and serve listen."""
+
+    kind: str
+    port: int = 0
+    url: str | None = None
+    bind: str = "127.0.0.1"
+
+    @property
+    def text(self) -> str:
+        """The target as the mission file and ``--live`` spell it."""
+        return {"spawn": "spawn", "serve": f"serve:{self.port}"}.get(self.kind, self.url or "")
+
+
+_LIVE_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+LIVE_DEFAULT_PORT = 9876
+
+
+def parse_live_view(text: str, bind: str = "127.0.0.1") -> LiveViewConfig | None:
+    """``logging.live`` / ``--live``: off | spawn | serve | serve:PORT | rerun+http://HOST:PORT/proxy
+    (None for off). ValueError, with the reason, for anything else."""
+    try:
+        ipaddress.ip_address(bind)
+    except ValueError:
+        raise ValueError(f"live_bind {bind!r} is not an IP address") from None
+    text = text.strip()
+    if text == "off":
+        return None
+    if text == "spawn":
+        return LiveViewConfig("spawn", 0, None, bind)
+    if text == "serve" or text.startswith("serve:"):
+        port_text = text.partition(":")[2] or str(LIVE_DEFAULT_PORT)
+        if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+            raise ValueError(f"{text!r}: serve:PORT needs a port in 1..65535")
+        return LiveViewConfig("serve", int(port_text), None, bind)
+    parts = urlsplit(text)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme in _LIVE_SCHEMES and parts.hostname and port and parts.path == "/proxy":
+        return LiveViewConfig("connect", port, text, bind)
+    raise ValueError(f"{text!r}: expected off, spawn, serve, serve:PORT or a viewer's URL rerun+http://HOST:PORT/proxy")
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     root: Path = Path("logs")
     rerun: bool = True
     mcap: bool = True
+    live: LiveViewConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -1035,7 +1088,22 @@ def _parse_logging(s: _Section) -> LoggingConfig:
     root = s.string("root", "logs")
     if not root.strip():
         raise s.error("root", "empty path")
-    lg = LoggingConfig(root=Path(root).expanduser(), rerun=s.boolean("rerun", True), mcap=s.boolean("mcap", True))
+    rerun = s.boolean("rerun", True)
+    live_raw = s.raw("live", "off")
+    if live_raw is False:  # YAML 1.1 reads a bare `off` as false
+        live_raw = "off"
+    if not isinstance(live_raw, str):
+        raise s.error(
+            "live", f"expected off, spawn, serve, serve:PORT or a URL, got {_typename(live_raw)} {live_raw!r}"
+        )
+    bind = s.string("live_bind", "127.0.0.1")
+    try:
+        live = parse_live_view(live_raw, bind)
+    except ValueError as exc:
+        raise s.error("live_bind" if str(exc).startswith("live_bind") else "live", str(exc)) from None
+    if live is not None and not rerun:
+        raise s.error("live", "the live view streams the Rerun recording: it needs rerun: true")
+    lg = LoggingConfig(root=Path(root).expanduser(), rerun=rerun, mcap=s.boolean("mcap", True), live=live)
     s.done()
     return lg
 
@@ -1287,6 +1355,12 @@ def _mission_to_dict(m: Mission) -> dict:
         "failsafe": {fl.name: getattr(m.failsafe, fl.name) for fl in fields(FailsafeConfig)},
         "stream": {"rate_hz": m.stream.rate_hz},
         "safety": {fl.name: getattr(m.safety, fl.name) for fl in fields(SafetyConfig)},
-        "logging": {"root": str(m.logging.root), "rerun": m.logging.rerun, "mcap": m.logging.mcap},
+        "logging": {
+            "root": str(m.logging.root),
+            "rerun": m.logging.rerun,
+            "mcap": m.logging.mcap,
+            "live": m.logging.live.text if m.logging.live is not None else "off",
+            "live_bind": m.logging.live.bind if m.logging.live is not None else "127.0.0.1",
+        },
         "timing": {fl.name: getattr(m.timing, fl.name) for fl in fields(TimingConfig)},
     }

@@ -383,7 +383,22 @@ def _domain_refusal(mission: Mission, k: int, report) -> str:
     return f"mission[{k}]: {report.message()}"
 
 
-def plan_dynamics_aware_windows(mission: Mission, windows: list, setup: DynamicsAwareSetup | None = None) -> Plan:
+def window_progress_line(k: int, n: int, sol, elapsed_s: float) -> str:
+    """One line per solved window while a mission is planned (long_figure with the PX4 penalty
+    takes about 14 s on a 2-core machine: the operator sees it move)."""
+    kept = "" if sol.screen is None or sol.screen.accepted else ", minimum jerk kept (model check)"
+    return (
+        f"planning mission[{k}] ({k + 1}/{n}): {sol.iterations} iterations, {sol.solve_time_s:.2f} s, "
+        f"converged {sol.converged}{kept}; {elapsed_s:.1f} s so far"
+    )
+
+
+def plan_dynamics_aware_windows(
+    mission: Mission,
+    windows: list,
+    setup: DynamicsAwareSetup | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Plan:
     """Every window of the mission solved offline (``planner.replan.Replanner``, in order): the
     Plan of segments ``mission[k]`` on the windows' clock, each with its PlanDiagnostics
     (iterations, solve time, converged, penalty in domain).
@@ -392,7 +407,10 @@ def plan_dynamics_aware_windows(mission: Mission, windows: list, setup: Dynamics
     loop (setup.system, setup.policy) rolled along window k from x_0 of window k
     (``planner.replan.predict_state``). Raises :class:`PenaltyOutOfDomain` naming every window
     whose (x_0, r_{0:N}) left the penalty's training domain, and PlanError for a problem the
-    planner cannot solve as stated."""
+    planner cannot solve as stated. ``progress(line)``: called after each window
+    (:func:`window_progress_line`), from the planning thread."""
+    import time
+
     import jax.numpy as jnp
 
     from planner import replan as rp
@@ -402,6 +420,12 @@ def plan_dynamics_aware_windows(mission: Mission, windows: list, setup: Dynamics
     first = windows[0]
     x = setup.hover_state(np.asarray(first.p)[0], float(np.asarray(first.yaw)[0]))
     refusals = []
+    t_start = time.monotonic()
+    if progress is not None:
+        progress(
+            f"planning {len(windows)} window(s), dynamics-aware with {setup.checkpoint.name} "
+            "(the first includes compiling, unless cached)"
+        )
     try:
         with rp.Replanner(
             windows, setup.config, penalty=setup.penalty, system=setup.system, policy=setup.policy, end="anchored"
@@ -409,6 +433,8 @@ def plan_dynamics_aware_windows(mission: Mission, windows: list, setup: Dynamics
             for k in range(planner.n_windows):
                 planner.submit(k, x)
                 sol = planner.result(k)
+                if progress is not None:
+                    progress(window_progress_line(k, planner.n_windows, sol, time.monotonic() - t_start))
                 report = setup.penalty.domain_report(x, jnp.asarray(sol.ref, jnp.float32))
                 if not report.in_domain:
                     refusals.append(_domain_refusal(mission, k, report))
@@ -451,6 +477,7 @@ def plan_mission(
     start_yaw: float = 0.0,
     dt: float | None = None,
     window_planner: Callable[[Mission, list], Plan] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan (mission coordinates, plan time 0 = start of take-off) and its
     feasibility report against :func:`mission_limits`.
@@ -464,7 +491,8 @@ def plan_mission(
     segments ``mission[k]`` on the windows' clock; default: ``plan_min_jerk`` for ``min_jerk``,
     :func:`plan_dynamics_aware_windows` (every window solved now, offline) for
     ``dynamics_aware``. Raises ``PlanError`` (subclasses :class:`PenaltyRefused` carry their
-    exit code) if the windows cannot be planned.
+    exit code) if the windows cannot be planned. ``progress(line)``: a line per dynamics-aware
+    window as it is solved.
     """
     h = mission.frame.takeoff_height_m
     start_p = np.array([0.0, 0.0, -h]) if start is None else np.asarray(start, float)
@@ -479,7 +507,7 @@ def plan_mission(
     elif method == "min_jerk":
         mission_plan = plan_min_jerk(windows)
     elif method == "dynamics_aware":
-        mission_plan = plan_dynamics_aware_windows(mission, windows)
+        mission_plan = plan_dynamics_aware_windows(mission, windows, progress=progress)
     else:
         raise PlanError(f"{mission.source}: trajectory.planner {method!r} is not available in this build")
     limits = mission_limits(mission)
@@ -522,7 +550,7 @@ def require_feasible(mission: Mission, report: FeasibilityReport) -> None:
 
 
 def plan_for_vehicle(
-    mission: Mission, px4_params: dict, start=None, start_yaw: float = 0.0
+    mission: Mission, px4_params: dict, start=None, start_yaw: float = 0.0, progress=None
 ) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan, refused (``MissionFailure``, exit 4) unless feasible for the
     mission's limits AND for the limits PX4 itself enforces (its parameters as read from the
@@ -530,7 +558,7 @@ def plan_for_vehicle(
     own exit code: 3 for a checkpoint that does not fit the mission, 8 for a missing one, 4 for a
     penalty out of its domain."""
     try:
-        plan, report = plan_mission(mission, start=start, start_yaw=start_yaw)
+        plan, report = plan_mission(mission, start=start, start_yaw=start_yaw, progress=progress)
     except PlanError as exc:
         raise MissionFailure(ExitCode(getattr(exc, "exit_code", ExitCode.INFEASIBLE)), str(exc)) from None
     if not report.ok:

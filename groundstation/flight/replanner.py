@@ -264,7 +264,7 @@ class FlightReplanner:
             self.rec.record_plan(
                 time.monotonic(),
                 res.record_times,
-                res.record_refs,
+                self.frame.reference_to_local(res.record_refs),  # drawn where it is flown
                 kind="window",
                 name=seg.name,
                 method=seg.method,

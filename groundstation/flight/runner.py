@@ -92,6 +92,9 @@ HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
 VEHICLE_CLOCK_SLOW = 0.95
 # The take-off point may move this much between planning and arming (the estimate's wander on the
 # ground: tens of centimetres on SIH); more and the flight stops before take-off.
+# The plan's path is drawn again (3D views) when the take-off point moved this much at arming;
+# less is within the odometry's noise on the ground (sim_link: 1 cm per axis, moves of 2-4 cm).
+REDRAW_PLAN_M = 0.05
 ANCHOR_MAX_M = 0.5
 
 
@@ -143,9 +146,10 @@ class _NoRecorder:
 
 
 class MissionRunner:
-    """Flies one mission over one link. ``plan_fn(mission, px4_params, start, start_yaw) -> (plan,
-    report)`` must be pure and offline (it runs in a worker thread, the event loop stays free);
-    default ``groundstation.flight.planning.plan_for_vehicle``."""
+    """Flies one mission over one link. ``plan_fn(mission, px4_params, start, start_yaw, progress=)
+    -> (plan, report)`` must be pure and offline (it runs in a worker thread, the event loop stays
+    free; ``progress(line)`` is its per-window line for the console); default
+    ``groundstation.flight.planning.plan_for_vehicle``."""
 
     def __init__(self, mission, options: FlightOptions, *, plan_fn=None, recorder=None, console: Console | None = None):
         if plan_fn is None:
@@ -480,7 +484,9 @@ class MissionRunner:
         self.frame = mission_frame(m, odo.p, odo.yaw)
         start = self.frame.position_to_mission(odo.p)
         start_yaw = self.frame.yaw_to_mission(odo.yaw)
-        self.plan, self.report = await asyncio.to_thread(self.plan_fn, m, checked.px4_limits, start, start_yaw)
+        self.plan, self.report = await asyncio.to_thread(
+            self.plan_fn, m, checked.px4_limits, start, start_yaw, progress=self._plan_progress
+        )
         self._record_plan()
         if m.trajectory.planner == "dynamics_aware":
             # Windows re-solved in flight from the measured odometry (compiled now, before arming).
@@ -611,6 +617,8 @@ class MissionRunner:
         self.journal.event("frame", {"origin": list(new.origin), "heading": new.heading, "anchored_at_arming": moved})
         if moved >= 0.01:
             self.console.line(f"               take-off point read again at arming: moved {moved:.2f} m since planning")
+        if moved >= REDRAW_PLAN_M:
+            self._record_plan("plan (anchored at arming)")  # the path where it is now flown
 
     async def _phase_offboard(self) -> None:
         """OFFBOARD: the real (second) ACK, then the heartbeat showing it; the plan clock starts at
@@ -728,15 +736,22 @@ class MissionRunner:
             if o is not None and o.t_recv == t:
                 self.rec.record_odometry(t, o.time_usec * 1e-6, o.p, o.v, o.yaw, q_wxyz=o.q, w_body=o.w)
 
-    def _record_plan(self) -> None:
-        plan = self.plan
+    def _plan_progress(self, line: str) -> None:
+        """A solved window, said from the planning thread (a line write: no state is shared)."""
+        self.console.line("               " + line)
+
+    def _record_plan(self, name: str = "plan") -> None:
+        """The plan and its windows for the log, drawn where the vehicle flies them: in PX4's local
+        frame (ENU), through the mission frame (the flown path is local too; the waypoints in
+        each record stay in mission coordinates, as the analysis reads them)."""
+        plan, frame = self.plan, self.frame
         times, refs = plan.sample(0.05)
         self.rec.record_plan(
             time.monotonic(),
             times,
-            refs,
+            frame.reference_to_local(refs),
             kind="plan",
-            name="plan",
+            name=name,
             method=plan.diagnostics.method,
             diagnostics=plan.diagnostics,
         )
@@ -746,7 +761,7 @@ class MissionRunner:
                 self.rec.record_plan(
                     time.monotonic(),
                     t_seg,
-                    plan.evaluate(t_seg),
+                    frame.reference_to_local(plan.evaluate(t_seg)),
                     kind="window",
                     name=seg.name,
                     method=seg.method,

@@ -8,8 +8,9 @@ report's path and the overall tracking cost are printed too.
 Without a display (neither DISPLAY nor WAYLAND_DISPLAY set) no viewer can open: the command says so
 and prints what to run instead: copy the folder to a machine with a display and run
 ``rerun flight.rrd`` there, or serve it to a browser (``rerun --web-viewer flight.rrd``), or take a
-headless screenshot (``--screenshot OUT.png``: ``rerun --headless --renderer vulkan --screenshot-to``,
-which needs a Vulkan driver such as Debian's mesa-vulkan-drivers).
+headless screenshot (``--screenshot OUT.png``: a ``rerun --headless --renderer vulkan`` viewer driven
+by rerun's ViewerClient, with the time cursor at the flight's end; it needs a Vulkan driver such
+as Debian's mesa-vulkan-drivers). ``make screenshot`` regenerates the README's picture this way.
 
 Exit codes: 0 the viewer ran and was closed (or the screenshot was written); 2 nothing could be shown
 here (no display, or the viewer / screenshot failed: the message says why and what to run instead);
@@ -122,7 +123,11 @@ def analysis_line(folder: Path) -> str | None:
         return None
 
 
-def screenshot_command(target: ReviewTarget, out: Path, size: str = "1600x1000") -> list[str]:
+SCREENSHOT_SIZE = "1600x1000"
+
+
+def screenshot_command(target: ReviewTarget, port: int, size: str = SCREENSHOT_SIZE) -> list[str]:
+    """The headless viewer the screenshot is taken in (Vulkan: mesa's lavapipe will do)."""
     return [
         str(target.rerun),
         "--headless",
@@ -130,10 +135,94 @@ def screenshot_command(target: ReviewTarget, out: Path, size: str = "1600x1000")
         "vulkan",
         "--window-size",
         size,
-        "--screenshot-to",
-        str(out),
-        str(target.rrd),
+        "--port",
+        str(port),
+        "--bind",
+        "127.0.0.1",
+        "--hide-welcome-screen",
     ]
+
+
+# The viewer's start-up notices (software rasterizer, graphics backend) fade after a few seconds:
+# the screenshot waits them out so that the picture shows the flight, not the notices.
+_NOTICES_S = 8.0
+
+
+class ScreenshotError(Exception):
+    """The headless screenshot could not be taken (exit 2: nothing shown here; the message says why)."""
+
+
+def _flight_end_s(rrd: Path) -> float:
+    """The last flight_time of the recording's setpoint timing (the flight's end) [s]."""
+    from groundstation.recording import rrd_file
+
+    t, _ = rrd_file.rrd_column(rrd, rrd_file.ENT_TIMING)
+    return float(t[-1]) if len(t) else 0.0
+
+
+def take_screenshot(target: ReviewTarget, out: Path, size: str = SCREENSHOT_SIZE, timeout_s: float = 120.0) -> Path:
+    """A PNG of the flight as an operator sees it in the viewer: the default blueprint, the time
+    cursor at the flight's end (so the 3D view holds the whole flown path and every window).
+
+    A headless viewer (``rerun --headless --renderer vulkan``) on a free loopback port is driven
+    through rerun's ViewerClient: open the .rrd, set the time, wait out the start-up notices, save
+    the screenshot, quit. ScreenshotError when any step fails (no Vulkan adapter, a viewer that
+    does not answer)."""
+    import socket
+    import time
+
+    from rerun.experimental import ViewerClient
+
+    from groundstation.recording import rrd_file
+
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    end_s = _flight_end_s(target.rrd)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    log_path = out.with_suffix(".viewer.log")
+    with open(log_path, "wb") as log:
+        viewer = subprocess.Popen(
+            screenshot_command(target, port, size), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+        )
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if viewer.poll() is not None:
+                text = log_path.read_text(errors="replace")
+                why = (
+                    "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)"
+                    if "adapter" in text.lower()
+                    else f"the headless viewer exited {viewer.returncode} (its output: {log_path})"
+                )
+                raise ScreenshotError(why)
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise ScreenshotError(f"the headless viewer did not answer within {timeout_s:g} s") from None
+                time.sleep(0.1)
+        try:
+            client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+            t_open = time.monotonic()
+            client.open(str(target.rrd.resolve()))
+            client.set_time(rrd_file.FLIGHT_TIME, duration=end_s, play_state="paused")
+            time.sleep(max(0.0, _NOTICES_S - (time.monotonic() - t_open)))
+            client.save_screenshot(str(out))
+        except Exception as exc:
+            raise ScreenshotError(f"the headless viewer failed: {type(exc).__name__}: {exc}") from None
+    finally:
+        viewer.terminate()
+        try:
+            viewer.wait(10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+    if not out.is_file():
+        raise ScreenshotError(f"the viewer wrote no {out}")
+    log_path.unlink(missing_ok=True)
+    return out
 
 
 def add_review_arguments(parser) -> None:
@@ -169,23 +258,13 @@ def run_review(args, env=None) -> int:
         print(f"not analysed yet: groundstation analyze {target.folder}")
     if getattr(args, "screenshot", None):
         out = Path(args.screenshot)
-        cmd = screenshot_command(target, out)
         if getattr(args, "print_command", False):
-            print(" ".join(cmd))
+            print(" ".join(screenshot_command(target, 0)) + "   (port 0: a free one; driven by rerun's ViewerClient)")
             return ExitCode.OK
         try:
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        except (OSError, subprocess.SubprocessError) as exc:
+            take_screenshot(target, out)
+        except (ScreenshotError, OSError) as exc:
             print(f"groundstation review: screenshot failed: {exc}", file=sys.stderr)
-            return ExitCode.USAGE
-        if res.returncode != 0 or not out.is_file():
-            text = res.stderr + res.stdout
-            why = (
-                "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)"
-                if "adapter" in text.lower()
-                else f"rerun exited {res.returncode}"
-            )
-            print(f"groundstation review: screenshot failed: {why}", file=sys.stderr)
             return ExitCode.USAGE
         print(f"screenshot: {out}")
         return ExitCode.OK

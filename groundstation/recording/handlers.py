@@ -25,6 +25,7 @@ numpy only.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -119,6 +120,28 @@ class WriterState:
     last_setpoint_t: float | None = None
     heartbeats: dict[int, tuple] = field(default_factory=dict)
     tracking: TrackingTotals = field(default_factory=TrackingTotals)
+    trail: collections.deque = field(default_factory=collections.deque)  # (ft, x, y, z, yaw)
+
+
+#: The flown path in flight.mcap (``/vehicle/trail``): the last TRAIL_S seconds, a pose every
+#: TRAIL_STEP_S, re-sent whole once per writer batch, because Foxglove's 3D panel draws the latest
+#: message of a topic. Bounded: at most 151 poses (~9 KB) per message, ~0.3 MB per flight minute.
+TRAIL_S = 30.0
+TRAIL_STEP_S = 0.2
+
+
+def write_trail(mcap: mcap_file.McapSink | None, state: WriterState, cols: Columns, time: TimeBase) -> None:
+    """Extend the trail with the batch's odometry and write it (a PosesInFrame, frame "world")."""
+    trail = state.trail
+    for row in cols.odom:
+        if not trail or row[0] - trail[-1][0] >= TRAIL_STEP_S:
+            trail.append((row[0], row[2], row[3], row[4], row[5]))
+    while trail and trail[-1][0] - trail[0][0] > TRAIL_S:
+        trail.popleft()
+    if mcap is None or len(trail) < 2 or not cols.odom:
+        return
+    a = np.array(trail, dtype=float)
+    mcap.write_path(mcap_file.TOPIC_TRAIL, time.epoch_ns + int(round(a[-1, 0] * 1e9)), a[:, 1:4], a[:, 4])
 
 
 class Columns:

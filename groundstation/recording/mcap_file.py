@@ -49,6 +49,7 @@ TOPIC_TRACKING = "/tracking/error"  # JSON "TrackingError"
 TOPIC_PLAN = "/plan"  # JSON "Plan" (waypoints, method, diagnostics)
 TOPIC_PLAN_PATH = "/plan/path"  # foxglove.PosesInFrame: the whole planned reference
 TOPIC_PLAN_WINDOW = "/plan/window"  # foxglove.PosesInFrame: each replanned window
+TOPIC_TRAIL = "/vehicle/trail"  # foxglove.PosesInFrame: the flown path of the last 30 s
 TOPIC_EVENTS = "/events"  # JSON "Event"
 TOPIC_LOG = "/log"  # foxglove.Log (the same events, for Foxglove's Log panel)
 

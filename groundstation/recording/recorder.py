@@ -49,7 +49,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from groundstation.recording import handlers, log_folder, mcap_file, rrd_file
+from groundstation.recording import foxglove_layout, handlers, live_view, log_folder, mcap_file, rrd_file
 from groundstation.storage import jsonio
 
 _log = logging.getLogger(__name__)
@@ -79,7 +79,10 @@ class RecorderConfig:
     bytes; at 2 s a SIGKILL loses up to ~2 s of the .rrd (the MCAP keeps them); max_queue: records held before new ones are dropped (and
     counted in summary.json: never silently); mcap / rerun: write flight.mcap / flight.rrd (the
     mission's ``logging.mcap`` / ``logging.rerun``; with both off only the side files and
-    summary.json are written, the records are still counted); mcap_sink: the MCAP writer's options."""
+    summary.json are written, the records are still counted); live: the live view's target (the
+    mission's ``logging.live``; needs rerun), and live_batch_s the Rerun batch period while it is on
+    (what the viewer lags by; smaller batches make the .rrd about 1 MB/min larger); mcap_sink: the
+    MCAP writer's options."""
 
     drain_period_s: float = 0.1
     flush_period_s: float = 0.5
@@ -87,6 +90,8 @@ class RecorderConfig:
     max_queue: int = 200_000
     mcap: bool = True
     rerun: bool = True
+    live: live_view.LiveTarget | None = None
+    live_batch_s: float = 0.5
     rerun_flush_tick_s: float = 0.05
     mcap_sink: mcap_file.McapSinkConfig = field(default_factory=mcap_file.McapSinkConfig)
     close_timeout_s: float = 20.0
@@ -98,6 +103,15 @@ class RecorderConfig:
             raise ValueError("RecorderConfig.max_queue must be positive")
         if not isinstance(self.mcap, bool) or not isinstance(self.rerun, bool):
             raise ValueError("RecorderConfig.mcap and .rerun are on/off switches (bool)")
+        if self.live is not None and not self.rerun:
+            raise ValueError("RecorderConfig.live streams the Rerun recording: it needs rerun=True")
+        if self.live is not None and not (self.flush_period_s <= self.live_batch_s <= self.rerun_batch_s):
+            raise ValueError("RecorderConfig needs flush_period_s <= live_batch_s <= rerun_batch_s when live")
+
+    @property
+    def rerun_period_s(self) -> float:
+        """How often the gathered Rerun columns are sent: rerun_batch_s, or live_batch_s live."""
+        return self.live_batch_s if self.live is not None else self.rerun_batch_s
 
 
 def preload(rerun: bool = True, mcap: bool = True) -> None:
@@ -170,6 +184,7 @@ class Recorder:
         self._time: handlers.TimeBase | None = None  # set by start()
         self._state: handlers.WriterState | None = None  # the handlers' carried state, from start()
         self._flown_last = None
+        self._live_lost_said = False
 
     # ------------------------------------------------------------------------------------------
     # Life cycle
@@ -199,18 +214,33 @@ class Recorder:
         log_folder.write_json_atomic(f.version_json, version)
         if self.config.mcap:
             self._mcap = mcap_file.McapSink(f.mcap, self.config.mcap_sink)
+            # beside the MCAP: Foxglove's view of it (Layouts -> Import from file)
+            log_folder.write_text_atomic(f.path / foxglove_layout.FILE_NAME, foxglove_layout.layout_json())
         try:
             self._open_rest(version, start_utc)
-        except BaseException:
+        except BaseException as exc:
             if self._mcap is not None:
                 self._mcap.close()  # leave a finished (if short) flight.mcap, not a 42-byte stub
+            if isinstance(exc, live_view.LiveViewError):
+                # the log book lists the folder with why it holds no flight
+                self._summary = {"mission": self.mission_name, "folder": str(f.path), "started": False}
+                self._summary.update(exit_status=int(exc.exit_code), reason=str(exc))
+                log_folder.write_json_atomic(f.summary_json, self._summary)
+                self._closed = True
             raise
         self._started = True
         self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
         self._thread.start()
         atexit.register(self._atexit_close)
         self.record_event("info", "recording started", source="recorder", t=self.t0)
+        if self.live is not None:
+            self.record_event("info", self.live.description, source="recorder", t=self.t0)
         return self.folder
+
+    @property
+    def live(self) -> live_view.LiveView | None:
+        """The open live view, or None."""
+        return self._rrd.live if self._rrd is not None else None
 
     def _open_rest(self, version: dict, start_utc: _dt.datetime) -> None:
         f = self.folder
@@ -246,6 +276,7 @@ class Recorder:
                 recording_name=f.path.name,
                 start_time_ns=self._epoch_ns,
                 flush_tick_s=self.config.rerun_flush_tick_s,
+                live=self.config.live,
             )
 
     def __enter__(self) -> Recorder:
@@ -460,12 +491,14 @@ class Recorder:
                     last_flush = now
                     if self._mcap is not None:
                         self._mcap.flush()
-                if stopping or now - last_rrd >= self.config.rerun_batch_s:
+                if stopping or now - last_rrd >= self.config.rerun_period_s:
                     last_rrd = now
                     batch, cols = cols, handlers.Columns()  # (without Rerun the columns are dropped)
+                    handlers.write_trail(self._mcap, self._state, batch, self._time)
                     if self._rrd is not None:
                         self._flown_last = batch.send(self._rrd, self._flown_last)
                         self._rrd.flush()
+                        self._check_live()
             except Exception as exc:
                 self._note_error(exc)
             if stopping:
@@ -473,6 +506,7 @@ class Recorder:
         # A record_* racing close() may have been enqueued after the last drain.
         try:
             self._drain(cols)
+            handlers.write_trail(self._mcap, self._state, cols, self._time)
             if self._rrd is not None:
                 self._flown_last = cols.send(self._rrd, self._flown_last)
         except Exception as exc:
@@ -488,6 +522,27 @@ class Recorder:
         except Exception as exc:
             self._note_error(exc)
         self._writer_cpu = time.thread_time() - cpu0
+
+    def _check_live(self) -> None:
+        """Say once, in the event log, that the live view went away (the file goes on)."""
+        live = self.live
+        if live is None or self._live_lost_said:
+            return
+        why = live.lost()
+        if why is not None:
+            self._live_lost_said = True
+            self._put(
+                (
+                    _EVENT,
+                    float(self.clock()),
+                    "info",
+                    "warning",
+                    f"live view lost: {why}; flight.rrd goes on",
+                    "recorder",
+                    None,
+                    None,
+                )
+            )
 
     def _drain(self, cols: handlers.Columns) -> None:
         q = self._q
@@ -543,4 +598,5 @@ class Recorder:
             "tracking_recorded": recorded,
             "tracking": jsonio.jsonable(dict(tracking)) if tracking is not None else None,
             "files_bytes": files,
+            "live": self.live.summary() if self.live is not None else None,
         }

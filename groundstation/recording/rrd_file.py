@@ -1,6 +1,8 @@
 """The flight's Rerun recording (flight.rrd, rerun-sdk 0.41): entity layout, default blueprint, sink.
 
-Headless: ``rr.RecordingStream(...).save(path, default_blueprint=...)``, no viewer. Everything after
+Headless: ``rr.RecordingStream(...).save(path, default_blueprint=...)``; with a live view
+(``groundstation.recording.live_view``) the same columns also go to a second stream with the same
+recording id, whose sink is a viewer. Everything after
 the static set-up is logged in columns (``send_columns``) by the recorder's writer thread, one call per
 entity per batch; row-by-row ``rr.log`` is kept off the flight (bench/recorder_micro.py measures both).
 
@@ -57,6 +59,9 @@ ENT_EVENTS = "/events"
 
 # TextLog levels Rerun knows; ours are debug | info | warning | error | fatal.
 TEXT_LEVELS = {"debug": "DEBUG", "info": "INFO", "warning": "WARN", "error": "ERROR", "fatal": "CRITICAL"}
+
+EYE_POSITION = (-3.5, -4.5, 3.5)  # ENU [m]
+EYE_TARGET = (0.0, 0.0, 1.0)
 
 _REF_COLOR = [30, 120, 255]
 _ODOM_COLOR = [255, 120, 0]
@@ -129,9 +134,12 @@ def default_blueprint():
         )
         for a in AXES
     ]
+    # The camera behind and above the take-off point (the mission frame's origin), looking at the
+    # middle of a few-metre mission: the viewer's own fit sat inside the take-off column.
+    eye = rrb.EyeControls3D(position=EYE_POSITION, look_target=EYE_TARGET, eye_up=(0.0, 0.0, 1.0))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin=ENT_WORLD, name="flight (ENU)", time_ranges=since_start),
+            rrb.Spatial3DView(origin=ENT_WORLD, name="flight (ENU)", time_ranges=since_start, eye_controls=eye),
             rrb.Vertical(*series),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/tracking", name="tracking error [m, rad]"),
@@ -155,29 +163,60 @@ class RrdSink:
         recording_name: str | None = None,
         start_time_ns: int | None = None,
         flush_tick_s: float = 0.05,
+        live=None,
     ):
+        """``live``: a ``live_view.LiveTarget`` (or None): the same recording also goes to a viewer
+        (``live_view.LiveView``, opened here, so a viewer that cannot be had fails the start)."""
+        import uuid
+
         import rerun as rr
+
+        from groundstation.recording import live_view
 
         self._rr = rr
         self.path = Path(path)
+        recording_id = str(uuid.uuid4())
         # A short batcher tick: rows logged with rr.log (only the static set-up here) reach the file
         # within 50 ms; send_columns chunks bypass the batcher and the writer calls flush() itself.
-        self._rec = rr.RecordingStream(application_id, batcher_config=rr.ChunkBatcherConfig(flush_tick=flush_tick_s))
+        self._rec = rr.RecordingStream(
+            application_id, recording_id=recording_id, batcher_config=rr.ChunkBatcherConfig(flush_tick=flush_tick_s)
+        )
         try:
             self._rec.save(str(self.path), default_blueprint=_cached_blueprint())
         except Exception as exc:
             raise RrdFileError(f"cannot create {self.path}: {exc}") from None
-        if recording_name:
-            self._rec.send_recording_name(recording_name)
-        if start_time_ns is not None:
-            self._rec.send_recording_start_time_nanos(int(start_time_ns))
+        self.live: live_view.LiveView | None = None
+        if live is not None:
+            try:
+                self.live = live_view.LiveView.open(
+                    live,
+                    application_id=application_id,
+                    recording_id=recording_id,
+                    blueprint=_cached_blueprint(),
+                    folder=self.path.parent,
+                    rerun_executable=rerun_cli(),
+                )
+            except BaseException:
+                self._rec.disconnect()
+                raise
+        self._streams = [self._rec] if self.live is None else [self._rec, self.live.stream]
+        for rec in self._streams:
+            if recording_name:
+                rec.send_recording_name(recording_name)
+            if start_time_ns is not None:
+                rec.send_recording_start_time_nanos(int(start_time_ns))
         self.rows: dict[str, int] = {}
         self._closed = False
         self._log_static()
 
     def _log_static(self) -> None:
         """Static set-up; also the warm-up (the first log of a process costs 250-300 ms elsewhere)."""
-        rr, rec = self._rr, self._rec
+        for rec in self._streams:
+            self._log_static_to(rec)
+        self._rec.flush()
+
+    def _log_static_to(self, rec) -> None:
+        rr = self._rr
         rec.log(ENT_WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(ENT_VEHICLE, rr.TransformAxes3D(0.3), static=True)
         for a in AXES:
@@ -198,7 +237,6 @@ class RrdSink:
         rec.log(
             ENT_TIMING, rr.SeriesLines(colors=[[90, 90, 90], [230, 40, 40]], names=["period", "lateness"]), static=True
         )
-        self._rec.flush()
 
     # -- columns --------------------------------------------------------------------------------
     def _indexes(self, t: np.ndarray, t_vehicle: np.ndarray | None):
@@ -209,8 +247,16 @@ class RrdSink:
         return idx
 
     def _send(self, entity: str, t, t_vehicle, columns) -> None:
-        self._rec.send_columns(entity, indexes=self._indexes(t, t_vehicle), columns=columns)
+        indexes = self._indexes(t, t_vehicle)
+        self._rec.send_columns(entity, indexes=indexes, columns=columns)
         self.rows[entity] = self.rows.get(entity, 0) + len(t)
+        live = self.live
+        if live is not None and live.first_error is None:
+            # The same Arrow columns, converted once; the live stream's trouble never reaches the file.
+            try:
+                live.stream.send_columns(entity, indexes=indexes, columns=columns)
+            except Exception as exc:
+                live.note_error(exc)
         # Each send holds the GIL for ~0.1-0.3 ms (Arrow conversion); release it between entities so
         # the event loop thread waits at most that long, not a whole 5 ms switch interval.
         time.sleep(0)
@@ -271,11 +317,15 @@ class RrdSink:
         self._rec.flush(timeout_sec=2.0)
 
     def close(self) -> None:
-        """Flush and finish the file (footer). Idempotent."""
+        """Flush and finish the file (footer), then the live view (bounded waits). Idempotent."""
         if not self._closed:
             self._closed = True
-            self._rec.flush(timeout_sec=5.0)
-            self._rec.disconnect()
+            try:
+                self._rec.flush(timeout_sec=5.0)
+                self._rec.disconnect()
+            finally:
+                if self.live is not None:
+                    self.live.close()
 
 
 # ---------------------------------------------------------------------------------------------
