@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -45,14 +44,13 @@ class ReviewTarget:
 
 
 def rerun_binary() -> Path:
-    """The rerun CLI of this environment: beside sys.executable (the venv's), else on PATH."""
-    here = Path(sys.executable).parent / "rerun"
-    if here.is_file() and os.access(here, os.X_OK):
-        return here
-    found = shutil.which("rerun")
-    if found:
-        return Path(found)
-    raise ReviewError("no rerun binary (rerun-sdk installs it as .venv/bin/rerun; `pip install rerun-sdk`)")
+    """The Rerun executable of this environment (``rrd_file.rerun_cli``)."""
+    from groundstation.recording import rrd_file
+
+    try:
+        return Path(rrd_file.rerun_cli())
+    except rrd_file.RrdFileError as exc:
+        raise ReviewError(f"no rerun binary ({exc})") from None
 
 
 def has_display(env=None) -> bool:

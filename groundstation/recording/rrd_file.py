@@ -382,13 +382,17 @@ def rrd_column(path: str | os.PathLike, entity: str, component: str = "Scalars:s
 
 
 def rerun_cli() -> str:
-    """The ``rerun`` executable of this environment (beside the interpreter), else the one on PATH."""
+    """The Rerun executable of this environment: the binary rerun-sdk ships (``rerun_cli/rerun``),
+    not the ``.venv/bin/rerun`` entry point, which runs it as a child: a signal to the entry point
+    would not reach the viewer (a terminated viewer kept running). Else ``rerun`` on PATH."""
+    import importlib.util
     import shutil
-    import sys
 
-    here = Path(sys.executable).with_name("rerun")
-    if here.is_file():
-        return str(here)
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        binary = Path(spec.origin).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
     found = shutil.which("rerun")
     if found is None:
         raise RrdFileError("the rerun CLI is not installed (pip package rerun-sdk)")
