@@ -555,6 +555,7 @@ def _fly(
         "recorder": {
             k: rec_summary.get(k) for k in ("records", "dropped_records", "writer_errors") if k in rec_summary
         },
+        "live": rec_summary.get("live"),
     }
     if extra_summary:
         summary.update(extra_summary)
@@ -593,6 +594,12 @@ def _print_summary(summary: dict) -> None:
         )
     if "vehicle_stats" in summary and summary["vehicle_stats"]:
         print(f"vehicle: {summary['vehicle_stats']}")
+    live = summary.get("live")
+    if live:
+        print(
+            f"live view: {live['target']} {live['url']}, {live['errors']} errors"
+            + (f", lost: {live['lost']}" if live.get("lost") else "")
+        )
     print(f"log folder: {summary['log_folder']}")
 
 

@@ -320,6 +320,7 @@ def test_a_rehearsal_streams_live_to_a_viewer_process(tmp_path):
             proc.kill()
         viewer.stop()
     assert proc.returncode == 0, out[-3000:]
+    assert f"live view: connect {viewer.url}, 0 errors" in out  # said in the summary, --quiet or not
     folder = Path(next(ln for ln in out.splitlines() if ln.startswith("log folder: ")).split(": ", 1)[1])
     final = viewer.saved.stat().st_size
     # streamed during the flight: half the recording had reached the viewer well before the end
