@@ -328,24 +328,18 @@ def run_case(case: str, quick: bool) -> dict:
 
 def _viewer(work: Path) -> tuple[subprocess.Popen, str]:
     """A viewer process on loopback that receives the live recording (and saves it, for the check)."""
+    from groundstation.recording import live_view
     from groundstation.recording.rrd_file import rerun_cli
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = live_view.free_port()
     log = open(work / "viewer.log", "wb")  # the viewer process keeps it
     proc = subprocess.Popen(
         [rerun_cli(), "--port", str(port), "--bind", "127.0.0.1", "--save", str(work / "live.rrd")],
         stdout=log,
         stderr=subprocess.STDOUT,
     )
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            break
-        except OSError:
-            time.sleep(0.1)
+    if not live_view.wait_listening("127.0.0.1", port, 30.0, proc):
+        raise SystemExit(f"bench: the viewer process did not listen on {port} (see {work / 'viewer.log'})")
     return proc, f"rerun+http://127.0.0.1:{port}/proxy"
 
 

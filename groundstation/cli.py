@@ -340,16 +340,12 @@ def cmd_plan(args) -> int:
 
 # --------------------------------------------------------------------------------------------
 def recorder_config(mission):
-    """The recorder's configuration from the mission's ``logging`` section (both switches)."""
-    from groundstation.recording.live_view import LiveTarget
+    """The recorder's configuration from the mission's ``logging`` section (both switches and the
+    live view, whose LiveViewConfig is the recorder's ``live_view.LiveTarget``)."""
     from groundstation.recording.recorder import RecorderConfig
 
-    live = mission.logging.live
-    return RecorderConfig(
-        mcap=mission.logging.mcap,
-        rerun=mission.logging.rerun,
-        live=None if live is None else LiveTarget(kind=live.kind, port=live.port, url=live.url, bind=live.bind),
-    )
+    lg = mission.logging
+    return RecorderConfig(mcap=lg.mcap, rerun=lg.rerun, live=lg.live)
 
 
 def penalty_checkpoint_record(mission) -> dict | None:
@@ -625,24 +621,18 @@ def _with_live(mission, args):
     bad target is a one-line usage error, before anything starts."""
     if args.live is None and args.live_bind is None:
         return mission
-    from groundstation.flight.mission_config import parse_live_view
+    from groundstation.flight.mission_config import LIVE_BIND_DEFAULT, check_live_bind, parse_live_view
 
     current = mission.logging.live
     text = args.live if args.live is not None else (current.text if current is not None else "off")
-    bind = args.live_bind or (current.bind if current is not None else "127.0.0.1")
+    bind = args.live_bind or (current.bind if current is not None else LIVE_BIND_DEFAULT)
     try:
-        live = parse_live_view(text, bind)
-    except ValueError as exc:
+        check_live_bind(bind)
+        logging = dataclasses.replace(mission.logging, live=parse_live_view(text, bind))
+    except ValueError as exc:  # the target's text, or a live view without the Rerun recording
         print(f"groundstation {args.command}: error: --live: {exc}", file=sys.stderr)
         raise SystemExitCode(ExitCode.USAGE) from None
-    if live is not None and not mission.logging.rerun:
-        print(
-            f"groundstation {args.command}: error: --live streams the Rerun recording, and the mission "
-            "has logging.rerun: false",
-            file=sys.stderr,
-        )
-        raise SystemExitCode(ExitCode.USAGE)
-    return dataclasses.replace(mission, logging=dataclasses.replace(mission.logging, live=live))
+    return dataclasses.replace(mission, logging=logging)
 
 
 def _add_signing_argument(sp, extra: str) -> None:

@@ -21,39 +21,25 @@ import pytest
 
 from groundstation import wire
 from groundstation.exit_codes import ExitCode
-from groundstation.flight.mission_config import ConfigError, parse_live_view, parse_mission
-from groundstation.recording import rrd_file
-from groundstation.recording.live_view import LiveTarget, LiveViewError
+from groundstation.flight.mission_config import ConfigError, LiveViewConfig, parse_live_view, parse_mission
+from groundstation.recording import live_view, rrd_file
+from groundstation.recording.live_view import LiveViewError
 from groundstation.recording.recorder import Recorder, RecorderConfig
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "flight_configs" / "default.yaml"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _wait_port(port: int, proc: subprocess.Popen | None = None, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the viewer process exited {proc.returncode}")
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.1)
-    raise AssertionError(f"nothing listens on {port} after {timeout} s")
+    if not live_view.wait_listening("127.0.0.1", port, timeout, proc):
+        raise AssertionError(f"nothing listens on {port} after {timeout} s (viewer exit code: {proc and proc.poll()})")
 
 
 class Viewer:
     """``rerun --port PORT --save FILE`` on loopback: a viewer process that keeps what it receives."""
 
     def __init__(self, tmp: Path, connect: str | None = None):
-        self.port = _free_port()
+        self.port = live_view.free_port()
         self.saved = tmp / f"viewer_{self.port}.rrd"
         cmd = [rrd_file.rerun_cli(), "--bind", "127.0.0.1", "--port", str(self.port), "--save", str(self.saved)]
         if connect is not None:
@@ -167,7 +153,7 @@ def test_the_mission_key_is_checked_on_loading():
 def test_the_viewer_receives_every_row_of_the_file(tmp_path):
     viewer = Viewer(tmp_path)
     try:
-        cfg = RecorderConfig(live=LiveTarget("connect", viewer.port, viewer.url))
+        cfg = RecorderConfig(live=LiveViewConfig("connect", viewer.port, viewer.url))
         rec = Recorder(tmp_path / "logs", "live", config=cfg)
         rec.start()
         assert rec.live is not None and viewer.url in rec.live.description
@@ -188,7 +174,7 @@ def test_the_viewer_receives_every_row_of_the_file(tmp_path):
 
 def test_a_viewer_that_dies_costs_only_the_live_view(tmp_path):
     viewer = Viewer(tmp_path)
-    cfg = RecorderConfig(live=LiveTarget("connect", viewer.port, viewer.url))
+    cfg = RecorderConfig(live=LiveViewConfig("connect", viewer.port, viewer.url))
     rec = Recorder(tmp_path / "logs", "live", config=cfg)
     rec.start()
     _feed(rec, 200)
@@ -207,8 +193,8 @@ def test_a_viewer_that_dies_costs_only_the_live_view(tmp_path):
 
 
 def test_a_served_recording_reaches_a_viewer_that_connects_late(tmp_path):
-    port = _free_port()
-    rec = Recorder(tmp_path / "logs", "live", config=RecorderConfig(live=LiveTarget("serve", port)))
+    port = live_view.free_port()
+    rec = Recorder(tmp_path / "logs", "live", config=RecorderConfig(live=LiveViewConfig("serve", port)))
     rec.start()
     assert rec.live.url == f"rerun+http://127.0.0.1:{port}/proxy"
     assert f"rerun --connect {rec.live.url}" in rec.live.description
@@ -243,7 +229,7 @@ def test_serving_on_a_taken_port_fails_the_start_and_says_why(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        rec = Recorder(tmp_path / "logs", "live", config=RecorderConfig(live=LiveTarget("serve", port)))
+        rec = Recorder(tmp_path / "logs", "live", config=RecorderConfig(live=LiveViewConfig("serve", port)))
         with pytest.raises(LiveViewError, match=f"cannot serve on 127.0.0.1:{port}") as e:
             rec.start()
     assert e.value.exit_code == ExitCode.LIVE_VIEW == 11
@@ -273,7 +259,7 @@ def _rehearse(tmp: Path, *args: str, env=None, timeout=300) -> subprocess.Comple
 def test_a_live_view_that_cannot_be_had_is_refused_before_the_vehicle_hears_anything(tmp_path, case):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     if case == "nobody_listens":
-        args = ["--live", f"rerun+http://127.0.0.1:{_free_port()}/proxy"]
+        args = ["--live", f"rerun+http://127.0.0.1:{live_view.free_port()}/proxy"]
         why = "no viewer answers at"
     else:
         args = ["--live"]  # spawn, the default

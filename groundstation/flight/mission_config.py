@@ -393,6 +393,11 @@ class SafetyConfig:
     tracking_error_hold_s: float = 0.5
 
 
+_LIVE_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+LIVE_DEFAULT_PORT = 9876
+LIVE_BIND_DEFAULT = "127.0.0.1"
+
+
 @dataclass(frozen=True)
 class LiveViewConfig:
     """The live view (groundstation.recording.live_view): kind spawn | serve | connect; port for
@@ -401,7 +406,10 @@ class LiveViewConfig:
     kind: str
     port: int = 0
     url: str | None = None
-    bind: str = "127.0.0.1"
+    bind: str = LIVE_BIND_DEFAULT
+
+    def __post_init__(self):
+        check_live_bind(self.bind)
 
     @property
     def text(self) -> str:
@@ -409,17 +417,17 @@ class LiveViewConfig:
         return {"spawn": "spawn", "serve": f"serve:{self.port}"}.get(self.kind, self.url or "")
 
 
-_LIVE_SCHEMES = ("rerun", "rerun+http", "rerun+https")
-LIVE_DEFAULT_PORT = 9876
-
-
-def parse_live_view(text: str, bind: str = "127.0.0.1") -> LiveViewConfig | None:
-    """``logging.live`` / ``--live``: off | spawn | serve | serve:PORT | rerun+http://HOST:PORT/proxy
-    (None for off). ValueError, with the reason, for anything else."""
+def check_live_bind(bind: str) -> None:
+    """``logging.live_bind`` / ``--live-bind`` must be an IP address (ValueError otherwise)."""
     try:
         ipaddress.ip_address(bind)
     except ValueError:
         raise ValueError(f"live_bind {bind!r} is not an IP address") from None
+
+
+def parse_live_view(text: str, bind: str = LIVE_BIND_DEFAULT) -> LiveViewConfig | None:
+    """``logging.live`` / ``--live``: off | spawn | serve | serve:PORT | rerun+http://HOST:PORT/proxy
+    (None for off). ValueError, with the reason, for anything else (the bind address included)."""
     text = text.strip()
     if text == "off":
         return None
@@ -446,6 +454,10 @@ class LoggingConfig:
     rerun: bool = True
     mcap: bool = True
     live: LiveViewConfig | None = None
+
+    def __post_init__(self):
+        if self.live is not None and not self.rerun:
+            raise ValueError("the live view streams the Rerun recording: it needs rerun: true")
 
 
 @dataclass(frozen=True)
@@ -1088,7 +1100,7 @@ def _parse_logging(s: _Section) -> LoggingConfig:
     root = s.string("root", "logs")
     if not root.strip():
         raise s.error("root", "empty path")
-    rerun = s.boolean("rerun", True)
+    rerun, mcap = s.boolean("rerun", True), s.boolean("mcap", True)
     live_raw = s.raw("live", "off")
     if live_raw is False:  # YAML 1.1 reads a bare `off` as false
         live_raw = "off"
@@ -1096,14 +1108,16 @@ def _parse_logging(s: _Section) -> LoggingConfig:
         raise s.error(
             "live", f"expected off, spawn, serve, serve:PORT or a URL, got {_typename(live_raw)} {live_raw!r}"
         )
-    bind = s.string("live_bind", "127.0.0.1")
+    bind = s.string("live_bind", LIVE_BIND_DEFAULT)
+    try:
+        check_live_bind(bind)
+    except ValueError as exc:
+        raise s.error("live_bind", str(exc)) from None
     try:
         live = parse_live_view(live_raw, bind)
+        lg = LoggingConfig(root=Path(root).expanduser(), rerun=rerun, mcap=mcap, live=live)
     except ValueError as exc:
-        raise s.error("live_bind" if str(exc).startswith("live_bind") else "live", str(exc)) from None
-    if live is not None and not rerun:
-        raise s.error("live", "the live view streams the Rerun recording: it needs rerun: true")
-    lg = LoggingConfig(root=Path(root).expanduser(), rerun=rerun, mcap=s.boolean("mcap", True), live=live)
+        raise s.error("live", str(exc)) from None
     s.done()
     return lg
 
@@ -1360,7 +1374,7 @@ def _mission_to_dict(m: Mission) -> dict:
             "rerun": m.logging.rerun,
             "mcap": m.logging.mcap,
             "live": m.logging.live.text if m.logging.live is not None else "off",
-            "live_bind": m.logging.live.bind if m.logging.live is not None else "127.0.0.1",
+            "live_bind": m.logging.live.bind if m.logging.live is not None else LIVE_BIND_DEFAULT,
         },
         "timing": {fl.name: getattr(m.timing, fl.name) for fl in fields(TimingConfig)},
     }

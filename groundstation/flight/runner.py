@@ -92,10 +92,10 @@ HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
 VEHICLE_CLOCK_SLOW = 0.95
 # The take-off point may move this much between planning and arming (the estimate's wander on the
 # ground: tens of centimetres on SIH); more and the flight stops before take-off.
+ANCHOR_MAX_M = 0.5
 # The plan's path is drawn again (3D views) when the take-off point moved this much at arming;
 # less is within the odometry's noise on the ground (sim_link: 1 cm per axis, moves of 2-4 cm).
 REDRAW_PLAN_M = 0.05
-ANCHOR_MAX_M = 0.5
 
 
 @dataclass(frozen=True)

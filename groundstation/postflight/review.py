@@ -54,8 +54,10 @@ def rerun_binary() -> Path:
 
 
 def has_display(env=None) -> bool:
-    env = os.environ if env is None else env
-    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+    """Can the viewer's window open here (``live_view.has_display``)?"""
+    from groundstation.recording import live_view
+
+    return live_view.has_display(env)
 
 
 def locate(folder: str | os.PathLike) -> ReviewTarget:
@@ -166,42 +168,31 @@ def take_screenshot(target: ReviewTarget, out: Path, size: str = SCREENSHOT_SIZE
     through rerun's ViewerClient: open the .rrd, set the time, wait out the start-up notices, save
     the screenshot, quit. ScreenshotError when any step fails (no Vulkan adapter, a viewer that
     does not answer)."""
-    import socket
     import time
 
     from rerun.experimental import ViewerClient
 
-    from groundstation.recording import rrd_file
+    from groundstation.recording import live_view, rrd_file
 
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     end_s = _flight_end_s(target.rrd)
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = live_view.free_port()
     log_path = out.with_suffix(".viewer.log")
     with open(log_path, "wb") as log:
         viewer = subprocess.Popen(
             screenshot_command(target, port, size), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
         )
     try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if viewer.poll() is not None:
-                text = log_path.read_text(errors="replace")
-                why = (
-                    "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)"
-                    if "adapter" in text.lower()
-                    else f"the headless viewer exited {viewer.returncode} (its output: {log_path})"
-                )
-                raise ScreenshotError(why)
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise ScreenshotError(f"the headless viewer did not answer within {timeout_s:g} s") from None
-                time.sleep(0.1)
+        if not live_view.wait_listening(live_view.LOOPBACK, port, timeout_s, viewer):
+            if viewer.poll() is None:
+                raise ScreenshotError(f"the headless viewer did not answer within {timeout_s:g} s")
+            text = log_path.read_text(errors="replace")
+            raise ScreenshotError(
+                "no Vulkan graphics adapter (install a Vulkan driver, e.g. mesa-vulkan-drivers)"
+                if "adapter" in text.lower()
+                else f"the headless viewer exited {viewer.returncode} (its output: {log_path})"
+            )
         try:
             client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
             t_open = time.monotonic()

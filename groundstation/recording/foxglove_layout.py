@@ -18,6 +18,7 @@ from file.
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
@@ -121,8 +122,10 @@ def layout():
     )
 
 
+@functools.lru_cache(maxsize=1)
 def layout_json() -> str:
-    """The layout as the JSON Foxglove imports, indented (stable: the same text on every call)."""
+    """The layout as the JSON Foxglove imports, indented (stable: the same text on every call;
+    built once per process, every flight folder gets the same)."""
     return json.dumps(json.loads(layout().to_json()), indent=2) + "\n"
 
 

@@ -132,13 +132,15 @@ TRAIL_STEP_S = 0.2
 
 def write_trail(mcap: mcap_file.McapSink | None, state: WriterState, cols: Columns, time: TimeBase) -> None:
     """Extend the trail with the batch's odometry and write it (a PosesInFrame, frame "world")."""
+    if mcap is None or not cols.odom:
+        return
     trail = state.trail
     for row in cols.odom:
         if not trail or row[0] - trail[-1][0] >= TRAIL_STEP_S:
             trail.append((row[0], row[2], row[3], row[4], row[5]))
     while trail and trail[-1][0] - trail[0][0] > TRAIL_S:
         trail.popleft()
-    if mcap is None or len(trail) < 2 or not cols.odom:
+    if len(trail) < 2:
         return
     a = np.array(trail, dtype=float)
     mcap.write_path(mcap_file.TOPIC_TRAIL, time.epoch_ns + int(round(a[-1, 0] * 1e9)), a[:, 1:4], a[:, 4])

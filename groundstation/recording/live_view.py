@@ -1,7 +1,8 @@
 """The live view: the flight's Rerun recording streamed to a viewer while flight.rrd is written.
 
 Targets (``--live`` / the mission's ``logging.live``, parsed by
-``groundstation.flight.mission_config.parse_live_view``; the CLI hands the result over as a LiveTarget):
+``groundstation.flight.mission_config.parse_live_view``, whose LiveViewConfig the CLI hands over;
+here it is anything with the fields of :class:`LiveTarget`):
 
     spawn                          start a local Rerun viewer (needs a display) and stream to it
     serve | serve:PORT             host a gRPC server (default port 9876) that viewers connect to:
@@ -30,13 +31,12 @@ import os
 import socket
 import subprocess
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 from urllib.parse import urlsplit
 
 from groundstation.exit_codes import ExitCode
 
-DEFAULT_PORT = 9876
 LOOPBACK = "127.0.0.1"
 # How long a spawned viewer has to open its port, and then to stay alive (it opens the port
 # before it looks for a display: the window's failure comes ~15 ms later on this machine).
@@ -52,15 +52,21 @@ class LiveViewError(Exception):
     exit_code = ExitCode.LIVE_VIEW
 
 
-@dataclass(frozen=True)
-class LiveTarget:
-    """Where the live view goes. kind: spawn | serve | connect; port for spawn/serve (0 for spawn:
-    a free one); url for connect; bind: the address serve and spawn listen on."""
+class LiveTarget(Protocol):
+    """Where the live view goes (the mission's ``LiveViewConfig``). kind: spawn | serve | connect;
+    port for spawn/serve (0 for spawn: a free one); url for connect; bind: the address serve and
+    spawn listen on."""
 
     kind: str
-    port: int = 0
-    url: str | None = None
-    bind: str = LOOPBACK
+    port: int
+    url: str | None
+    bind: str
+
+
+def has_display(env=None) -> bool:
+    """Can a viewer window open here (X11 or Wayland)?"""
+    env = os.environ if env is None else env
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
 def _host_port(url: str) -> tuple[str, int]:
@@ -93,16 +99,19 @@ def _dial(bind: str) -> str:
     return LOOPBACK if bind in ("0.0.0.0", "::") else bind
 
 
-def _wait_listening(host: str, port: int, timeout: float) -> bool:
+def wait_listening(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
+    """Wait until something accepts TCP connections at (host, port): True; False after
+    ``timeout`` s, or as soon as ``proc`` (the process that should listen there) has exited."""
     deadline = time.monotonic() + timeout
     while not _reachable(host, port, 0.2):
-        if time.monotonic() > deadline:
+        if (proc is not None and proc.poll() is not None) or time.monotonic() > deadline:
             return False
         time.sleep(0.05)
     return True
 
 
-def _free_port(bind: str) -> int:
+def free_port(bind: str = LOOPBACK) -> int:
+    """A TCP port free on ``bind`` now (the kernel's pick)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((bind, 0))
         return s.getsockname()[1]
@@ -168,7 +177,7 @@ class LiveView:
                     stream.set_sinks(sink, default_blueprint=blueprint)
                 except Exception as exc:
                     why = f"{type(exc).__name__}: {exc}"
-            if why is None and not _wait_listening(_dial(target.bind), target.port, _SERVE_READY_S):
+            if why is None and not wait_listening(_dial(target.bind), target.port, _SERVE_READY_S):
                 why = f"the server did not come up in {_SERVE_READY_S:g} s"
             if why is not None:
                 stream.disconnect()
@@ -183,12 +192,12 @@ class LiveView:
             stream.connect_grpc(target.url, default_blueprint=blueprint)
             return cls(target, stream, target.url, None, None)
         # spawn
-        if os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        if os.name == "posix" and not has_display():
             raise LiveViewError(
                 "live view: cannot start a viewer here, there is no display (DISPLAY and WAYLAND_DISPLAY "
                 "are unset); use --live serve and connect a viewer to it"
             )
-        port = target.port or _free_port(target.bind)
+        port = target.port or free_port(target.bind)
         viewer_log = Path(folder) / "live_viewer.log"
         with open(viewer_log, "wb") as log:
             viewer = subprocess.Popen(
@@ -198,15 +207,15 @@ class LiveView:
                 stderr=subprocess.STDOUT,
                 start_new_session=True,  # the operator's viewer outlives the flight and its Ctrl-C
             )
-        deadline = time.monotonic() + _SPAWN_READY_S
-        while not _reachable(_dial(target.bind), port, 0.2):
-            if viewer.poll() is not None or time.monotonic() > deadline:
-                break
-            time.sleep(0.1)
+        listening = wait_listening(_dial(target.bind), port, _SPAWN_READY_S, viewer)
         time.sleep(_SPAWN_GRACE_S)
         if viewer.poll() is not None:
             raise LiveViewError(
                 f"live view: the Rerun viewer exited at start (code {viewer.returncode}): {_last_line(viewer_log)}"
+            )
+        if not listening:
+            raise LiveViewError(
+                f"live view: the Rerun viewer (pid {viewer.pid}) did not open port {port} in {_SPAWN_READY_S:g} s"
             )
         url = f"rerun+http://{_dial(target.bind)}:{port}/proxy"
         stream.connect_grpc(url, default_blueprint=blueprint)

@@ -531,18 +531,7 @@ class Recorder:
         why = live.lost()
         if why is not None:
             self._live_lost_said = True
-            self._put(
-                (
-                    _EVENT,
-                    float(self.clock()),
-                    "info",
-                    "warning",
-                    f"live view lost: {why}; flight.rrd goes on",
-                    "recorder",
-                    None,
-                    None,
-                )
-            )
+            self.record_event("info", f"live view lost: {why}; flight.rrd goes on", level="warning", source="recorder")
 
     def _drain(self, cols: handlers.Columns) -> None:
         q = self._q

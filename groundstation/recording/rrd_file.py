@@ -165,7 +165,7 @@ class RrdSink:
         flush_tick_s: float = 0.05,
         live=None,
     ):
-        """``live``: a ``live_view.LiveTarget`` (or None): the same recording also goes to a viewer
+        """``live``: a ``live_view.LiveTarget`` (the mission's LiveViewConfig) or None: the same recording also goes to a viewer
         (``live_view.LiveView``, opened here, so a viewer that cannot be had fails the start)."""
         import uuid
 
