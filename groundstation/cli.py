@@ -306,7 +306,10 @@ def cmd_plan(args) -> int:
                     "mission": mission.name,
                     "feasible": True,
                     "duration_s": plan.duration,
-                    "segments": [{"name": s.name, "t0": s.t0, "t1": s.t1, "method": s.method} for s in plan.segments],
+                    "segments": [
+                        {"name": s.name, "t0": s.t0, "t1": s.t1, "method": s.method, "note": s.note}
+                        for s in plan.segments
+                    ],
                     "method": d.method,
                     "solve_time_s": d.solve_time_s,
                     "converged": d.converged,
@@ -329,6 +332,8 @@ def cmd_plan(args) -> int:
         f"converged {d.converged}, waypoint error {d.objective.waypoint_error:.3g}, "
         f"jerk integral {d.objective.jerk_integral:.3g}"
     )
+    if plan.segments[0].note:
+        print(plan.segments[0].note)
     for s in plan.segments:
         print(f"  {s.name:<12} [{s.t0:6.2f}, {s.t1:6.2f}] s  {s.method}")
     for line in planning.plan_diagnostics_lines(plan):
@@ -529,6 +534,7 @@ def _fly(
                     "vehicle_clock": result.vehicle_clock,
                     "anchor": result.anchor,
                     "cpu": result.cpu,
+                    "replanning": result.replanning,
                 }
                 if result is not None
                 else None

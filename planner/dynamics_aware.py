@@ -630,7 +630,7 @@ def static_for(config: DynamicsAwareConfig, term, n_steps: int) -> _Static:
     soft = config.waypoint_weight if (config.objective == "tracking" and config.waypoints == "soft") else 0.0
     bounds = None
     if config.limits is not None and config.limit_weight > 0:
-        bounds = obj.LimitBounds.from_limits(config.limits, config.limit_margin)
+        bounds = obj.LimitBounds.from_limits(config.limits, config.limit_margin, dt=config.dt)
     return _Static(
         term=term,
         solver=config.solver,
@@ -800,7 +800,7 @@ def limit_value(config: DynamicsAwareConfig, ref, margin: float | None = None) -
     configuration's; 1: the limits themselves, 0 exactly when the feasibility check passes)."""
     if config.limits is None:
         return 0.0
-    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin if margin is None else margin)
+    b = obj.LimitBounds.from_limits(config.limits, config.limit_margin if margin is None else margin, dt=config.dt)
     return float(_limit_jit(b, jnp.asarray(ref, jnp.float32)))
 
 

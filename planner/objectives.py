@@ -206,7 +206,9 @@ class LimitBounds:
     it). inf (or thrust_min <= 0) switches a bound off. Units as VehicleLimits; ``cos_tilt`` is
     cos(margin * max_tilt); ``fence`` is () or ("cylinder", R, z_min, z_max) or
     ("box", x_min, x_max, y_min, y_max, z_min, z_max) in plan coordinates, moved inwards by
-    ``fence_inset_m`` (default FENCE_INSET_M when margin < 1, none at the limits themselves)."""
+    ``fence_inset_m`` (default FENCE_INSET_M when margin < 1, none at the limits themselves).
+    ``yaw_accel`` bounds |psi_ddot|, taken from the samples' yaw rate every ``dt`` s as the
+    feasibility check takes it (PX4's real yaw authority is below MC_YAWRATE_MAX's promise)."""
 
     speed_xy: float
     speed_up: float
@@ -218,9 +220,13 @@ class LimitBounds:
     body_rate: float
     yaw_rate: float
     fence: tuple = ()
+    yaw_accel: float = math.inf
+    dt: float = 0.01
 
     @classmethod
-    def from_limits(cls, limits, margin: float = 0.95, fence_inset_m: float | None = None) -> LimitBounds:
+    def from_limits(
+        cls, limits, margin: float = 0.95, fence_inset_m: float | None = None, dt: float = 0.01
+    ) -> LimitBounds:
         if not 0 < margin <= 1:
             raise ValueError(f"limit margin must be in (0, 1], got {margin}")
         if fence_inset_m is None:
@@ -252,6 +258,8 @@ class LimitBounds:
             body_rate=m(limits.max_body_rate),
             yaw_rate=m(limits.max_yaw_rate),
             fence=fence,
+            yaw_accel=m(getattr(limits, "max_yaw_accel", math.inf)),
+            dt=float(dt),
         )
 
 
@@ -262,7 +270,7 @@ def _safe_norm(x, axis=-1):
 def limit_excess(ref: jax.Array, b: LimitBounds) -> jax.Array:
     """L(r) = sum over the samples and the limits of relu(q / q_max - 1)^2: the relative excess of
     every quantity planner.feasibility checks (speeds, |a|, thrust c = |a + g e3| both ways, tilt,
-    roll/pitch body rate |j_perp| / c, yaw rate) by differential flatness, plus the geofence excess
+    roll/pitch body rate |j_perp| / c, yaw rate and acceleration) by differential flatness, plus the geofence excess
     in units of FENCE_SCALE_M. Zero inside the bounds, smooth (C^1) across them."""
     v, a, j, yaw_rate = ref[:, 3:6], ref[:, 6:9], ref[:, 9:12], ref[:, 13]
     f = a + jnp.array([0.0, 0.0, GRAVITY], ref.dtype)
@@ -286,6 +294,8 @@ def limit_excess(ref: jax.Array, b: LimitBounds) -> jax.Array:
         rel.append(jax.nn.relu((1.0 - n[:, 2]) / (1.0 - b.cos_tilt) - 1.0))
     over(_safe_norm(j_perp) / c, b.body_rate)
     over(jnp.abs(yaw_rate), b.yaw_rate)
+    if math.isfinite(b.yaw_accel) and ref.shape[0] > 1:
+        over(jnp.abs(jnp.gradient(yaw_rate, b.dt)), b.yaw_accel)  # np.gradient, as the check
     p = ref[:, 0:3]
     if b.fence:
         if b.fence[0] == "cylinder":

@@ -132,7 +132,8 @@ class PlanSegment:
     poly: ``planner.polynomials.PiecewisePoly`` whose breaks run from t0 to t1 (host numpy
         float64 arrays). method: how it was made. waypoints: the waypoints w_tau it was planned
         through (``planner.polynomials.Waypoints`` with times on the plan's clock; None for
-        take-off and landing). diagnostics: this segment's own (mission windows).
+        take-off and landing). diagnostics: this segment's own (mission windows). note: one line
+        on how a take-off or landing was shaped (``planner.takeoff``), or None.
     """
 
     name: str
@@ -142,6 +143,7 @@ class PlanSegment:
     method: str
     waypoints: object | None = None
     diagnostics: PlanDiagnostics | None = None
+    note: str | None = None
 
     def shifted(self, dt: float) -> PlanSegment:
         """The same segment dt seconds later."""
@@ -567,17 +569,33 @@ def with_takeoff_and_landing(
     land_duration: float,
     hover_before: float = 0.0,
     hover_after: float = 0.0,
+    takeoff_hold: float = 0.0,
+    takeoff_lift: float = 0.0,
+    takeoff_note: str | None = None,
 ) -> Plan:
-    """The whole flight: ``takeoff`` (rest at start_p on the ground -> rest at the first mission
-    point, then hover ``hover_before`` s), the mission windows shifted to follow it, and ``land``
-    (hover ``hover_after`` s at the last mission point, then rest at land_p on the ground).
-    Plan time 0 is the start of the take-off. The joins are at rest on both sides, so the
-    whole plan is continuous in p, v and a wherever the mission windows are."""
+    """The whole flight: ``takeoff`` (rest ``takeoff_lift`` m above start_p, the vehicle's place
+    on the ground, for ``takeoff_hold`` s, then rest-to-rest to the first mission point, then
+    hover ``hover_before`` s), the mission windows shifted to follow it, and ``land`` (hover
+    ``hover_after`` s at the last mission point, then rest at land_p on the ground). Plan time 0
+    is the start of the take-off; the hold and the lift are PX4's spool-up and take-off ramp
+    (``planner.takeoff``). The joins are at rest on both sides, so the whole plan is continuous in
+    p, v and a wherever the mission windows are."""
     r0 = mission.setpoint(mission.t_start)
     r1 = mission.setpoint(mission.t_end)
+    lifted = np.asarray(start_p, float) + np.array([0.0, 0.0, float(takeoff_lift)])
     takeoff = rest_to_rest_segment(
-        "takeoff", 0.0, start_p, start_yaw, r0[:3], float(r0[12]), takeoff_duration, hold_after=hover_before
+        "takeoff",
+        0.0,
+        lifted,
+        start_yaw,
+        r0[:3],
+        float(r0[12]),
+        takeoff_duration,
+        hold_before=takeoff_hold,
+        hold_after=hover_before,
     )
+    if takeoff_note:
+        takeoff = dataclasses.replace(takeoff, note=takeoff_note)
     shift = takeoff.t1 - mission.t_start
     segs = [takeoff] + [s.shifted(shift) for s in mission.segments]
     end = segs[-1].t1

@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--estimator",
         choices=("px4", "perfect"),
-        help="the estimate's error: px4 (EKF2's heading realignment after take-off, its reset counter;"
-        " the default) or perfect (estimate = truth)",
+        help="the estimate's error: px4 (EKF2's position error over SIH's sensors, its heading realignment"
+        " after take-off, its reset counter; the default) or perfect (estimate = truth)",
     )
     p.add_argument("--rc", action="store_true", help="an RC transmitter is present")
     p.add_argument("--ready-time", type=float, help="seconds until health checks pass (default 4.0)")
@@ -90,6 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="MAVLink 2 signing key (32 bytes or 64 hex digits, mode 600): sign all, require signed input",
     )
     p.add_argument("--stats-file", metavar="PATH", help="write the stats as JSON here (every second and at exit)")
+    p.add_argument(
+        "--truth-log",
+        metavar="PATH",
+        help="write the true and the estimated pose here as CSV at 50 Hz (PX4's local NED;"
+        " time_boot_us is ODOMETRY.time_usec's clock)",
+    )
     p.add_argument(
         "--control-port",
         type=int,
@@ -116,7 +122,19 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(a: argparse.Namespace) -> SimConfig:
     cfg = load_yaml(a.config) if a.config else SimConfig()
     kw = {}
-    for k in ("bind", "port", "sysid", "compid", "preset", "policy", "seed", "speed", "stats_file", "control_port"):
+    for k in (
+        "bind",
+        "port",
+        "sysid",
+        "compid",
+        "preset",
+        "policy",
+        "seed",
+        "speed",
+        "stats_file",
+        "truth_log",
+        "control_port",
+    ):
         v = getattr(a, k)
         if v is not None:
             kw[k] = v

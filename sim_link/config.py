@@ -11,9 +11,11 @@ A vehicle YAML file looks like (every key optional; unknown keys are an error na
     rc_present: false
     params: {COM_OF_LOSS_T: 0.5, COM_OBL_RC_ACT: 4}
     noise: {enabled: true, pos_std: 0.01, vel_std: 0.02, att_std: 0.002, rate_std: 0.005}
-    estimator: {model: px4, realign_min_deg: 2, realign_max_deg: 20}   # or {model: perfect}
+    estimator: {model: px4, realign_min_deg: 2, realign_max_deg: 20, air_z_std_m: 0.23}   # or {model: perfect}
     mismatch: {mass_scale: 1.1, drag_scale: 1.0, lag_scale: 1.5, latency_steps: 2}
     rates: {ATTITUDE: 50}    # stream rate overrides, Hz (0 = off)
+    stats_file: vehicle_stats.json   # the counters as JSON (also --stats-file)
+    truth_log: vehicle_truth.csv     # the true and estimated pose at 50 Hz (also --truth-log)
     faults:
       loss_rx: 0.05          # probability that a datagram from the GCS is dropped
       loss_tx: 0.05          # ... that a datagram to the GCS is dropped
@@ -53,10 +55,16 @@ class NoiseConfig:
     rate_std: float = 0.005
 
 
+_EST_STDS = ("bias_xy_m", "bias_z_m", "ground_xy_std_m", "ground_z_std_m", "air_xy_std_m", "air_z_std_m")
+_EST_TAUS = ("ground_xy_tau_s", "ground_z_tau_s", "air_xy_tau_s", "air_z_tau_s")
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """The estimate's error and reset counter (sim_link.estimator): ``model`` px4 (EKF2's heading
-    realignment after take-off and its boot reset counter) or perfect (estimate = truth, counter 0)."""
+    """The estimate's error and reset counter (sim_link.estimator): ``model`` px4 (EKF2's position
+    error over SIH's sensors, its heading realignment after take-off and its boot reset counter)
+    or perfect (estimate = truth, counter 0). The position error's defaults are fitted to PX4
+    v1.16 SITL with SIH (tests/px4_estimate_error.py); sim_link.estimator says where each comes from."""
 
     model: str = "px4"
     boot_reset_counter: int = 13
@@ -64,6 +72,23 @@ class EstimatorConfig:
     realign_min_deg: float = 2.0
     realign_max_deg: float = 20.0
     realign_decay_s: float = 2.0
+    # Position error per axis: a bias drawn at boot + a first-order Gauss-Markov process (std,
+    # time constant) whose parameters are those of the regime (ground: boot to the first
+    # lift-off; air: from then on); x and y share theirs. m, s.
+    bias_xy_m: float = 0.017
+    bias_z_m: float = 0.069
+    ground_xy_std_m: float = 0.038
+    ground_xy_tau_s: float = 1.3
+    ground_z_std_m: float = 0.090
+    ground_z_tau_s: float = 3.2
+    air_xy_std_m: float = 0.083
+    air_xy_tau_s: float = 2.9
+    air_z_std_m: float = 0.23
+    air_z_tau_s: float = 7.3
+    # After a touchdown the height error ramps at touchdown_z_rate_mps to a step drawn at
+    # touchdown (std touchdown_z_std_m), and back to 0 at the same rate after the next lift-off.
+    touchdown_z_std_m: float = 0.91
+    touchdown_z_rate_mps: float = 0.13
 
     def __post_init__(self):
         if self.model not in ("px4", "perfect"):
@@ -74,6 +99,17 @@ class EstimatorConfig:
             raise SimConfigError("estimator: need 0 <= realign_min_deg <= realign_max_deg <= 90")
         if not (self.realign_delay_s >= 0.0 and self.realign_decay_s > 0.0):
             raise SimConfigError("estimator: realign_delay_s must be >= 0 and realign_decay_s > 0")
+        for n in (*_EST_STDS, "touchdown_z_std_m"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 100.0):
+                raise SimConfigError(f"estimator.{n} must be a std dev in [0, 100] m, got {v!r}")
+        for n in _EST_TAUS:
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and 0.0 < v <= 1e6):
+                raise SimConfigError(f"estimator.{n} must be a time constant in (0, 1e6] s, got {v!r}")
+        v = self.touchdown_z_rate_mps
+        if not (isinstance(v, (int, float)) and 0.0 < v <= 100.0):
+            raise SimConfigError(f"estimator.touchdown_z_rate_mps must be a rate in (0, 100] m/s, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -183,6 +219,8 @@ class SimConfig:
     rates: tuple[tuple[str, float], ...] = ()
     stats_file: str | None = None
     stats_interval: float = 1.0
+    #: the ground truth and the estimate as CSV, 50 Hz (sim_link.stats.TruthLog)
+    truth_log: str | None = None
     control_port: int | None = None
     #: MAVLink 2 signing (groundstation.wire.signing): with a key, the vehicle signs what it sends
     #: and takes only packets signed with that key (unsigned RADIO_STATUS excepted), as PX4 with

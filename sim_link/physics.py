@@ -221,8 +221,6 @@ class Physics:
         self.spec = spec
         self._fn = compiled(spec)
         self.carry = initial_carry(spec, p0, yaw0)
-        self._off_host = np.zeros(4)
-        self._off_dev = jnp.zeros(4, jnp.float32)
         self.out = np.zeros(OUT_SIZE)
         self.out[po.R] = np.asarray(self.carry.x.R).reshape(-1)
         self.out[po.P] = np.asarray(self.carry.x.p)
@@ -243,13 +241,12 @@ class Physics:
 
     def step(self, r: np.ndarray, est_offset: np.ndarray, thrust_scale: float, idle: bool) -> np.ndarray:
         """One control period with the estimate's error est_offset = (dp ENU, dpsi) (see control_step)."""
-        if not np.array_equal(est_offset, self._off_host):
-            self._off_host = np.array(est_offset, dtype=float)
-            self._off_dev = jnp.asarray(self._off_host, jnp.float32)
+        # The estimate's error changes every step now (sim_link.estimator): a float32 numpy array
+        # goes to the compiled step as it is (about 10 us), a jnp.asarray costs about 100 us.
         self.carry, out = self._fn(
             self.carry,
             jnp.asarray(r, jnp.float32),
-            self._off_dev,
+            np.asarray(est_offset, np.float32),
             jnp.asarray(thrust_scale, jnp.float32),
             jnp.asarray(bool(idle)),
         )

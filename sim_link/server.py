@@ -38,6 +38,7 @@ from sim_link.stats import (
     ModeTransition,
     Stats,
     StatsSnapshot,
+    TruthLog,
     classify,
     write_json_atomic,
 )
@@ -145,7 +146,13 @@ class SimVehicle:
         self.battery = Battery()
         self.streams = Streams(cfg.stream_rates(), cfg.stream_start, self.d)
         self.p_offset = np.zeros(3)  # the estimate's position error (fault injection: resets), ENU m
-        self.estimator = EstimatorErrors(cfg.estimator, cfg.seed)
+        self.estimator = EstimatorErrors(cfg.estimator, cfg.seed, DT)
+        # The estimate's total error now, (dx, dy, dz ENU m, dpsi rad): the resets plus the model's
+        # error; formed in _estimate_error only, and what the controller, the vehicle's estimate,
+        # the stats and the truth log all take.
+        self.est_error = np.array([*(self.p_offset + self.estimator.position), 0.0])
+        self.truth_log: TruthLog | None = None
+        self._airborne = False  # the true vehicle off the floor (the last step's contact); boots on it
         self.peer: tuple[str, int] | None = None
         self.peer_locked = False
         self.transport = None
@@ -222,6 +229,11 @@ class SimVehicle:
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
+        if self.cfg.truth_log:
+            try:
+                self.truth_log = TruthLog(self.cfg.truth_log)
+            except OSError as e:
+                raise ValueError(f"cannot write the truth log {self.cfg.truth_log}: {e}") from None
         from sim_link import physics  # JAX only from here on
 
         self._physics_mod = physics
@@ -232,7 +244,7 @@ class SimVehicle:
         await loop.run_in_executor(None, physics.compiled, spec)
         # PX4 SIH boots facing north (NED yaw 0).
         self._physics = physics.Physics(spec, yaw0=float(wire.yaw_ned_to_enu(0.0)))
-        self.vehicle.observe(self._physics.out, self.p_offset, 0.0)
+        self.vehicle.observe(self._physics.out, self.est_error[:3], self.est_error[3])
         self.telemetry = TelemetryBuilder(self.codec, self.cfg, self.vehicle, self.battery, self)
         family = socket.getaddrinfo(self.cfg.bind, self.cfg.port, type=socket.SOCK_DGRAM)[0][0]
         sock = socket.socket(family, socket.SOCK_DGRAM)
@@ -263,6 +275,11 @@ class SimVehicle:
             except (asyncio.CancelledError, Exception):
                 pass
         self._write_stats(force=True)
+        if self.truth_log is not None:
+            try:
+                self.truth_log.close()
+            except OSError as e:
+                print(f"sim_link: cannot write the truth log {self.truth_log.path}: {e}", file=sys.stderr)
         if self.transport is not None:
             self.transport.close()
         if self.control_transport is not None:
@@ -350,14 +367,14 @@ class SimVehicle:
             self.p_offset = self.p_offset + off
             self.estimator.position_reset()
             st.position_resets += 1
-        self.estimator.update(t, veh.took_off_since_arm and not veh.landed)
-        dpsi = self.estimator.yaw_error(t)
+        self._estimate_error(t)
         if len(self.estimator.realignments) != len(st.heading_resets):
             st.heading_resets = [(tr, math.degrees(j)) for tr, j in self.estimator.realignments]
         r, idle = veh.tick(t, DT)
-        est_offset = np.array([*self.p_offset, dpsi])
-        out = self._physics.step(r, est_offset, self.veh_faults.thrust_scale(t), idle)
-        veh.observe(out, self.p_offset, dpsi)
+        out = self._physics.step(r, self.est_error, self.veh_faults.thrust_scale(t), idle)
+        veh.observe(out, self.est_error[:3], self.est_error[3])
+        self._airborne = not veh.contact
+        self._record_truth(t, out)
         a = (out[po.V] - self._v_prev) / DT
         self._v_prev = out[po.V].copy()
         self.battery.update(DT, self.telemetry.thrust_frac(), veh.armed)
@@ -385,6 +402,42 @@ class SimVehicle:
         for _ in range(min(PARAMS_PER_TICK, len(self._param_queue))):
             self._send_param(self._param_queue.popleft())
         self._write_stats()
+
+    def _estimate_error(self, t: float) -> None:
+        """The one place the estimate's total error is formed (``est_error``): the injected resets
+        (p_offset) plus the model's position error, and the model's heading error. The model's
+        regime follows the true contact with the floor (of the last step)."""
+        veh = self.vehicle
+        self.estimator.update(t, veh.took_off_since_arm and not veh.landed, self._airborne)
+        e = self.est_error
+        e[:3] = self.p_offset + self.estimator.position
+        e[3] = self.estimator.yaw_error(t)
+
+    def _record_truth(self, t: float, out: np.ndarray) -> None:
+        """The ground truth beside the estimate: the error summary in the stats every step, the
+        truth log every other step (50 Hz), both in PX4's local NED."""
+        veh = self.vehicle
+        R = out[po.R]
+        yaw_true = wire.yaw_enu_to_ned(math.atan2(R[3], R[0]))  # ENU yaw of the true body, to NED
+        yaw_est = wire.yaw_enu_to_ned(veh.yaw)
+        self.stats_.estimate_error.add(
+            wire.enu_to_ned(self.est_error[:3]), float(wire.wrap_pi(yaw_est - yaw_true)), self._airborne
+        )
+        log = self.truth_log
+        if log is not None and round(t / DT) % 2 == 0:
+            try:
+                # time_boot_us as TelemetryBuilder.m_odometry stamps ODOMETRY.time_usec
+                log.write(
+                    int(t * 1e6), wire.enu_to_ned(out[po.P]), float(yaw_true), wire.enu_to_ned(veh.p), float(yaw_est)
+                )
+            except (OSError, ValueError) as e:  # e.g. a full disk: the flight goes on without it
+                self.stats_.bad["truth_log_error"] += 1
+                print(f"sim_link: truth log {log.path} stopped: {e}", file=sys.stderr)
+                self.truth_log = None
+                try:
+                    log.close()
+                except OSError:
+                    pass
 
     # ----------------------------------------------------------------------------- output
     def _send(self, msg, addr=None) -> None:

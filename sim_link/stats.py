@@ -11,17 +11,24 @@ Incoming traffic is split into
   (SET_ATTITUDE_TARGET, MANUAL_CONTROL, MISSION uploads, ...);
 - bad: garbage bytes, bad CRC, truncated packets, messages addressed to another system (counted
   and dropped; the vehicle never crashes on input).
+
+The ground truth: ``estimate_error`` summarises the estimate's error (estimate - truth, PX4's local
+NED, before the telemetry's sensor noise) on the floor and in the air (``ErrorSummary``), and
+``TruthLog`` writes the true and the estimated pose as CSV (``--truth-log``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
+
+import numpy as np
 
 # COMMAND ids that only request information.
 READ_ONLY_COMMANDS = frozenset({511, 512, 519, 520, 521, 2504, 2505})
@@ -149,6 +156,7 @@ class StatsSnapshot:
     max_rx_s: float  # longest handling of one incoming datagram
     position_resets: int
     heading_resets: tuple[tuple[float, float], ...]  # EKF2-like in-flight realignments: (t, jump deg)
+    estimate_error: dict[str, Any]  # ErrorSummary.summary(): RMS and max per axis, ground and air
     gcs_seen: bool
     process_cpu_s: float  # CPU time of the whole process so far (user + system), s
 
@@ -169,6 +177,71 @@ def _json_default(o):
     if isinstance(o, float) and o != o:
         return None
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+class ErrorSummary:
+    """The estimate's error per control step, summarised: samples, RMS and max |e| per axis (NED
+    x north, y east, z down, m; yaw deg), separately on the floor ("ground": the true vehicle in
+    contact) and in the air."""
+
+    AXES = ("x_m", "y_m", "z_m", "yaw_deg")
+
+    def __init__(self):
+        self._n = {"ground": 0, "air": 0}
+        self._sq = {"ground": np.zeros(4), "air": np.zeros(4)}
+        self._max = {"ground": np.zeros(4), "air": np.zeros(4)}
+
+    def add(self, err_ned: np.ndarray, yaw_err_rad: float, airborne: bool) -> None:
+        k = "air" if airborne else "ground"
+        e = np.abs([err_ned[0], err_ned[1], err_ned[2], math.degrees(yaw_err_rad)])
+        self._n[k] += 1
+        self._sq[k] += e * e
+        np.maximum(self._max[k], e, out=self._max[k])
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"frame": "local NED (x north, y east, z down), estimate - truth"}
+        for k, n in self._n.items():
+            rms = np.sqrt(self._sq[k] / n) if n else np.zeros(4)
+            out[k] = {
+                "samples": n,
+                "rms": {a: float(v) for a, v in zip(self.AXES, rms)},
+                "max": {a: float(v) for a, v in zip(self.AXES, self._max[k])},
+            }
+        return out
+
+
+TRUTH_HEADER = "time_boot_us,x_m,y_m,z_m,yaw_rad,est_x_m,est_y_m,est_z_m,est_yaw_rad"
+
+
+class TruthLog:
+    """The true and the estimated pose as CSV (``TRUTH_HEADER``), one row per call: PX4's local
+    frame NED (x north, y east, z down, m; yaw about down from north, rad, in [-pi, pi)), the
+    estimate before the telemetry's sensor noise; time_boot_us is ODOMETRY.time_usec's clock.
+    Buffered, flushed about once a second (wall clock), closed by ``close``."""
+
+    FLUSH_S = 1.0
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = str(path)
+        self._f = open(self.path, "w", buffering=1 << 16, newline="")
+        self._f.write(TRUTH_HEADER + "\n")
+        self._last_flush = time.monotonic()
+        self.rows = 0
+
+    def write(self, time_boot_us: int, p_ned, yaw: float, est_ned, est_yaw: float) -> None:
+        self._f.write(
+            f"{time_boot_us},{p_ned[0]:.6f},{p_ned[1]:.6f},{p_ned[2]:.6f},{yaw:.6f},"
+            f"{est_ned[0]:.6f},{est_ned[1]:.6f},{est_ned[2]:.6f},{est_yaw:.6f}\n"
+        )
+        self.rows += 1
+        now = time.monotonic()
+        if now - self._last_flush >= self.FLUSH_S:
+            self._last_flush = now
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
 
 
 @dataclass
@@ -206,6 +279,7 @@ class Stats:
     max_rx_s: float = 0.0
     position_resets: int = 0
     heading_resets: list = field(default_factory=list)
+    estimate_error: ErrorSummary = field(default_factory=ErrorSummary)
     gcs_seen: bool = False
 
     _MAX_LIST = 5000
@@ -269,6 +343,7 @@ class Stats:
             max_rx_s=self.max_rx_s,
             position_resets=self.position_resets,
             heading_resets=tuple(self.heading_resets),
+            estimate_error=self.estimate_error.summary(),
             gcs_seen=self.gcs_seen,
             process_cpu_s=time.process_time(),
         )

@@ -45,8 +45,6 @@ OFFBOARD_LOSS_MARGIN = 0.15
 LAND_DETECT_TRIG_FACTOR = 3.0
 INVALID_SETPOINT_HOLD = 0.2  # an unusable setpoint keeps the last valid one for 200 ms
 TAKEOFF_ACCEPT = 0.15  # AUTO.TAKEOFF done within this of the target altitude, m
-WANT_CLIMB_DZ = 0.3  # OFFBOARD setpoint this far above (m) ... counts as "take off"
-WANT_CLIMB_VZ = 0.3  # ... or this upward speed, m/s
 
 ARMING_DENIED = "Arming denied: Resolve system health failures first"
 
@@ -419,7 +417,9 @@ class Vehicle:
         if self.ramp_start is None:
             wants = False
             if kind == "offboard" or kind == "takeoff":
-                wants = (r[2] > self.p[2] + WANT_CLIMB_DZ) or (r[5] > WANT_CLIMB_VZ)
+                # PX4 v1.16 mc_pos_control in OFFBOARD: a position setpoint above the estimate,
+                # or an upward velocity or acceleration setpoint, asks for the take-off (no margin).
+                wants = bool(r[2] > self.p[2] or r[5] > 0.0 or r[8] > 0.0)
             if self.landing_t is not None and t - self.landing_t < 0.5:
                 wants = False  # just landed: do not bounce straight back up
             spooled = t - self.arm_time >= float(self.params["COM_SPOOLUP_TIME"])

@@ -126,6 +126,13 @@ def _summary(folder: Path | None) -> dict:
         return {}
 
 
+def _analysis(folder: Path) -> dict:
+    try:
+        return json.loads((folder / "analysis.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def fly_once(
     mission: str, build: Path, px4: Path, log_root: Path, instance: int, timeout_s: float, scheduling: str
 ) -> dict:
@@ -162,7 +169,23 @@ def fly_once(
         if ulogs:
             shutil.copy(ulogs[-1], folder / "px4.ulg")
         rec["px4_ulog"] = bool(ulogs)
+        if ulogs and (folder / "report.md").exists():
+            # The report again, now with SIH's ground truth from PX4's ULog beside the estimate.
+            subprocess.run(
+                [sys.executable, "-m", "groundstation", "analyze", str(folder), "--quiet"],
+                cwd=REPO,
+                capture_output=True,
+                timeout=300,
+            )
         rec["report"] = (folder / "report.md").exists()
+        an = _analysis(folder)
+        fl, tr = an.get("flight") or {}, (an.get("truth") or {}).get("in_flight") or {}
+        rec.update(
+            takeoff_max_m=((fl.get("by_phase") or {}).get("takeoff") or {}).get("max_position_m"),
+            estimate_vs_truth_rms_m=(tr.get("estimate_error") or {}).get("rms_m"),
+            truth_vs_reference_rms_m=(tr.get("tracking_truth_vs_reference") or {}).get("rms_m"),
+            p99_period_dev_ms=((an.get("setpoint_timing") or {}).get("period_deviation") or {}).get("p99_ms"),
+        )
         s = _summary(folder)
         st = s.get("streamer") or {}
         tr = s.get("tracking") or {}
@@ -221,7 +244,10 @@ def main(argv=None) -> int:
             print(
                 f"{mission} flight {i}/{a.flights}: {'PASS' if r['passed'] else 'FAIL'} exit {r.get('exit')}"
                 f" in {r.get('duration_s')} s; skipped {r.get('skipped')}, worst lateness {r.get('max_late_ms')} ms,"
-                f" tracking RMS {r.get('tracking_rms_m')}; resets {r.get('estimator_resets')};"
+                f" tracking RMS {r.get('tracking_rms_m')}, take-off max {r.get('takeoff_max_m')} m,"
+                f" estimate-truth RMS {r.get('estimate_vs_truth_rms_m')} m, truth-reference RMS"
+                f" {r.get('truth_vs_reference_rms_m')} m, p99 period dev {r.get('p99_period_dev_ms')} ms;"
+                f" resets {r.get('estimator_resets')};"
                 f" PX4 threads {r.get('px4_thread_policies')}, clock min {r.get('vehicle_clock_min')};"
                 f" machine {r.get('host')}, streamer waited for a core {r.get('streamer_run_queue_wait_pct')} %"
                 + (f"; {r.get('reason')}" if r.get("reason") else ""),

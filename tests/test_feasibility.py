@@ -39,6 +39,7 @@ from planner.plan import (
     plan_polynomial,
     rest_to_rest_segment,
 )
+from planner.takeoff import TakeoffRamp
 
 ROOT = Path(__file__).resolve().parents[1]
 READY = sorted((ROOT / "flight_configs").glob("*.yaml"))
@@ -232,7 +233,8 @@ def test_every_ready_mission_plans_and_passes(path):
     n = len(m.trajectory.windows)
     assert plan.names == ("takeoff",) + tuple(f"mission[{k}]" for k in range(n)) + ("land",)
     h = m.frame.takeoff_height_m
-    np.testing.assert_allclose(plan.setpoint(0.0)[0:3], [0, 0, -h], atol=1e-12)
+    # The take-off starts TakeoffRamp.trigger_m above the ground point (PX4's take-off trigger).
+    np.testing.assert_allclose(plan.setpoint(0.0)[0:3], [0, 0, -h + TakeoffRamp().trigger_m], atol=1e-12)
     np.testing.assert_allclose(plan.setpoint(plan.t_end)[2], -h, atol=1e-12)
     # the mission windows start after the take-off and its hover, and last N dt each
     m0 = plan.segment("mission[0]")
@@ -278,7 +280,7 @@ def test_start_off_the_origin_and_the_frame(tmp_path):
     m = load_mission(ROOT / "flight_configs" / "hover_box.yaml")
     plan, rep = plan_mission(m, start=[0.3, -0.2, -1.2], start_yaw=0.5)
     assert rep.ok
-    np.testing.assert_allclose(plan.setpoint(0.0)[0:3], [0.3, -0.2, -1.2])
+    np.testing.assert_allclose(plan.setpoint(0.0)[0:3], [0.3, -0.2, -1.2 + TakeoffRamp().trigger_m])
     assert plan.setpoint(0.0)[12] == pytest.approx(0.5)
     # mission frame: keep the heading at the start; origin lifted by the take-off height
     fr = mission_frame(m, takeoff_position_enu=[10.0, 5.0, 0.1], takeoff_yaw=math.pi / 2)

@@ -42,6 +42,7 @@ def _peaks(r):
         "max_tilt": q.tilt.max(),
         "max_body_rate": q.body_rate.max(),
         "max_yaw_rate": q.yaw_rate.max(),
+        "max_yaw_accel": np.abs(np.gradient(r[:, 13], 0.01)).max(),
         "thrust_max": q.thrust.max(),
         "thrust_min": q.thrust.min(),
     }
@@ -57,6 +58,7 @@ def _peaks(r):
         "max_tilt",
         "max_body_rate",
         "max_yaw_rate",
+        "max_yaw_accel",
         "thrust_max",
         "thrust_min",
     ],

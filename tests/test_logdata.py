@@ -146,7 +146,7 @@ def synthetic_flight(
     rec.record_plan(T0 + 1.0, times, refs, kind="plan", name="plan", method="min_jerk")
     for s in truth.plan.segments:
         if s.waypoints is not None:
-            ts = times[(times >= s.t0) & (times <= s.t1)]
+            ts = times[(times >= s.t0 - 1e-9) & (times <= s.t1 + 1e-9)]  # as the runner records them
             rec.record_plan(
                 T0 + 1.0,
                 ts,

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from groundstation.flight.rehearsal import SimLinkProcess
+from groundstation.postflight.flight_log import load_flight
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "flight_configs" / "default.yaml"
@@ -139,6 +140,17 @@ def test_rehearse_default_mission_from_ground_to_ground(tmp_path):
         sets.setdefault(n, []).append(v)
     assert sets.get("COM_OBL_RC_ACT") == [4, 0] and sets.get("NAV_RCL_ACT") == [3, 2]
     assert summary["params_restored"]["restored"] == ["COM_OBL_RC_ACT=0", "NAV_RCL_ACT=2"]
+    # The take-off was planned from PX4's spool-up and climb-rate ramp, which sim_link flies as PX4
+    # does: the vehicle stays within 1 m of the reference's height (a climb from the start, the old
+    # plan, left it 1.4 m behind here and on PX4 SITL).
+    assert re.search(r"take-off: hold \d+\.\d+ s .*modelled lift-off", out), out
+    fl = load_flight(folder)
+    t_up = next(t for t, _, to in fl.transitions() if to == "takeoff")
+    t_mission = next(t for t, _, to in fl.transitions() if to == "mission")
+    od, sp = fl.odometry, fl.setpoints
+    during = (od.t_rx >= t_up) & (od.t_rx <= t_mission)
+    z_ref = np.interp(od.t_rx[during], sp.t, sp.r[:, 2])
+    assert during.sum() > 100 and float(np.max(np.abs(z_ref - od.p[during, 2]))) < 1.0
 
 
 def test_invalid_or_infeasible_mission_changes_nothing_on_the_vehicle(tmp_path):

@@ -45,7 +45,9 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_lands_and_sees_disa
 
             pos = await _until(position_valid, 5.0)
             assert abs(pos.latitude_deg - cfg.home_lat) < 1e-5 and abs(pos.longitude_deg - cfg.home_lon) < 1e-5
-            assert abs(pos.relative_altitude_m) < 0.1
+            # The estimate carries EKF2's error on the ground (sim_link.estimator: bias and wander,
+            # 0.1-0.3 m in height, as PX4 SITL's over SIH's sensors); home is the ground itself.
+            assert abs(pos.relative_altitude_m) < 0.5
             assert await tel.flight_mode() == FlightMode.HOLD and not await tel.armed()
             # Before the health checks pass (6 s of simulated time here) arming is refused.
             assert v.clock() < cfg.ready_time - 0.5

@@ -19,7 +19,7 @@ import pytest
 from groundstation import wire
 from groundstation.wire import PX4Mode, Result
 from sim_link.client import MavClient
-from sim_link.config import FaultConfig, NoiseConfig, PositionReset, SimConfig
+from sim_link.config import EstimatorConfig, FaultConfig, NoiseConfig, PositionReset, SimConfig
 from sim_link.server import SimVehicle
 
 NAN = math.nan
@@ -576,7 +576,9 @@ async def test_faults_link_loss_position_reset_estimator_loss_are_seeded_and_vis
     faults = FaultConfig(
         loss_tx=0.3, position_reset=(PositionReset(1.0, (2.0, 0.0, 0.0)),), estimator_loss=((2.0, 2.5),)
     )
-    async with SimVehicle(cfg(speed=2.0, faults=faults, seed=7)) as v:
+    # EKF2's counters as PX4's, without its position wander: the 2 m jump is measured to 1 cm.
+    still = EstimatorConfig(**{k: 0.0 for k in ("bias_xy_m", "bias_z_m", "ground_xy_std_m", "ground_z_std_m")})
+    async with SimVehicle(cfg(speed=2.0, faults=faults, seed=7, estimator=still)) as v:
         c = await connect(v)
         await sim_sleep(v, 3.0)
         st = v.stats()

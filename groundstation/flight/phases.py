@@ -64,6 +64,7 @@ class MissionResult:
     vehicle_clock: dict = field(default_factory=dict)  # the vehicle's clock rate against ours
     anchor: dict = field(default_factory=dict)  # the take-off point at planning and at arming
     cpu: dict = field(default_factory=dict)  # groundstation.flight.cpu_meter report of the flight
+    replanning: dict = field(default_factory=dict)  # in-flight replanning: windows spliced and kept
 
 
 class Journal:

@@ -56,6 +56,7 @@ from planner.plan import (
     rest_to_rest_duration,
     with_takeoff_and_landing,
 )
+from planner.takeoff import TakeoffRamp, plan_climb
 
 __all__ = [
     "MissionFrame",
@@ -83,8 +84,7 @@ __all__ = [
 ]
 
 #: Take-off and landing use at most this fraction of the speed/acceleration limits: they are
-#: flown close to the ground, and PX4 ramps its own climb rate over MPC_TKO_RAMP_T after the
-#: switch to OFFBOARD.
+#: flown close to the ground (PX4's spool-up and climb-rate ramp: ``planner.takeoff``).
 TAKEOFF_MARGIN = 0.5
 MIN_TAKEOFF_S = 2.0
 
@@ -478,6 +478,7 @@ def plan_mission(
     dt: float | None = None,
     window_planner: Callable[[Mission, list], Plan] | None = None,
     progress: Callable[[str], None] | None = None,
+    takeoff: TakeoffRamp | None = None,
 ) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan (mission coordinates, plan time 0 = start of take-off) and its
     feasibility report against :func:`mission_limits`.
@@ -492,7 +493,9 @@ def plan_mission(
     :func:`plan_dynamics_aware_windows` (every window solved now, offline) for
     ``dynamics_aware``. Raises ``PlanError`` (subclasses :class:`PenaltyRefused` carry their
     exit code) if the windows cannot be planned. ``progress(line)``: a line per dynamics-aware
-    window as it is solved.
+    window as it is solved. ``takeoff``: PX4's spool-up and take-off ramp, which the take-off
+    segment waits out and climbs within (``planner.takeoff``; default PX4 v1.16's parameters); the
+    take-off segment's ``note`` says how (hold, modelled lift-off and error).
     """
     h = mission.frame.takeoff_height_m
     start_p = np.array([0.0, 0.0, -h]) if start is None else np.asarray(start, float)
@@ -526,19 +529,38 @@ def plan_mission(
     p_first, yaw_first = np.asarray(first.p)[0], float(np.asarray(first.yaw)[0])
     p_last, yaw_last = np.asarray(last.p)[-1], float(np.asarray(last.yaw)[-1])
     land_p = np.array([p_last[0], p_last[1], -h])
-    takeoff_s = rest_to_rest_duration(start_p, p_first, start_yaw, yaw_first, **kw)
+    ramp = TakeoffRamp() if takeoff is None else takeoff
+    lifted = start_p + np.array([0.0, 0.0, ramp.trigger_m])
+    # The hold and climb that PX4's take-off handling follows best (planner.takeoff).
+    try:
+        climb = plan_climb(
+            ramp, float(p_first[2] - start_p[2]), rest_to_rest_duration(lifted, p_first, start_yaw, yaw_first, **kw)
+        )
+    except ValueError as exc:  # the first point is not above the ground
+        raise PlanError(f"{mission.source}: take-off: {exc}") from None
+    takeoff_note = (
+        f"take-off: hold {climb.hold_s:.2f} s (PX4's spool-up and climb-rate ramp), climb in {climb.climb_s:.2f} s; "
+        f"modelled lift-off {climb.predicted_liftoff_s:.2f} s after arming, largest height error "
+        f"{climb.predicted_max_error_m:.2f} m ({climb.no_hold_max_error_m:.2f} m without the hold)"
+    )
     land_s = rest_to_rest_duration(p_last, land_p, yaw_last, yaw_last, **kw)
     plan = with_takeoff_and_landing(
         mission_plan,
         start_p=start_p,
         start_yaw=start_yaw,
-        takeoff_duration=takeoff_s,
+        takeoff_duration=climb.climb_s,
         land_p=land_p,
         land_duration=land_s,
         hover_before=mission.timing.hover_before_s,
         hover_after=mission.timing.hover_after_s,
+        takeoff_hold=climb.hold_s,
+        takeoff_lift=ramp.trigger_m,
+        takeoff_note=takeoff_note,
     )
     report = check(plan, limits, dt=mission.trajectory.dt_s if dt is None else dt)
+    if report.ok and not climb.lifts_off_in_time:
+        # After the limits: a plan outside the fence says that first.
+        raise PlanError(f"{mission.source}: take-off: {climb.late_reason(ramp)}")
     return plan, report
 
 
@@ -554,11 +576,13 @@ def plan_for_vehicle(
 ) -> tuple[Plan, FeasibilityReport]:
     """The whole flight's Plan, refused (``MissionFailure``, exit 4) unless feasible for the
     mission's limits AND for the limits PX4 itself enforces (its parameters as read from the
-    vehicle; none given: the mission's only). Never clamped. A :class:`PenaltyRefused` keeps its
+    vehicle; none given: the mission's only), with the take-off shaped by the vehicle's own
+    spool-up and take-off ramp parameters. Never clamped. A :class:`PenaltyRefused` keeps its
     own exit code: 3 for a checkpoint that does not fit the mission, 8 for a missing one, 4 for a
     penalty out of its domain."""
+    takeoff = TakeoffRamp.from_px4_params(px4_params or {})
     try:
-        plan, report = plan_mission(mission, start=start, start_yaw=start_yaw, progress=progress)
+        plan, report = plan_mission(mission, start=start, start_yaw=start_yaw, progress=progress, takeoff=takeoff)
     except PlanError as exc:
         raise MissionFailure(ExitCode(getattr(exc, "exit_code", ExitCode.INFEASIBLE)), str(exc)) from None
     if not report.ok:

@@ -6,7 +6,8 @@ station has already bound (so there is no port race), reads the ``SIM_LINK_READY
 and then flies exactly as ``fly`` does over ``udp://127.0.0.1:P``. The vehicle runs in its own
 session, so a terminal Ctrl-C reaches the ground station only (which then lands the vehicle),
 and it is always stopped at the end. Its JSON counters (``--stats-file``) are kept in the flight
-folder as ``vehicle_stats.json``.
+folder as ``vehicle_stats.json``, its ground truth (``--truth-log``: the true and the estimated pose,
+PX4's local NED, 50 Hz) as ``vehicle_truth.csv``.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ class SimLinkProcess:
         self.vehicle_config = vehicle_config
         self.extra_args = list(extra_args)
         self.stats_file = Path(stats_file) if stats_file else self.workdir / "vehicle_stats.json"
+        self.truth_file = self.workdir / "vehicle_truth.csv"
         self.stderr_path = self.workdir / "sim_link.stderr"
         self.ready_timeout_s = ready_timeout_s
         self.remote_port = remote_port  # send to this port instead of a socket of our own
@@ -119,6 +121,8 @@ class SimLinkProcess:
             str(self.sysid),
             "--stats-file",
             str(self.stats_file),
+            "--truth-log",
+            str(self.truth_file),
             "--control-port",
             "0",
         ]
@@ -328,6 +332,13 @@ def rehearse(
             summary["vehicle_stats_file"] = str(dest)
         except Exception as exc:  # the flight result stands; say what is missing
             summary["vehicle_stats"] = {"error": str(exc)}
+        try:
+            dest = Path(summary["log_folder"]) / "vehicle_truth.csv"
+            shutil.copyfile(sim.truth_file, dest)
+            summary["vehicle_truth_file"] = str(dest)
+        except Exception as exc:
+            summary["vehicle_truth_file"] = None
+            summary["vehicle_truth_error"] = str(exc)
         summary["vehicle_exit_code"] = rc
     sim.cleanup()
     return code, summary

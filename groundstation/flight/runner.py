@@ -16,7 +16,8 @@ LAND are one method, ``_phase_fly_plan``: the phase follows the plan's segment a
 - PIN sets the failsafe parameters to the mission's values, each confirmed by PX4's echo.
 - PRESTREAM streams the plan's first setpoint >= ``timing.prestream_s`` (PX4 wants >= 1 s), ARM
   retries PX4's early TEMPORARILY_REJECTED, OFFBOARD waits for the real (second) ACK and the
-  HEARTBEAT; the plan clock starts at the OFFBOARD acceptance.
+  HEARTBEAT; the plan clock starts at the OFFBOARD acceptance, less the part of PX4's spool-up
+  already run since arming (``planner.takeoff``: the take-off holds through spool-up and ramp).
 - LAND flies the plan's landing segment in OFFBOARD, LANDING hands over to AUTO.LAND and waits for
   landed + disarmed.
 
@@ -64,11 +65,11 @@ from groundstation.flight.streamer import GcPauses, LoopHealth, Streamer, Stream
 from groundstation.vehicle.commands import CommandError, Commands, Param, ParamError
 from groundstation.vehicle.link import GCSIdentity, Link, LinkError
 from groundstation.vehicle.preflight import INFO_MESSAGES, readiness_reasons, vehicle_understands_private_dialect
+from planner.takeoff import PX4_TAKEOFF_PARAMS, TakeoffRamp
 
-# PX4 parameters read (never written) for the feasibility check.
+# PX4 parameters read (never written) for the feasibility check and the take-off's shape.
 PX4_LIMIT_PARAMS = (
     "MPC_XY_VEL_MAX",
-    "MPC_Z_VEL_MAX_UP",
     "MPC_Z_VEL_MAX_DN",
     "MPC_TILTMAX_AIR",
     "MC_YAWRATE_MAX",
@@ -77,6 +78,7 @@ PX4_LIMIT_PARAMS = (
     "MPC_THR_MIN",
     "MPC_THR_MAX",
     "MPC_THR_HOVER",
+    *PX4_TAKEOFF_PARAMS,
 )
 
 HOME_POSITION = 242  # the message id re-requested while CHECK waits for a home
@@ -174,6 +176,7 @@ class MissionRunner:
         self.replanner = None  # groundstation.flight.replanner.FlightReplanner
         self.cpu = CpuMeter()  # from OFFBOARD to the plan's end (or the flight's end)
         self.t_plan0: float | None = None  # monotonic time of plan time t_start
+        self.t_armed: float | None = None  # monotonic time of the ARM ACK
         self._private = False  # the vehicle reads the private setpoint dialect
         self._segname: str | None = None  # the plan segment being flown
         self._interrupt: asyncio.Queue = asyncio.Queue()
@@ -488,6 +491,10 @@ class MissionRunner:
             self.plan_fn, m, checked.px4_limits, start, start_yaw, progress=self._plan_progress
         )
         self._record_plan()
+        note = self.plan.segments[0].note
+        if note:
+            self.console.line("               " + note)
+            self.journal.event("takeoff_plan", {"note": note})
         if m.trajectory.planner == "dynamics_aware":
             # Windows re-solved in flight from the measured odometry (compiled now, before arming).
             self.replanner = await asyncio.to_thread(
@@ -574,6 +581,7 @@ class MissionRunner:
             self.safe.in_control = False
             await self.safe.stop_streaming("arming refused")
             raise MissionFailure(ExitCode.VEHICLE_CHECK, str(exc)) from None
+        self.t_armed = time.monotonic()
         self.journal.event("armed", {"attempts": out.attempts})
         self._anchor_at_arming(checked)
         # Watch the link and estimator from arming on.
@@ -622,7 +630,8 @@ class MissionRunner:
 
     async def _phase_offboard(self) -> None:
         """OFFBOARD: the real (second) ACK, then the heartbeat showing it; the plan clock starts at
-        the acceptance and the streamer switches from the first setpoint to the plan."""
+        the acceptance (less the spool-up already run) and the streamer switches from the first
+        setpoint to the plan."""
         self.journal.transition(Phase.OFFBOARD, "requesting OFFBOARD")
         self.safety.expected_modes = None  # the switch itself changes the mode
         out = await self.cmd.set_mode(wire.PX4Mode.OFFBOARD, deadline_s=self.opt.offboard_deadline_s)
@@ -632,7 +641,12 @@ class MissionRunner:
                 ExitCode.VEHICLE_CHECK,
                 f"OFFBOARD refused: {out.result.name if out.result is not None else 'no ACK'} (ACKs {list(out.acks)})",
             )
-        self.t_plan0 = time.monotonic()
+        # PX4's spool-up counts from arming: that much of the take-off's hold is already over
+        # (planner.takeoff). The hold's setpoint is the one streamed since PRESTREAM: no jump.
+        now = time.monotonic()
+        lead = TakeoffRamp.from_px4_params(self.result.px4_limits or {}).clock_lead_s(now - self.t_armed)
+        self.t_plan0 = now - lead
+        self.journal.event("plan_clock", {"armed_for_s": now - self.t_armed, "lead_s": lead})
         self.streamer.set_program(self._plan_program())
         self.cpu.start(self._planner_pid())
         if not await self.safe.wait_mode({wire.PX4Mode.OFFBOARD.custom_mode}, 3.0):
@@ -660,7 +674,8 @@ class MissionRunner:
         self._report_cpu("OFFBOARD to the plan's end")
         if self.replanner is not None:
             self.replanner.close()
-            self.journal.event("replanning", self.replanner.summary())
+            self.result.replanning = self.replanner.summary()
+            self.journal.event("replanning", self.result.replanning)
 
     async def _phase_landing(self) -> None:
         """LANDING -> DONE: AUTO.LAND, then landed and disarmed."""
@@ -757,7 +772,9 @@ class MissionRunner:
         )
         for seg in plan.segments:
             if seg.waypoints is not None:
-                t_seg = times[(times >= seg.t0) & (times <= seg.t1)]
+                # The segment's ends are sums of durations: a sample on an end may differ from it
+                # by an ulp, and the window must keep both ends (the analysis counts its steps).
+                t_seg = times[(times >= seg.t0 - 1e-9) & (times <= seg.t1 + 1e-9)]
                 self.rec.record_plan(
                     time.monotonic(),
                     t_seg,

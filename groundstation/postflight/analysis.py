@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from groundstation import wire
-from groundstation.postflight import flight_log, timealign
+from groundstation.postflight import flight_log, ground_truth, timealign
 
 
 @dataclass(frozen=True)
@@ -143,6 +143,7 @@ class Analysis:
     penalty: dict
     rollout: dict
     phases: tuple[tuple[str, float, float], ...]
+    truth: dict = field(default_factory=dict)
     series: dict = field(repr=False, compare=False, default_factory=dict)
     samples: tuple = field(repr=False, compare=False, default=())
 
@@ -167,6 +168,7 @@ class Analysis:
                 "saturation",
                 "penalty",
                 "rollout",
+                "truth",
             )
         }
         d["D"] = list(self.D)
@@ -650,7 +652,16 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             )
 
     # ---- whole flight (odometry-time errors against the reference as sent) -------------------
-    flight, series = _flight_series(sp, odo, log.frame, t_fly0, t_fly1)
+    flight, series = _flight_series(sp, odo, log.frame, t_fly0, t_fly1, phases)
+    # ---- the ground truth, where the folder has it (PX4's ULog with SIH's, or sim_link's) ------
+    truth_track, why = ground_truth.load_truth(log.folder)
+    if truth_track is not None and clock is not None and len(t_od):
+        truth = {
+            "available": True,
+            **ground_truth.compare(truth_track, clock.to_ground, t_od, p_od, sp.t, sp.r[:, 0:3], t_fly0, t_fly1),
+        }
+    else:
+        truth = {"available": False, "reason": why if truth_track is None else "clocks not aligned"}
     series.update(phases=phases, windows=[(r.name, r.t_ground0, r.t_ground0 + r.N * dt) for r in results])
 
     # ---- saturation over the flight ---------------------------------------------------------
@@ -711,6 +722,7 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         penalty=pen_info,
         rollout=rollout_info,
         phases=phases,
+        truth=truth,
         series=series,
         samples=tuple(samples),
     )
@@ -1047,9 +1059,11 @@ def _flight_series(
     frame: flight_log.MissionFrameLog | None,
     t0: float | None,
     t1: float | None,
+    phases: tuple[tuple[str, float, float], ...] = (),
 ) -> tuple[dict, dict]:
     """Whole-flight error at the odometry samples against the reference as sent (linear in send
-    time), and its summary over the flight under the plan (take-off to landing)."""
+    time), and its summary over the flight under the plan (take-off to landing) and per phase
+    (``by_phase``: take-off, mission, land; each its RMS and max position error)."""
     series = {}
     flight = {}
     t_od, p_od, yaw_od = od.t, od.p, od.yaw
@@ -1078,4 +1092,15 @@ def _flight_series(
                     "rms_yaw_rad": float(np.sqrt(np.mean(ey[f] ** 2))),
                     "note": "odometry samples against the reference as sent (not the 100 Hz grid)",
                 }
+                by_phase = {}
+                for name, a, b in phases:
+                    ph = (tt >= a) & (tt <= b)
+                    if ph.any() and name not in by_phase:
+                        en = np.linalg.norm(e[ph], axis=1)
+                        by_phase[name] = {
+                            "samples": int(ph.sum()),
+                            "rms_position_m": float(np.sqrt(np.mean(en**2))),
+                            "max_position_m": float(en.max()),
+                        }
+                flight["by_phase"] = by_phase
     return flight, series

@@ -38,6 +38,40 @@ def _fmt(x, spec=".4g", none="-") -> str:
     return format(float(x), spec)
 
 
+def _truth_section(tr: dict) -> list[str]:
+    """Which error the report shows: the tracking error above is the ESTIMATE's (the odometry the
+    vehicle sent) against the reference; where the folder has the ground truth, the truth's too."""
+    L = ["## Estimate and ground truth", ""]
+    if not tr.get("available"):
+        return L + [
+            "The errors above are the vehicle's estimate (its ODOMETRY) against the reference; "
+            f"the ground truth is not known here ({tr.get('reason', 'no truth')}).",
+            "",
+        ]
+    L += [f"The errors above are the vehicle's estimate against the reference. Ground truth: {tr['source']}.", ""]
+    fl = tr.get("in_flight")
+    if fl:
+        e, te, tt = fl["estimate_error"], fl["tracking_estimate_vs_reference"], fl["tracking_truth_vs_reference"]
+        L += [
+            "| in flight under the plan | RMS [m] | max [m] | RMS x, y, z [m] |",
+            "|---|---:|---:|---|",
+            f"| estimate - truth | {e['rms_m']:.3f} | {e['max_m']:.3f} | {', '.join(f'{x:.3f}' for x in e['rms_xyz_m'])} |",
+            f"| estimate - reference (logged) | {te['rms_m']:.3f} | {te['max_m']:.3f} | "
+            f"{', '.join(f'{x:.3f}' for x in te['rms_xyz_m'])} |",
+            f"| truth - reference (flown) | {tt['rms_m']:.3f} | {tt['max_m']:.3f} | "
+            f"{', '.join(f'{x:.3f}' for x in tt['rms_xyz_m'])} |",
+            "",
+        ]
+    g = tr.get("on_ground_before")
+    if g:
+        e = g["estimate_error"]
+        L += [
+            f"On the ground before take-off the estimate was {e['rms_m']:.3f} m RMS (max {e['max_m']:.3f} m) off the truth.",
+            "",
+        ]
+    return L
+
+
 def report_markdown(a: Analysis, plots: list[str]) -> str:
     """report.md: the overall and per-window figures, clocks, timing, saturation, U, the learned
     penalty and the rollout, then the plots (file names relative to the folder)."""
@@ -119,6 +153,14 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
             f"{math.degrees(f['rms_yaw_rad']):.2f} deg over {f['samples']} odometry samples ({f['note']}).",
             "",
         ]
+        if f.get("by_phase"):
+            L += ["| phase | samples | RMS position [m] | max position [m] |", "|---|---:|---:|---:|"]
+            L += [
+                f"| {name} | {v['samples']} | {v['rms_position_m']:.3f} | {v['max_position_m']:.3f} |"
+                for name, v in f["by_phase"].items()
+            ]
+            L += [""]
+    L += _truth_section(a.truth)
     st = a.setpoint_timing
     pdv, lat = st.get("period_deviation", {}), st.get("lateness", {})
     L += [

@@ -1,0 +1,79 @@
+"""The report says which error it shows: the estimate's against the reference, and, where the flight
+folder has the ground truth, the truth's. Checked on a real PX4 v1.16 SITL flight
+(../shared/px4-flights/full_flight: the ground station's MCAP and PX4's ULog with SIH's truth),
+against the estimate-minus-truth computed straight from the ULog, which needs neither the
+ground station's log nor its clock alignment."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.postflight import analysis, flight_log, ground_truth, report
+from groundstation.postflight.px4_ulog import read_px4_ulog
+
+REPO = Path(__file__).resolve().parents[1]
+FULL_FLIGHT = REPO.parent / "shared" / "px4-flights" / "full_flight"
+
+
+@pytest.fixture(scope="module")
+def analysed(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ff") / "full_flight"
+    shutil.copytree(FULL_FLIGHT, folder)
+    log = flight_log.load_flight(folder)
+    return folder, analysis.analyze(log, analysis.AnalysisOptions(rollout=False, penalty=False))
+
+
+def test_truth_from_the_px4_ulog_agrees_with_the_ulog_itself(analysed):
+    folder, a = analysed
+    tr = a.truth
+    assert tr["available"] and tr["source"].startswith("PX4 ULog")
+    fl = tr["in_flight"]
+    # Straight from the ULog: EKF2's estimate minus SIH's truth over the same span of the flight.
+    u = read_px4_ulog(folder / "px4.ulg")
+    t0, t1 = a.flight["t0"], a.flight["t1"]
+    # The flight under the plan on the vehicle's clock: the vehicle's own stamps on the ODOMETRY
+    # received then (no TIMESYNC fit involved).
+    log = flight_log.load_flight(folder)
+    od = log.odometry
+    t1 = min(t1, float(log.setpoints.t[-1]))  # compared while setpoints were sent (not in AUTO.LAND)
+    tv0, tv1 = (float(od.t_vehicle[np.argmin(np.abs(od.t_rx - x))]) for x in (t0, t1))
+    t = np.arange(tv0, tv1, 0.02)
+    e = u.estimate.at(t) - u.truth.at(t)
+    rms_ulog = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    assert 0.1 < fl["estimate_error"]["rms_m"] < 1.5
+    assert fl["estimate_error"]["rms_m"] == pytest.approx(rms_ulog, abs=0.03)
+    # SIH's local frame has another origin than EKF2's: taken raw, the truth would sit 0.6 m off
+    # the estimate on the ground; in EKF2's frame the estimate is within tenths of a metre.
+    from pyulog import ULog
+
+    raw = ULog(str(folder / "px4.ulg"), ["vehicle_local_position", "vehicle_local_position_groundtruth"])
+    lp = raw.get_dataset("vehicle_local_position").data
+    gt = raw.get_dataset("vehicle_local_position_groundtruth").data
+    ta = u.first_arming() * 1e6
+    raw_gap = np.linalg.norm(
+        [np.interp(ta, lp["timestamp"], lp[k]) - np.interp(ta, gt["timestamp"], gt[k]) for k in ("x", "y", "z")]
+    )
+    assert raw_gap > 0.4
+    assert tr["on_ground_before"]["estimate_error"]["rms_m"] < 0.25
+    # The vehicle as flown is not where its estimate said: the two tracking errors differ.
+    te, tt = fl["tracking_estimate_vs_reference"], fl["tracking_truth_vs_reference"]
+    assert abs(tt["rms_m"] - te["rms_m"]) > 0.1
+    assert te["rms_m"] == pytest.approx(a.flight["rms_position_m"], rel=0.05)
+
+
+def test_report_names_the_error_it_shows(analysed, tmp_path):
+    folder, a = analysed
+    md = report.report_markdown(a, [])
+    assert "## Estimate and ground truth" in md and "truth - reference (flown)" in md
+    # Without a truth file the report says so, and why.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    truth, why = ground_truth.load_truth(bare)
+    assert truth is None and "no px4.ulg or vehicle_truth.csv" in why
+    (bare / "vehicle_truth.csv").write_text("time,x\n1,2\n")
+    truth, why = ground_truth.load_truth(bare)
+    assert truth is None and "not a truth log" in why
