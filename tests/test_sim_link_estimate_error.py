@@ -260,19 +260,12 @@ async def test_the_controller_flies_the_estimate_so_the_truth_is_off_by_minus_th
     hover the estimate holds the setpoint and the truth is the setpoint minus the error, as on PX4;
     the truth log's yaw columns carry EKF2's realignment; the stats split the error at the true
     lift-off and touchdown; the touchdown draws the height excursion."""
-    from test_sim_link_protocol import NAN, Streamer, cfg, connect, sim_sleep
+    from test_sim_link_protocol import NAN, cfg, connect, offboard_takeoff, sim_sleep
 
     truth = tmp_path / "truth.csv"
     async with SimVehicle(cfg(speed=3.0, ready_time=1.0, seed=4, truth_log=str(truth))) as v:
         c = await connect(v)
-        c.start_heartbeats(0.3)
-        await sim_sleep(v, 2.6)
-        s = Streamer(c, v, ned=(0.0, 0.0, -2.0))
-        s.start()
-        await sim_sleep(v, 1.2)
-        assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
-        await sim_sleep(v, 1.5)
-        await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
+        s, _ = await offboard_takeoff(v, c)
         await c.wait_type("STATUSTEXT", 5.0, cond=lambda m: m.text.startswith("Takeoff detected"))
         await sim_sleep(v, 10.0)
         t_hover = (v.clock() - 3.0, v.clock())

@@ -95,6 +95,19 @@ class Streamer:
             pass
 
 
+async def offboard_takeoff(v: SimVehicle, c: MavClient, ned=(0.0, 0.0, -2.0)):
+    """The capture's sequence: heartbeats, setpoints streamed, ARM, past COM_SPOOLUP_TIME, OFFBOARD
+    (PX4's two ACKs). Returns the running Streamer and the OFFBOARD ACKs."""
+    c.start_heartbeats(0.3)
+    await sim_sleep(v, 2.6)
+    s = Streamer(c, v, ned=ned)
+    s.start()
+    await sim_sleep(v, 1.2)
+    assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
+    await sim_sleep(v, 1.5)  # past COM_SPOOLUP_TIME, as in the capture
+    return s, await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
+
+
 # ---------------------------------------------------------------------------------------------
 async def test_boot_identity_streams_before_heartbeat_and_standby():
     async with SimVehicle(cfg(speed=2.0)) as v:
@@ -211,14 +224,7 @@ async def test_offboard_takeoff_loss_failsafe_timing_then_land_and_disarm():
     CRITICAL, descending at MPC_LAND_SPEED; land -> landed -> disarmed by landing -> OFFBOARD UNINIT."""
     async with SimVehicle(cfg(speed=3.0, ready_time=1.0)) as v:
         c = await connect(v)
-        c.start_heartbeats(0.3)
-        await sim_sleep(v, 2.6)
-        s = Streamer(c, v, ned=(0.0, 0.0, -2.0))
-        s.start()
-        await sim_sleep(v, 1.2)
-        assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
-        await sim_sleep(v, 1.5)  # past COM_SPOOLUP_TIME, as in the capture
-        acks = await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
+        s, acks = await offboard_takeoff(v, c)
         assert [a.result for a in acks] == [Result.ACCEPTED, Result.ACCEPTED]
         t_switch = v.stats().mode_transitions[-1].t
         hb = await c.wait_type("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 0x00060000)
@@ -538,14 +544,7 @@ async def test_heading_realignment_after_takeoff_like_ekf2():
 
     async with SimVehicle(cfg(speed=3.0, ready_time=1.0, seed=3)) as v:
         c = await connect(v)
-        c.start_heartbeats(0.3)
-        await sim_sleep(v, 2.6)
-        s = Streamer(c, v, ned=(0.0, 0.0, -2.0))
-        s.start()
-        await sim_sleep(v, 1.2)
-        assert [a.result for a in await c.command(400, [1, NAN, NAN, NAN, NAN, NAN, NAN])] == [0]
-        await sim_sleep(v, 1.5)
-        await c.command(176, [1, 6, 0, NAN, NAN, NAN, NAN], n_acks=2)
+        s, _ = await offboard_takeoff(v, c)
         await c.wait_type("EXTENDED_SYS_STATE", 5.0, cond=lambda m: m.landed_state == 2)
         t_takeoff = [t for t, sev, txt in v.stats().statustexts if txt == "Takeoff detected"][0]
         await c.wait_type("ODOMETRY", 20.0, cond=lambda m: m.reset_counter == 14)
