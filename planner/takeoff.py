@@ -14,7 +14,7 @@ runs during the ramp, and while v_lim < 0 it winds down (the vehicle, on the gro
 descend). The vehicle leaves the ground only when P_v vz_sp + I (+ a_ff) turns positive, which
 needs vz_sp well above zero: measured on PX4 SITL (SIH ground truth in the ULog), the vehicle left
 the ground 3.0 s after arming for a reference that climbed from the start (the plan before this
-module; the reference was then 1.2-1.4 m ahead, the flight's largest error), and 4.0 s after
+module; the reference was then 1.2-1.4 m ahead, the flight's largest error), and 4.2 s after
 arming for a reference that held 0.1 m up until the zero crossing of v_lim (2.35 s) and climbed
 only then (vz_sp stayed 0.1 m/s, the integrator wound down to about -3 m/s^2).
 
@@ -22,8 +22,11 @@ So the take-off is planned against a model of that loop (:func:`simulate_takeoff
 position P, velocity PI with its anti-windup, thrust floor and limits, the ramp, and the ground) and
 not against fixed delays: the reference holds ``trigger_m`` above the ground point (so that PX4's
 ramp starts as soon as it has spooled up: a hold on the ground point itself would leave that to the
-estimate's noise), then climbs along the minimum-jerk profile; :func:`plan_climb` picks the climb's
-start and duration that keep the modelled vehicle closest to the reference.
+estimate's noise), then climbs along the minimum-jerk profile in the limits' shortest time;
+:func:`plan_climb` picks the hold from the model (the shortest within KNEE_M of the best). On the
+20 PX4 SITL flights of results/px4_sitl the modelled lift-off (3.48 and 3.38 s after arming for
+the two missions) met SIH's truth (3.55 and 3.26 s, medians) and the take-off's largest error
+fell from 1.2-1.5 m to 0.57-0.75 m.
 
 The ground station starts the plan clock at the OFFBOARD switch, which comes some tenths of a
 second after arming; PX4's spool-up counts from arming, so the runner starts the clock up to t_s
