@@ -258,7 +258,7 @@ class LimitBounds:
             body_rate=m(limits.max_body_rate),
             yaw_rate=m(limits.max_yaw_rate),
             fence=fence,
-            yaw_accel=m(getattr(limits, "max_yaw_accel", math.inf)),
+            yaw_accel=m(limits.max_yaw_accel),
             dt=float(dt),
         )
 

@@ -197,6 +197,14 @@ class ClimbPlan:
     no_hold_max_error_m: float
     lifts_off_in_time: bool = True
 
+    def describe(self) -> str:
+        """The one line the flight and ``groundstation plan`` print (the take-off segment's note)."""
+        return (
+            f"take-off: hold {self.hold_s:.2f} s (PX4's spool-up and climb-rate ramp), climb in {self.climb_s:.2f} s; "
+            f"modelled lift-off {self.predicted_liftoff_s:.2f} s after arming, largest height error "
+            f"{self.predicted_max_error_m:.2f} m ({self.no_hold_max_error_m:.2f} m without the hold)"
+        )
+
     def late_reason(self, ramp: TakeoffRamp) -> str:
         """Why a take-off that does not lift off in time is refused (one line)."""
         return (

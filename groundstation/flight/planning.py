@@ -538,11 +538,6 @@ def plan_mission(
         )
     except ValueError as exc:  # the first point is not above the ground
         raise PlanError(f"{mission.source}: take-off: {exc}") from None
-    takeoff_note = (
-        f"take-off: hold {climb.hold_s:.2f} s (PX4's spool-up and climb-rate ramp), climb in {climb.climb_s:.2f} s; "
-        f"modelled lift-off {climb.predicted_liftoff_s:.2f} s after arming, largest height error "
-        f"{climb.predicted_max_error_m:.2f} m ({climb.no_hold_max_error_m:.2f} m without the hold)"
-    )
     land_s = rest_to_rest_duration(p_last, land_p, yaw_last, yaw_last, **kw)
     plan = with_takeoff_and_landing(
         mission_plan,
@@ -555,7 +550,7 @@ def plan_mission(
         hover_after=mission.timing.hover_after_s,
         takeoff_hold=climb.hold_s,
         takeoff_lift=ramp.trigger_m,
-        takeoff_note=takeoff_note,
+        takeoff_note=climb.describe(),
     )
     report = check(plan, limits, dt=mission.trajectory.dt_s if dt is None else dt)
     if report.ok and not climb.lifts_off_in_time:
