@@ -41,12 +41,18 @@ install-test: $(VENV)/.installed-test
 run: $(VENV)/.installed
 	$(BIN)/groundstation rehearse $(MISSION)
 
+# Three pytest-xdist workers, each module on one worker (--dist loadscope: a module's shared
+# flight is flown once). Much of the suite is real-time flights that leave a core idle, so three
+# workers on two cores overlap them with the CPU-bound tests (cold cache, 2-core VM: one process
+# 1379 s; -n 2 623 s; -n 3 460 s, and 522 s beside a busy process). WORKERS=0: one process.
 # --durations: every run says where its time went (issue 15: the suite's time on a fresh machine)
+WORKERS ?= 3
+XDIST   := $(if $(filter 0,$(WORKERS)),-p no:xdist,-n $(WORKERS) --dist loadscope)
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=30 $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -p no:cacheprovider $(XDIST) --durations=30 $(PYTEST_ARGS)
 
 test-fast: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -p no:cacheprovider $(XDIST) -m "not slow" $(PYTEST_ARGS)
 
 test-px4: $(VENV)/.installed-test
 	$(BIN)/python tests/px4_missions.py --flights $(FLIGHTS) $(PX4_ARGS)

@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from groundstation.exit_codes import ExitCode
+from groundstation.flight import interrupts
 from groundstation.flight.console import Console
 from groundstation.flight.phases import MissionFailure
 from groundstation.flight.runner import FlightOptions
@@ -179,9 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true")
     sp.add_argument(
         "--drill",
-        metavar="loop_stall=SECONDS",
+        metavar="loop_stall=SECONDS|planner_raise",
         type=_drill,
-        help="fault-matrix drill: on SIGUSR1 the event loop blocks for SECONDS (a blocking call on it)",
+        help="fault-matrix drill, fired by SIGUSR1: loop_stall=SECONDS (0 < SECONDS <= 5) blocks the event "
+        "loop for SECONDS (a blocking call on it); planner_raise makes the in-flight planning process raise "
+        "an exception (PlannerDrillError) in its next window's solve, so that window is kept as pre-planned "
+        "(a mission that replans in flight)",
     )
     sp.add_argument(
         "--no-report",
@@ -421,16 +425,39 @@ def _recorder_for(mission, log_root: str | None):
     )
 
 
-def _drill(text: str) -> float:
-    """``loop_stall=SECONDS`` (0 < SECONDS <= 5): what SIGUSR1 does to a flight (fault matrix)."""
+def _drill(text: str) -> tuple[str, float | None]:
+    """What SIGUSR1 does to a flight (fault matrix): ``loop_stall=SECONDS`` (0 < SECONDS <= 5)
+    -> ("loop_stall", SECONDS); ``planner_raise`` -> ("planner_raise", None)."""
+    if text == "planner_raise":
+        return "planner_raise", None
     kind, _, value = text.partition("=")
     try:
         seconds = float(value)
     except ValueError:
         seconds = float("nan")
     if kind != "loop_stall" or not 0 < seconds <= 5:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected loop_stall=SECONDS with 0 < SECONDS <= 5")
-    return seconds
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected loop_stall=SECONDS with 0 < SECONDS <= 5, or planner_raise"
+        )
+    return "loop_stall", seconds
+
+
+def _drill_handler(drill: tuple[str, float | None], runner, console):
+    """The SIGUSR1 handler of ``fly --drill`` (runs on the event loop)."""
+    kind, seconds = drill
+    if kind == "loop_stall":
+        # The drill blocks the loop on purpose: a blocking call where none may be.
+        return lambda: time.sleep(seconds)
+
+    def planner_raise() -> None:
+        if runner.replanner is None:
+            console.line(
+                "drill planner_raise: no planning process in this flight (yet, or the mission does not replan)"
+            )
+        else:
+            runner.replanner.drill_planner_raise()  # never blocks: armed from the replanning thread
+
+    return planner_raise
 
 
 def _penalty_refusal(mission):
@@ -458,7 +485,7 @@ def _fly(
     quiet: bool,
     extra_summary: dict | None = None,
     on_started=None,
-    loop_stall_s: float | None = None,
+    drill: tuple[str, float | None] | None = None,
 ) -> tuple[int, dict]:
     """Fly with a recorder and signal handling; returns (exit code, summary dict)."""
     from groundstation.flight.runner import MissionRunner
@@ -494,52 +521,54 @@ def _fly(
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGINT, runner.on_sigint)
         loop.add_signal_handler(signal.SIGTERM, runner.on_sigint)
-        if loop_stall_s is not None:
-            # The drill blocks the loop on purpose: a blocking call where none may be.
-            loop.add_signal_handler(signal.SIGUSR1, time.sleep, loop_stall_s)
+        if drill is not None:
+            loop.add_signal_handler(signal.SIGUSR1, _drill_handler(drill, runner, console))
         try:
             if on_started is not None:
                 await on_started(runner)
             return await runner.run()
         finally:
-            loop.remove_signal_handler(signal.SIGINT)
-            loop.remove_signal_handler(signal.SIGTERM)
-            if loop_stall_s is not None:
+            # The flight is over: from here to the logs' close a Ctrl-C is said, not acted on
+            # (the loop's handlers go with the loop; flight.interrupts takes over after it).
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, lambda: console.line("Ctrl-C: the flight is over; closing the logs"))
+            if drill is not None:
                 loop.remove_signal_handler(signal.SIGUSR1)
 
     try:
         result = asyncio.run(go())
     finally:
-        code = int(result.exit_code) if result is not None else int(ExitCode.INTERNAL)
-        reason = result.reason if result is not None else "internal error"
-        tracking = result.tracking if result is not None else None
-        # The link's and the streamer's counters (received / sent per message type) go into
-        # summary.json beside the recorder's own counts: the log says what it should contain.
-        link_stats = result.link if result is not None else (runner._link_summary() if runner.link else None)
-        streamer_stats = (
-            result.streamer
-            if result is not None
-            else (runner._streamer_summary() if runner.streamer is not None else None)
-        )
-        rec_summary = rec.close(
-            exit_status=code,
-            reason=reason,
-            tracking=tracking,
-            link=link_stats,
-            streamer=streamer_stats,
-            flight=(
-                {
-                    "estimator_resets": result.estimator_resets,
-                    "params_restored": result.params_restored,
-                    "vehicle_clock": result.vehicle_clock,
-                    "anchor": result.anchor,
-                    "cpu": result.cpu,
-                    "replanning": result.replanning,
-                }
+        with interrupts.deferred("closing the logs"):
+            code = int(result.exit_code) if result is not None else int(ExitCode.INTERNAL)
+            reason = result.reason if result is not None else "internal error"
+            tracking = result.tracking if result is not None else None
+            # The link's and the streamer's counters (received / sent per message type) go into
+            # summary.json beside the recorder's own counts: the log says what it should contain.
+            link_stats = result.link if result is not None else (runner._link_summary() if runner.link else None)
+            streamer_stats = (
+                result.streamer
                 if result is not None
-                else None
-            ),
-        )
+                else (runner._streamer_summary() if runner.streamer is not None else None)
+            )
+            rec_summary = rec.close(
+                exit_status=code,
+                reason=reason,
+                tracking=tracking,
+                link=link_stats,
+                streamer=streamer_stats,
+                flight=(
+                    {
+                        "estimator_resets": result.estimator_resets,
+                        "params_restored": result.params_restored,
+                        "vehicle_clock": result.vehicle_clock,
+                        "anchor": result.anchor,
+                        "cpu": result.cpu,
+                        "replanning": result.replanning,
+                    }
+                    if result is not None
+                    else None
+                ),
+            )
     summary = {
         "mission": mission.name,
         "exit_code": code,
@@ -725,7 +754,7 @@ def cmd_fly(args) -> int:
         private_dialect=mission.link.sim_link_dialect,
         signing=sign,
     )
-    code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet, loop_stall_s=args.drill)
+    code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet, drill=args.drill)
     if summary:
         _print_summary(summary)
         if not args.no_report and summary.get("log_folder"):

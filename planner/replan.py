@@ -206,12 +206,33 @@ class Replanner:
     def n_windows(self) -> int:
         return len(self.windows)
 
-    def _request(self, k: int, previous: da.Solution | None) -> WindowRequest:
+    def _request(self, k: int) -> WindowRequest:
+        """Window k's problem: it starts at window k-1's end values (window 0: at rest).
+
+        Window k-1 must have been submitted; this waits for it. If its solve raised, window k
+        still has a start when the ends are anchored: whatever is flown in window k-1 instead
+        (the pre-planned window, or ``fallback(k - 1)``) ends at the same anchored boundary, so
+        one failed window does not take the later ones with it. With free ends there is no
+        such start, and window k fails with the reason."""
         w = self.windows[k]
-        if previous is None:
-            start = da.REST
-        else:
-            val, start = end_values(previous.poly)
+        start = da.REST
+        if k > 0:
+            if (k - 1) not in self._futures:
+                raise WindowPlanError(f"window {k} needs window {k - 1} first (its start is that end)")
+            fut = self._futures[k - 1]
+            exc = fut.exception()
+            if exc is None:
+                val, start = end_values(fut.result().poly)
+            elif self.end_mode == "anchored":
+                # window k-1's last waypoint (held) and anchored boundary: where any substitute
+                # for it ends (the two windows' copies of that waypoint may differ by an ulp)
+                prev = self.windows[k - 1]
+                val, start = np.append(prev.p[-1], prev.yaw[-1]), self._anchors[k - 1]
+            else:
+                raise WindowPlanError(
+                    f"window {k} starts at window {k - 1}'s free end, and window {k - 1} failed "
+                    f"({type(exc).__name__}: {exc})"
+                )
             p = w.p.copy()
             yaw = w.yaw.copy()
             p[0], yaw[0] = val[:3], val[3]
@@ -225,8 +246,7 @@ class Replanner:
         return da.build_window(req.waypoints, self.config, start=req.start, end=req.end, flown_idx=flown_idx)
 
     def _solve(self, k: int, x0) -> da.Solution:
-        prev = self._futures[k - 1].result() if k > 0 else None
-        req = self._request(k, prev)
+        req = self._request(k)
         window = self._build(req)
         sol = da.solve_window(window, x0, self.config, penalty=self.penalty, system=self.system, policy=self.policy)
         if self.screen:
@@ -261,7 +281,7 @@ class Replanner:
         """Compile the mission's solve before flight (every window of a mission has one shape, so
         one program serves them all; planner.compile_cache keeps it across processes). Returns
         the seconds it took; nothing is stored."""
-        req = self._request(0, None)
+        req = self._request(0)
         sol = da.solve_window(
             self._build(req), x0, self.config, penalty=self.penalty, system=self.system, policy=self.policy
         )
@@ -293,9 +313,9 @@ class Replanner:
 
     def fallback(self, k: int) -> da.Solution:
         """Minimum jerk for window k under the same boundary conditions as its dynamics-aware
-        problem (the previous window's result is needed): a substitute that splices exactly."""
-        prev = self.result(k - 1) if k > 0 else None
-        return da.min_jerk_solution(self._build(self._request(k, prev)), self.config.order)
+        problem (the previous window must have been submitted; if its solve failed, the anchored
+        boundary stands in for its end): a substitute that splices exactly."""
+        return da.min_jerk_solution(self._build(self._request(k)), self.config.order)
 
     def segment(self, k: int):
         """planner.plan.PlanSegment ``mission[k]`` of window k's solution."""

@@ -211,6 +211,15 @@ def main(argv=None) -> int:
     except (SimConfigError, ValueError) as e:
         print(f"sim_link: {e}", file=sys.stderr)
         return 2
+    # The project's persistent compilation cache (planner.compile_cache, $DYNAWARE_JAX_CACHE):
+    # a second sim_link process loads its step program instead of compiling it.
+    from planner import compile_cache
+
+    try:
+        compile_cache.enable()
+    except OSError as e:
+        print(f"sim_link: {e}", file=sys.stderr)
+        return 2
     try:
         return asyncio.run(_serve(cfg))
     except (SimConfigError, ValueError) as e:

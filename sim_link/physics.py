@@ -41,15 +41,6 @@ from planner import quadrotor as quad
 from planner.policies import make_policy
 from sim_link import physics_out as po
 
-# A persistent compilation cache makes a second sim_link process start in a fraction of a second.
-_CACHE = os.path.join(
-    os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "dynaware-groundstation", "jax"
-)
-try:  # the option names are stable since jax 0.4.2x; a failure only costs start-up time
-    jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-except Exception:  # pragma: no cover
-    pass
 try:
     # Run each step synchronously on the calling thread: the result is needed at once anyway,
     # and asynchronous dispatch costs a thread hop (measured: 1.7 ms -> 0.7 ms wall per step on

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from groundstation import wire
-from groundstation.fault_matrix.cases import CASES, select
+from groundstation.fault_matrix.cases import CASES, Observed, judge_planner_exception, select
 from groundstation.fault_matrix.relay import DOWN, MSG_ODOMETRY, UP, FaultRelay, Impairment, split_packets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -202,14 +202,21 @@ def test_case_selection():
     } <= short
     px4 = {c.name for c in select("long", "px4")}
     assert "thrust_loss" not in px4 and "gs_sigkill" in px4  # PX4 has no thrust-loss hook here
+    # the planner's exception needs a replanned mission (tests/px4_faults.py flies px4_sitl.yaml)
+    assert "planner_exception" in {c.name for c in select("long", "sim_link")} - short - px4
     assert len({c.name for c in CASES}) == len(CASES)
     with pytest.raises(ValueError, match="unknown case"):
         select("short", "sim_link", ("nope",))
 
 
 def test_the_drill_option_is_checked():
-    """``fly --drill`` takes only loop_stall=SECONDS (0 < SECONDS <= 5): anything else is usage (2)."""
-    for bad in ("loop_stall=0", "loop_stall=9", "stall=0.5", "loop_stall=x"):
+    """``fly --drill`` takes only loop_stall=SECONDS (0 < SECONDS <= 5) or planner_raise:
+    anything else is usage (2), said in one line."""
+    from groundstation.cli import _drill
+
+    assert _drill("loop_stall=0.5") == ("loop_stall", 0.5)
+    assert _drill("planner_raise") == ("planner_raise", None)
+    for bad in ("loop_stall=0", "loop_stall=9", "stall=0.5", "loop_stall=x", "planner_raise=1", "planner"):
         out = subprocess.run(
             [sys.executable, "-m", "groundstation", "fly", "flight_configs/default.yaml", "--drill", bad],
             cwd=REPO,
@@ -217,7 +224,55 @@ def test_the_drill_option_is_checked():
             text=True,
             timeout=60,
         )
-        assert out.returncode == 2 and "loop_stall=SECONDS" in out.stderr, (bad, out.stderr)
+        err = [ln for ln in out.stderr.splitlines() if "error:" in ln]
+        assert out.returncode == 2 and len(err) == 1, (bad, out.stderr)
+        assert "loop_stall=SECONDS" in err[0] and "planner_raise" in err[0], (bad, out.stderr)
+
+
+def _exception_run(events: list, **kw) -> Observed:
+    base = dict(
+        case="planner_exception",
+        vehicle="sim_link",
+        exit_code=0,
+        triggered=True,
+        ended_by="[done]",
+        t_safe=None,
+        safe_mode=None,
+        t_disarmed=None,
+        t_last_setpoint=None,
+        final="disarmed AUTO.LAND ON_GROUND",
+        on_ground=True,
+        replan_windows=4,
+    )
+    base.update(kw)
+    return Observed(replan_events=events, **base)
+
+
+def _outcome(k: int, reason: str) -> dict:
+    kept = reason != "spliced"
+    msg = f"replan mission[{k}] {reason}: kept the pre-planned window" if kept else f"replan mission[{k}]: spliced"
+    return {"message": msg, "k": k, "spliced": not kept, "reason": reason}
+
+
+def test_the_planner_exception_judge():
+    """Passes on one window failed by the drill's exception (said once, kept), every later window
+    answered by the surviving process, exit 0 and landed; fails on anything less."""
+    drill = "failed (PlannerDrillError: drill planner_raise: the planning process raised in its solve (mission[1]))"
+    good = [_outcome(0, "spliced"), _outcome(1, drill), _outcome(2, "spliced"), _outcome(3, "infeasible (x)")]
+    ok, text = judge_planner_exception(_exception_run(good))
+    assert ok and "PlannerDrillError" in text and "[2] spliced, [3] infeasible (x)" in text, text
+    dead = "failed (cannot reach the planning process: [Errno 32] Broken pipe)"
+    for events, kw in (
+        (good, {"exit_code": 6}),
+        (good, {"on_ground": False}),
+        (good[:3], {}),  # the last window's outcome missing
+        (good[:2], {"replan_windows": 2}),  # no window after the failed one
+        (good[:2] + [_outcome(2, dead), good[3]], {}),  # the planning process did not survive
+        (good[:2] + [_outcome(1, drill)] + good[2:], {}),  # said twice
+        ([_outcome(0, "spliced"), _outcome(1, dead)], {}),  # a kill, not the drill's exception
+        (good, {"replanned_windows": [{"name": "mission[1]", "spliced": False, "reason": drill}]}),
+    ):
+        assert not judge_planner_exception(_exception_run(events, **kw))[0], (events, kw)
 
 
 @pytest.mark.slow

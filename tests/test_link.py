@@ -126,6 +126,30 @@ async def test_a_second_vehicle_that_speaks_first_is_not_taken_for_ours():
         ours.close()
 
 
+async def test_udpout_reads_only_the_address_it_sends_to():
+    """udpout knows its peer from the URL: a datagram from any other address, even one holding a
+    heartbeat of the vehicle's own sysid, is counted and never read."""
+    ours, stray = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    for s in (ours, stray):
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+    c1 = wire.make_codec(1, 1)
+    beat = c1.heartbeat_encode(2, 12, 157, 393216, 4, 3).pack(c1)
+    try:
+        async with Link(f"udpout://127.0.0.1:{ours.getsockname()[1]}", GCSIdentity(42, 191), target_system=1) as link:
+            local = ("127.0.0.1", link.local_port)
+            for _ in range(3):
+                stray.sendto(beat, local)
+            await asyncio.sleep(0.3)
+            assert link.stats.rx_foreign_peer == 3 and link.stats.rx_datagrams == 0 and link.state.sysid is None
+            ours.sendto(beat, local)
+            assert await link.wait_heartbeat(3.0)
+            assert link.stats.rx_foreign_peer == 3 and link.stats.rx_datagrams == 1 and link.state.sysid == 1
+    finally:
+        ours.close()
+        stray.close()
+
+
 def test_arrival_time_moves_a_realtime_stamp_to_the_monotonic_clock():
     import struct
 

@@ -193,13 +193,22 @@ def test_a_vehicle_of_another_identity_is_not_flown(tmp_path):
 
 
 def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
+    """One Ctrl-C holds, then lands. The operator keeps pressing it (every 0.1 s) until the flight's
+    summary is printed: the landing, the logs' close and the rehearsal's tear-down all finish, and
+    the exit code is still 130 (ten presses in a row used to end it with -2 and no vehicle files)."""
     gs = GS("rehearse", str(_mission(tmp_path)), "--log-root", str(tmp_path / "logs"), cwd=REPO)
     gs.wait_line(r"^\[\s*takeoff\]", 120)
     gs.wait_line(r"^\s+takeoff\s+t=\s*2\.", 20)  # climbing
-    gs.proc.send_signal(signal.SIGINT)
+    presses = 0
+    while gs.proc.poll() is None and not any(line.startswith("log folder: ") for line in list(gs.lines)):
+        gs.proc.send_signal(signal.SIGINT)
+        presses += 1
+        time.sleep(0.1)
     rc = gs.wait(90)
     out = gs.output()
-    assert rc == 130, out
+    assert rc == 130 and presses > 20, (presses, out)
+    summary = json.loads((gs.log_folder() / "summary.json").read_text())
+    assert summary["exit_status"] == 130 and summary["reason"] == "Ctrl-C #1"
     assert re.search(r"^\[\s*abort_hold\]", out, re.M) and re.search(r"^\[\s*abort_land\]", out, re.M)
     assert re.search(r"^\[\s*done\] landed and disarmed", out, re.M), out
     stats = json.loads((gs.log_folder() / "vehicle_stats.json").read_text())

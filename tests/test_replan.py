@@ -102,6 +102,48 @@ def test_solves_run_ahead_in_the_worker_and_fallback_splices(tiny_penalty):
         rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty).result(2)
 
 
+def _start_values(sol):
+    """(p|yaw, v, a) of a solution's polynomial at its first time, from its own coefficients."""
+    br = np.asarray(sol.poly.breaks)
+    c = np.asarray(sol.poly.coefficients)[:, 0, :]
+    h = br[1] - br[0]
+    return [c @ da._row(0.0, h, d, c.shape[-1]) for d in range(3)]
+
+
+@pytest.mark.parametrize("end", ["anchored", "free"])
+def test_a_window_whose_solve_raised_does_not_take_the_later_windows_with_it(tiny_penalty, monkeypatch, end):
+    cfg = da.DynamicsAwareConfig(penalty="learned", solver=SolverConfig(maxiter=10))
+    real, calls = da.solve_window, []
+
+    def raises_once(window, *args, **kwargs):
+        calls.append(window)
+        if len(calls) == 2:  # window 1
+            raise FloatingPointError("injected: the solve of window 1 raised")
+        return real(window, *args, **kwargs)
+
+    monkeypatch.setattr(da, "solve_window", raises_once)
+    with rp.Replanner(WINDOWS, cfg, penalty=tiny_penalty, end=end) as planner:
+        for k in range(planner.n_windows):
+            planner.submit(k, X0)
+        s0 = planner.result(0, timeout=300)
+        with pytest.raises(FloatingPointError, match="injected"):
+            planner.result(1, timeout=300)
+        if end == "free":  # window 2 would start at window 1's free end: no start, and it says so
+            with pytest.raises(rp.WindowPlanError, match="window 1 failed .FloatingPointError: injected"):
+                planner.result(2, timeout=300)
+            return
+        s2 = planner.result(2, timeout=300)  # solved, from window 1's anchored boundary
+        fb1 = planner.fallback(1)  # what flies in window 1 instead
+    # window 0, the substitute, window 2: continuous in p, v, a at both splices
+    for before, after in ((s0, fb1), (fb1, s2)):
+        val, b = rp.end_values(before.poly)
+        p, v, a = _start_values(after)
+        np.testing.assert_allclose(p, val, atol=1e-9)
+        np.testing.assert_allclose(v, b.v, atol=1e-9)
+        np.testing.assert_allclose(a, b.a, atol=1e-9)
+    assert len(calls) == 3
+
+
 def test_split_windows_requires_waypoints_on_the_window_boundaries():
     long = liss.concatenate_windows(WINDOWS)
     ws = rp.split_windows(long, 300, 0.01)

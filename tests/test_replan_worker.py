@@ -1,6 +1,7 @@
 """The planning process (groundstation.flight.replan_worker) and the CPU meter, for real: a
-spawned child that builds the shipped PX4 penalty's planner, answers, dies, or cannot start;
-and per-thread CPU read from the kernel's accounting."""
+spawned child that builds the shipped PX4 penalty's planner, answers, dies, raises in its solve
+(the fault matrix's planner_raise drill), or cannot start; and per-thread CPU read from the
+kernel's accounting."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,10 +21,19 @@ import yaml
 
 from groundstation.flight import planning as mp
 from groundstation.flight.cpu_meter import CpuMeter
-from groundstation.flight.live_plan import ReplanConfig
+from groundstation.flight.live_plan import LivePlan, ReplanConfig
 from groundstation.flight.mission_config import load_mission
-from groundstation.flight.replan_worker import ReplanWorker, SolveRequest, WorkerDied, WorkerInit
+from groundstation.flight.replan_worker import (
+    DRILL_RAISE_MESSAGE,
+    ReplanWorker,
+    SolveRequest,
+    WorkerCallFailed,
+    WorkerDied,
+    WorkerInit,
+)
+from groundstation.flight.replanner import FlightReplanner
 from groundstation.flight.streamer import raise_thread_priority
+from planner import compile_cache
 
 REPO = Path(__file__).resolve().parents[1]
 LONG = REPO / "flight_configs" / "long_figure.yaml"
@@ -71,6 +82,107 @@ def test_a_planning_process_killed_mid_solve_fails_the_call_and_later_calls(tmp_
     with pytest.raises(WorkerDied):
         w.call("solve", req).result(timeout=5)
     w.close()
+
+
+@pytest.fixture(scope="module")
+def two_windows(tmp_path_factory):
+    """The 2-window long figure, planned, and its frame at the origin."""
+    m = _mission(tmp_path_factory.mktemp("m"))
+    plan, _ = mp.plan_mission(m)
+    return m, plan, mp.mission_frame(m, np.zeros(3), 0.0)
+
+
+def _on_plan(plan, frame, t: float) -> SimpleNamespace:
+    """An odometry sample exactly on the plan at plan time t (local ENU, level, at rest in rate)."""
+    ref = frame.reference_to_local(plan.setpoint(t))
+    yaw = float(ref[12])
+    q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    return SimpleNamespace(p=ref[:3], v=ref[3:6], q=q, w=np.zeros(3), t_recv=time.monotonic())
+
+
+def _request(k, plan, frame) -> SolveRequest:
+    t_k = plan.segment(f"mission[{k}]").t0
+    o = _on_plan(plan, frame, t_k - 1.5)
+    return SolveRequest(k, o.p, o.v, o.q, o.w, t_k - 1.5, t_k, plan, frame)
+
+
+def test_a_solve_that_raises_fails_that_call_alone_and_the_next_window_is_solved(two_windows):
+    """The planner_raise drill: the child's solve raises; that call fails with the exception's
+    type and message (WorkerCallFailed), the same process lives on and solves the next window
+    (its chain of windows intact: the result splices onto the pre-planned window before it)."""
+    m, plan, frame = two_windows
+    cache = compile_cache.enabled()
+    init = WorkerInit(
+        m,
+        mp.mission_limits(m),
+        plan.segment("mission[0]").t0,
+        ReplanConfig(),
+        compile_cache=str(cache) if cache is not None else None,
+    )
+    w = ReplanWorker(init)
+    w.start()
+    try:
+        pid = w.wait_ready(120)["pid"]
+        assert w.call("drill_raise", DRILL_RAISE_MESSAGE).result(timeout=30) == "armed"
+        with pytest.raises(WorkerCallFailed, match=r"^PlannerDrillError: drill planner_raise: .* \(mission\[0\]\)$"):
+            w.call("solve", _request(0, plan, frame)).result(timeout=120)
+        res = w.call("solve", _request(1, plan, frame)).result(timeout=120)  # armed once: solved
+        assert res.segment.name == "mission[1]" and res.reason is None, res.reason
+        assert w.pid == pid and w._proc.is_alive()
+    finally:
+        w.close()
+        w.join(10)
+
+
+def test_the_flight_keeps_the_window_whose_solve_raised_and_replans_the_next(two_windows):
+    """FlightReplanner with the drill armed: window 0's solve raises in the planning process, so
+    window 0 stays the pre-planned one (no swap), said once ("failed (PlannerDrillError: ...)");
+    window 1 is re-solved by the same process and spliced after it."""
+    m, plan, frame = two_windows
+    t_k = [plan.segment(f"mission[{k}]").t0 for k in range(2)]
+    cfg = ReplanConfig(lead_s=2.9)  # a long wait for the answer: a busy machine is not "late"
+    clock = {"t": t_k[0] - cfg.lead_s}
+    notes: list[str] = []
+    cache = compile_cache.enabled()
+    live = LivePlan(plan)
+    rp = FlightReplanner(
+        m,
+        live,
+        frame=frame,
+        limits=mp.mission_limits(m),
+        t_plan_fn=lambda: clock["t"],
+        odometry_fn=lambda: _on_plan(plan, frame, clock["t"]),
+        notify=notes.append,
+        config=cfg,
+        compile_cache=str(cache) if cache is not None else None,
+    )
+
+    def outcomes(n: int) -> list:
+        t_end = time.monotonic() + 60
+        while len(rp.outcomes) < n and time.monotonic() < t_end:
+            time.sleep(0.02)
+        return list(rp.outcomes)
+
+    try:
+        rp.warmup()
+        rp.drill_planner_raise()
+        rp.tick()  # window 0 submitted, after the drill was armed
+        (o0,) = outcomes(1)
+        assert o0.k == 0 and not o0.spliced, o0
+        assert o0.reason.startswith(f"failed (PlannerDrillError: {DRILL_RAISE_MESSAGE} (mission[0]))"), o0.reason
+        assert live.plan is plan and live.swaps == 0  # nothing of the failed window reached the plan
+        clock["t"] = t_k[1] - cfg.lead_s
+        rp.tick()
+        _, o1 = outcomes(2)
+        assert o1.k == 1 and o1.spliced, o1
+        assert live.swaps == 1 and live.plan.segment("mission[0]") is plan.segment("mission[0]")
+        failed = [n for n in notes if "mission[0]" in n]
+        assert failed == [f"replan mission[0] {o0.reason}: kept the pre-planned window"], notes
+        assert any(n.startswith("drill planner_raise: the planning process will raise") for n in notes), notes
+        assert rp.summary()["kept"] == {"0": o0.reason} and rp.summary()["spliced"] == [1]
+    finally:
+        rp.close()
+        rp.worker.join(10)
 
 
 def test_cpu_meter_charges_each_thread_and_the_planning_process_with_what_they_used():

@@ -31,7 +31,9 @@ class Action:
     - ``freeze`` (SIGSTOP the ground station for ``seconds``, then SIGCONT: every thread stops);
     - ``loop_stall`` (the ground station's ``--drill loop_stall=SECONDS``, fired by SIGUSR1: a
       blocking call on its event loop while the streamer thread runs on);
-    - ``kill_planner`` (SIGKILL the ground station's planning process, mid-flight).
+    - ``kill_planner`` (SIGKILL the ground station's planning process, mid-flight);
+    - ``planner_raise`` (the ground station's ``--drill planner_raise``, fired by SIGUSR1: its
+      planning process raises an exception in the solve of the next window it is sent).
     """
 
     kind: str = "none"
@@ -87,6 +89,11 @@ class Observed:
     state_changing_foreign: int | None = None  # sim_link: state-changing messages from sysid 255
     max_setpoint_gap_s: float | None = None  # longest wait between our setpoints at the vehicle, in flight
     replanning: str | None = None  # the ground station's replanning line, if it replanned
+    # the event log (MCAP) as to replanning: one event per window outcome ({message, k, spliced,
+    # reason, ...}) and the drill's; the windows re-solved in flight that were recorded; the count
+    replan_events: list = field(default_factory=list)
+    replanned_windows: list = field(default_factory=list)
+    replan_windows: int | None = None
     ever_armed: bool = False  # the vehicle was seen armed at some point of the case
     notes: list = field(default_factory=list)
 
@@ -261,6 +268,36 @@ def judge_planner_killed(o: Observed) -> tuple[bool, str]:
     return ok, f"{_code(o)}; {o.replanning}; {o.final}"
 
 
+DRILL_ERROR = "PlannerDrillError"  # groundstation.flight.replan_worker.PlannerDrillError
+
+
+def judge_planner_exception(o: Observed) -> tuple[bool, str]:
+    """An exception in the planning process's solve (the drill): exactly one window fails with
+    the exception's message, said once in the event log, and is flown as pre-planned (never
+    spliced, no re-solved record of it); the planning process survives, so every later window
+    is answered (spliced, or kept for a reason of its own: late, infeasible; never failed); the
+    mission completes (exit 0) and lands."""
+    outcomes = [e for e in o.replan_events if "k" in e]
+    failed = [e for e in outcomes if DRILL_ERROR in str(e.get("reason", ""))]
+    ok = o.exit_code == ExitCode.OK and o.on_ground and o.data_ok
+    if len(failed) != 1:
+        why = "no window failed with the drill's exception" if not failed else f"{len(failed)} events of it"
+        return False, f"{_code(o)}; {why}; {o.replanning}; {o.final}"
+    k = int(failed[0]["k"])
+    said_once = sum(1 for e in outcomes if int(e["k"]) == k) == 1
+    kept = failed[0].get("spliced") is False and not any(w.get("name") == f"mission[{k}]" for w in o.replanned_windows)
+    n = o.replan_windows
+    later = sorted((e for e in outcomes if int(e["k"]) > k), key=lambda e: int(e["k"]))
+    answered = [e for e in later if not str(e.get("reason", "")).startswith(("failed", "impossible"))]
+    complete = n is not None and [int(e["k"]) for e in later] == list(range(k + 1, n))
+    ok = ok and said_once and kept and complete and len(later) >= 1 and len(answered) == len(later)
+    after = ", ".join(f"[{e['k']}] {'spliced' if e.get('spliced') else e.get('reason')}" for e in later) or "none"
+    return ok, (
+        f"{_code(o)}; {failed[0]['message']}; later windows: {after}; "
+        f"{len(o.replanned_windows)} re-solved windows recorded; {o.final}"
+    )
+
+
 SHORT = frozenset({"short", "long"})
 SIM_ONLY = frozenset({"sim_link"})
 
@@ -408,6 +445,18 @@ CASES: tuple[FaultCase, ...] = (
         after_s=1.0,
         mission="long_figure.yaml",
         vehicles=SIM_ONLY,
+    ),
+    FaultCase(
+        "planner_exception",
+        "the planning process raises in its next window's solve (--drill planner_raise), 1 s into a "
+        "replanned mission (long_figure)",
+        "that window flown as pre-planned, said once (failed with the exception's message); the later "
+        "windows re-solved; exit 0, landed",
+        judge_planner_exception,
+        Action("planner_raise"),
+        after_s=1.0,
+        mission="long_figure.yaml",
+        vehicles=SIM_ONLY,  # tests/px4_faults.py flies px4_sitl.yaml (no replanning) for every case
     ),
     FaultCase(
         "cpu_hog",

@@ -21,6 +21,7 @@ from groundstation.fault_matrix.cases import FaultCase, Observed
 from groundstation.fault_matrix.relay import DOWN, UP, FaultRelay, VehicleEvent
 from groundstation.flight.rehearsal import SimLinkError, SimLinkProcess
 from groundstation.postflight.flight_log import FlightLogError, resolve_mcap
+from groundstation.recording import mcap_file
 
 QGC_SYSID, QGC_COMPID = 255, 190
 
@@ -262,13 +263,18 @@ def _observe(
     ended = re.sub(r"\s+", " ", ended.strip())
     summary = {}
     data, data_ok = "no log folder", False
+    replan_events, replanned_windows = [], []
     if folder is not None:
         try:
             summary = json.loads((folder / "summary.json").read_text())
         except (OSError, ValueError):
             summary = {}
         try:
-            _, rep = resolve_mcap(folder)
+            mcap_path, rep = resolve_mcap(folder)
+            try:
+                replan_events, replanned_windows = _replan_record(mcap_path)
+            except (mcap_file.McapFileError, OSError) as exc:  # said in the verdict, never a crash
+                replan_events = [{"message": f"replanning record unreadable: {type(exc).__name__}: {exc}"}]
             if rep is None:
                 data = "none lost: MCAP closed" + (", summary written" if summary else ", NO summary")
                 data_ok = bool(summary)
@@ -316,6 +322,9 @@ def _observe(
         max_setpoint_gap_s=gap,
         ever_armed=any(e.armed for e in w.events),
         replanning="; ".join(replans) if replans else None,
+        replan_events=replan_events,
+        replanned_windows=replanned_windows,
+        replan_windows=(summary.get("replanning") or {}).get("windows"),
     )
 
 
@@ -385,7 +394,7 @@ async def run_case(
                 "--yes",
                 "--log-root",
                 str(out_dir / "logs"),
-                *(["--drill", f"loop_stall={case.action.seconds:g}"] if case.action.kind == "loop_stall" else []),
+                *_drill_args(case),
             ],
             out_dir / "groundstation.out",
         )
@@ -468,8 +477,8 @@ async def _act(case, gs, relay, vehicle, facts, hogs, background, stop_gcs) -> f
             await asyncio.sleep(a.seconds)
         finally:
             gs.proc.send_signal(signal.SIGCONT)
-    elif a.kind == "loop_stall":
-        gs.proc.send_signal(signal.SIGUSR1)
+    elif a.kind in ("loop_stall", "planner_raise"):
+        gs.proc.send_signal(signal.SIGUSR1)  # the drill given to ``fly --drill`` (_drill_args)
     elif a.kind == "kill_planner":
         pids = _planning_processes(gs.proc.pid)
         if not pids:
@@ -477,6 +486,33 @@ async def _act(case, gs, relay, vehicle, facts, hogs, background, stop_gcs) -> f
         for pid in pids:
             os.kill(pid, signal.SIGKILL)
     return None
+
+
+def _drill_args(case: FaultCase) -> list[str]:
+    """``fly --drill ...`` for a case whose action is a drill fired by SIGUSR1."""
+    a = case.action
+    if a.kind == "loop_stall":
+        return ["--drill", f"loop_stall={a.seconds:g}"]
+    if a.kind == "planner_raise":
+        return ["--drill", "planner_raise"]
+    return []
+
+
+def _replan_record(mcap_path: Path) -> tuple[list[dict], list[dict]]:
+    """The flight's event log as to replanning: each replanning event (its message and data:
+    window k, spliced, reason) and each window re-solved in flight that was recorded (name,
+    spliced, reason), from the MCAP."""
+    events, windows = [], []
+    topics = [mcap_file.TOPIC_EVENTS, mcap_file.TOPIC_PLAN]
+    for m in mcap_file.read_messages(mcap_path, topics=topics):
+        d = m.data
+        if m.topic == mcap_file.TOPIC_EVENTS:
+            if d.get("source") == "replan":
+                events.append({"message": str(d.get("message", "")), **(d.get("data") or {})})
+        elif d.get("kind") == "window" and (d.get("diagnostics") or {}).get("replanned"):
+            diag = d["diagnostics"]
+            windows.append({"name": d.get("name"), "spliced": diag.get("spliced"), "reason": diag.get("reason")})
+    return events, windows
 
 
 def _planning_processes(pid: int) -> list[int]:

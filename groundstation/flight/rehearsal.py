@@ -25,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+from groundstation.flight import interrupts
 from groundstation.vehicle.link import RCVBUF_BYTES, enable_arrival_stamps
 
 _READY = re.compile(r"SIM_LINK_READY port=(\d+) sysid=(\d+) compid=(\d+)(?: control_port=(\d+))? pid=(\d+)")
@@ -302,6 +303,7 @@ def rehearse(
         print(f"rehearse: {exc}", file=sys.stderr)
         sim.cleanup()
         return ExitCode.VEHICLE_CHECK, {}
+    code, summary = ExitCode.INTERNAL, {}
     try:
         if not quiet:
             print(f"sim_link vehicle pid {sim.proc.pid} on 127.0.0.1:{sim.port}; ground station on {sim.url}")
@@ -322,23 +324,29 @@ def rehearse(
 
         code, summary = fly(mission, options, log_root=log_root, quiet=quiet, on_started=started)
     finally:
-        rc = sim.stop()
-    if summary:
-        try:
-            stats = sim.stats()
-            summary["vehicle_stats"] = vehicle_summary(stats)
-            dest = Path(summary["log_folder"]) / "vehicle_stats.json"
-            shutil.copyfile(sim.stats_file, dest)
-            summary["vehicle_stats_file"] = str(dest)
-        except Exception as exc:  # the flight result stands; say what is missing
-            summary["vehicle_stats"] = {"error": str(exc)}
-        try:
-            dest = Path(summary["log_folder"]) / "vehicle_truth.csv"
-            shutil.copyfile(sim.truth_file, dest)
-            summary["vehicle_truth_file"] = str(dest)
-        except Exception as exc:
-            summary["vehicle_truth_file"] = None
-            summary["vehicle_truth_error"] = str(exc)
-        summary["vehicle_exit_code"] = rc
-    sim.cleanup()
+        with interrupts.deferred("stopping the sim_link vehicle and keeping its files"):
+            rc = sim.stop()
+            if summary:
+                _keep_vehicle_files(sim, summary, rc)
+            sim.cleanup()
     return code, summary
+
+
+def _keep_vehicle_files(sim: SimLinkProcess, summary: dict, rc) -> None:
+    """The vehicle's counters and truth into the flight folder, named in the summary."""
+    try:
+        stats = sim.stats()
+        summary["vehicle_stats"] = vehicle_summary(stats)
+        dest = Path(summary["log_folder"]) / "vehicle_stats.json"
+        shutil.copyfile(sim.stats_file, dest)
+        summary["vehicle_stats_file"] = str(dest)
+    except Exception as exc:  # the flight result stands; say what is missing
+        summary["vehicle_stats"] = {"error": str(exc)}
+    try:
+        dest = Path(summary["log_folder"]) / "vehicle_truth.csv"
+        shutil.copyfile(sim.truth_file, dest)
+        summary["vehicle_truth_file"] = str(dest)
+    except Exception as exc:
+        summary["vehicle_truth_file"] = None
+        summary["vehicle_truth_error"] = str(exc)
+    summary["vehicle_exit_code"] = rc

@@ -20,7 +20,14 @@ The protocol over one ``multiprocessing`` pipe (pickled tuples):
   child's process CPU time, so the flight's summary can say what planning cost.
 
 A child that dies fails every pending call with :class:`WorkerDied` (the window is then kept
-as pre-planned, and the outcome says why): the flight never waits on a dead planner.
+as pre-planned, and the outcome says why): the flight never waits on a dead planner. A call
+that raises in the child fails that call alone with :class:`WorkerCallFailed` ("Type: message"
+of the child's exception); the child lives on and answers the next call.
+
+The fault matrix's drill (``fly --drill planner_raise``): the call ``drill_raise`` arms the child
+so that its next ``solve`` raises :class:`PlannerDrillError` inside the solve, after the window
+was solved and before any segment leaves the child (``_Child.solve``); the child's chain of
+windows is untouched, so the following window is solved as usual. Nothing else calls it.
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ __all__ = [
     "SolveResult",
     "WorkerDied",
     "WorkerCallFailed",
+    "PlannerDrillError",
+    "DRILL_RAISE_MESSAGE",
     "ReplanWorker",
 ]
 
@@ -57,6 +66,16 @@ class WorkerDied(RuntimeError):
 
 class WorkerCallFailed(RuntimeError):
     """A call raised in the planning process: "ExceptionType: message" of the child's exception."""
+
+
+class PlannerDrillError(RuntimeError):
+    """Raised on purpose in the planning process's solve (the fault matrix's ``planner_raise``
+    drill): an exception the ground station must survive like any other in the solve."""
+
+
+#: The drill's message (the window's name is appended): what the event log then shows in
+#: ``replan mission[k] failed (PlannerDrillError: ...)``.
+DRILL_RAISE_MESSAGE = "drill planner_raise: the planning process raised in its solve"
 
 
 @dataclass(frozen=True)
@@ -135,6 +154,12 @@ class _Child:
         self.replanner = rp.Replanner(
             mission_windows(m), s.config, penalty=s.penalty, system=s.system, policy=s.policy, end="anchored"
         )
+        self._drill_raise: str | None = None  # armed by drill_raise: the next solve raises it
+
+    def drill_raise(self, message) -> str:
+        """The fault matrix's drill: the next ``solve`` raises PlannerDrillError(message)."""
+        self._drill_raise = str(message or DRILL_RAISE_MESSAGE)
+        return "armed"
 
     def warmup(self, payload) -> dict:
         """Compile (or load from the persistent cache) every program a flight's solve runs: the
@@ -166,6 +191,12 @@ class _Child:
         x_meas = lp.planner_state(odo, req.frame, a_ref, s.vehicle.gravity)
         x0, n_pred = lp.predict_at(s.system, s.policy, x_meas, plan, req.t_meas, req.t_k, self.n_steps, self.dt)
         sol = self.replanner.submit(req.k, x0).result()
+        if self._drill_raise is not None:
+            # the drill: raised in this process's solve, before anything of the window leaves
+            # it (an exception inside the planner's own solve leaves the later windows solvable
+            # too: planner.replan starts them at the failed window's anchored end, test_replan)
+            message, self._drill_raise = self._drill_raise, None
+            raise PlannerDrillError(f"{message} (mission[{req.k}])")
         seg = self.replanner.segment(req.k).shifted(self.init.shift)
         report = s.penalty.domain_report(x0, lp._window_ref_from(sol.ref))
         reason = None if report.in_domain else f"infeasible ({report.message()})"

@@ -21,6 +21,7 @@ import numpy as np
 
 from groundstation.flight.live_plan import LivePlan, ReplanConfig, ReplanError, replace_segment
 from groundstation.flight.replan_worker import (
+    DRILL_RAISE_MESSAGE,
     ReplanWorker,
     SolveRequest,
     SolveResult,
@@ -159,6 +160,39 @@ class FlightReplanner:
         self._next += 1
         odo = self.odometry_fn()
         self._jobs.submit(self._job, k, odo, t_now)
+
+    def drill_planner_raise(self) -> None:
+        """The fault matrix's drill (``fly --drill planner_raise``): the planning process raises
+        in its next solve. Non-blocking (call it from the event loop): the arming call is sent
+        by the replanning thread, after the window it may be busy with and before the next one,
+        so it is the next window submitted that fails (``failed (PlannerDrillError: ...)``) and
+        is kept as pre-planned; the windows after it are re-solved as usual."""
+        if self._stopped:
+            return
+        try:
+            self._jobs.submit(self._arm_drill)
+        except RuntimeError:
+            pass  # closed meanwhile: nothing left to drill
+
+    def _arm_drill(self) -> None:
+        # never waited for: the pipe keeps the order, the child arms before it reads the next solve
+        fut = self.worker.call("drill_raise", DRILL_RAISE_MESSAGE)
+        failed = fut.done() and fut.exception() is not None
+        text = (
+            f"drill planner_raise: not armed ({fut.exception()})"
+            if failed
+            else "drill planner_raise: the planning process will raise in its next solve"
+        )
+        if self.rec is not None:
+            try:
+                self.rec.record_event("info", text, level="warning", source="replan", data={"drill": "planner_raise"})
+            except Exception:
+                pass
+        if self.notify is not None:
+            try:
+                self.notify(text)
+            except Exception:
+                pass
 
     def close(self) -> None:
         """Stop: no further submissions; queued work is dropped and the planning process ends

@@ -425,6 +425,11 @@ class MissionRunner:
                 if others and link.target_system is not None
                 else ""
             )
+            if link.stats.rx_foreign_peer:
+                heard += (
+                    f"; {link.stats.rx_foreign_peer} datagrams came from addresses other than {link.url}'s "
+                    "peer and were not read"
+                )
             raise MissionFailure(
                 ExitCode.VEHICLE_CHECK,
                 f"no heartbeat from the vehicle within {self.opt.connect_timeout_s:g} s on {link.url}{heard}",

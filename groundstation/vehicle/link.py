@@ -136,7 +136,7 @@ class LinkStats:
     rx_bytes: int = 0
     rx_messages: int = 0
     rx_other_source: int = 0  # messages from other systems / components (not our vehicle)
-    rx_foreign_peer: int = 0  # datagrams from an address other than the learned peer
+    rx_foreign_peer: int = 0  # datagrams from an address other than the peer (learned, or udpout's)
     #: datagrams read before the peer was learned that held nothing of our vehicle (udpin): the
     #: peer is learned only from a datagram of the target system, never from whoever sends first
     rx_before_peer: int = 0
@@ -463,7 +463,9 @@ class Link:
     def _on_datagram(self, data: bytes, addr, t: float) -> None:
         st = self.stats
         learning = self.url.kind == "udpin" and self.peer is None
-        if self.url.kind == "udpin" and not learning and addr != self.peer:
+        if self.url.kind in ("udpin", "udpout") and not learning and addr != self.peer:
+            # udpout: the peer is the address we send to, known from the start; anyone else on
+            # our local port (a stray sender, a second vehicle) is counted and never read
             st.rx_foreign_peer += 1
             return
         st.rx_datagrams += 1
