@@ -1,8 +1,9 @@
 """The fault matrix against real PX4 v1.16 SITL (SIH quadrotor): ``make test-px4-faults``.
 
 Not part of ``make test`` (CI has no PX4). Each case that PX4 can show (the link faults, the
-ground station killed or interrupted, a second GCS; not the sim_link-only vehicle faults) is one
-flight of ``flight_configs/px4_sitl.yaml`` against a fresh PX4 process, through the fault relay on
+ground station killed or interrupted, a second GCS, the planning process killed or raising; not the
+sim_link-only vehicle faults) is one flight of ``flight_configs/px4_sitl.yaml`` (the planner cases:
+``px4_long_figure.yaml``, which replans in flight) against a fresh PX4 process, through the fault relay on
 PX4's GCS port 14540. The table is the same as ``groundstation faults`` prints; PX4's console and its
 ULog (SIH's ground truth) stay in each case's folder.
 
@@ -57,13 +58,17 @@ def main(argv=None) -> int:
     build, px4 = _px4_binary()
     cases = select(args.profile, "px4", tuple(args.case))
     mission = Path(args.mission)
-    facts = mission_facts(mission)
+    facts = {mission: mission_facts(mission)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for i, case in enumerate(cases):
+        # a case with a mission of its own (the replanned one) flies its PX4 version
+        m = REPO / "flight_configs" / case.px4_mission if case.px4_mission else mission
+        if m not in facts:
+            facts[m] = mission_facts(m)
         t0 = time.monotonic()
-        results.append(asyncio.run(_one(case, mission, build, px4, out, args.seed + i, facts)))
+        results.append(asyncio.run(_one(case, m, build, px4, out, args.seed + i, facts[m])))
         print(f"  {case.name}: {time.monotonic() - t0:.0f} s", flush=True)
     table = rows(cases, results)
     text = render(table)

@@ -202,8 +202,12 @@ def test_case_selection():
     } <= short
     px4 = {c.name for c in select("long", "px4")}
     assert "thrust_loss" not in px4 and "gs_sigkill" in px4  # PX4 has no thrust-loss hook here
-    # the planner's exception needs a replanned mission (tests/px4_faults.py flies px4_sitl.yaml)
-    assert "planner_exception" in {c.name for c in select("long", "sim_link")} - short - px4
+    # the planner's cases fly a replanned mission, on PX4 its PX4 version (tests/px4_faults.py)
+    assert {"planner_exception", "planner_killed"} <= ({c.name for c in select("long", "sim_link")} & px4) - short
+    for c in CASES:
+        assert (c.px4_mission is None) == (c.mission is None), c.name
+        if c.px4_mission is not None:
+            assert (REPO / "flight_configs" / c.px4_mission).is_file() and "px4" in c.vehicles
     assert len({c.name for c in CASES}) == len(CASES)
     with pytest.raises(ValueError, match="unknown case"):
         select("short", "sim_link", ("nope",))

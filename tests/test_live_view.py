@@ -314,4 +314,9 @@ def test_a_rehearsal_streams_live_to_a_viewer_process(tmp_path):
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["live"]["errors"] == 0 and summary["live"]["lost"] is None
     assert summary["dropped_records"] == 0 and summary["writer_errors"] == 0
-    assert _rows(viewer.saved) == _rows(folder / "flight.rrd")
+    rows_v, rows_f = _rows(viewer.saved), _rows(folder / "flight.rrd")
+    flown_v, flown_f = rows_v.pop(rrd_file.ENT_FLOWN), rows_f.pop(rrd_file.ENT_FLOWN)
+    assert rows_v == rows_f
+    # The flown path is one strip per batch: the viewer's every 0.5 s, the file's every 2 s, as
+    # without a viewer (its chunks, and so its size, do not grow when live).
+    assert flown_f <= summary["duration_s"] / 2.0 + 3 and flown_v >= 2 * flown_f, (flown_v, flown_f)

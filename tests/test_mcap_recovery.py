@@ -26,6 +26,10 @@ sys.path.insert(0, {tests!r})
 from test_recorder import feed, px4_flight
 from groundstation.recording.recorder import Recorder
 
+# Ctrl-C as a process started from a terminal has it: a test runner started as a background job
+# of a non-interactive shell passes SIGINT on ignored, and Python keeps it so (exit 0 after the
+# whole flight: seen on fresh-clone runs launched with `&`).
+signal.signal(signal.SIGINT, signal.default_int_handler)
 if {mode!r} == "term":
     # what the app does: turn SIGTERM into SystemExit so that `with` / atexit close the files
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
@@ -62,7 +66,8 @@ def _interrupt(root: Path, mode: str, sig: int, after_s: float = 3.0):
     finally:
         if proc.poll() is None:
             proc.kill()
-    return rc, folder, t_signal, proc.stderr.read()
+    # the child's own last words go with its stderr: "DONE" would say it finished before the signal
+    return rc, folder, t_signal, proc.stderr.read() + proc.stdout.read()
 
 
 def test_sigkill_loses_at_most_the_last_second(tmp_path):

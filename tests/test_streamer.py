@@ -74,7 +74,14 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
 
     async with Link(f"udpout://127.0.0.1:{port}", GCSIdentity(217, 190)) as link:
         t0 = time.monotonic()
-        s = Streamer(link, StreamerConfig(RATE, send_private=True), _ramp_program(t0), stall_hook=stall)
+        slots = []  # the time of the deadline each send was given (on_sent's ``late`` is from it)
+        s = Streamer(
+            link,
+            StreamerConfig(RATE, send_private=True),
+            _ramp_program(t0),
+            stall_hook=stall,
+            on_sent=lambda now, t_plan, seq, r, ned, late: slots.append(now - late),
+        )
         s.start()
         got = await _collect(rx, codec, 1.2)
         s.stop("test over")
@@ -94,13 +101,16 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
     gaps = np.diff(plan_times)
     i_stall = int(np.argmax(gaps))
     assert gaps[i_stall] > 0.25  # the jump in plan time: the setpoint for NOW
-    # Absolute deadlines: each send belongs to its own deadline index k = floor(t_plan * rate)
-    # (t_plan = send time - t0), the indices strictly increase, and sent + skipped covers every
-    # deadline from 0 to the last one exactly once.
-    # (t_plan of deadline k is k / rate after the first one's; a late send's, evaluated at the
-    # send time, rounds to the slot the streamer gave it)
-    k = np.round((plan_times - plan_times[0]) * RATE).astype(int)
-    assert np.all(np.diff(k) >= 1)
+    # Absolute deadlines: each send belongs to its own deadline index k (the slot the streamer gave
+    # it: its deadline's time is the send time minus its lateness), the indices strictly increase,
+    # and sent + skipped covers every deadline from 0 to the last one exactly once. Each setpoint
+    # is for its slot's time, or for the send time when it woke late: within one period of it.
+    # (The slot is not read off the plan time: a send due at 23.49 periods whose setpoint is
+    # evaluated at 23.51 rounds to 24, beside the next send's 24, on a loaded machine.)
+    k = np.round((np.array(slots) - slots[0]) * RATE).astype(int)
+    assert len(k) == st.sent and k[0] == 0
+    assert np.all(np.diff(k) >= 1) and k[-1] + 1 == st.sent + st.skipped
+    assert np.all(np.abs(plan_times - plan_times[0] - k / RATE) <= 1.0 / RATE)
     # No burst: after the stall the sends keep one per deadline; a burst of the ~30 missed
     # setpoints would put many sends on the same few deadline indices.
     after = k[i_stall + 1 : i_stall + 11]

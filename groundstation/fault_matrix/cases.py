@@ -61,6 +61,7 @@ class FaultCase:
     vehicles: frozenset[str] = frozenset({"sim_link", "px4"})
     settle_s: float = 45.0  # how long to watch the vehicle after the ground station exits
     mission: str | None = None  # a flight_configs/ file instead of the matrix's mission
+    px4_mission: str | None = None  # the same against PX4 SITL (tests/px4_faults.py)
 
 
 @dataclass
@@ -444,7 +445,7 @@ CASES: tuple[FaultCase, ...] = (
         Action("kill_planner"),
         after_s=1.0,
         mission="long_figure.yaml",
-        vehicles=SIM_ONLY,
+        px4_mission="px4_long_figure.yaml",
     ),
     FaultCase(
         "planner_exception",
@@ -456,7 +457,7 @@ CASES: tuple[FaultCase, ...] = (
         Action("planner_raise"),
         after_s=1.0,
         mission="long_figure.yaml",
-        vehicles=SIM_ONLY,  # tests/px4_faults.py flies px4_sitl.yaml (no replanning) for every case
+        px4_mission="px4_long_figure.yaml",
     ),
     FaultCase(
         "cpu_hog",

@@ -158,6 +158,11 @@ class Columns:
         self.plans: list[tuple] = []
         self.events: list[tuple] = []
 
+    def extend(self, other: Columns) -> None:
+        """Append another batch's rows (the later one) to this one."""
+        for name in self.__slots__:
+            getattr(self, name).extend(getattr(other, name))
+
     def send(self, rrd: rrd_file.RrdSink, flown_last):
         """Send the batch; returns the last flown point (the next batch's strip starts there)."""
         if self.sp:

@@ -80,8 +80,9 @@ class RecorderConfig:
     counted in summary.json: never silently); mcap / rerun: write flight.mcap / flight.rrd (the
     mission's ``logging.mcap`` / ``logging.rerun``; with both off only the side files and
     summary.json are written, the records are still counted); live: the live view's target (the
-    mission's ``logging.live``; needs rerun), and live_batch_s the Rerun batch period while it is on
-    (what the viewer lags by; smaller batches make the .rrd about 1 MB/min larger); mcap_sink: the
+    mission's ``logging.live``; needs rerun), and live_batch_s the period of the viewer's own Rerun
+    batches (what it lags by; the file's batches stay rerun_batch_s, so the .rrd is the same size
+    live or not: at 0.5 s for both it was 2.60 against 1.47 MB per flight minute); mcap_sink: the
     MCAP writer's options."""
 
     drain_period_s: float = 0.1
@@ -107,11 +108,6 @@ class RecorderConfig:
             raise ValueError("RecorderConfig.live streams the Rerun recording: it needs rerun=True")
         if self.live is not None and not (self.flush_period_s <= self.live_batch_s <= self.rerun_batch_s):
             raise ValueError("RecorderConfig needs flush_period_s <= live_batch_s <= rerun_batch_s when live")
-
-    @property
-    def rerun_period_s(self) -> float:
-        """How often the gathered Rerun columns are sent: rerun_batch_s, or live_batch_s live."""
-        return self.live_batch_s if self.live is not None else self.rerun_batch_s
 
 
 def preload(rerun: bool = True, mcap: bool = True) -> None:
@@ -183,7 +179,8 @@ class Recorder:
         self._writer_cpu = 0.0
         self._time: handlers.TimeBase | None = None  # set by start()
         self._state: handlers.WriterState | None = None  # the handlers' carried state, from start()
-        self._flown_last = None
+        self._flown_last = None  # the flown path's last point in the file (the next strip starts there)
+        self._flown_live = None  # ... and in the viewer's batches
         self._live_lost_said = False
 
     # ------------------------------------------------------------------------------------------
@@ -476,12 +473,14 @@ class Recorder:
 
     def _run(self) -> None:
         """Drain every drain_period_s into MCAP (+ Rerun columns); every flush_period_s flush the
-        MCAP; every rerun_batch_s send the gathered Rerun columns (one chunk per entity: fewer,
-        larger chunks keep the .rrd small) and flush the .rrd."""
+        MCAP; every rerun_batch_s send the gathered Rerun columns to the file (one chunk per
+        entity: fewer, larger chunks keep the .rrd small) and flush it. While live, the viewer
+        gets its own smaller batches every live_batch_s (the file's are unchanged)."""
         cpu0 = time.thread_time()
         period = self.config.drain_period_s
-        last_flush = last_rrd = time.monotonic()
-        cols = handlers.Columns()
+        last_flush = last_rrd = last_live = time.monotonic()
+        cols = handlers.Columns()  # drained since the last send (to the viewer, if live)
+        file_cols = handlers.Columns()  # live: sent to the viewer, not yet to the file
         while True:
             stopping = self._stop.wait(period)
             try:
@@ -491,14 +490,20 @@ class Recorder:
                     last_flush = now
                     if self._mcap is not None:
                         self._mcap.flush()
-                if stopping or now - last_rrd >= self.config.rerun_period_s:
+                if self.live is not None and (stopping or now - last_live >= self.config.live_batch_s):
+                    last_live = now
+                    batch, cols = cols, handlers.Columns()
+                    with self._rrd.only("live"):
+                        self._flown_live = batch.send(self._rrd, self._flown_live)
+                    file_cols.extend(batch)
+                    self._check_live()
+                if stopping or now - last_rrd >= self.config.rerun_batch_s:
                     last_rrd = now
-                    batch, cols = cols, handlers.Columns()  # (without Rerun the columns are dropped)
-                    handlers.write_trail(self._mcap, self._state, batch, self._time)
-                    if self._rrd is not None:
-                        self._flown_last = batch.send(self._rrd, self._flown_last)
-                        self._rrd.flush()
-                        self._check_live()
+                    if self.live is None:
+                        batch, cols = cols, handlers.Columns()  # (without Rerun the columns are dropped)
+                    else:
+                        batch, file_cols = file_cols, handlers.Columns()
+                    self._send_to_file(batch)
             except Exception as exc:
                 self._note_error(exc)
             if stopping:
@@ -506,9 +511,10 @@ class Recorder:
         # A record_* racing close() may have been enqueued after the last drain.
         try:
             self._drain(cols)
-            handlers.write_trail(self._mcap, self._state, cols, self._time)
-            if self._rrd is not None:
-                self._flown_last = cols.send(self._rrd, self._flown_last)
+            if self.live is not None:
+                with self._rrd.only("live"):
+                    self._flown_live = cols.send(self._rrd, self._flown_live)
+            self._send_to_file(cols, flush=False)
         except Exception as exc:
             self._note_error(exc)
         try:
@@ -522,6 +528,16 @@ class Recorder:
         except Exception as exc:
             self._note_error(exc)
         self._writer_cpu = time.thread_time() - cpu0
+
+    def _send_to_file(self, batch: handlers.Columns, flush: bool = True) -> None:
+        """One batch to the MCAP trail and flight.rrd (to the file alone: the viewer has it)."""
+        handlers.write_trail(self._mcap, self._state, batch, self._time)
+        if self._rrd is None:
+            return
+        with self._rrd.only("file"):
+            self._flown_last = batch.send(self._rrd, self._flown_last)
+        if flush:
+            self._rrd.flush()
 
     def _check_live(self) -> None:
         """Say once, in the event log, that the live view went away (the file goes on)."""

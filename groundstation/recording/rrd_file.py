@@ -31,6 +31,7 @@ path and all windows accumulate while the vehicle's transform is the one at the 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import time
@@ -205,7 +206,8 @@ class RrdSink:
                 rec.send_recording_name(recording_name)
             if start_time_ns is not None:
                 rec.send_recording_start_time_nanos(int(start_time_ns))
-        self.rows: dict[str, int] = {}
+        self.rows: dict[str, int] = {}  # rows sent to the file, per entity
+        self._route = (True, True)  # (file, live): both, unless within ``only``
         self._closed = False
         self._log_static()
 
@@ -246,12 +248,28 @@ class RrdSink:
             idx.append(rr.TimeColumn(VEHICLE_TIME, duration=t_vehicle))
         return idx
 
+    @contextlib.contextmanager
+    def only(self, stream: str):
+        """Within the block, sends go to ``"file"`` or to ``"live"`` alone: while live, the recorder
+        sends the viewer small batches (it lags by one) and the file large ones (fewer chunks,
+        each with its own Arrow schema: the file stays as small as without the viewer)."""
+        if stream not in ("file", "live"):
+            raise ValueError(f"stream must be 'file' or 'live', got {stream!r}")
+        saved = self._route
+        self._route = (stream == "file", stream == "live")
+        try:
+            yield self
+        finally:
+            self._route = saved
+
     def _send(self, entity: str, t, t_vehicle, columns) -> None:
         indexes = self._indexes(t, t_vehicle)
-        self._rec.send_columns(entity, indexes=indexes, columns=columns)
-        self.rows[entity] = self.rows.get(entity, 0) + len(t)
+        to_file, to_live = self._route
+        if to_file:
+            self._rec.send_columns(entity, indexes=indexes, columns=columns)
+            self.rows[entity] = self.rows.get(entity, 0) + len(t)
         live = self.live
-        if live is not None and live.first_error is None:
+        if to_live and live is not None and live.first_error is None:
             # The same Arrow columns, converted once; the live stream's trouble never reaches the file.
             try:
                 live.stream.send_columns(entity, indexes=indexes, columns=columns)
