@@ -10,7 +10,7 @@ flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved
 planning process while the stream runs), ``hog`` (the plain flight with one busy process
 beside it) and ``live`` (the plain flight with ``--live``: the Rerun recording also streamed to a
 viewer process on loopback, ``rerun --save``, which receives it as a viewer does without drawing
-it; the case also checks that the viewer got every row of flight.rrd). Each case has its own bare
+it; the case also checks that the viewer got every row of flight.rrd: ``entities_short``). Each case has its own bare
 sender in the same run, under the same load.
 
 Set-up (all on 127.0.0.1, ephemeral ports):
@@ -344,7 +344,9 @@ def _viewer(work: Path) -> tuple[subprocess.Popen, str]:
 
 
 def _live_check(folder: Path, live_rrd: Path, summary: dict) -> dict:
-    """Did the viewer get the whole recording? Rows per entity, viewer against flight.rrd."""
+    """Did the viewer get the whole recording? Rows per entity, viewer against flight.rrd: none
+    may have fewer (the flown path has more: one strip per batch, and the viewer's batches are
+    0.5 s against the file's 2 s)."""
     from groundstation.recording import rrd_file
 
     try:
@@ -352,7 +354,7 @@ def _live_check(folder: Path, live_rrd: Path, summary: dict) -> dict:
     except rrd_file.RrdFileError as exc:
         return {"error": str(exc)}
     want = rrd_file.rrd_rows(folder / "flight.rrd")
-    missing = {k: want[k] - got.get(k, 0) for k in want if got.get(k, 0) != want[k]}
+    missing = {k: want[k] - got.get(k, 0) for k in want if got.get(k, 0) < want[k]}
     return {
         "rows_file": sum(want.values()),
         "rows_viewer": sum(got.values()),

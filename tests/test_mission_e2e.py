@@ -223,7 +223,12 @@ def test_takeoff_point_is_read_again_at_arming(tmp_path):
     there): the frame is read again at arming, the reset is reported and does not abort, and the
     vehicle takes off from where it now is."""
     mission = _mission(tmp_path)
-    with SimLinkProcess(tmp_path / "sim") as sim:
+    # EKF2's counters and bias as PX4's, without its ground wander (0.04 m in x and y, 0.09 m in z,
+    # over seconds): it would move the frame between planning and arming by as much as the
+    # tolerance below (a fresh-clone run measured 0.363 m). The jump is what is measured here.
+    still = tmp_path / "still.yaml"
+    still.write_text("estimator: {ground_xy_std_m: 0.0, ground_z_std_m: 0.0}\n")
+    with SimLinkProcess(tmp_path / "sim", vehicle_config=str(still)) as sim:
         url = sim.release_gcs_port()
         gs = GS("fly", str(mission), "--url", url, "--yes", cwd=REPO)
         gs.wait_line(r"^\[\s*prestream\]", 120)  # planned; arming comes after 1.5 s of setpoints
