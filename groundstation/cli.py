@@ -530,8 +530,8 @@ def _fly(
         finally:
             # The flight is over: from here to the logs' close a Ctrl-C is said, not acted on
             # (the loop's handlers go with the loop; flight.interrupts takes over after it).
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, lambda: console.line("Ctrl-C: the flight is over; closing the logs"))
+            for sig in interrupts.SIGNALS:
+                loop.add_signal_handler(sig, console.line, interrupts.line("closing the logs", sig))
             if drill is not None:
                 loop.remove_signal_handler(signal.SIGUSR1)
 

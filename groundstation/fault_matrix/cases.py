@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from groundstation.exit_codes import ExitCode
 from groundstation.fault_matrix.relay import MSG_ODOMETRY, Impairment
+from groundstation.flight.replan_worker import PlannerDrillError
 
 SAFE_MODES = ("AUTO.LOITER", "AUTO.LAND", "AUTO.RTL", "AUTO.TAKEOFF")
 
@@ -269,7 +270,7 @@ def judge_planner_killed(o: Observed) -> tuple[bool, str]:
     return ok, f"{_code(o)}; {o.replanning}; {o.final}"
 
 
-DRILL_ERROR = "PlannerDrillError"  # groundstation.flight.replan_worker.PlannerDrillError
+DRILL_ERROR = PlannerDrillError.__name__
 
 
 def judge_planner_exception(o: Observed) -> tuple[bool, str]:

@@ -20,10 +20,17 @@ from collections.abc import Iterator
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def line(what: str, signum: int = signal.SIGINT) -> str:
+    """What the operator is told of a signal once the flight is over: ``Ctrl-C: WHAT first (the
+    flight is over)``."""
+    name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    return f"{name}: {what} first (the flight is over)"
+
+
 @contextlib.contextmanager
 def deferred(what: str) -> Iterator[list[int]]:
     """Within the block, SIGINT and SIGTERM are noted, not acted on; the first one prints
-    ``Ctrl-C: WHAT first (the flight is over)`` on stderr. Yields the list of signals noted. The
+    ``line(what)`` on stderr. Yields the list of signals noted. The
     previous handlers come back at the end. Nests; outside the main thread (where Python cannot
     set handlers) it does nothing."""
     noted: list[int] = []
@@ -34,8 +41,7 @@ def deferred(what: str) -> Iterator[list[int]]:
     def note(signum, _frame) -> None:
         noted.append(signum)
         if len(noted) == 1:
-            name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
-            print(f"{name}: {what} first (the flight is over)", file=sys.stderr, flush=True)
+            print(line(what, signum), file=sys.stderr, flush=True)
 
     old = {s: signal.signal(s, note) for s in SIGNALS}
     try:

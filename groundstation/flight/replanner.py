@@ -183,16 +183,7 @@ class FlightReplanner:
             if failed
             else "drill planner_raise: the planning process will raise in its next solve"
         )
-        if self.rec is not None:
-            try:
-                self.rec.record_event("info", text, level="warning", source="replan", data={"drill": "planner_raise"})
-            except Exception:
-                pass
-        if self.notify is not None:
-            try:
-                self.notify(text)
-            except Exception:
-                pass
+        self._say(text, "warning", {"drill": "planner_raise"})
 
     def close(self) -> None:
         """Stop: no further submissions; queued work is dropped and the planning process ends
@@ -317,17 +308,20 @@ class FlightReplanner:
     def _finish(self, out: WindowOutcome) -> None:
         with self._lock:
             self.outcomes.append(out)
+        data = {k: v for k, v in dataclasses.asdict(out).items() if v is not None}
+        self._say(out.message(), "info" if out.spliced else "warning", data)
+
+    def _say(self, text: str, level: str, data: dict) -> None:
+        """One line to the event log (source "replan") and the console; a failure of either
+        never reaches the replanning thread."""
         if self.rec is not None:
-            data = {k: v for k, v in dataclasses.asdict(out).items() if v is not None}
             try:
-                self.rec.record_event(
-                    "info", out.message(), level="info" if out.spliced else "warning", source="replan", data=data
-                )
+                self.rec.record_event("info", text, level=level, source="replan", data=data)
             except Exception:
                 pass
         if self.notify is not None:
             try:
-                self.notify(out.message())
+                self.notify(text)
             except Exception:
                 pass
 

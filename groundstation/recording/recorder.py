@@ -493,8 +493,7 @@ class Recorder:
                 if self.live is not None and (stopping or now - last_live >= self.config.live_batch_s):
                     last_live = now
                     batch, cols = cols, handlers.Columns()
-                    with self._rrd.only("live"):
-                        self._flown_live = batch.send(self._rrd, self._flown_live)
+                    self._send_to_live(batch)
                     file_cols.extend(batch)
                     self._check_live()
                 if stopping or now - last_rrd >= self.config.rerun_batch_s:
@@ -512,8 +511,7 @@ class Recorder:
         try:
             self._drain(cols)
             if self.live is not None:
-                with self._rrd.only("live"):
-                    self._flown_live = cols.send(self._rrd, self._flown_live)
+                self._send_to_live(cols)
             self._send_to_file(cols, flush=False)
         except Exception as exc:
             self._note_error(exc)
@@ -538,6 +536,11 @@ class Recorder:
             self._flown_last = batch.send(self._rrd, self._flown_last)
         if flush:
             self._rrd.flush()
+
+    def _send_to_live(self, batch: handlers.Columns) -> None:
+        """One batch to the viewer alone (the file gets it in its own, larger batch)."""
+        with self._rrd.only("live"):
+            self._flown_live = batch.send(self._rrd, self._flown_live)
 
     def _check_live(self) -> None:
         """Say once, in the event log, that the live view went away (the file goes on)."""
