@@ -18,6 +18,12 @@ cpu_pct_one_core (the ground station process in steady flight; target <= 15), it
 steady_by_thread_pct, cpu_pct_replanning (the ground station process AND its planning process in
 the replanning flight), replanning_gs_pct and replanning_planner_pct, cpu_s_per_flight_minute,
 bare_sender_pct, ratio = cpu_pct_one_core / bare_sender_pct. The LAST line is one JSON object.
+
+Beside PX4 (``--px4 BUILD``, default $PX4_SITL_BUILD when ``--vehicle px4``): the same figures for
+``groundstation fly`` against PX4 v1.16 SITL with SIH (tests/px4_missions.py's harness: a fresh PX4
+per flight, instance 0, its onboard link 14540): flight_configs/px4_sitl.yaml for steady flight and
+px4_long_figure.yaml (4 windows replanned in flight) for replanning, and px4_cpu_pct_one_core, PX4's
+own CPU over the ground station's run. ``vehicle`` in the JSON says which was flown.
 """
 
 from __future__ import annotations
@@ -38,6 +44,10 @@ REPO = Path(__file__).resolve().parents[1]
 MISSIONS = {
     "steady": REPO / "flight_configs" / "default.yaml",
     "replanning": REPO / "flight_configs" / "long_figure.yaml",
+}
+PX4_MISSIONS = {
+    "steady": REPO / "flight_configs" / "px4_sitl.yaml",
+    "replanning": REPO / "flight_configs" / "px4_long_figure.yaml",
 }
 #: The bare sender's process: its CPU is counted over its sending loop only (not its start-up).
 BARE = (
@@ -83,6 +93,24 @@ def fly(mission: Path, root: Path) -> dict:
     return {**cpu, "skipped": skipped}
 
 
+def fly_px4(mission: Path, root: Path, build: str) -> dict:
+    """One flight of ``mission`` against a fresh PX4 SITL (tests/px4_missions.fly_once)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    os.environ["PX4_SITL_BUILD"] = build
+    from px4_missions import _px4_binary, fly_once
+
+    b, px4 = _px4_binary()
+    root.mkdir(parents=True, exist_ok=True)
+    rec = fly_once(str(mission.relative_to(REPO)), b, px4, root, 0, 300.0, "as-launched")
+    if not rec.get("passed") or not rec.get("folder"):
+        raise SystemExit(f"bench: {mission.name} on PX4 failed: exit {rec.get('exit')}, {rec.get('reason')}")
+    summary = json.loads((Path(rec["folder"]) / "summary.json").read_text())
+    cpu = summary.get("cpu") or {}
+    if "process_pct_one_core" not in cpu:
+        raise SystemExit(f"bench: {mission.name} on PX4 wrote no cpu report")
+    return {**cpu, "skipped": rec.get("skipped"), "px4_cpu_pct_one_core": rec.get("px4_cpu_pct_one_core")}
+
+
 def bare_sender_pct(seconds: float) -> float:
     """CPU of a bare 100 Hz sender process over `seconds` s, in % of one core."""
     out = subprocess.run(
@@ -103,14 +131,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="one flight of each mission")
     ap.add_argument("--flights", type=int, default=None, help="flights of each mission (default 3, --quick 1)")
+    ap.add_argument(
+        "--vehicle", choices=("sim_link", "px4"), default="sim_link", help="what is flown (default sim_link)"
+    )
+    ap.add_argument("--px4", default=os.environ.get("PX4_SITL_BUILD"), help="PX4 SITL build (default $PX4_SITL_BUILD)")
     a = ap.parse_args(argv)
+    if a.vehicle == "px4" and not a.px4:
+        ap.error("--vehicle px4 needs --px4 BUILD or $PX4_SITL_BUILD")
     n = a.flights or (1 if a.quick else 3)
     root = Path(tempfile.mkdtemp(prefix="bench_flight_cpu_"))
     runs: dict[str, list[dict]] = {"steady": [], "replanning": []}
     bare: list[float] = []
     for i in range(n):
         for case in MISSIONS:
-            rep = fly(mission_file(case, a.quick, root), root / case)
+            if a.vehicle == "px4":
+                rep = fly_px4(PX4_MISSIONS[case], root / case, a.px4)
+            else:
+                rep = fly(mission_file(case, a.quick, root), root / case)
             runs[case].append(rep)
             print(f"{case} flight {i + 1}: " + json.dumps(rep), flush=True)
         bare.append(bare_sender_pct(10.0 if a.quick else 20.0))
@@ -118,6 +155,8 @@ def main(argv=None) -> int:
     steady, repl = runs["steady"], runs["replanning"]
     groups = sorted({g for r in steady for g in (r.get("by_thread_pct") or {})})
     result = {
+        "vehicle": a.vehicle,
+        "missions": {k: v.name for k, v in (PX4_MISSIONS if a.vehicle == "px4" else MISSIONS).items()},
         "flights_per_mission": n,
         "cpu_pct_one_core": median([r["process_pct_one_core"] for r in steady]),
         "steady_by_thread_pct": {
@@ -131,6 +170,14 @@ def main(argv=None) -> int:
         "steady_skipped": [r["skipped"] for r in steady],
         "replanning_skipped": [r["skipped"] for r in repl],
         "bare_sender_pct": median(bare),
+        **(
+            {
+                "px4_cpu_pct_steady": median([r["px4_cpu_pct_one_core"] for r in steady]),
+                "px4_cpu_pct_replanning": median([r["px4_cpu_pct_one_core"] for r in repl]),
+            }
+            if a.vehicle == "px4"
+            else {}
+        ),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }
     b = result["bare_sender_pct"]

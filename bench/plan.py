@@ -22,6 +22,10 @@ Measures (the last line of output is one JSON object with these keys):
   for both solvers. (Measured: L-BFGS-B is ~15 % faster on the SE(3) window at the same
   objective, but on the PX4 window it stops at a higher one (0.334 vs 0.328 of the warm start),
   at the same time: optax L-BFGS stays the default.)
+- the progress rule (planner.solvers.PLANNING_SOLVER) against its baseline in the same run, the
+  same solver with the gradient rule and the cap only (what missions solved with before it):
+  {se3,px4}_no_progress_{median_ms,p95_ms,objective,iterations_mean}, px4_iterations_mean, and
+  px4_progress_speedup = px4_no_progress_median_ms / px4_warm_median_ms.
 The penalty is the shipped checkpoint if present; otherwise a network of the shipped
 architecture fitted for a few steps in this run (timing only: "penalty" says which).
 """
@@ -66,21 +70,20 @@ def _penalty(log):
     return out.penalty, "fitted-in-bench (untrained quality, shipped architecture)"
 
 
-def _config(solver=None, policy="se3", vehicle=None):
+def _config(solver=None, policy="se3", vehicle=None, progress=True):
     """The window's configuration as a mission plans it (groundstation.flight.planning): default
-    solver and iteration cap, the vehicle's limits in the objective (the hummingbird's unless
-    ``vehicle`` is given)."""
+    solver, stopping rules and iteration cap, the vehicle's limits in the objective (the
+    hummingbird's unless ``vehicle`` is given); ``solver`` another solver, ``progress`` False
+    without the progress rule."""
     from groundstation.flight.planning import vehicle_limits
     from planner import dynamics_aware as da
     from planner.params import HUMMINGBIRD
-    from planner.solvers import SolverConfig
 
     cfg = da.DynamicsAwareConfig(limits=vehicle_limits(policy, vehicle or HUMMINGBIRD))
-    return (
-        cfg
-        if solver is None
-        else dataclasses.replace(cfg, solver=SolverConfig(name=solver, maxiter=cfg.solver.maxiter))
-    )
+    solver_cfg = cfg.solver if solver is None else dataclasses.replace(cfg.solver, name=solver)
+    if not progress:
+        solver_cfg = dataclasses.replace(solver_cfg, progress_window=0, progress_rtol=0.0)
+    return dataclasses.replace(cfg, solver=solver_cfg)
 
 
 def _windows(n, seed=123):
@@ -189,6 +192,13 @@ def main(argv=None) -> int:
         result[f"{name}_p95_ms"] = float(np.percentile(ts_s, 95))
         result[f"{name}_objective"] = obj_s
     ts = by_solver[_config().solver.name]
+    tn, obj_n, it_n = timed(_config(progress=False), penalty=penalty)
+    result.update(
+        se3_no_progress_median_ms=float(np.median(tn)),
+        se3_no_progress_p95_ms=float(np.percentile(tn, 95)),
+        se3_no_progress_objective=obj_n,
+        se3_no_progress_iterations_mean=it_n,
+    )
     result["warm_median_ms"] = float(np.median(ts))
     result["warm_p95_ms"] = float(np.percentile(ts, 95))
     result["default_objective"] = result[f"{_config().solver.name}_objective"]
@@ -233,7 +243,18 @@ def main(argv=None) -> int:
                 result["px4_warm_median_ms"] = float(np.median(tp))
                 result["px4_warm_p95_ms"] = float(np.percentile(tp, 95))
                 result["px4_iterations_mean"] = it_p
+        cfg_n = _config(None, "px4_cascade", PX4_SIH, progress=False)
+        tn, obj_n, it_n = timed(cfg_n, x0=hover_state(PX4_SIH), penalty=pen_px4)
+        result.update(
+            px4_no_progress_median_ms=float(np.median(tn)),
+            px4_no_progress_p95_ms=float(np.percentile(tn, 95)),
+            px4_no_progress_objective=obj_n,
+            px4_no_progress_iterations_mean=it_n,
+            px4_progress_speedup=float(np.median(tn)) / result["px4_warm_median_ms"],
+        )
     targets = {"warm_median_ms": 50.0, "warm_p95_ms": 100.0, "cold_s": 15.0, "cached_cold_s": 3.0}
+    if "px4_warm_median_ms" in result:  # issue 16: the PX4 window, median <= 50 ms, p95 <= 100 ms
+        targets.update(px4_warm_median_ms=50.0, px4_warm_p95_ms=100.0)
     result["targets_met"] = {k: result[k] <= v for k, v in targets.items()}
     for k in (
         "warm_median_ms",
@@ -248,6 +269,10 @@ def main(argv=None) -> int:
         "exact_warm_median_ms",
         "px4_warm_median_ms",
         "px4_warm_p95_ms",
+        "px4_iterations_mean",
+        "px4_no_progress_median_ms",
+        "px4_no_progress_p95_ms",
+        "px4_progress_speedup",
         "px4_lbfgsb_median_ms",
     ):
         if k in result:

@@ -26,7 +26,8 @@ deadlines with time.sleep, nothing else) streams to a second tap socket, for the
 Figures (ms; the period's deviation from nominal 1/rate): p50_ms, p99_ms, max_ms, max_gap_ms (the
 longest interval), skipped (deadlines the streamer itself counted as skipped), bursts (intervals
 shorter than a quarter period: a burst after a stall), and bare_p50_ms, bare_p99_ms, bare_max_ms,
-bare_max_gap_ms, p99_ratio = p99_ms / bare_p99_ms. Targets: p99 within 1.25 x bare, no gap over
+bare_max_gap_ms, p99_ratio = p99_ms / bare_p99_ms; with the plain case in the run,
+CASE_p99_ratio_to_plain for every other case. Targets: p99 within 1.25 x bare, no gap over
 250 ms, no burst. The LAST line is one JSON object: the first case's figures at its top level
 (the keys above), each further case's under its name, and ``cases``: p99, bare p99, ratio and
 skipped of every case.
@@ -407,9 +408,13 @@ def main(argv=None) -> int:
         out[case] = results[case]
     if len(cases) > 1 or cases[0] != "plain":
         out["cases"] = {c: {k: results[c][k] for k in ("p99_ms", "bare_p99_ms", "p99_ratio", "skipped")} for c in cases}
-    if "plain" in results and "live" in results:
-        # --live against no live view, same run: what streaming to a viewer costs the 100 Hz path
-        out["live_p99_ratio_to_plain"] = round(results["live"]["p99_ms"] / results["plain"]["p99_ms"], 3)
+    if "plain" in results:
+        # each case against the plain flight of the same run: what planning in flight, a busy
+        # neighbour or the live view add to the ground station's own 100 Hz path (the bare
+        # sender's sub-millisecond p99 varies 3-4 x between runs minutes apart on one machine)
+        for case in cases:
+            if case != "plain":
+                out[f"{case}_p99_ratio_to_plain"] = round(results[case]["p99_ms"] / results["plain"]["p99_ms"], 3)
     out["targets_met"] = all(r["targets_met"] for r in results.values())
     print(json.dumps(out))
     return 0

@@ -499,7 +499,9 @@ def _fly(
         print(f"penalty refused: {refusal}", file=sys.stderr)
         return refusal.exit_code, {}
     # The streamer thread must get the GIL promptly when its deadline comes.
-    sys.setswitchinterval(0.0005)
+    from groundstation.flight.streamer import GIL_SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     from groundstation.recording import live_view
 
     try:

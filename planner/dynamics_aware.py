@@ -59,7 +59,7 @@ import numpy as np
 from planner import objectives as obj
 from planner import polynomials as poly
 from planner.cost import RHO_DEFAULT
-from planner.solvers import SolverConfig, minimise
+from planner.solvers import PLANNING_SOLVER, SolverConfig, minimise
 
 if TYPE_CHECKING:
     from planner.protocols import System, TrackingPolicy
@@ -131,7 +131,8 @@ class DynamicsAwareConfig:
         of minimum jerk's on validation sets, but only 12 % of the plans kept PX4's 220 deg/s body
         rate (minimum jerk: 54 %).
     dt: sample period of r_{0:N}, s.
-    solver: planner.solvers.SolverConfig.
+    solver: planner.solvers.SolverConfig (default PLANNING_SOLVER: the gradient rule, the progress
+        rule and 100 iterations at most).
     """
 
     objective: str = "tracking"
@@ -150,7 +151,7 @@ class DynamicsAwareConfig:
     limit_weight: float = 10.0
     limit_margin: float = 0.95
     dt: float = DT
-    solver: SolverConfig = SolverConfig()
+    solver: SolverConfig = PLANNING_SOLVER
 
     def __post_init__(self):
         for name, allowed in (
@@ -525,6 +526,7 @@ class SolveOutput(NamedTuple):
     iterations: jax.Array
     converged: jax.Array
     grad_norm: jax.Array
+    stalled: jax.Array
 
 
 def _solve_one(st: _Static, params, data: WindowData, x0) -> SolveOutput:
@@ -551,6 +553,7 @@ def _solve_one(st: _Static, params, data: WindowData, x0) -> SolveOutput:
         iterations=res.iterations,
         converged=res.converged,
         grad_norm=res.grad_norm,
+        stalled=jnp.asarray(res.stalled),
     )
 
 
@@ -657,6 +660,7 @@ class Solution(NamedTuple):
     waypoint_rms_m: float  # reference vs waypoints at the waypoint times
     window: Window
     screen: Screen | None = None  # planner.replan's model check, when it ran
+    stalled: bool = False  # the solver's progress rule stopped it (planner.solvers)
 
 
 class Screen(NamedTuple):
@@ -753,6 +757,7 @@ def solve_window(
         solve_time_s=dt,
         waypoint_rms_m=_waypoint_rms64(window, c64),
         window=window,
+        stalled=bool(out.stalled),
     )
 
 

@@ -89,7 +89,8 @@ class PlanDiagnostics:
     iterations: optimiser iterations (0 for the closed-form methods).
     objective: the objective terms at the solution.
     solve_time_s: wall-clock time of the solve (includes any compilation on a first call).
-    converged: whether the optimiser met its tolerance (True for closed forms).
+    converged: whether the optimiser met a stopping rule before its cap (gradient or progress,
+        planner.solvers; True for closed forms).
     penalty_in_domain: whether the penalty's input stayed inside its training domain (None when
         no penalty was used).
     note: one line on anything else that decided the segment (planner.replan's model check of a

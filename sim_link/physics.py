@@ -232,14 +232,14 @@ class Physics:
 
     def step(self, r: np.ndarray, est_offset: np.ndarray, thrust_scale: float, idle: bool) -> np.ndarray:
         """One control period with the estimate's error est_offset = (dp ENU, dpsi) (see control_step)."""
-        # The estimate's error changes every step now (sim_link.estimator): a float32 numpy array
-        # goes to the compiled step as it is (about 10 us), a jnp.asarray costs about 100 us.
+        # Every input goes to the compiled step as a numpy array of its dtype: it is taken as it
+        # is (about 10 us each), where a jnp.asarray costs about 100 us, four times per tick.
         self.carry, out = self._fn(
             self.carry,
-            jnp.asarray(r, jnp.float32),
+            np.asarray(r, np.float32),
             np.asarray(est_offset, np.float32),
-            jnp.asarray(thrust_scale, jnp.float32),
-            jnp.asarray(bool(idle)),
+            np.asarray(thrust_scale, np.float32),
+            np.asarray(bool(idle)),
         )
         self.out = np.asarray(out, dtype=float)
         return self.out

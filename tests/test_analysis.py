@@ -133,6 +133,11 @@ def test_rehearsal_analysis_matches_a_direct_rollout_within_5_percent(clean_anal
     )
     assert rel < 0.05
     assert abs(w["E"] - w["rollout_E"]) / w["rollout_E"] < 0.05
+    # the counterfactual (minimum jerk through the window's logged waypoints, from the same x_0, in
+    # mission coordinates) of a minimum-jerk flight is the flown reference itself: the same cost
+    assert w["min_jerk_rollout_g"] == pytest.approx(w["rollout_g"], rel=0.01)
+    assert a["overall"]["model_gain"] == pytest.approx(1.0, abs=0.01)
+    assert a["rollout"]["min_jerk_counterfactuals"] == 1
     # a lagging vehicle: PX4's cascade on the draggy SIH trails the reference
     assert 0.0 < w["lag_s"] < 0.5
 
@@ -254,3 +259,24 @@ def test_compare_two_rehearsals_shows_each_flights_own_analysis(analysed, tmp_pa
     assert "is not a flight of" in err and "--allow-different-missions" in err
     assert not (tmp_path / "no").exists()
     assert compare.mission_difference(flight_log.load_flight(first), flight_log.load_flight(second)) is None
+
+
+def test_the_min_jerk_counterfactual_goes_through_the_windows_waypoints_at_rest_at_its_ends():
+    import numpy as np
+
+    wps = tuple(
+        {"t": 2.0 + t, "x": x, "y": y, "z": z, "yaw": yaw}
+        for t, x, y, z, yaw in [
+            (0.0, 0, 0, 0, 0),
+            (0.75, 0.3, 0.2, 0.1, 0.2),
+            (1.5, 0.6, 0.0, -0.1, 0.0),
+            (3.0, 0, 0, 0, 0),
+        ]
+    )
+    r = analysis.min_jerk_reference(wps, 300, 0.01)
+    assert r.shape == (301, 14)
+    for w in wps:
+        n = round((w["t"] - 2.0) / 0.01)
+        np.testing.assert_allclose(r[n, [0, 1, 2, 12]], [w["x"], w["y"], w["z"], w["yaw"]], atol=1e-9)
+    np.testing.assert_allclose(r[[0, -1], 3:9], 0.0, atol=1e-9)  # at rest: v and a (the jerk is free)
+    np.testing.assert_allclose(r[[0, -1], 13], 0.0, atol=1e-9)

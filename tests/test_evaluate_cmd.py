@@ -155,9 +155,17 @@ def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
     from planner import dynamics_aware as da
 
     assert scoring.MISSION_MAXITER == da.DynamicsAwareConfig().solver.maxiter
+    solver = da.DynamicsAwareConfig().solver
+    assert (scoring.MISSION_PROGRESS_WINDOW, scoring.MISSION_PROGRESS_RTOL) == (
+        solver.progress_window,
+        solver.progress_rtol,
+    )
+    assert scoring.solver_config() == solver
+    assert not scoring.solver_config(progress_rtol=0.0).progress
     p = argparse.ArgumentParser()
     command.add_evaluate_arguments(p)
     assert p.parse_args([]).maxiter == scoring.MISSION_MAXITER
+    assert p.parse_args([]).progress_rtol == scoring.MISSION_PROGRESS_RTOL
     assert (
         tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter
         == scoring.MISSION_MAXITER

@@ -389,7 +389,7 @@ def window_progress_line(k: int, n: int, sol, elapsed_s: float) -> str:
     kept = "" if sol.screen is None or sol.screen.accepted else ", minimum jerk kept (model check)"
     return (
         f"planning mission[{k}] ({k + 1}/{n}): {sol.iterations} iterations, {sol.solve_time_s:.2f} s, "
-        f"converged {sol.converged}{kept}; {elapsed_s:.1f} s so far"
+        f"converged {sol.converged}{' (progress rule)' if sol.stalled else ''}{kept}; {elapsed_s:.1f} s so far"
     )
 
 

@@ -51,6 +51,11 @@ PREPARED_MAX_AGE_S = 0.001
 #: stays at nice 0 and the flight's summary says so.
 STREAMER_NICE = -10
 
+#: The interpreter's GIL switch interval while a mission flies (sys.setswitchinterval; Python's
+#: default is 5 ms). Woken at its deadline, the streamer thread waits for the GIL until whichever
+#: thread holds it is made to drop it: at most this long.
+GIL_SWITCH_INTERVAL_S = 0.0005
+
 
 @dataclass(frozen=True)
 class StreamerConfig:

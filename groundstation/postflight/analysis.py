@@ -38,6 +38,15 @@ Per replanning window mission[k] (plan times t0 .. t1 = t0 + N dt) and over all 
   samples; the actual (lagged) thrust c, which no message carries, is the ATTITUDE_TARGET command
   history passed through the vehicle's thrust lag tau_thrust. The controller's own state (PX4's
   integrators) is not observable: the rollout starts it from zero, as planner.rollout does.
+* The counterfactual (issue 14: what the method buys): the same model's rollout, from the same x_0,
+  of minimum jerk through the window's own waypoints at rest at its ends (what a ``min_jerk``
+  mission flies there, planner.plan.plan_min_jerk), in mission coordinates (the closed loops are
+  invariant to the frame's shift and heading: tests/test_emulation_symmetry.py): min_jerk_rollout_g
+  beside rollout_g, and overall their ratio model_gain = rollout_g / min_jerk_rollout_g (< 1: the
+  flown reference is predicted to track better than minimum jerk would have). For a minimum-jerk
+  flight the two are the same reference. A window that left rest (a replanned window anchored to
+  the one before) is compared with minimum jerk from rest through the same waypoints: that is
+  what the minimum-jerk planner would have flown, not the same boundary conditions.
 * RMS and maximum position and yaw errors; lag = the time shift of the odometry that best matches
   the reference (positive: the vehicle lags); saturation time: thrust at MPC_THR_MIN/MAX and tilt
   at MPC_TILTMAX_AIR (within margins); setpoint timing at the sender: period deviation p50 / p99
@@ -104,6 +113,7 @@ class WindowResult:
     rollout_E: float | None = None
     rollout_U: float | None = None
     rollout_g: float | None = None
+    min_jerk_rollout_g: float | None = None
 
 
 @dataclass(frozen=True)
@@ -606,14 +616,16 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         res, arrays = _window(w, inputs)
         results.append(res)
         if arrays is not None:
-            rollout_inputs.append((len(results) - 1, arrays.x0, arrays.ref))
+            rollout_inputs.append((len(results) - 1, arrays.x0, arrays.ref, w))
             all_e.append(arrays.e_pos)
             all_y.append(arrays.e_yaw)
             samples.append(WindowSample(w.name, arrays.x0, arrays.ref, arrays.p, res.E, res.U))
 
     rollout_info = {"enabled": options.rollout, "policy": m.vehicle.policy, "vehicle": qp.name}
     if options.rollout and rollout_inputs:
-        results, rollout_info = _rollouts(results, rollout_inputs, system, policy, weights, rho, rollout_info)
+        results, rollout_info = _rollouts(
+            results, rollout_inputs, system, policy, weights, rho, rollout_info, log.frame, dt
+        )
     elif options.rollout:
         rollout_info["reason"] = "no usable window"
 
@@ -646,6 +658,10 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             overall["rollout_E"] = sum(r.rollout_E for r in usable)
             overall["rollout_U"] = sum(r.rollout_U for r in usable)
             overall["rollout_g"] = sum(r.rollout_g for r in usable)
+        if all(r.min_jerk_rollout_g is not None for r in usable):
+            overall["min_jerk_rollout_g"] = sum(r.min_jerk_rollout_g for r in usable)
+            if overall.get("rollout_g") is not None and overall["min_jerk_rollout_g"] > 0:
+                overall["model_gain"] = overall["rollout_g"] / overall["min_jerk_rollout_g"]
         if not has_u:
             notes.append(
                 "the vehicle sent no ATTITUDE_TARGET in (some) windows: U is not known there; g is rho * E only"
@@ -1000,22 +1016,48 @@ def policy_name(policy) -> str:
     return "px4_cascade" if type(policy).__name__ == "PX4CascadePolicy" else "se3"
 
 
-def _rollouts(results, inputs, system, policy, weights, rho, info):
-    """Model rollouts of the windows' references from their logged x_0 (one compiled rollout)."""
+def min_jerk_reference(waypoints: tuple, n_steps: int, dt: float) -> np.ndarray:
+    """r_{0:N} (N+1, 14), mission coordinates, of minimum jerk at rest at both ends through a
+    window's logged waypoints (dicts t, x, y, z, yaw [rad]), on the window's grid t_0 + n dt."""
+    from planner.plan import plan_min_jerk
+    from planner.polynomials import Waypoints
+
+    t = np.array([float(w["t"]) for w in waypoints])
+    p = np.array([[float(w["x"]), float(w["y"]), float(w["z"])] for w in waypoints])
+    yaw = np.array([float(w["yaw"]) for w in waypoints])
+    plan = plan_min_jerk(Waypoints(t=t, p=p, yaw=yaw))
+    return plan.evaluate(t[0] + dt * np.arange(n_steps + 1))
+
+
+def _rollouts(results, inputs, system, policy, weights, rho, info, frame, dt):
+    """Model rollouts of the windows' references from their logged x_0 (one compiled rollout),
+    and of the minimum-jerk counterfactual (module docstring) where the window has waypoints."""
     import jax.numpy as jnp
 
     from planner.rollout import rollout_jit
 
-    out = list(results)
-    for i, x0, ref in inputs:
+    def g_of(x0: dict, ref: np.ndarray) -> tuple[float, float]:
         ro = rollout_jit(system, policy, quad_state(x0), jnp.asarray(ref, jnp.float32), weights)
-        E, U = float(ro.E), float(ro.U)
-        out[i] = dataclasses.replace(out[i], rollout_E=E, rollout_U=U, rollout_g=rho * E + U)
+        return float(ro.E), float(ro.U)
+
+    out = list(results)
+    counterfactuals = 0
+    for i, x0, ref, w in inputs:
+        E, U = g_of(x0, ref)
+        cf = None
+        if len(w.waypoints) >= 2:
+            xm, _ = mission_state_and_ref(frame, x0, ref)
+            E_mj, U_mj = g_of(xm, min_jerk_reference(w.waypoints, ref.shape[0] - 1, dt))
+            cf = rho * E_mj + U_mj
+            counterfactuals += 1
+        out[i] = dataclasses.replace(out[i], rollout_E=E, rollout_U=U, rollout_g=rho * E + U, min_jerk_rollout_g=cf)
     info = dict(
         info,
         windows=len(inputs),
+        min_jerk_counterfactuals=counterfactuals,
         note="x_0 from the logged odometry at each window start; controller state (integrators) "
-        "starts from zero as in planner.rollout",
+        "starts from zero as in planner.rollout; the counterfactual flies minimum jerk at rest at "
+        "the window's ends through its waypoints from the same x_0",
     )
     return out, info
 

@@ -106,6 +106,9 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
             f"| U | {_fmt(o['U'])} |",
             f"| predicted g_hat | {_fmt(o.get('g_hat'))} |",
             f"| model rollout g | {_fmt(o.get('rollout_g'))} |",
+            f"| model rollout g of minimum jerk from the same start (counterfactual) | "
+            f"{_fmt(o.get('min_jerk_rollout_g'))} |",
+            f"| model gain: rollout g / minimum jerk's | {_fmt(o.get('model_gain'), '.3f')} |",
             f"| RMS / max position error [m] | {_fmt(o['rms_position_m'], '.3f')} / "
             f"{_fmt(o['max_position_m'], '.3f')} |",
             f"| RMS / max yaw error [deg] | {_fmt(math.degrees(o['rms_yaw_rad']), '.2f')} / "
@@ -118,17 +121,17 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
     L += [
         "## Per window",
         "",
-        "| window | usable | g | rho E | U (samples) | g_hat | rollout g | RMS pos [m] | max pos [m] | RMS yaw [deg] "
-        "| lag [s] | thrust sat [s] | tilt sat [s] | setpoint gaps (longest ms) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| window | usable | g | rho E | U (samples) | g_hat | rollout g | min-jerk rollout g | RMS pos [m] "
+        "| max pos [m] | RMS yaw [deg] | lag [s] | thrust sat [s] | tilt sat [s] | setpoint gaps (longest ms) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for w in a.windows:
         if not w.usable:
-            L.append(f"| {w.name} | no: {w.reason} | | | | | | | | | | | | |")
+            L.append(f"| {w.name} | no: {w.reason} | | | | | | | | | | | | | |")
             continue
         L.append(
             f"| {w.name} | yes | {_fmt(w.g)} | {_fmt(a.rho * w.E)} | {_fmt(w.U)} ({w.U_samples}) | "
-            f"{_fmt(w.g_hat)} | {_fmt(w.rollout_g)} | {_fmt(w.rms_position_m, '.3f')} | "
+            f"{_fmt(w.g_hat)} | {_fmt(w.rollout_g)} | {_fmt(w.min_jerk_rollout_g)} | {_fmt(w.rms_position_m, '.3f')} | "
             f"{_fmt(w.max_position_m, '.3f')} | {_fmt(math.degrees(w.rms_yaw_rad), '.2f')} | "
             f"{_fmt(w.lag_s, '.3f')} | {_fmt(w.thrust_saturated_s, '.2f')} | {_fmt(w.tilt_saturated_s, '.2f')} | "
             f"{w.setpoint_gaps} ({_fmt(w.setpoint_longest_gap_ms, '.0f')}) |"
@@ -276,6 +279,11 @@ def run_analyze(args) -> int:
                 f"{o['usable_windows']}/{o['windows']} windows: g = {o['g']:.4g}"
                 + (" (rho E only)" if o["g_is_rho_E_only"] else f" (rho E {a.rho * o['E']:.4g} + U {o['U']:.4g})")
                 + (f", model rollout {o['rollout_g']:.4g}" if "rollout_g" in o else "")
+                + (
+                    f" (minimum jerk from the same start: {o['min_jerk_rollout_g']:.4g})"
+                    if "min_jerk_rollout_g" in o
+                    else ""
+                )
                 + (f", predicted {o['g_hat']:.4g}" if "g_hat" in o else "")
                 + f"; RMS position error {o['rms_position_m']:.3f} m, lag {_fmt(o['lag_s'], '.3f')} s"
             )

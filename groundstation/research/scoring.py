@@ -23,6 +23,10 @@ from groundstation.storage.paths import REPO_ROOT
 #: planner.solvers.SolverConfig().maxiter, what a mission's windows are solved with (a test checks
 #: they agree; the CLI's parsers do not import JAX)
 MISSION_MAXITER = 100
+#: planner.solvers.PLANNING_SOLVER's progress rule, what a mission's windows also stop on: P
+#: iterations that gain at most rtol of the objective (rtol 0: off, the gradient rule and the cap only)
+MISSION_PROGRESS_WINDOW = 10
+MISSION_PROGRESS_RTOL = 1e-3
 #: one planning window: N steps of dt (planner.lissajous: 5 waypoints over 3 s)
 WINDOW_STEPS = 300
 DT = 0.01
@@ -95,24 +99,58 @@ def load_penalty(
         raise
 
 
+def solver_config(solver: str = "lbfgs", maxiter: int = MISSION_MAXITER, progress_rtol: float = MISSION_PROGRESS_RTOL):
+    """planner.solvers.PLANNING_SOLVER with another solver, cap or progress threshold (0: no
+    progress rule)."""
+    from planner.solvers import PLANNING_SOLVER
+
+    on = float(progress_rtol) > 0
+    return dataclasses.replace(
+        PLANNING_SOLVER,
+        name=solver,
+        maxiter=int(maxiter),
+        progress_window=MISSION_PROGRESS_WINDOW if on else 0,
+        progress_rtol=float(progress_rtol) if on else 0.0,
+    )
+
+
 def planning_config(
-    limits, *, solver: str = "lbfgs", maxiter: int = MISSION_MAXITER, limit_weight: float | None = None, **kw
+    limits,
+    *,
+    solver: str = "lbfgs",
+    maxiter: int = MISSION_MAXITER,
+    progress_rtol: float = MISSION_PROGRESS_RTOL,
+    limit_weight: float | None = None,
+    **kw,
 ):
     """The DynamicsAwareConfig of the evaluation and of ``trust``: ``limits`` in the objective, as a
-    mission plans (``limit_weight`` None: the planner's default weight; 0 drops the term)."""
+    mission plans (``limit_weight`` None: the planner's default weight; 0 drops the term), solved
+    as :func:`solver_config` says."""
     from planner import dynamics_aware as da
-    from planner.solvers import SolverConfig
 
-    cfg = da.DynamicsAwareConfig(solver=SolverConfig(name=solver, maxiter=maxiter), limits=limits, **kw)
+    cfg = da.DynamicsAwareConfig(solver=solver_config(solver, maxiter, progress_rtol), limits=limits, **kw)
     return cfg if limit_weight is None else dataclasses.replace(cfg, limit_weight=float(limit_weight))
 
 
-def vehicle_config(pname: str, params, solver: str, maxiter: int, limit_weight: float | None, **kw):
+def vehicle_config(
+    pname: str,
+    params,
+    solver: str,
+    maxiter: int,
+    limit_weight: float | None,
+    progress_rtol: float = MISSION_PROGRESS_RTOL,
+    **kw,
+):
     """planning_config with the vehicle's limits (groundstation.flight.planning.vehicle_limits)."""
     from groundstation.flight.planning import vehicle_limits
 
     return planning_config(
-        vehicle_limits(pname, params), solver=solver, maxiter=maxiter, limit_weight=limit_weight, **kw
+        vehicle_limits(pname, params),
+        solver=solver,
+        maxiter=maxiter,
+        progress_rtol=progress_rtol,
+        limit_weight=limit_weight,
+        **kw,
     )
 
 

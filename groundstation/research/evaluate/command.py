@@ -24,7 +24,7 @@ from groundstation.research.evaluate.quadrotor import evaluate_policy, summary
 from groundstation.research.evaluate.replan import replan_experiment
 from groundstation.research.evaluate.report import figures, readme, strip, targets
 from groundstation.research.evaluate.unicycle import unicycle_experiment
-from groundstation.research.scoring import MISSION_MAXITER, POLICIES
+from groundstation.research.scoring import MISSION_MAXITER, MISSION_PROGRESS_RTOL, MISSION_PROGRESS_WINDOW, POLICIES
 
 #: the six means per planner and rho that results/quadrotor.json keeps
 QUADROTOR_JSON_KEYS = ("J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m")
@@ -57,6 +57,13 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=MISSION_MAXITER,
         help=f"optimiser iterations per window (default {MISSION_MAXITER}, as missions)",
+    )
+    parser.add_argument(
+        "--progress-rtol",
+        type=float,
+        default=MISSION_PROGRESS_RTOL,
+        help=f"the learned planners' progress rule: stop when {MISSION_PROGRESS_WINDOW} iterations gain at most "
+        "this share of the objective (default {MISSION_PROGRESS_RTOL:g}, as missions; 0: gradient rule and cap only)",
     )
     parser.add_argument("--solver", default="lbfgs", choices=("lbfgs", "lbfgsb"))
     parser.add_argument(
@@ -111,6 +118,8 @@ def _options(args) -> EvaluateOptions:
         raise ValueError(f"--policies: unknown {bad}; choose from {', '.join(POLICIES)}")
     if sets < 1 or args.maxiter < 1:
         raise ValueError("--sets and --maxiter must be >= 1")
+    if not args.progress_rtol >= 0:
+        raise ValueError(f"--progress-rtol must be >= 0, got {args.progress_rtol}")
     if args.limit_weight is not None and not args.limit_weight >= 0:
         raise ValueError(f"--limit-weight must be >= 0, got {args.limit_weight}")
     default_rho = float(args.default_rho)
@@ -196,6 +205,7 @@ def run_evaluate(args) -> int:
                 allow_missing=args.allow_missing_penalty,
                 log=log,
                 limit_weight=args.limit_weight,
+                progress_rtol=args.progress_rtol,
             )
             q["summary"] = {r: summary(v["per_trajectory"]) for r, v in q["rho"].items()}
             q["ratios"], q["ratio_columns"] = _ratios(q)
@@ -223,6 +233,7 @@ def run_evaluate(args) -> int:
                     allow_missing=args.allow_missing_penalty,
                     log=log,
                     limit_weight=args.limit_weight,
+                    progress_rtol=args.progress_rtol,
                 )
                 replan_seeds[key] = replans[key]["seed"]
         uni: dict | None = None
@@ -250,6 +261,8 @@ def run_evaluate(args) -> int:
         "seeds": seeds,
         "replan_seeds": replan_seeds,
         "maxiter": args.maxiter,
+        "progress_rtol": args.progress_rtol,
+        "progress_window": MISSION_PROGRESS_WINDOW,
         "quadrotor": quad,
         "replan": replans,
         "unicycle": uni,

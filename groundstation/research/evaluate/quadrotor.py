@@ -19,6 +19,7 @@ import numpy as np
 
 from groundstation.research.scoring import (
     DT,
+    MISSION_PROGRESS_RTOL,
     POLICIES,
     WINDOW_STEPS,
     baseline_refs,
@@ -27,6 +28,7 @@ from groundstation.research.scoring import (
     load_penalty,
     plan_and_score,
     scores,
+    solver_config,
     vehicle_config,
 )
 
@@ -44,6 +46,7 @@ def evaluate_policy(
     allow_missing: bool,
     log: Callable[[str], None],
     limit_weight: float | None = None,
+    progress_rtol: float = MISSION_PROGRESS_RTOL,
 ) -> dict:
     """Every planner at every rho on the held-out sets for the policy ``name`` (a key of
     scoring.POLICIES); per-trajectory arrays."""
@@ -62,7 +65,7 @@ def evaluate_policy(
         raise ValueError(f"evaluation seed {seed} is the checkpoint's training/test seed: choose another")
     if penalty is not None and set_seed == dict(penalty.meta.trust_selection).get("seed"):
         raise ValueError(f"evaluation seed {seed} selected the checkpoint's trust radius: choose another")
-    base_cfg = vehicle_config(pname, params, solver, maxiter, limit_weight)
+    base_cfg = vehicle_config(pname, params, solver, maxiter, limit_weight, progress_rtol)
     amps, waypoints, wlist, x0s, widx = draw_sets(system, set_seed, sets, base_cfg)
     mj, pl = baseline_refs(waypoints, DT, WINDOW_STEPS)
     per = {
@@ -111,13 +114,15 @@ def evaluate_policy(
             variants += [("dynamics_aware", "tracking", "learned"), ("flown_path", "flown_path", "learned")]
         for label, objective, kind in variants:
             # The exact planners solve the planning problem itself (no trust region: that is a
-            # guard against the network's errors, not part of the problem): the upper bound.
+            # guard against the network's errors, not part of the problem; no progress rule: that
+            # stops where a network's estimate stops gaining): the upper bound.
             cfg = dataclasses.replace(
                 base_cfg,
                 objective=objective,
                 penalty=kind,
                 rho=float(rho),
                 trust_radius=base_cfg.trust_radius if kind == "learned" else math.inf,
+                solver=base_cfg.solver if kind == "learned" else solver_config(solver, maxiter, 0.0),
             )
             fi = flown_idx if objective == "flown_path" else None
             refs, sol, wall, sc = plan_and_score(wlist, cfg, fi, x0s, penalty, system, policy, waypoints, widx)

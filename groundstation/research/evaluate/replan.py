@@ -13,7 +13,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from groundstation.research.scoring import DT, POLICIES, WINDOW_STEPS, load_penalty, vehicle_config
+from groundstation.research.scoring import (
+    DT,
+    MISSION_PROGRESS_RTOL,
+    POLICIES,
+    WINDOW_STEPS,
+    load_penalty,
+    vehicle_config,
+)
 
 
 def replan_experiment(
@@ -28,6 +35,7 @@ def replan_experiment(
     allow_missing: bool,
     log: Callable[[str], None],
     limit_weight: float | None = None,
+    progress_rtol: float = MISSION_PROGRESS_RTOL,
 ) -> dict:
     """A mission of ``windows`` Lissajous windows: minimum jerk (anchored windows, which chain into
     the minimum-jerk spline through every waypoint) vs dynamics-aware replanning (learned penalty
@@ -49,7 +57,7 @@ def replan_experiment(
     amps = liss.sample_amplitudes(key, windows)
     wins = liss.lissajous_windows(amps)
     kind = "learned" if penalty is not None else "exact"
-    cfg = vehicle_config(pname, params, solver, maxiter, limit_weight, penalty=kind, rho=rho)
+    cfg = vehicle_config(pname, params, solver, maxiter, limit_weight, progress_rtol, penalty=kind, rho=rho)
     x0 = system.hover_state()
     out = {
         "seed": seed + 100 + pol.seed_offset,

@@ -176,6 +176,15 @@ def targets(summary: dict, policy: QuadrotorPolicy, default_rho: float) -> list:
     return rows
 
 
+def _progress_words(doc: dict) -> str:
+    """The learned planners' progress rule as the planners paragraph says it (older results files
+    carry none: they were solved without it)."""
+    r = float(doc.get("progress_rtol", 0.0))
+    if r <= 0:
+        return ""
+    return f" or until {doc.get('progress_window', 10)} iterations gain at most {r:g} of the objective (the exact planners: the cap only)"
+
+
 def readme(doc: dict, figs: dict, args_line: str) -> str:
     """results/README.md of the evaluation record ``doc``, its figures ``figs`` and the command line."""
     L = [
@@ -194,7 +203,7 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
         "`polynomial` (the paper's non-smooth baseline: piecewise linear with its own derivatives "
         "as feed-forward; not flyable); `dynamics_aware` (learned penalty g_hat, waypoints held "
         "as hard constraints by the null-space parametrisation, C^2, rest ends, optax L-BFGS "
-        f"from minimum jerk, at most {doc['maxiter']} iterations, trust region |xi_j| <= R "
+        f"from minimum jerk, at most {doc['maxiter']} iterations{_progress_words(doc)}, trust region |xi_j| <= R "
         "around minimum jerk, R selected per checkpoint on validation sets by `groundstation trust` "
         "and listed per policy below); `exact_bound` (the same problem with the exact "
         "rollout cost differentiated through the rollout and no trust region: the upper bound); "
