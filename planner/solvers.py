@@ -22,17 +22,18 @@ value at the warm start, so ``tol`` is scale-free.
 Progress rule ("lbfgs" and "lbfgsb", off unless ``progress_window`` > 0): also stop at iteration
 k >= P = ``progress_window`` when the objective fell by at most ``progress_rtol`` of its value over
 the last P iterations, f_{k-P} - f_k <= progress_rtol |f_k|. On the PX4-cascade window the
-gradient rule alone runs into the 100-iteration cap on nearly every window while the objective has
-long stopped moving. Measured (bench/plan.py's 20 held-out windows, 200-iteration histories of the
-objective): P = 10 and rtol = 5e-3 stop at 47 iterations (median), 0.46 % (mean) above the
+gradient rule alone runs into the 100-iteration cap on nearly every window (19 of 20) while the
+objective has nearly stopped moving. Measured (bench/plan.py's 20 held-out windows, 200-iteration
+histories of the objective): P = 10 and rtol = 5e-3 stop at 47 iterations (median), 0.46 % (mean) above the
 objective at 100; rtol = 1e-3 at 59, 0.15 % above. The true closed-loop g is less forgiving than
 the learned objective: in ``groundstation evaluate`` (PX4 cascade, 50 held-out sets, rho 1, 3, 10,
 30, 100, paired against the gradient rule and the cap alone, same code) rtol = 5e-3 raised the mean
 g by +3.2, +3.8, +1.6, +4.2, +2.5 %, rtol = 1e-3 by +1.8, +1.1, -0.6, +1.6, +1.1 % (paired 95 %
 intervals +-2.2, 1.8, 1.3, 1.4, 1.0 %) in 57-62 iterations instead of 93, and the median
-per-trajectory ratio to minimum jerk stayed within 0.004 of the cap's (better at three rhos).
-``PLANNING_SOLVER`` (P = 10, rtol = 1e-3) is what a mission's windows are solved with: about 1.5 x
-faster for at most 2 % of g.
+per-trajectory ratio to minimum jerk stayed within 0.007 of the cap's (lower at three rhos).
+``PLANNING_SOLVER`` (P = 10, rtol = 1e-3) is what a mission's windows are solved with: bench/plan.py
+measured its PX4 window at 28.6 ms median and 38.5 ms p95 against 32.7 and 60.7 ms for the cap
+alone in the same run (the tail 1.6 x shorter, the median 1.14 x), for at most 2 % of g.
 
 JAXopt is unmaintained and warns so at import; that one warning is filtered here, around the
 import, and nowhere else.
