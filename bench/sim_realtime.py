@@ -132,10 +132,7 @@ async def bench(duration: float, speed: float) -> dict:
         # time over every snapshot. sim_link does not make up a step that starts more than a
         # period late (PX4 SITL does not either): the time lost is drift, and clock_lost_ms says
         # how much of it came from such steps.
-        n = len(samples)
-        mw = sum(w for w, _ in samples) / n
-        ms = sum(x for _, x in samples) / n
-        slope = sum((w - mw) * (x - ms) for w, x in samples) / sum((w - mw) ** 2 for w, _ in samples)
+        slope = _slope(samples)
         lag = max(w * speed - x for w, x in samples)
         return {
             "clock_drift_pct": round(100.0 * (slope / speed - 1.0), 3),
@@ -174,7 +171,9 @@ def _slope(samples) -> float:
 
 async def bench_px4(build: str, duration: float) -> dict:
     """PX4 SITL with SIH flown like sim_link above, over a window of ``duration`` s."""
-    from px4_missions import _start_px4, _stop_px4, _wait_ready, proc_cpu_s
+    from px4_missions import _start_px4, _stop_px4, _wait_ready
+
+    from groundstation.flight.cpu_meter import process_cpu_s
 
     b = Path(build).expanduser().resolve()
     px4 = b / "bin" / "px4"
@@ -198,9 +197,9 @@ async def bench_px4(build: str, duration: float) -> dict:
         if not (mode and mode[0].result == 0 and arm and arm[0].result == 0):
             raise RuntimeError(f"PX4 refused OFFBOARD or arming: {mode} {arm}")
         await asyncio.sleep(6.0)  # climbed to 2 m and settled (sim_link's window starts at 1 s: it hovers sooner)
-        t_a, cpu_a, n_a = time.monotonic(), proc_cpu_s(proc.pid), len(c.msgs)
+        t_a, cpu_a, n_a = time.monotonic(), process_cpu_s(proc.pid), len(c.msgs)
         await asyncio.sleep(duration)
-        t_b, cpu_b, n_b = time.monotonic(), proc_cpu_s(proc.pid), len(c.msgs)
+        t_b, cpu_b, n_b = time.monotonic(), process_cpu_s(proc.pid), len(c.msgs)
         task.cancel()
         att = [(t, m.time_boot_ms / 1000.0) for t, m in c.timed("ATTITUDE", since=t_a) if t <= t_b]
         hb = [m for t, m in c.timed("HEARTBEAT", since=t_a) if t <= t_b and m.get_srcComponent() == 1]

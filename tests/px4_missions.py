@@ -40,6 +40,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from groundstation.flight.cpu_meter import process_cpu_s
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MISSIONS = sorted(str(p.relative_to(REPO)) for p in (REPO / "flight_configs").glob("px4_*.yaml"))
 READY = "Ready for takeoff"
@@ -107,12 +109,6 @@ def _thread_policies(pid: int) -> dict[str, int]:
     return out
 
 
-def proc_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of every thread of process ``pid`` (/proc/PID/stat fields 14, 15)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _stop_px4(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGTERM)
@@ -148,7 +144,7 @@ def fly_once(
     try:
         rec["px4_ready_s"] = round(_wait_ready(rundir, proc, 90.0), 1)
         rec["px4_thread_policies"] = _thread_policies(proc.pid)
-        t0, px4_cpu0 = time.monotonic(), proc_cpu_s(proc.pid)
+        t0, px4_cpu0 = time.monotonic(), process_cpu_s(proc.pid)
         gs = subprocess.run(
             [sys.executable, "-m", "groundstation", "fly", str(REPO / mission), "--yes", "--quiet"]
             + ["--log-root", str(log_root)],
@@ -159,7 +155,7 @@ def fly_once(
         )
         rec["duration_s"] = round(time.monotonic() - t0, 1)
         # PX4's CPU over the ground station's whole run (planning, take-off, flight, landing)
-        rec["px4_cpu_pct_one_core"] = round(100.0 * (proc_cpu_s(proc.pid) - px4_cpu0) / (time.monotonic() - t0), 2)
+        rec["px4_cpu_pct_one_core"] = round(100.0 * (process_cpu_s(proc.pid) - px4_cpu0) / (time.monotonic() - t0), 2)
         rec["exit"] = gs.returncode
         out = gs.stdout + gs.stderr
         m = re.search(r"^log folder: (.+)$", out, re.M)
