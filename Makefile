@@ -10,6 +10,9 @@
 #                    needs PX4_SITL_BUILD=.../build/px4_sitl_default; FLIGHTS=10 for ten each)
 #   make faults      the fault matrix (long profile) against sim_link vehicles: a table of verdicts
 #   make test-px4-faults  the fault cases PX4 can show, against real PX4 SITL (PX4_SITL_BUILD)
+#   make test-px4-paired  seeded missions flown with minimum jerk and dynamics-aware on PX4 SITL
+#                    (SEEDS=101-112, PAIRED=logs/px4_paired, PRESET=px4_sih_identified for the retrained penalty)
+#   make px4-results  results/px4_sitl/real_px4.md from the paired flights (PAIRED=folder[,folder2])
 #   make screenshot  rehearse the default mission and regenerate docs/rerun_view.png (needs Vulkan)
 #   make foxglove-layout  regenerate flight_configs/foxglove_layout.json
 PYTHON ?= python3.11
@@ -18,9 +21,13 @@ BIN    := $(VENV)/bin
 MISSION ?= flight_configs/default.yaml
 BENCHES := $(wildcard bench/*.py)
 FLIGHTS ?= 1
+SEEDS   ?= 101-112
+PAIRED  ?= logs/px4_paired
+PRESET  ?=
 LINT_PATHS := groundstation planner sim_link tests bench
+comma := ,
 
-.PHONY: run test test-fast test-px4 test-px4-faults faults lint format bench install install-test clean screenshot foxglove-layout
+.PHONY: run test test-fast test-px4 test-px4-faults test-px4-paired px4-results faults lint format bench install install-test clean screenshot foxglove-layout
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -56,6 +63,12 @@ test-fast: $(VENV)/.installed-test
 
 test-px4: $(VENV)/.installed-test
 	$(BIN)/python tests/px4_missions.py --flights $(FLIGHTS) $(PX4_ARGS)
+
+test-px4-paired: $(VENV)/.installed-test
+	$(BIN)/python tests/px4_paired.py --seeds $(SEEDS) --log-root $(PAIRED) $(if $(PRESET),--preset $(PRESET)) $(PX4_ARGS)
+
+px4-results: $(VENV)/.installed-test
+	$(BIN)/python tests/px4_results.py $(foreach p,$(subst $(comma), ,$(PAIRED)),--paired $(p)) $(PX4_ARGS)
 
 faults: $(VENV)/.installed-test
 	$(BIN)/python -m groundstation faults --profile long

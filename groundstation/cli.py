@@ -16,6 +16,8 @@ Penalty, evaluation and logs:
   analyze FOLDER          post-flight tracking cost from a flight folder (groundstation.postflight.report)
   review FOLDER           open a flight in the Rerun viewer (groundstation.postflight.review)
   dataset FOLDERS --out   flight folders -> penalty training samples (groundstation.research.flight_data)
+  identify --fit --held-out  the PX4 emulation against SIH's truth (groundstation.research.identify)
+  correct --fit --held-out   the penalty corrected by flights (groundstation.research.flight_correction)
 
 Exit codes: 0 ok, 2 usage, 3 config invalid, 4 plan infeasible / penalty out of domain, 5 vehicle
 check failed, 6 aborted by safety, 7 ended by pilot / other GCS, 8 bad or missing file, 130 Ctrl-C.
@@ -88,6 +90,18 @@ SUBCOMMANDS = {
         "groundstation.fault_matrix.command",
         "add_faults_arguments",
         "run_faults",
+    ),
+    "identify": (
+        "the PX4 emulation against SIH's ground truth: replay, fit, held-out figures, paired flights",
+        "groundstation.research.identify",
+        "add_identify_arguments",
+        "run_identify",
+    ),
+    "correct": (
+        "correct the learned penalty with flights (a residual model) and report its error on held-out flights",
+        "groundstation.research.flight_correction",
+        "add_correct_arguments",
+        "run_correct",
     ),
     "dataset": (
         "turn flight folders into training samples for the penalty",

@@ -57,9 +57,11 @@ class QuadParams:
             rigid-body simulator and the RotorPy cross-check use the same vehicle).
         gravity: |g|, m/s^2.
         tau_thrust: time constant of the first-order lag of c, s (0: no lag).
-        tau_rate: time constant of the first-order lag of the body rates w, s (0: no lag). It
-            stands in for the rate loop below the body-rate abstraction (PX4's 250 Hz rate PID and
-            the motors).
+        tau_rate: time constant of the first-order lag of the body rates w, s (0: no lag): one
+            number for the three body axes, or three (x, y, z) when the axes differ (a quadrotor's
+            yaw torque is a small fraction of its roll and pitch torque, so its yaw rate follows far
+            more slowly). It stands in for the rate loop below the body-rate abstraction (PX4's
+            250 Hz rate PID, the control allocation and the motors). ``tau_rates`` is always three.
         c_min, c_max: saturation of the commanded c, m/s^2 (-inf / inf: none).
         rate_max: saturation of the commanded body rates per axis, rad/s (inf: none).
         drag: linear drag coefficient, N/(m/s); the drag acceleration is -(drag / mass) v.
@@ -70,20 +72,26 @@ class QuadParams:
     inertia: tuple[float, float, float] = (0.01, 0.01, 0.02)
     gravity: float = GRAVITY
     tau_thrust: float = 0.0
-    tau_rate: float = 0.0
+    tau_rate: float | tuple[float, float, float] = 0.0
     c_min: float = -math.inf
     c_max: float = math.inf
     rate_max: tuple[float, float, float] = (math.inf, math.inf, math.inf)
     drag: float = 0.0
 
     def __post_init__(self):
-        for n in ("mass", "gravity", "tau_thrust", "tau_rate", "c_min", "c_max", "drag"):
+        for n in ("mass", "gravity", "tau_thrust", "c_min", "c_max", "drag"):
             object.__setattr__(self, n, _finite(n, getattr(self, n)))
+        if isinstance(self.tau_rate, (tuple, list)):
+            t = _vec3("tau_rate", self.tau_rate)
+            # one number when the axes agree: the presets and stored checkpoints keep their form
+            object.__setattr__(self, "tau_rate", t[0] if t[0] == t[1] == t[2] else t)
+        else:
+            object.__setattr__(self, "tau_rate", _finite("tau_rate", self.tau_rate))
         object.__setattr__(self, "inertia", _vec3("inertia", self.inertia))
         object.__setattr__(self, "rate_max", _vec3("rate_max", self.rate_max))
         if self.mass <= 0:
             raise ValueError(f"mass must be > 0, got {self.mass}")
-        if self.tau_thrust < 0 or self.tau_rate < 0:
+        if self.tau_thrust < 0 or min(self.tau_rates) < 0:
             raise ValueError("lag time constants must be >= 0")
         if self.drag < 0:
             raise ValueError(f"drag must be >= 0, got {self.drag}")
@@ -91,6 +99,12 @@ class QuadParams:
             raise ValueError(f"rate_max must be > 0, got {self.rate_max}")
         if not self.c_min < self.gravity < self.c_max:
             raise ValueError(f"thrust limits [{self.c_min}, {self.c_max}] m/s^2 must contain hover g = {self.gravity}")
+
+    @property
+    def tau_rates(self) -> tuple[float, float, float]:
+        """The body-rate lag time constants per body axis (x, y, z), s."""
+        t = self.tau_rate
+        return t if isinstance(t, tuple) else (t, t, t)
 
     @property
     def c_hover(self) -> float:
@@ -158,7 +172,25 @@ PX4_SIH = QuadParams(
     drag=1.0,
 )
 
-PRESETS: dict[str, QuadParams] = {p.name: p for p in (HUMMINGBIRD, CRAZYFLIE, PX4_SIH)}
+# PX4_SIH identified against SIH's ground truth (groundstation identify, 2026-12-24): 12 PX4 v1.16
+# SITL flights (paired seeds 101-106 of tests/px4_paired.py, 48 windows) replayed from the true
+# state with what PX4's controller saw; held out: 16 other flights (60 windows), on which the
+# position RMS difference per window went 5.9 -> 5.3 cm (median) and the yaw 2.9 -> 1.0 deg
+# (results/px4_sitl/identification.md). The yaw rate follows with 0.4 s, not 0.05: SIH's yaw
+# torque is small (SIH_Q_MAX) and PX4's yaw rate loop soft, so the yaw is the slow axis. Roll,
+# pitch and thrust respond faster than the motor lag suggests, and the drag is less than SIH_KDV:
+# these three trade off against each other on these flights (the fit moves them together).
+PX4_SIH_IDENTIFIED = dataclasses.replace(
+    PX4_SIH,
+    name="px4_sih_identified",
+    tau_rate=(0.0211, 0.0211, 0.403),
+    tau_thrust=0.00817,
+    drag=0.611,
+)
+
+PRESETS: dict[str, QuadParams] = {p.name: p for p in (HUMMINGBIRD, CRAZYFLIE, PX4_SIH, PX4_SIH_IDENTIFIED)}
+#: the preset names, for parsers that do not import the rest
+PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ body rates w (rad/s), which lag the commands. Input u = (c_cmd, wx, wy, wz), an 
     v' = R e3 c + g - (drag / m) v          g = (0, 0, -9.81)
     R' = R [w]x
     c' = (sat(c_cmd) - c) / tau_thrust      (c = sat(c_cmd) when tau_thrust = 0)
-    w' = (sat(w_cmd) - w) / tau_rate        (w = sat(w_cmd) when tau_rate = 0)
+    w' = (sat(w_cmd) - w) / tau_rate        (w = sat(w_cmd) when tau_rate = 0; per body axis)
 
 Discretisation (``step``): the input is held over dt (zero-order hold). The lags are linear with a
 constant input, so c(s) = u + (c_0 - u) exp(-s / tau) is *exact* on the step and is evaluated in
@@ -82,7 +82,7 @@ def _lag(x0, target, tau: float, s):
 
 def n_substeps(params: QuadParams, dt: float) -> int:
     """RK4 sub-steps per control step: sub-step <= the shortest non-zero lag time constant."""
-    taus = [t for t in (params.tau_thrust, params.tau_rate) if t > 0]
+    taus = [t for t in (params.tau_thrust, *params.tau_rates) if t > 0]
     return max(1, math.ceil(dt / min(taus) - 1e-9)) if taus else 1
 
 
@@ -99,8 +99,13 @@ def step(params: QuadParams, x: QuadState, u, dt: float) -> QuadState:
     def thrust(s):
         return _lag(x.c, c_cmd, params.tau_thrust, s)
 
+    taus = params.tau_rates
+
     def rates(s):
-        return _lag(x.w, w_cmd, params.tau_rate, s)
+        if taus[0] == taus[1] == taus[2]:
+            return _lag(x.w, w_cmd, taus[0], s)
+        # per axis (component-first: axis 0 is the body axis, any trailing axes a batch)
+        return jnp.stack([_lag(x.w[k], w_cmd[k], taus[k], s) for k in range(3)], axis=0)
 
     def f(s, p, v, R):
         dv = geo.offset(R[:, 2] * thrust(s) - k_drag * v, g)

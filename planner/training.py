@@ -56,9 +56,12 @@ class TrainResult(NamedTuple):
     steps: int
 
 
-def fit_normalisation(x: np.ndarray, floor: float = 1e-6):
+def fit_normalisation(x: np.ndarray, floor: float = 1e-4):
     """(mean, std) per column; a (near) constant column gets std 1 so that it maps to 0, not to
-    a huge value."""
+    a huge value. The floor is well above float32 rounding of the features (SI units, magnitudes
+    up to ~10): a column that only rounding moves (the reference's initial acceleration when every
+    training window starts at rest: std 1e-6 in one dataset) is constant, and a flight whose window
+    starts accelerating must not read as 1e5 standard deviations outside the training set."""
     x = np.asarray(x, np.float64)
     m = x.mean(axis=0)
     s = x.std(axis=0)

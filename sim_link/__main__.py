@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 
+from planner.params import PRESET_NAMES
 from sim_link.config import PositionReset, SimConfig, SimConfigError, ThrustLoss, load_yaml, parse_hostport
 
 
@@ -63,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--sysid", type=int)
     p.add_argument("--compid", type=int)
-    p.add_argument("--preset", choices=("px4_sih", "hummingbird", "crazyflie"))
+    p.add_argument("--preset", choices=PRESET_NAMES)
     p.add_argument("--policy", choices=("px4_cascade", "se3"))
     p.add_argument("--seed", type=int)
     p.add_argument("--speed", type=float, help="simulation speed factor (PX4_SIM_SPEED_FACTOR)")

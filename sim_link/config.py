@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from planner.params import PRESET_NAMES
 from planner.policies import QUADROTOR_POLICIES
 
 
@@ -249,8 +250,8 @@ class SimConfig:
             raise SimConfigError(f"physics_rate must be >= 500 Hz, got {self.physics_rate}")
         if self.policy not in QUADROTOR_POLICIES:
             raise SimConfigError(f"policy must be {' or '.join(QUADROTOR_POLICIES)}, got {self.policy!r}")
-        if self.preset not in ("px4_sih", "hummingbird", "crazyflie"):
-            raise SimConfigError(f"preset must be px4_sih, hummingbird or crazyflie, got {self.preset!r}")
+        if self.preset not in PRESET_NAMES:
+            raise SimConfigError(f"preset must be one of {', '.join(PRESET_NAMES)}, got {self.preset!r}")
         for name, hz in self.rates:
             if name not in DEFAULT_RATES or not hz >= 0:
                 raise SimConfigError(

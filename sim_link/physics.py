@@ -88,7 +88,7 @@ def true_params(nominal: qparams.QuadParams, mm: Mismatch) -> qparams.QuadParams
         mass=nominal.mass * mm.mass_scale,
         drag=nominal.drag * mm.drag_scale,
         tau_thrust=nominal.tau_thrust * mm.lag_scale,
-        tau_rate=nominal.tau_rate * mm.lag_scale,
+        tau_rate=tuple(t * mm.lag_scale for t in nominal.tau_rates),
         c_min=nominal.c_min / mm.mass_scale,
         c_max=nominal.c_max / mm.mass_scale,
     )

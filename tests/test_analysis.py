@@ -33,6 +33,7 @@ def _mission_file(tmp: Path) -> Path:
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "analysis_rehearsal"
     raw["trajectory"]["lissajous"]["windows"] = 1
+    raw["trajectory"]["planner"] = "min_jerk"  # its counterfactual is itself (model gain 1)
     raw["timing"].update(hover_before_s=4.0, hover_after_s=1.0)
     # The machine is shared: generous watchdogs keep a slow host from aborting the flight (the
     # watchdogs have their own tests); the analysis is what is tested here.

@@ -170,3 +170,39 @@ def test_evaluation_and_trust_solve_with_the_missions_iteration_cap():
         tc.add_trust_arguments(argparse.ArgumentParser()).parse_args(["--policy", "se3"]).maxiter
         == scoring.MISSION_MAXITER
     )
+
+
+def test_results_readme_has_a_real_px4_section():
+    from groundstation.research.evaluate.report import real_px4_section
+
+    assert "make px4-results" in "\n".join(real_px4_section(None))
+    t = {
+        "position_rms_m_median": 0.053,
+        "position_rms_m_max": 0.105,
+        "yaw_rms_deg_median": 1.0,
+        "yaw_rms_deg_max": 2.9,
+        "lag_s_median": -0.02,
+        "g_ratio_median": 0.92,
+        "position_within_5cm": 0.45,
+        "yaw_within_3deg": 1.0,
+        "g_within_20pct": 0.97,
+    }
+    e = {"median_abs_log_ratio": 2.0, "median_ratio": 0.13, "spearman": 0.25}
+    rp = {
+        "generated_utc": "2026-12-24 09:00 UTC",
+        "fit_flights": 12,
+        "held_out_flights": 16,
+        "held_out": {"identified": {"seen": t, "blind": t}},
+        "paired": {
+            "dynamics_aware": {
+                "pairs": 12,
+                "g_ratio": {"mean": 0.81, "ci95": 0.15},
+                "g_ratio_of_means": 0.76,
+                "waypoint_rms_ratio": {"mean": 0.89, "ci95": 0.09},
+            }
+        },
+        "correction": {"g_hat": e, "level_only": e, "corrected": e},
+    }
+    md = "\n".join(real_px4_section(rp))
+    assert "## Real PX4" in md and "| identified | seen | 0.053 (0.105) |" in md
+    assert "| dynamics_aware | 12 | 0.810 ± 0.150 | 0.760 |" in md and "| corrected | 2.000 |" in md

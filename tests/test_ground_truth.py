@@ -77,3 +77,42 @@ def test_report_names_the_error_it_shows(analysed, tmp_path):
     (bare / "vehicle_truth.csv").write_text("time,x\n1,2\n")
     truth, why = ground_truth.load_truth(bare)
     assert truth is None and "not a truth log" in why
+
+
+def test_each_window_has_the_cost_of_its_true_path(analysed):
+    """g of the true path per window (the report's 'g true path'), against the same cost computed
+    on PX4's own clock by groundstation.research.identify (the setpoints held step by step, SIH's
+    truth and attitude straight from the ULog): two routes through the logs, one figure."""
+    from groundstation.research import identify
+
+    folder, a = analysed
+    ws, _ = identify.load_windows(folder)
+    by_name = {w.name: w for w in ws}
+    used = [w for w in a.windows if w.usable]
+    assert used and all(w.g_truth is not None for w in used)
+    for w in used:
+        iw = by_name[w.name]
+        E_id = identify._E(iw.p_true, iw.yaw_true, iw.r)
+        assert w.E_truth == pytest.approx(E_id, rel=0.08), w.name
+        # the true path is further from the reference than the estimate says (EKF2's error)
+        assert w.E_truth > w.E
+        assert w.g_truth == pytest.approx(a.rho * w.E_truth + (w.U or 0.0))
+    o = a.overall
+    assert o["g_truth"] == pytest.approx(sum(w.g_truth for w in used)) and o["truth_windows"] == len(used)
+
+
+def test_flight_dataset_is_labelled_with_the_truth(tmp_path, analysed):
+    import json
+
+    from groundstation.research import flight_data
+
+    folder, a = analysed
+    meta = flight_data.build_dataset([folder], tmp_path / "t.npz")
+    z = np.load(tmp_path / "t.npz")
+    used = [w for w in a.windows if w.usable]
+    np.testing.assert_allclose(z["E"], [w.E_truth for w in used], rtol=1e-5)
+    assert meta["sources"][0]["labels"] == ["truth"] * len(used)
+    flight_data.build_dataset([folder], tmp_path / "e.npz", label="estimate")
+    z = np.load(tmp_path / "e.npz")
+    np.testing.assert_allclose(z["E"], [w.E for w in used], rtol=1e-5)
+    assert json.loads(str(z["meta_json"]))["sources"][0]["labels"] == ["estimate"] * len(used)

@@ -412,6 +412,7 @@ def test_dataset_refuses_to_mix_policies(flight_px4, truth_se3, tmp_path):
         out = str(tmp_path / "mixed.npz")
         flown_stride = 15
         skip_e_only = False
+        label = "truth"
 
     assert flight_data.run_dataset(Args) == 2
     Args.folders = [str(se3)]

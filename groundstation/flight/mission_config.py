@@ -24,7 +24,7 @@ Schema (``*`` = required; defaults in the dataclasses below)::
 
     name*: str                           # [A-Za-z0-9_-]+, used in log folder names
     vehicle*:
-      preset*: hummingbird | crazyflie | px4_sih
+      preset*: hummingbird | crazyflie | px4_sih | px4_sih_identified
       policy*: se3 | px4_cascade         # the onboard tracking policy the penalty is learned for
       overrides: {<QuadParams field>: number, ...}
     limits:                              # what the plan must respect (planner.feasibility)
@@ -148,7 +148,7 @@ class ConfigError(ValueError):
 # --------------------------------------------------------------------------------------------
 # Vocabulary
 # --------------------------------------------------------------------------------------------
-PRESETS = ("hummingbird", "crazyflie", "px4_sih")
+PRESETS = ("hummingbird", "crazyflie", "px4_sih", "px4_sih_identified")  # planner.params.PRESET_NAMES (a test checks)
 POLICIES = ("se3", "px4_cascade")
 #: Planners a mission may fly. ``polynomial`` (the piecewise-linear baseline) exists in the
 #: planner for evaluation only and is refused here.

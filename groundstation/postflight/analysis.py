@@ -114,6 +114,10 @@ class WindowResult:
     rollout_U: float | None = None
     rollout_g: float | None = None
     min_jerk_rollout_g: float | None = None
+    # the same E and g with the vehicle's true position (and heading) in place of its estimate,
+    # where the folder has the ground truth (ground_truth.load_truth)
+    E_truth: float | None = None
+    g_truth: float | None = None
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,7 @@ class WindowSample:
     p: np.ndarray
     E: float
     U: float | None
+    E_truth: float | None = None
 
 
 @dataclass(frozen=True)
@@ -287,6 +292,7 @@ class WindowArrays:
     p: np.ndarray
     e_pos: np.ndarray
     e_yaw: np.ndarray
+    tg: np.ndarray  # (N+1,) the grid's ground times
 
 
 # --------------------------------------------------------------------------------------------
@@ -610,6 +616,7 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         notes.append("the plan clock never ran (OFFBOARD never accepted?): no window can be analysed")
     results = []
     samples = []
+    usable_arrays: list[tuple[int, WindowArrays]] = []
     rollout_inputs = []
     all_e, all_y = [], []
     for w in log.windows:
@@ -617,6 +624,7 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         results.append(res)
         if arrays is not None:
             rollout_inputs.append((len(results) - 1, arrays.x0, arrays.ref, w))
+            usable_arrays.append((len(results) - 1, arrays))
             all_e.append(arrays.e_pos)
             all_y.append(arrays.e_yaw)
             samples.append(WindowSample(w.name, arrays.x0, arrays.ref, arrays.p, res.E, res.U))
@@ -676,6 +684,13 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             "available": True,
             **ground_truth.compare(truth_track, clock.to_ground, t_od, p_od, sp.t, sp.r[:, 0:3], t_fly0, t_fly1),
         }
+        results, truth_overall = _truth_costs(results, usable_arrays, truth_track, clock.to_ground, rho)
+        if truth_overall:
+            overall.update(truth_overall)
+            samples = [
+                dataclasses.replace(smp, E_truth=next(r.E_truth for r in results if r.name == smp.name))
+                for smp in samples
+            ]
     else:
         truth = {"available": False, "reason": why if truth_track is None else "clocks not aligned"}
     series.update(phases=phases, windows=[(r.name, r.t_ground0, r.t_ground0 + r.N * dt) for r in results])
@@ -762,6 +777,38 @@ def sent_reference(sp: flight_log.Setpoints) -> SentReference:
         u_idx = np.r_[True, np.diff(ts_plan) > 1e-9]
         ts_plan, r_run = ts_plan[u_idx], r_run[u_idx]
     return SentReference(offset=plan_offset, t_plan=ts_plan, r=r_run)
+
+
+def _truth_costs(results, usable_arrays, truth_track, to_ground, rho: float):
+    """Each usable window's E and g with the true position (and heading, where the truth has it;
+    else the estimate's heading error) on the window's grid, and their sums: (results, overall
+    figures or {} when the truth covers no window). U is the vehicle's commands either way."""
+    tg_truth = np.asarray(to_ground(truth_track.t), float)
+    order = np.argsort(tg_truth, kind="stable")
+    tg_truth, p_truth = tg_truth[order], truth_track.p[order]
+    yaw_truth = None if truth_track.yaw is None else np.unwrap(truth_track.yaw[order])
+    out = list(results)
+    E_sum = g_sum = 0.0
+    n = 0
+    for i, arr in usable_arrays:
+        if arr.tg[0] < tg_truth[0] or arr.tg[-1] > tg_truth[-1]:
+            continue
+        p = np.stack([np.interp(arr.tg, tg_truth, p_truth[:, k]) for k in range(3)], axis=1)
+        E_pos = float(np.sum((p - arr.ref[:, 0:3]) ** 2))
+        if yaw_truth is not None:
+            E_yaw = float(np.sum(wire.wrap_pi(np.interp(arr.tg, tg_truth, yaw_truth) - arr.ref[:, 12]) ** 2))
+        else:
+            E_yaw = float(np.sum(arr.e_yaw**2))
+        r = out[i]
+        E_t = E_pos + E_yaw
+        g_t = rho * E_t + (r.U if r.U is not None else 0.0)
+        out[i] = dataclasses.replace(r, E_truth=E_t, g_truth=g_t)
+        E_sum += E_t
+        g_sum += g_t
+        n += 1
+    if not n:
+        return out, {}
+    return out, {"E_truth": E_sum, "g_truth": g_sum, "truth_windows": n}
 
 
 def _window(w: flight_log.Window, inp: WindowInputs) -> tuple[WindowResult, WindowArrays | None]:
@@ -868,7 +915,7 @@ def _window(w: flight_log.Window, inp: WindowInputs) -> tuple[WindowResult, Wind
         g_hat_in_domain=in_dom,
         **base,
     )
-    return res, WindowArrays(x0=x0, ref=ref, p=p, e_pos=e, e_yaw=ey)
+    return res, WindowArrays(x0=x0, ref=ref, p=p, e_pos=e, e_yaw=ey, tg=tg)
 
 
 def _bracket(t_od: np.ndarray, t: float) -> tuple[int, int, float]:

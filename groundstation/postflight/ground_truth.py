@@ -35,11 +35,13 @@ TRUTH_CSV_HEADER = ("time_boot_us", "x_m", "y_m", "z_m", "yaw_rad", "est_x_m", "
 
 @dataclass(frozen=True)
 class TruthTrack:
-    """t (n,) s on the vehicle's boot clock; p (n, 3) true position, ENU m; source: where from."""
+    """t (n,) s on the vehicle's boot clock; p (n, 3) true position, ENU m; source: where from;
+    yaw (n,) the true heading, ENU rad (None where the source has none)."""
 
     t: np.ndarray
     p: np.ndarray
     source: str
+    yaw: np.ndarray | None = None
 
 
 def _from_csv(path: Path) -> TruthTrack:
@@ -48,10 +50,15 @@ def _from_csv(path: Path) -> TruthTrack:
     if not rows or tuple(rows[0]) != TRUTH_CSV_HEADER:
         raise ValueError(f"{path}: not a truth log (header {rows[0] if rows else 'missing'})")
     try:
-        a = np.array([[float(x) for x in r[:4]] for r in rows[1:] if r], float).reshape(-1, 4)
+        a = np.array([[float(x) for x in r[:5]] for r in rows[1:] if r], float).reshape(-1, 5)
     except ValueError as exc:
         raise ValueError(f"{path}: unreadable row ({exc})") from None
-    return TruthTrack(t=a[:, 0] * 1e-6, p=frames.ned_to_enu(a[:, 1:4]), source="sim_link (vehicle_truth.csv)")
+    return TruthTrack(
+        t=a[:, 0] * 1e-6,
+        p=frames.ned_to_enu(a[:, 1:4]),
+        source="sim_link (vehicle_truth.csv)",
+        yaw=frames.yaw_ned_to_enu(a[:, 4]),
+    )
 
 
 def load_truth(folder: str | os.PathLike) -> tuple[TruthTrack | None, str]:
@@ -68,7 +75,11 @@ def load_truth(folder: str | os.PathLike) -> tuple[TruthTrack | None, str]:
             return None, str(exc)
         if log.truth is None:
             return None, log.truth_reason if log.truth_reason.startswith(str(ulg)) else f"{ulg}: {log.truth_reason}"
-        return TruthTrack(t=log.truth.t, p=log.truth.p, source="PX4 ULog (SIH ground truth)"), ""
+        yaw = None
+        if log.truth_attitude is not None:
+            att = log.truth_attitude
+            yaw = frames.wrap_pi(np.interp(log.truth.t, att.t, np.unwrap(att.yaw())))
+        return TruthTrack(t=log.truth.t, p=log.truth.p, source="PX4 ULog (SIH ground truth)", yaw=yaw), ""
     if csv_path.is_file():
         try:
             return _from_csv(csv_path), ""

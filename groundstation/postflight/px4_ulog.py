@@ -3,7 +3,11 @@ setpoints it flew, in the project's frame.
 
 PX4 SITL with SIH logs ``vehicle_local_position`` (EKF2's estimate) and
 ``vehicle_local_position_groundtruth`` (the simulator's truth) in its local frame, NED, and
-``trajectory_setpoint`` (what the OFFBOARD setpoints became). Times are PX4's boot clock in
+``trajectory_setpoint`` (what the OFFBOARD setpoints became), and the attitude beside its truth
+(``vehicle_attitude`` and ``vehicle_attitude_groundtruth``, quaternions NED/FRD; the true body rates
+``vehicle_angular_velocity_groundtruth``, FRD), and the position controller's own output
+(``vehicle_local_position_setpoint``: its velocity setpoint and acceleration setpoint, from which
+its velocity integrator follows). Times are PX4's boot clock in
 microseconds, the clock of ODOMETRY.time_usec. Here every series is on that clock in seconds,
 positions in ENU metres (``groundstation.wire.frames``, the one conversion), z up.
 """
@@ -11,14 +15,14 @@ positions in ENU metres (``groundstation.wire.frames``, the one conversion), z u
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from groundstation.wire import frames
 
-__all__ = ["PX4Ulog", "Track", "UlogError", "read_px4_ulog"]
+__all__ = ["AttitudeTrack", "ControllerTrack", "PX4Ulog", "Track", "UlogError", "read_px4_ulog"]
 
 
 class UlogError(ValueError):
@@ -40,6 +44,31 @@ class Track:
 
 
 @dataclass(frozen=True)
+class AttitudeTrack:
+    """t (n,) s on PX4's boot clock; R (n, 3, 3) world-from-body, ENU/FLU; w (n, 3) body rates FLU
+    rad/s, or None where the log has none (the estimate's attitude is logged without them)."""
+
+    t: np.ndarray
+    R: np.ndarray
+    w: np.ndarray | None
+
+    def yaw(self) -> np.ndarray:
+        """Heading (rad, ENU: from east, counter-clockwise), wrapped to (-pi, pi]."""
+        return np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
+
+
+@dataclass(frozen=True)
+class ControllerTrack:
+    """PX4's position controller output (``vehicle_local_position_setpoint``, logged at ~10 Hz):
+    t (n,) s on PX4's boot clock (the publication time); vel_sp, acc_sp (n, 3) ENU, m/s and m/s^2
+    (acc_sp is the velocity PID's output plus the feed-forward, before the thrust mapping)."""
+
+    t: np.ndarray
+    vel_sp: np.ndarray
+    acc_sp: np.ndarray
+
+
+@dataclass(frozen=True)
 class PX4Ulog:
     """One ULog: arming times (s, PX4's boot clock), the estimate, SIH's truth in EKF2's local frame
     (None, and why in ``truth_reason``, without SIH or without one EKF2 origin), and the
@@ -52,6 +81,10 @@ class PX4Ulog:
     truth_reason: str
     setpoint: Track
     setpoint_acc: np.ndarray
+    attitude: AttitudeTrack | None = None
+    truth_attitude: AttitudeTrack | None = None
+    controller: ControllerTrack | None = None
+    params: dict = field(default_factory=dict)  # PX4's parameters at the log's start (name -> value)
 
     def first_arming(self) -> float:
         if not self.armed_at:
@@ -102,6 +135,32 @@ def _truth_in_ekf_frame(path: Path, lp, gt) -> Track:
     return Track(t=_time(gt), p=frames.ned_to_enu(ned), v=_ned(gt, "vx", "vy", "vz"))
 
 
+def _attitude(att, rates=None) -> AttitudeTrack | None:
+    """The attitude topic as ENU/FLU rotations (``wire.frames``), with the body rates of ``rates``
+    (same clock, FRD) interpolated onto its samples."""
+    if att is None or "q[0]" not in att:
+        return None
+    t = _time(att)
+    q = np.stack([np.asarray(att[f"q[{i}]"], float) for i in range(4)], axis=-1)
+    R = np.array([frames.quat_wxyz_to_matrix(frames.quat_frd_ned_to_flu_enu(x)) for x in q]).reshape(-1, 3, 3)
+    w = None
+    if rates is not None and "xyz[0]" in rates:
+        tw = _time(rates)
+        wf = frames.body_rates_frd_to_flu(np.stack([np.asarray(rates[f"xyz[{i}]"], float) for i in range(3)], -1))
+        w = np.stack([np.interp(t, tw, wf[:, k]) for k in range(3)], axis=-1)
+    return AttitudeTrack(t=t, R=R, w=w)
+
+
+def _controller(lsp) -> ControllerTrack | None:
+    if lsp is None or "acceleration[0]" not in lsp:
+        return None
+    return ControllerTrack(
+        t=np.asarray(lsp["timestamp"], float) * 1e-6,
+        vel_sp=_ned(lsp, "vx", "vy", "vz"),
+        acc_sp=_ned(lsp, "acceleration[0]", "acceleration[1]", "acceleration[2]"),
+    )
+
+
 def read_px4_ulog(path: str | os.PathLike) -> PX4Ulog:
     """Read PX4's ULog at path. Raises :class:`UlogError` for a file pyulog cannot parse or one
     without the estimate or the setpoints."""
@@ -139,4 +198,10 @@ def read_px4_ulog(path: str | os.PathLike) -> PX4Ulog:
             sp, ("position[0]", "position[1]", "position[2]"), ("velocity[0]", "velocity[1]", "velocity[2]")
         ),
         setpoint_acc=_ned(sp, "acceleration[0]", "acceleration[1]", "acceleration[2]"),
+        attitude=_attitude(_topic(u, "vehicle_attitude")),
+        truth_attitude=_attitude(
+            _topic(u, "vehicle_attitude_groundtruth"), _topic(u, "vehicle_angular_velocity_groundtruth")
+        ),
+        controller=_controller(_topic(u, "vehicle_local_position_setpoint")),
+        params={str(k): float(v) for k, v in (u.initial_parameters or {}).items()},
     )

@@ -104,6 +104,13 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
             + " |",
             f"| E (position + yaw) [m^2 + rad^2] | {_fmt(o['E'])} ({_fmt(o['E_position'])} + {_fmt(o['E_yaw'])}) |",
             f"| U | {_fmt(o['U'])} |",
+        ]
+        if "g_truth" in o:
+            L.append(
+                f"| g of the true path (ground truth: {a.truth.get('source', '?')}; {o['truth_windows']} windows) "
+                f"| {_fmt(o['g_truth'])} (E {_fmt(o['E_truth'])}) |"
+            )
+        L += [
             f"| predicted g_hat | {_fmt(o.get('g_hat'))} |",
             f"| model rollout g | {_fmt(o.get('rollout_g'))} |",
             f"| model rollout g of minimum jerk from the same start (counterfactual) | "
@@ -121,16 +128,16 @@ def report_markdown(a: Analysis, plots: list[str]) -> str:
     L += [
         "## Per window",
         "",
-        "| window | usable | g | rho E | U (samples) | g_hat | rollout g | min-jerk rollout g | RMS pos [m] "
+        "| window | usable | g | rho E | U (samples) | g true path | g_hat | rollout g | min-jerk rollout g | RMS pos [m] "
         "| max pos [m] | RMS yaw [deg] | lag [s] | thrust sat [s] | tilt sat [s] | setpoint gaps (longest ms) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for w in a.windows:
         if not w.usable:
-            L.append(f"| {w.name} | no: {w.reason} | | | | | | | | | | | | | |")
+            L.append(f"| {w.name} | no: {w.reason} | | | | | | | | | | | | | | |")
             continue
         L.append(
-            f"| {w.name} | yes | {_fmt(w.g)} | {_fmt(a.rho * w.E)} | {_fmt(w.U)} ({w.U_samples}) | "
+            f"| {w.name} | yes | {_fmt(w.g)} | {_fmt(a.rho * w.E)} | {_fmt(w.U)} ({w.U_samples}) | {_fmt(w.g_truth)} | "
             f"{_fmt(w.g_hat)} | {_fmt(w.rollout_g)} | {_fmt(w.min_jerk_rollout_g)} | {_fmt(w.rms_position_m, '.3f')} | "
             f"{_fmt(w.max_position_m, '.3f')} | {_fmt(math.degrees(w.rms_yaw_rad), '.2f')} | "
             f"{_fmt(w.lag_s, '.3f')} | {_fmt(w.thrust_saturated_s, '.2f')} | {_fmt(w.tilt_saturated_s, '.2f')} | "
@@ -285,6 +292,7 @@ def run_analyze(args) -> int:
                     else ""
                 )
                 + (f", predicted {o['g_hat']:.4g}" if "g_hat" in o else "")
+                + (f", true path {o['g_truth']:.4g}" if "g_truth" in o else "")
                 + f"; RMS position error {o['rms_position_m']:.3f} m, lag {_fmt(o['lag_s'], '.3f')} s"
             )
         else:

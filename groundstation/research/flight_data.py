@@ -2,13 +2,20 @@
 
 One sample per complete replanning window of each flight (the windows and their figures come from
 ``groundstation.postflight.analysis``, the folder from ``groundstation.postflight.flight_log``): the
-initial state x_0 (QuadState fields, from the odometry at the window start), the reference r_{0:N}
-(N+1, 14) in mission coordinates, the measured E and U of g = rho E + U (or E only, flagged
-``family_has_U = 0`` and U = NaN, when the vehicle sent no ATTITUDE_TARGET), the flown positions at
-planner.dataset's flown indices, and the policy that flew it. Written in planner.dataset's layout
-(``groundstation.storage.penalty_io.load_dataset`` reads it: refs sampled rather than polynomials, as
-its unicycle data) plus ``meta_json`` (source folders, policy, vehicle, per-sample origin). Flights of
-PX4's controller and of the SE(3) one are never mixed: a penalty is learned for one closed loop.
+initial state x_0 (QuadState fields, from the odometry at the window start: what the planner
+sees), the reference r_{0:N} (N+1, 14) in mission coordinates, the measured E and U of
+g = rho E + U, the flown positions (the estimate's) at planner.dataset's flown indices, and the
+policy that flew it.
+
+E is the true path's where the folder has the ground truth (PX4's ULog with SIH's, or sim_link's
+truth log): ``--label truth``, the default. Without the truth, or with ``--label estimate``, it is
+the estimate's, as the ground station logged it; the metadata names each sample's label. U is NaN,
+flagged ``family_has_U = 0``, when the vehicle sent no ATTITUDE_TARGET (g is then rho E only).
+
+Written in planner.dataset's layout (``groundstation.storage.penalty_io.load_dataset`` reads it:
+refs sampled rather than polynomials, as its unicycle data) plus ``meta_json`` (source folders,
+policy, vehicle, per-sample origin and label). Flights of PX4's controller and of the SE(3) one
+are never mixed: a penalty is learned for one closed loop.
 
 Exit codes of ``run_dataset``: 0 written, 2 refused combination or nothing usable
 (``FlightDatasetError``), 8 unreadable flight folder or output (``FlightLogError``).
@@ -55,12 +62,20 @@ class FlightSamples:
     flown: np.ndarray  # (n, K, 3) at planner.dataset flown indices
     E: np.ndarray  # (n,)
     U: np.ndarray  # (n,) NaN where unknown
+    labels: tuple[str, ...]  # per sample: "truth" (E of the true path) or "estimate"
     frame_known: bool
     notes: tuple[str, ...]
 
 
-def flight_samples(folder: str | os.PathLike, flown_stride: int = 15) -> FlightSamples:
-    """Training samples of one flight folder (``analysis.analyze`` extracts the windows)."""
+LABELS = ("truth", "estimate")
+
+
+def flight_samples(folder: str | os.PathLike, flown_stride: int = 15, label: str = "truth") -> FlightSamples:
+    """Training samples of one flight folder (``analysis.analyze`` extracts the windows). label:
+    "truth" labels E with the true path where the folder has the ground truth (else the estimate's,
+    said in the notes), "estimate" always with the estimate's."""
+    if label not in LABELS:
+        raise FlightDatasetError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
     log = flight_log.load_flight(folder)
     a = analysis.analyze(log, analysis.AnalysisOptions(rollout=False, penalty=False))
     m = log.mission
@@ -68,17 +83,28 @@ def flight_samples(folder: str | os.PathLike, flown_stride: int = 15) -> FlightS
     if N % flown_stride:
         raise FlightDatasetError(f"{folder}: flown stride {flown_stride} does not divide N = {N}")
     idx = np.arange(0, N + 1, flown_stride)
-    xs, refs, flown, E, U, names = [], [], [], [], [], []
+    xs, refs, flown, E, U, names, labels = [], [], [], [], [], [], []
     for s in a.samples:
         x0, ref = analysis.mission_state_and_ref(log.frame, s.x0, s.ref)
         p = analysis.to_mission_frame(log.frame, s.p)
         xs.append(x0)
         refs.append(ref)
         flown.append(p[idx])
-        E.append(s.E)
+        use_truth = label == "truth" and s.E_truth is not None
+        E.append(s.E_truth if use_truth else s.E)
+        labels.append("truth" if use_truth else "estimate")
         U.append(math.nan if s.U is None else s.U)
         names.append(s.name)
     notes = list(a.notes)
+    if label == "truth" and "estimate" in labels:
+        notes.append(
+            f"{labels.count('estimate')} of {len(labels)} windows labelled with the estimate's E: "
+            + (
+                a.truth.get("reason", "the truth does not cover them")
+                if not a.truth.get("available")
+                else "the truth does not cover them"
+            )
+        )
     if log.frame is None:
         notes.append("no mission-frame event in the log: samples are in the local ENU frame")
     x0 = {
@@ -98,6 +124,7 @@ def flight_samples(folder: str | os.PathLike, flown_stride: int = 15) -> FlightS
         flown=np.array(flown, dtype=np.float32).reshape(-1, len(idx), 3),
         E=np.array(E, dtype=np.float32),
         U=np.array(U, dtype=np.float32),
+        labels=tuple(labels),
         frame_known=log.frame is not None,
         notes=tuple(notes),
     )
@@ -124,12 +151,14 @@ def check_one_training_set(flights: list[FlightSamples]) -> None:
             )
 
 
-def build_dataset(folders, out: str | os.PathLike, *, flown_stride: int = 15, skip_e_only: bool = False) -> dict:
+def build_dataset(
+    folders, out: str | os.PathLike, *, flown_stride: int = 15, skip_e_only: bool = False, label: str = "truth"
+) -> dict:
     """Write the samples of ``folders`` to ``out`` (.npz, planner.dataset's layout; see the module
     docstring). Returns the metadata written (``meta_json``)."""
     from planner import dataset as dsm
 
-    flights = [flight_samples(f, flown_stride) for f in folders]
+    flights = [flight_samples(f, flown_stride, label) for f in folders]
     check_one_training_set(flights)
     keep = []
     for f in flights:
@@ -177,6 +206,7 @@ def build_dataset(folders, out: str | os.PathLike, *, flown_stride: int = 15, sk
                 "folder": f.folder,
                 "mission": f.mission,
                 "windows": [w for w, k in zip(f.windows, kk) if k],
+                "labels": [lab for lab, k in zip(f.labels, kk) if k],
                 "frame_known": f.frame_known,
             }
             for f, kk in zip(flights, keep)
@@ -230,6 +260,12 @@ def add_dataset_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="FILE", help="output .npz")
     parser.add_argument("--flown-stride", type=int, default=15, help="flown positions every K steps (default 15)")
     parser.add_argument("--skip-e-only", action="store_true", help="leave out windows without U")
+    parser.add_argument(
+        "--label",
+        choices=LABELS,
+        default="truth",
+        help="E of the true path where the folder has the ground truth (default), or of the estimate",
+    )
 
 
 def run_dataset(args) -> int:
@@ -237,7 +273,9 @@ def run_dataset(args) -> int:
         print("groundstation dataset: --flown-stride must be >= 1", file=sys.stderr)
         return 2
     try:
-        meta = build_dataset(args.folders, args.out, flown_stride=args.flown_stride, skip_e_only=args.skip_e_only)
+        meta = build_dataset(
+            args.folders, args.out, flown_stride=args.flown_stride, skip_e_only=args.skip_e_only, label=args.label
+        )
     except flight_log.FlightLogError as exc:
         print(f"groundstation dataset: {exc}", file=sys.stderr)
         return flight_log.FlightLogError.exit_code

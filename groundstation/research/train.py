@@ -40,7 +40,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     )
     parser.add_argument(
         "--vehicle",
-        choices=("hummingbird", "crazyflie", "px4_sih"),
+        choices=("hummingbird", "crazyflie", "px4_sih", "px4_sih_identified"),
         default=None,
         help="vehicle preset (default: hummingbird for se3, px4_sih for px4_cascade)",
     )
@@ -303,7 +303,10 @@ def run_train(args) -> int:
         if args.planned_sets or args.test_planned_sets:
             if args.planned_from is None:
                 raise ValueError("--planned-sets needs --planned-from (the penalty that plans them)")
-            planner_pen = pio.load_penalty(args.planned_from, system=system, policy=policy, vehicle=vehicle)
+            # the planning penalty only proposes references (its plans); their labels are rollouts of
+            # this dataset's vehicle, so a penalty of another vehicle of the same closed loop may plan
+            # them (the shipped PX4 penalty for the identified PX4 vehicle)
+            planner_pen = pio.load_penalty(args.planned_from, system=system, policy=policy)
             kw.update(planned_penalty=pen.fingerprint(planner_pen), planned_trust=args.planned_trust)
         cfg = dsm.DatasetConfig(n_sets=n_sets, exact_sets=args.exact_sets, planned_sets=args.planned_sets, **kw)
         tcfg_ = dsm.DatasetConfig(n_sets=test_sets, exact_sets=test_exact, planned_sets=test_planned, **kw)

@@ -39,6 +39,7 @@ from groundstation.exit_codes import ExitCode
 from groundstation.research import scoring
 from groundstation.research.scoring import MISSION_MAXITER, POLICIES, repo_path
 from groundstation.storage.paths import REPO_ROOT
+from planner.params import PRESET_NAMES
 
 DEFAULT_SEED = 20261113  # differs from the evaluation's (20261213) and the datasets' seeds
 DEFAULT_RADII = (0.5, 1.0, 2.0, 5.0, 10.0)
@@ -46,6 +47,9 @@ DEFAULT_RADII = (0.5, 1.0, 2.0, 5.0, 10.0)
 
 def add_trust_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--policy", choices=tuple(POLICIES), required=True)
+    parser.add_argument(
+        "--vehicle", choices=PRESET_NAMES, default=None, help="vehicle preset (default: the policy's own)"
+    )
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="checkpoint stem (default: the shipped one of the policy)"
     )
@@ -167,7 +171,7 @@ def run_trust(args) -> int:
             file=sys.stderr,
         )
         return ExitCode.USAGE
-    pname, vname = POLICIES[args.policy].name, POLICIES[args.policy].vehicle
+    pname, vname = POLICIES[args.policy].name, args.vehicle or POLICIES[args.policy].vehicle
     stem = args.checkpoint or pio.shipped_path("quadrotor", pname, vname)
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     try:

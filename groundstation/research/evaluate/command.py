@@ -25,6 +25,7 @@ from groundstation.research.evaluate.replan import replan_experiment
 from groundstation.research.evaluate.report import figures, readme, strip, targets
 from groundstation.research.evaluate.unicycle import unicycle_experiment
 from groundstation.research.scoring import MISSION_MAXITER, MISSION_PROGRESS_RTOL, MISSION_PROGRESS_WINDOW, POLICIES
+from planner.params import PRESET_NAMES
 
 #: the six means per planner and rho that results/quadrotor.json keeps
 QUADROTOR_JSON_KEYS = ("J", "g_true", "E", "U", "waypoint_rms_m", "flown_waypoint_rms_m")
@@ -43,6 +44,12 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rhos", default=None, help="comma-separated rhos (default 1,3,10,30,100; quick 1,10,100)")
     parser.add_argument("--default-rho", type=float, default=DEFAULT_RHO, help="the flight rho")
     parser.add_argument("--policies", default=",".join(POLICIES), help=f"comma-separated: {', '.join(POLICIES)}")
+    parser.add_argument(
+        "--vehicle",
+        choices=PRESET_NAMES,
+        default=None,
+        help="fly the one policy of --policies on this vehicle preset instead of its own (e.g. px4_sih_identified)",
+    )
     parser.add_argument(
         "--checkpoints", default=None, help="folder of the penalty checkpoints (default planner/checkpoints)"
     )
@@ -118,6 +125,8 @@ def _options(args) -> EvaluateOptions:
         raise ValueError(f"--policies: unknown {bad}; choose from {', '.join(POLICIES)}")
     if sets < 1 or args.maxiter < 1:
         raise ValueError("--sets and --maxiter must be >= 1")
+    if args.vehicle is not None and len(policies) != 1:
+        raise ValueError("--vehicle needs exactly one policy in --policies")
     if not args.progress_rtol >= 0:
         raise ValueError(f"--progress-rtol must be >= 0, got {args.progress_rtol}")
     if args.limit_weight is not None and not args.limit_weight >= 0:
@@ -171,6 +180,16 @@ def _command_line(args) -> str:
     return f"groundstation evaluate {argv}".strip() if argv else "groundstation evaluate"
 
 
+def _real_px4(out_dir: Path) -> dict | None:
+    """OUT/px4_sitl/real_px4.json (``make px4-results``, from PX4 SITL flights), if there is one."""
+    p = out_dir / "px4_sitl" / "real_px4.json"
+    try:
+        return json.loads(p.read_text()) if p.is_file() else None
+    except (OSError, ValueError) as exc:
+        print(f"groundstation evaluate: {p} unreadable ({exc}): no Real PX4 section", file=sys.stderr)
+        return None
+
+
 def run_evaluate(args) -> int:
     """Run the evaluation; returns the exit code (0 ok, 2 usage, 8 missing/bad checkpoint)."""
     from groundstation.storage import penalty_io as pio
@@ -206,6 +225,7 @@ def run_evaluate(args) -> int:
                 log=log,
                 limit_weight=args.limit_weight,
                 progress_rtol=args.progress_rtol,
+                vehicle=args.vehicle,
             )
             q["summary"] = {r: summary(v["per_trajectory"]) for r, v in q["rho"].items()}
             q["ratios"], q["ratio_columns"] = _ratios(q)
@@ -234,6 +254,7 @@ def run_evaluate(args) -> int:
                     log=log,
                     limit_weight=args.limit_weight,
                     progress_rtol=args.progress_rtol,
+                    vehicle=args.vehicle,
                 )
                 replan_seeds[key] = replans[key]["seed"]
         uni: dict | None = None
@@ -267,6 +288,7 @@ def run_evaluate(args) -> int:
         "replan": replans,
         "unicycle": uni,
         "wall_time_s": time.time() - t_start,
+        "real_px4": _real_px4(out_dir),
     }
     figs = figures(quad, replans, out_dir, default_rho)
     (out_dir / "quadrotor.json").write_text(json.dumps(_quadrotor_json(quad, default_rho, seeds), indent=1) + "\n")

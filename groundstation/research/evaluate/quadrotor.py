@@ -47,16 +47,17 @@ def evaluate_policy(
     log: Callable[[str], None],
     limit_weight: float | None = None,
     progress_rtol: float = MISSION_PROGRESS_RTOL,
+    vehicle: str | None = None,
 ) -> dict:
     """Every planner at every rho on the held-out sets for the policy ``name`` (a key of
-    scoring.POLICIES); per-trajectory arrays."""
+    scoring.POLICIES) on its vehicle or ``vehicle`` (a preset); per-trajectory arrays."""
     import jax
     import jax.numpy as jnp
 
     from planner import dataset as dsm
     from planner import dynamics_aware as da
 
-    pol = POLICIES[name]
+    pol = POLICIES[name] if vehicle is None else dataclasses.replace(POLICIES[name], vehicle=vehicle)
     pname, vname = pol.name, pol.vehicle
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     penalty, stem = load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, log)
@@ -76,6 +77,7 @@ def evaluate_policy(
     per["min_jerk"]["within_limits"] = within(mj)
     per["polynomial"]["within_limits"] = within(pl)
     out = {
+        "vehicle": vname,
         "penalty_checkpoint": stem if penalty is not None else None,
         "sets": sets,
         "seed": set_seed,

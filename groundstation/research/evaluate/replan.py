@@ -9,6 +9,7 @@ paper's method), and the windows planner.replan's model check lets through (what
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -36,8 +37,9 @@ def replan_experiment(
     log: Callable[[str], None],
     limit_weight: float | None = None,
     progress_rtol: float = MISSION_PROGRESS_RTOL,
+    vehicle: str | None = None,
 ) -> dict:
-    """A mission of ``windows`` Lissajous windows: minimum jerk (anchored windows, which chain into
+    """A mission of ``windows`` Lissajous windows (the policy's vehicle, or the preset ``vehicle``): minimum jerk (anchored windows, which chain into
     the minimum-jerk spline through every waypoint) vs dynamics-aware replanning (learned penalty
     if available, else the exact bound); the closed loop flies the whole spliced reference with
     one continuous controller state."""
@@ -49,7 +51,7 @@ def replan_experiment(
     from planner import replan as rp
     from planner.rollout import rollout_jit
 
-    pol = POLICIES[name]
+    pol = POLICIES[name] if vehicle is None else dataclasses.replace(POLICIES[name], vehicle=vehicle)
     pname, vname = pol.name, pol.vehicle
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     penalty, _ = load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, lambda s: None)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.research import identify
 from groundstation.research.evaluate import EXTRA_PLANNERS, PLANNERS
 from groundstation.research.scoring import DT, WINDOW_STEPS, QuadrotorPolicy, policy_by_key
 
@@ -220,7 +221,7 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
     L.append("## Quadrotor")
     for name, q in doc["quadrotor"].items():
         p = policy_by_key(name)
-        pol, veh = p.name, p.vehicle
+        pol, veh = p.name, q.get("vehicle", p.vehicle)
         L += ["", f"### {name}: {pol} on {veh} ({q['sets']} held-out sets, seed {q['seed']})", ""]
         if q.get("penalty_meta"):
             m = q["penalty_meta"]
@@ -356,8 +357,53 @@ def readme(doc: dict, figs: dict, args_line: str) -> str:
             ]
         if "figure" in u:
             L += ["", f"![unicycle](figures/{u['figure']})"]
+    L += real_px4_section(doc.get("real_px4"))
     L += ["", "## Reproduce", "", "```", args_line, "```", ""]
     return "\n".join(L)
+
+
+def real_px4_section(rp: dict | None) -> list[str]:
+    """The "Real PX4" section: the headline figures of results/px4_sitl/real_px4.json (written by
+    ``make px4-results`` from PX4 SITL flights, which CI cannot fly), or a line saying there are none."""
+    L = ["", "## Real PX4", ""]
+    if not rp:
+        return L + ["No real-PX4 figures in results/px4_sitl/real_px4.json (`make px4-results` writes them)."]
+    L += [
+        f"From PX4 v1.16 SITL (SIH) flights, `make px4-results` of {rp['generated_utc']} "
+        f"({rp['fit_flights']} flights fitted on, {rp['held_out_flights']} held out); every table in "
+        "[results/px4_sitl/real_px4.md](px4_sitl/real_px4.md). The true cost is of SIH's true path (its ULog).",
+        "",
+        "Emulation against SIH's truth on held-out flights (medians over windows; seen: the controller sees the "
+        "logged estimate's error, blind: the truth):",
+        "",
+    ]
+    L += identify.held_out_table(rp["held_out"])
+    if rp.get("paired"):
+        L += [
+            "",
+            "Paired flights (the same seeded waypoints; ratio per seed to minimum jerk, mean ± 95 % t interval):",
+            "",
+            "| arm | pairs | true g ratio | ratio of mean true g | flown waypoint RMS ratio |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for arm, r in rp["paired"].items():
+            L.append(
+                f"| {arm} | {r['pairs']} | {r['g_ratio']['mean']:.3f} ± {r['g_ratio']['ci95']:.3f} | "
+                f"{r['g_ratio_of_means']:.3f} | {r['waypoint_rms_ratio']['mean']:.3f} ± {r['waypoint_rms_ratio']['ci95']:.3f} |"
+            )
+    c = rp.get("correction")
+    if c:
+        L += [
+            "",
+            "The shipped penalty's prediction of the true g on held-out flights, before and after the correction by flights:",
+            "",
+            "| prediction | median abs log(pred / true) | median pred / true | Spearman |",
+            "|---|---:|---:|---:|",
+        ]
+        for k, name in (("g_hat", "network alone"), ("level_only", "level only"), ("corrected", "corrected")):
+            e = c[k]
+            L.append(f"| {name} | {e['median_abs_log_ratio']:.3f} | {e['median_ratio']:.3f} | {e['spearman']:.3f} |")
+    return L
 
 
 def strip(doc: dict) -> dict:
