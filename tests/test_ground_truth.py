@@ -69,6 +69,9 @@ def test_report_names_the_error_it_shows(analysed, tmp_path):
     folder, a = analysed
     md = report.report_markdown(a, [])
     assert "## Estimate and ground truth" in md and "truth - reference (flown)" in md
+    # the cost of the true path beside the estimate's, overall and per window
+    assert f"| g of the true path (ground truth: {a.truth['source']}; 2 windows) |" in md
+    assert "| g true path |" in md
     # Without a truth file the report says so, and why.
     bare = tmp_path / "bare"
     bare.mkdir()

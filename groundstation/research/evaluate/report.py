@@ -367,7 +367,10 @@ def real_px4_section(rp: dict | None) -> list[str]:
     ``make px4-results`` from PX4 SITL flights, which CI cannot fly), or a line saying there are none."""
     L = ["", "## Real PX4", ""]
     if not rp:
-        return L + ["No real-PX4 figures in results/px4_sitl/real_px4.json (`make px4-results` writes them)."]
+        return L + [
+            "No real-PX4 figures beside this evaluation (OUT/px4_sitl/real_px4.json: `make px4-results` writes "
+            "them into results/px4_sitl/)."
+        ]
     L += [
         f"From PX4 v1.16 SITL (SIH) flights, `make px4-results` of {rp['generated_utc']} "
         f"({rp['fit_flights']} flights fitted on, {rp['held_out_flights']} held out); every table in "
