@@ -102,6 +102,7 @@ import numpy as np
 import yaml
 
 from groundstation.wire import SERIAL_BAUDS
+from planner.params import PRESET_NAMES
 
 __all__ = [
     "ConfigError",
@@ -148,7 +149,7 @@ class ConfigError(ValueError):
 # --------------------------------------------------------------------------------------------
 # Vocabulary
 # --------------------------------------------------------------------------------------------
-PRESETS = ("hummingbird", "crazyflie", "px4_sih", "px4_sih_identified")  # planner.params.PRESET_NAMES (a test checks)
+PRESETS = PRESET_NAMES
 POLICIES = ("se3", "px4_cascade")
 #: Planners a mission may fly. ``polynomial`` (the piecewise-linear baseline) exists in the
 #: planner for evaluation only and is refused here.

@@ -615,24 +615,19 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
     if plan_offset is None:
         notes.append("the plan clock never ran (OFFBOARD never accepted?): no window can be analysed")
     results = []
-    samples = []
-    usable_arrays: list[tuple[int, WindowArrays]] = []
-    rollout_inputs = []
-    all_e, all_y = [], []
+    usable_arrays: list[tuple[int, WindowArrays, flight_log.Window]] = []  # (index in results, ...)
     for w in log.windows:
         res, arrays = _window(w, inputs)
         results.append(res)
         if arrays is not None:
-            rollout_inputs.append((len(results) - 1, arrays.x0, arrays.ref, w))
-            usable_arrays.append((len(results) - 1, arrays))
-            all_e.append(arrays.e_pos)
-            all_y.append(arrays.e_yaw)
-            samples.append(WindowSample(w.name, arrays.x0, arrays.ref, arrays.p, res.E, res.U))
+            usable_arrays.append((len(results) - 1, arrays, w))
+    all_e = [arr.e_pos for _, arr, _ in usable_arrays]
+    all_y = [arr.e_yaw for _, arr, _ in usable_arrays]
 
     rollout_info = {"enabled": options.rollout, "policy": m.vehicle.policy, "vehicle": qp.name}
-    if options.rollout and rollout_inputs:
+    if options.rollout and usable_arrays:
         results, rollout_info = _rollouts(
-            results, rollout_inputs, system, policy, weights, rho, rollout_info, log.frame, dt
+            results, usable_arrays, system, policy, weights, rho, rollout_info, log.frame, dt
         )
     elif options.rollout:
         rollout_info["reason"] = "no usable window"
@@ -685,12 +680,7 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
             **ground_truth.compare(truth_track, clock.to_ground, t_od, p_od, sp.t, sp.r[:, 0:3], t_fly0, t_fly1),
         }
         results, truth_overall = _truth_costs(results, usable_arrays, truth_track, clock.to_ground, rho)
-        if truth_overall:
-            overall.update(truth_overall)
-            samples = [
-                dataclasses.replace(smp, E_truth=next(r.E_truth for r in results if r.name == smp.name))
-                for smp in samples
-            ]
+        overall.update(truth_overall)
     else:
         truth = {"available": False, "reason": why if truth_track is None else "clocks not aligned"}
     series.update(phases=phases, windows=[(r.name, r.t_ground0, r.t_ground0 + r.N * dt) for r in results])
@@ -755,7 +745,10 @@ def analyze(log: flight_log.FlightLog, options: AnalysisOptions = AnalysisOption
         phases=phases,
         truth=truth,
         series=series,
-        samples=tuple(samples),
+        samples=tuple(
+            WindowSample(w.name, arr.x0, arr.ref, arr.p, results[i].E, results[i].U, results[i].E_truth)
+            for i, arr, w in usable_arrays
+        ),
     )
 
 
@@ -790,7 +783,7 @@ def _truth_costs(results, usable_arrays, truth_track, to_ground, rho: float):
     out = list(results)
     E_sum = g_sum = 0.0
     n = 0
-    for i, arr in usable_arrays:
+    for i, arr, _ in usable_arrays:
         if arr.tg[0] < tg_truth[0] or arr.tg[-1] > tg_truth[-1]:
             continue
         p = np.stack([np.interp(arr.tg, tg_truth, p_truth[:, k]) for k in range(3)], axis=1)
@@ -1089,7 +1082,8 @@ def _rollouts(results, inputs, system, policy, weights, rho, info, frame, dt):
 
     out = list(results)
     counterfactuals = 0
-    for i, x0, ref, w in inputs:
+    for i, arr, w in inputs:
+        x0, ref = arr.x0, arr.ref
         E, U = g_of(x0, ref)
         cf = None
         if len(w.waypoints) >= 2:

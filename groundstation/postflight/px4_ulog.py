@@ -5,9 +5,7 @@ PX4 SITL with SIH logs ``vehicle_local_position`` (EKF2's estimate) and
 ``vehicle_local_position_groundtruth`` (the simulator's truth) in its local frame, NED, and
 ``trajectory_setpoint`` (what the OFFBOARD setpoints became), and the attitude beside its truth
 (``vehicle_attitude`` and ``vehicle_attitude_groundtruth``, quaternions NED/FRD; the true body rates
-``vehicle_angular_velocity_groundtruth``, FRD), and the position controller's own output
-(``vehicle_local_position_setpoint``: its velocity setpoint and acceleration setpoint, from which
-its velocity integrator follows). Times are PX4's boot clock in
+``vehicle_angular_velocity_groundtruth``, FRD), and PX4's parameters at the log's start. Times are PX4's boot clock in
 microseconds, the clock of ODOMETRY.time_usec. Here every series is on that clock in seconds,
 positions in ENU metres (``groundstation.wire.frames``, the one conversion), z up.
 """
@@ -22,7 +20,7 @@ import numpy as np
 
 from groundstation.wire import frames
 
-__all__ = ["AttitudeTrack", "ControllerTrack", "PX4Ulog", "Track", "UlogError", "read_px4_ulog"]
+__all__ = ["AttitudeTrack", "PX4Ulog", "Track", "UlogError", "read_px4_ulog"]
 
 
 class UlogError(ValueError):
@@ -58,17 +56,6 @@ class AttitudeTrack:
 
 
 @dataclass(frozen=True)
-class ControllerTrack:
-    """PX4's position controller output (``vehicle_local_position_setpoint``, logged at ~10 Hz):
-    t (n,) s on PX4's boot clock (the publication time); vel_sp, acc_sp (n, 3) ENU, m/s and m/s^2
-    (acc_sp is the velocity PID's output plus the feed-forward, before the thrust mapping)."""
-
-    t: np.ndarray
-    vel_sp: np.ndarray
-    acc_sp: np.ndarray
-
-
-@dataclass(frozen=True)
 class PX4Ulog:
     """One ULog: arming times (s, PX4's boot clock), the estimate, SIH's truth in EKF2's local frame
     (None, and why in ``truth_reason``, without SIH or without one EKF2 origin), and the
@@ -83,7 +70,6 @@ class PX4Ulog:
     setpoint_acc: np.ndarray
     attitude: AttitudeTrack | None = None
     truth_attitude: AttitudeTrack | None = None
-    controller: ControllerTrack | None = None
     params: dict = field(default_factory=dict)  # PX4's parameters at the log's start (name -> value)
 
     def first_arming(self) -> float:
@@ -151,16 +137,6 @@ def _attitude(att, rates=None) -> AttitudeTrack | None:
     return AttitudeTrack(t=t, R=R, w=w)
 
 
-def _controller(lsp) -> ControllerTrack | None:
-    if lsp is None or "acceleration[0]" not in lsp:
-        return None
-    return ControllerTrack(
-        t=np.asarray(lsp["timestamp"], float) * 1e-6,
-        vel_sp=_ned(lsp, "vx", "vy", "vz"),
-        acc_sp=_ned(lsp, "acceleration[0]", "acceleration[1]", "acceleration[2]"),
-    )
-
-
 def read_px4_ulog(path: str | os.PathLike) -> PX4Ulog:
     """Read PX4's ULog at path. Raises :class:`UlogError` for a file pyulog cannot parse or one
     without the estimate or the setpoints."""
@@ -202,6 +178,5 @@ def read_px4_ulog(path: str | os.PathLike) -> PX4Ulog:
         truth_attitude=_attitude(
             _topic(u, "vehicle_attitude_groundtruth"), _topic(u, "vehicle_angular_velocity_groundtruth")
         ),
-        controller=_controller(_topic(u, "vehicle_local_position_setpoint")),
         params={str(k): float(v) for k, v in (u.initial_parameters or {}).items()},
     )

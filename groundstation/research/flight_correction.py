@@ -145,7 +145,7 @@ def apply(model: dict, phi: np.ndarray, g_hat: np.ndarray) -> np.ndarray:
 
 def errors(pred: np.ndarray, g: np.ndarray) -> dict:
     """Prediction error figures of the module docstring."""
-    from scipy import stats
+    from planner.training import spearman
 
     lr = np.log(pred) - np.log(g)
     return {
@@ -153,7 +153,7 @@ def errors(pred: np.ndarray, g: np.ndarray) -> dict:
         "median_abs_log_ratio": float(np.median(np.abs(lr))),
         "mean_log_ratio": float(np.mean(lr)),
         "median_ratio": float(np.exp(np.median(lr))),
-        "spearman": float(stats.spearmanr(pred, g).statistic) if len(g) > 2 else math.nan,
+        "spearman": spearman(pred, g) if len(g) > 2 else math.nan,
         "within_20pct": float(np.mean(np.abs(pred / g - 1) <= 0.2)),
     }
 

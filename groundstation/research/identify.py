@@ -19,8 +19,9 @@ seen replay, identified vehicle): from t_0, 4.9 cm (50 % of windows within 5 cm)
 0.3 / 1 / 3 s, 5.6 / 7.0 / 7.8 cm: the model drifts from the truth the longer it runs, so a warm-up
 does not settle anything and the window starts where the planner's rollout starts. PX4's own
 velocity integrator, reconstructed from its logged controller output (vehicle_local_position_setpoint:
-I = a_sp - a_ff - Kv (v_sp - v) + Kd v_dot, ``replay(integrator=True)``), made it worse (5.7 cm
-from t_0). A delay of 10-40 ms on the setpoints or on the estimate made it worse too.
+I = a_sp - a_ff - Kv (v_sp - v) + Kd v_dot; the code is in commit 6fdcf4b, removed since as no
+figure uses it), made it worse (5.7 cm from t_0). A delay of 10-40 ms on the setpoints or on the
+estimate made it worse too.
 
 Two replays per window:
 
@@ -63,6 +64,7 @@ import numpy as np
 
 from groundstation.exit_codes import ExitCode
 from groundstation.postflight import analysis, flight_log, timealign
+from groundstation.wire import frames
 
 __all__ = [
     "FIT_TOLERANCES",
@@ -94,9 +96,8 @@ class ReplayWindow:
     r (W+N+1, 14) the setpoint PX4 held at each step (ENU local, planner.reference layout);
     p_true, v_true (W+N+1, 3), yaw_true (W+N+1,) SIH's truth; R0, w0 the true attitude and body
     rates at k = -W; e_p, e_v (W+N+1, 3), e_yaw (W+N+1,) the estimate's error (estimate - truth);
-    p_est (W+N+1, 3), yaw_est the estimate itself; vel_int0 (3,) PX4's velocity integrator at
-    k = -W (ENU, m/s^2; zeros when the log has no controller output near it); px4 the flight's
-    PX4CascadeParams (from its ULog)."""
+    p_est (W+N+1, 3), yaw_est the estimate itself; px4 the flight's PX4CascadeParams (from its
+    ULog)."""
 
     folder: str
     name: str
@@ -121,12 +122,7 @@ class ReplayWindow:
     e_yaw: np.ndarray
     p_est: np.ndarray
     yaw_est: np.ndarray
-    vel_int0: np.ndarray
     px4: object
-
-
-def _wrap(a):
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
 
 
 def _interp(t, ts, y):
@@ -134,48 +130,12 @@ def _interp(t, ts, y):
 
 
 def _interp_yaw(t, ts, yaw):
-    return _wrap(np.interp(t, ts, np.unwrap(yaw)))
+    return frames.wrap_pi(np.interp(t, ts, np.unwrap(yaw)))
 
 
 def _nearest_R(t, att):
     i = np.clip(np.searchsorted(att.t, t), 0, len(att.t) - 1)
     return att.R[i]
-
-
-def _filtered_derivative(t_grid, est, px4, dt: float, settle_s: float = 1.0):
-    """PX4's v_dot on t_grid: the BlockDerivative of the estimate's velocity with its low pass at
-    MPC_VELD_LP (as planner.px4_cascade), run on a dt grid from settle_s before t_grid[0]."""
-    t = np.arange(t_grid[0] - settle_s, t_grid[-1] + dt / 2, dt)
-    v = np.stack([np.interp(t, est.t, est.v[:, k]) for k in range(3)], axis=1)
-    b = 2.0 * math.pi * px4.MPC_VELD_LP * dt
-    alpha = b / (1.0 + b)
-    vd = np.zeros_like(v)
-    for k in range(1, len(t)):
-        vd[k] = alpha * (v[k] - v[k - 1]) / dt + (1.0 - alpha) * vd[k - 1]
-    return np.stack([np.interp(t_grid, t, vd[:, k]) for k in range(3)], axis=1)
-
-
-def _velocity_integrator(ctl, est, px4, tv0: float, tv_sp, r_sp, dt: float, half_s: float = 0.3):
-    """PX4's velocity integrator I (3,) ENU about tv0 (module docstring): the median over the
-    controller's samples within half_s of tv0 of a_sp - a_ff - Kv (v_sp - v) + Kd v_dot (v, v_dot
-    of the estimate at each sample, a_ff of the setpoint PX4 held then); None without samples."""
-    if ctl is None or not len(ctl.t):
-        return None
-    sel = np.flatnonzero(np.abs(ctl.t - tv0) <= half_s)
-    if not len(sel):
-        return None
-    t = ctl.t[sel]
-    v = np.stack([np.interp(t, est.t, est.v[:, k]) for k in range(3)], axis=1)
-    v_dot = _filtered_derivative(t, est, px4, dt)
-    idx = np.searchsorted(tv_sp, t, side="right") - 1
-    if (idx < 0).any():
-        return None
-    a_ff = r_sp[idx, 6:9]
-    kv = np.array([px4.MPC_XY_VEL_P_ACC, px4.MPC_XY_VEL_P_ACC, px4.MPC_Z_VEL_P_ACC])
-    kd = np.array([px4.MPC_XY_VEL_D_ACC, px4.MPC_XY_VEL_D_ACC, px4.MPC_Z_VEL_D_ACC])
-    I = ctl.acc_sp[sel] - a_ff - kv * (ctl.vel_sp[sel] - v) + kd * v_dot
-    I = I[np.isfinite(I).all(axis=1)]
-    return np.median(I, axis=0) if len(I) else None
 
 
 def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list[ReplayWindow], list[str]]:
@@ -217,6 +177,9 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
         px4 = PX4CascadeParams.from_mapping(u.params)
     except ValueError as exc:
         raise IdentifyError(f"{ulg}: PX4's parameters do not make an emulation ({exc})") from None
+    # what every log covers: the windows (and their warm-up) must lie inside
+    lo = max(tr.t[0], est.t[0], att_t.t[0], att_e.t[0], tv_sp[0])
+    hi = min(tr.t[-1], est.t[-1], att_t.t[-1], att_e.t[-1], tv_sp[-1] + 0.05)
     out = []
     for w in log.windows:
         n_win = int(round((w.t1 - w.t0) / dt))
@@ -226,8 +189,6 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
         tg0 = w.t0 + sent.offset
         tv0 = float(tg0 + clock.theta(np.array([tg0]))[0])
         tv = tv0 + dt * np.arange(-W, N + 1)
-        lo = max(tr.t[0], est.t[0], att_t.t[0], att_e.t[0], tv_sp[0])
-        hi = min(tr.t[-1], est.t[-1], att_t.t[-1], att_e.t[-1], tv_sp[-1] + 0.05)
         if tv[0] < lo or tv[-1] > hi:
             notes.append(f"{folder.name} {w.name}: the logs do not cover the window and its warm-up")
             continue
@@ -238,10 +199,6 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
             notes.append(f"{folder.name} {w.name}: NaN in the truth or the estimate")
             continue
         r = np.asarray(sp.r[idx], float)
-        vel_int0 = _velocity_integrator(u.controller, est, px4, float(tv[0]), tv_sp, np.asarray(sp.r, float), dt)
-        if vel_int0 is None:
-            notes.append(f"{folder.name} {w.name}: no controller output near the start: integrator from zero")
-            vel_int0 = np.zeros(3)
         yaw_true = _interp_yaw(tv, att_t.t, att_t.yaw())
         yaw_est = _interp_yaw(tv, att_e.t, att_e.yaw())
         out.append(
@@ -266,10 +223,9 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
                 w0=_interp(tv[:1], att_t.t, att_t.w)[0],
                 e_p=p_est - p_true,
                 e_v=v_est - v_true,
-                e_yaw=_wrap(yaw_est - yaw_true),
+                e_yaw=frames.wrap_pi(yaw_est - yaw_true),
                 p_est=p_est,
                 yaw_est=yaw_est,
-                vel_int0=vel_int0,
                 px4=px4,
             )
         )
@@ -301,7 +257,7 @@ def _replay_fn(qp, px4, dt: float):
     def seen(x, e_p, e_v, e_yaw):
         return x._replace(p=x.p + e_p, v=x.v + e_v, R=geo.rot_z(e_yaw) @ x.R)
 
-    def one(p0, v0, R0, w0, vel_int0, r, e_p, e_v, e_yaw):
+    def one(p0, v0, R0, w0, r, e_p, e_v, e_yaw):
         x0 = QuadState(p=p0, v=v0, R=R0, c=jnp.asarray(qp.gravity, p0.dtype), w=w0)
 
         def body(carry, inp):
@@ -311,7 +267,7 @@ def _replay_fn(qp, px4, dt: float):
             x = system.step(x, u, dt)
             return (x, cs), (system.position(x), system.yaw(x), u)
 
-        cs0 = policy.init(seen(x0, e_p[0], e_v[0], e_yaw[0]))._replace(vel_int=vel_int0)
+        cs0 = policy.init(seen(x0, e_p[0], e_v[0], e_yaw[0]))
         _, (ps, ys, us) = jax.lax.scan(body, (x0, cs0), (r[:-1], e_p[:-1], e_v[:-1], e_yaw[:-1]))
         return (
             jnp.concatenate([p0[None], ps], axis=0),
@@ -326,11 +282,10 @@ def _replay_fn(qp, px4, dt: float):
     return fn
 
 
-def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True, integrator: bool = False):
+def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True):
     """The emulation's flight of each window: positions (B, W+N+1, 3), yaws (B, W+N+1), inputs
     (B, W+N, 4). seen: the controller sees the logged estimate's error; else the truth.
-    integrator: start from PX4's velocity integrator as reconstructed from its logged output (the
-    module docstring); else from zero, as planner.rollout does and as every figure here does.
+    The controller's state starts from zero, as planner.rollout starts it.
     px4: PX4's parameters (default: the windows' own, which must agree)."""
     if px4 is None:
         mine = {w.px4 for w in windows}
@@ -352,7 +307,6 @@ def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True, integra
         stack("v_true")[:, 0],
         stack("R0"),
         stack("w0"),
-        (1.0 if integrator else 0.0) * stack("vel_int0"),
         stack("r"),
         k * stack("e_p"),
         k * stack("e_v"),
@@ -362,7 +316,7 @@ def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True, integra
 
 
 def _E(p, yaw, r):
-    return float(np.sum((p - r[:, 0:3]) ** 2) + np.sum(_wrap(yaw - r[:, 12]) ** 2))
+    return float(np.sum((p - r[:, 0:3]) ** 2) + np.sum(frames.wrap_pi(yaw - r[:, 12]) ** 2))
 
 
 def _U(us, D, g0):
@@ -385,6 +339,17 @@ def _lag(p_model, p_true, W: int, dt: float, max_steps: int = 30) -> float:
     return best_s * dt
 
 
+def _differences(P, Y, windows: list[ReplayWindow]) -> tuple[np.ndarray, np.ndarray]:
+    """Per window, over the window (not its warm-up): the RMS position (m) and yaw (rad) difference
+    of the replayed P, Y to the truth."""
+    pos, yaw = [], []
+    for i, w in enumerate(windows):
+        a = w.warmup
+        pos.append(np.sqrt(np.mean(np.sum((P[i, a:] - w.p_true[a:]) ** 2, axis=1))))
+        yaw.append(np.sqrt(np.mean(frames.wrap_pi(Y[i, a:] - w.yaw_true[a:]) ** 2)))
+    return np.asarray(pos), np.asarray(yaw)
+
+
 def window_figures(windows: list[ReplayWindow], qp, px4=None) -> list[dict]:
     """Per window: the truth's E and g, the estimate's E, and for the seen and the blind replay the
     position / yaw RMS difference to the truth, the lag, E, U and g (module docstring)."""
@@ -402,17 +367,16 @@ def window_figures(windows: list[ReplayWindow], qp, px4=None) -> list[dict]:
     ]
     for mode in ("seen", "blind"):
         P, Y, Us = replay(windows, qp, px4, seen=mode == "seen")
+        pos, yaw = _differences(P, Y, windows)
         for i, w in enumerate(windows):
             a = w.warmup
-            d = P[i, a:] - w.p_true[a:]
-            dy = _wrap(Y[i, a:] - w.yaw_true[a:])
             E = _E(P[i, a:], Y[i, a:], w.r[a:])
             U = _U(Us[i, a:], w.D, qp.gravity)
             o = out[i]
             o.setdefault("U_model", U)
             o[mode] = {
-                "position_rms_m": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
-                "yaw_rms_deg": float(np.degrees(np.sqrt(np.mean(dy**2)))),
+                "position_rms_m": float(pos[i]),
+                "yaw_rms_deg": float(np.degrees(yaw[i])),
                 "lag_s": _lag(P[i], w.p_true, a, w.dt),
                 "E": E,
                 "U": U,
@@ -448,14 +412,9 @@ def theta_of(qp) -> dict:
 def objective(windows: list[ReplayWindow], qp, px4=None) -> float:
     """Mean over windows of (position RMS / 5 cm)^2 + (yaw RMS / 3 deg)^2, seen replay."""
     P, Y, _ = replay(windows, qp, px4, seen=True)
+    pos, yaw = _differences(P, Y, windows)
     tp, ty = FIT_TOLERANCES
-    tot = 0.0
-    for i, w in enumerate(windows):
-        a = w.warmup
-        e_p = np.mean(np.sum((P[i, a:] - w.p_true[a:]) ** 2, axis=1)) / tp**2
-        e_y = np.mean(_wrap(Y[i, a:] - w.yaw_true[a:]) ** 2) / ty**2
-        tot += float(e_p + e_y)
-    return tot / len(windows)
+    return float(np.mean((pos / tp) ** 2 + (yaw / ty) ** 2))
 
 
 def fit(windows: list[ReplayWindow], base, px4=None, maxfev: int = 80, names: tuple[str, ...] = FIT_NAMES):
@@ -572,7 +531,7 @@ def paired(windows: list[ReplayWindow]) -> dict | None:
         )
         d["g"] += w.rho * E
         d["wp"].extend(wp.tolist())
-        d["yaw"].extend((_wrap(w.yaw_true[a:] - w.r[a:, 12]) ** 2).tolist())
+        d["yaw"].extend((frames.wrap_pi(w.yaw_true[a:] - w.r[a:, 12]) ** 2).tolist())
         d["g_est"] += w.rho * _E(w.p_est[a:], w.yaw_est[a:], w.r[a:])
     arms = sorted({name for d in by.values() for name in d if name != "min_jerk"})
     out = {"arms": {}}
@@ -772,6 +731,13 @@ def run_identify(args) -> int:
     if args.maxfev < 1 or not args.warmup_s >= 0:
         print("groundstation identify: --maxfev must be >= 1 and --warmup-s >= 0", file=sys.stderr)
         return ExitCode.USAGE
+    overlap = {Path(f).resolve() for f in args.fit} & {Path(f).resolve() for f in args.held_out}
+    if overlap:
+        print(
+            f"groundstation identify: a flight is both fitted on and held out: {sorted(map(str, overlap))[0]}",
+            file=sys.stderr,
+        )
+        return ExitCode.USAGE
     notes: list[str] = []
     try:
         fit_w = _load_all(args.fit, args.warmup_s, notes)
@@ -783,13 +749,6 @@ def run_identify(args) -> int:
     except IdentifyError as exc:
         print(f"groundstation identify: {exc}", file=sys.stderr)
         return IdentifyError.exit_code
-    overlap = {Path(f).resolve() for f in args.fit} & {Path(f).resolve() for f in args.held_out}
-    if overlap:
-        print(
-            f"groundstation identify: a flight is both fitted on and held out: {sorted(map(str, overlap))[0]}",
-            file=sys.stderr,
-        )
-        return ExitCode.USAGE
     if not fit_w or not test_w:
         print(
             "groundstation identify: no usable window in the " + ("--fit" if not fit_w else "--held-out") + " flights",

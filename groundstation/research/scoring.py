@@ -55,6 +55,11 @@ POLICIES = {
 }
 
 
+def policy_on(name: str, vehicle: str | None = None) -> QuadrotorPolicy:
+    """The policy ``name`` on its own vehicle, or on the preset ``vehicle``."""
+    return POLICIES[name] if vehicle is None else dataclasses.replace(POLICIES[name], vehicle=vehicle)
+
+
 def policy_by_key(key: str) -> QuadrotorPolicy:
     """The policy whose results are labelled ``key``."""
     return next(p for p in POLICIES.values() if p.key == key)

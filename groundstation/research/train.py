@@ -24,6 +24,7 @@ from pathlib import Path
 from groundstation.exit_codes import ExitCode
 from groundstation.research.scoring import POLICIES
 from groundstation.storage.paths import REPO_ROOT
+from planner.params import PRESET_NAMES
 
 DEFAULT_SETS = 4000
 DEFAULT_TEST_SETS = 250
@@ -40,7 +41,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     )
     parser.add_argument(
         "--vehicle",
-        choices=("hummingbird", "crazyflie", "px4_sih", "px4_sih_identified"),
+        choices=PRESET_NAMES,
         default=None,
         help="vehicle preset (default: hummingbird for se3, px4_sih for px4_cascade)",
     )

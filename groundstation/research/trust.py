@@ -171,7 +171,8 @@ def run_trust(args) -> int:
             file=sys.stderr,
         )
         return ExitCode.USAGE
-    pname, vname = POLICIES[args.policy].name, args.vehicle or POLICIES[args.policy].vehicle
+    pol = scoring.policy_on(args.policy, args.vehicle)
+    pname, vname = pol.name, pol.vehicle
     stem = args.checkpoint or pio.shipped_path("quadrotor", pname, vname)
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     try:

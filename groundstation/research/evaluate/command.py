@@ -70,7 +70,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=MISSION_PROGRESS_RTOL,
         help=f"the learned planners' progress rule: stop when {MISSION_PROGRESS_WINDOW} iterations gain at most "
-        "this share of the objective (default {MISSION_PROGRESS_RTOL:g}, as missions; 0: gradient rule and cap only)",
+        f"this share of the objective (default {MISSION_PROGRESS_RTOL:g}, as missions; 0: gradient rule and cap only)",
     )
     parser.add_argument("--solver", default="lbfgs", choices=("lbfgs", "lbfgsb"))
     parser.add_argument(

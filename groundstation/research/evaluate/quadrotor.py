@@ -20,13 +20,13 @@ import numpy as np
 from groundstation.research.scoring import (
     DT,
     MISSION_PROGRESS_RTOL,
-    POLICIES,
     WINDOW_STEPS,
     baseline_refs,
     draw_sets,
     feasible,
     load_penalty,
     plan_and_score,
+    policy_on,
     scores,
     solver_config,
     vehicle_config,
@@ -57,7 +57,7 @@ def evaluate_policy(
     from planner import dataset as dsm
     from planner import dynamics_aware as da
 
-    pol = POLICIES[name] if vehicle is None else dataclasses.replace(POLICIES[name], vehicle=vehicle)
+    pol = policy_on(name, vehicle)
     pname, vname = pol.name, pol.vehicle
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     penalty, stem = load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, log)

@@ -9,7 +9,6 @@ paper's method), and the windows planner.replan's model check lets through (what
 from __future__ import annotations
 
 import concurrent.futures as cf
-import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -17,9 +16,9 @@ import numpy as np
 from groundstation.research.scoring import (
     DT,
     MISSION_PROGRESS_RTOL,
-    POLICIES,
     WINDOW_STEPS,
     load_penalty,
+    policy_on,
     vehicle_config,
 )
 
@@ -51,7 +50,7 @@ def replan_experiment(
     from planner import replan as rp
     from planner.rollout import rollout_jit
 
-    pol = POLICIES[name] if vehicle is None else dataclasses.replace(POLICIES[name], vehicle=vehicle)
+    pol = policy_on(name, vehicle)
     pname, vname = pol.name, pol.vehicle
     system, policy, params = dsm.make_system_policy("quadrotor", pname, vname)
     penalty, _ = load_penalty(system, policy, params, pname, vname, checkpoints, allow_missing, lambda s: None)
