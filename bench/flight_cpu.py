@@ -7,7 +7,8 @@ Flies ``groundstation rehearse`` (its own process, against the sim_link it start
 with two missions and reads each flight's ``cpu`` report from summary.json
 (groundstation.flight.cpu_meter: Linux per-thread accounting, from OFFBOARD to the plan's end):
 
-- steady flight: flight_configs/default.yaml (minimum jerk, no in-flight planning);
+- steady flight: flight_configs/default.yaml flown minimum jerk (``trajectory.planner: min_jerk``,
+  no penalty: no in-flight planning; the default itself plans dynamics-aware);
 - replanning: flight_configs/long_figure.yaml (dynamics-aware, shipped PX4 penalty, each of its
   4 windows re-solved in flight by the planning process).
 
@@ -61,12 +62,15 @@ BARE = (
 
 def mission_file(case: str, quick: bool, work: Path) -> Path:
     """The case's mission; --quick shortens it (hovers of 1 s, 2 windows for the replanning
-    case) so that both flights fit in about a minute."""
-    if not quick:
+    case) so that both flights fit in about a minute. The steady case flies minimum jerk."""
+    if not quick and case != "steady":
         return MISSIONS[case]
     raw = yaml.safe_load(MISSIONS[case].read_text())
-    raw["timing"] = {**raw.get("timing", {}), "hover_before_s": 1.0, "hover_after_s": 1.0}
-    if case == "replanning":
+    if case == "steady":
+        raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    if quick:
+        raw["timing"] = {**raw.get("timing", {}), "hover_before_s": 1.0, "hover_after_s": 1.0}
+    if quick and case == "replanning":
         raw["trajectory"]["lissajous"]["windows"] = 2
     path = work / f"{case}.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))

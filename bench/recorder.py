@@ -127,6 +127,8 @@ def bench_mission(seconds: float, root: Path):
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_recorder"
+    # minimum jerk: what is measured is the recording, not in-flight planning
+    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
     overhead = 4.0 + raw["timing"]["hover_before_s"] + raw["timing"]["hover_after_s"] + 4.0
     raw["trajectory"]["lissajous"]["windows"] = max(1, int(round((seconds - overhead) / 3.0)))
     raw["logging"]["root"] = str(root)
@@ -239,6 +241,7 @@ def analysis_check(tmp: Path) -> dict:
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_analysis"
+    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
     raw["trajectory"]["lissajous"]["windows"] = 1
     raw["timing"].update(hover_before_s=4.0, hover_after_s=1.0)
     raw["safety"].update(odometry_max_age_s=5.0, heartbeat_timeout_s=10.0)

@@ -5,7 +5,7 @@
     .venv/bin/python bench/stream.py --quick --case all   # every case, short flights
     .venv/bin/python bench/stream.py --quick --case plain,live   # with and without --live
 
-Cases (``--case``): ``plain`` (flight_configs/default.yaml, minimum jerk: nothing is planned in
+Cases (``--case``): ``plain`` (flight_configs/default.yaml flown minimum jerk: nothing is planned in
 flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
 planning process while the stream runs), ``hog`` (the plain flight with one busy process
 beside it) and ``live`` (the plain flight with ``--live``: the Rerun recording also streamed to a
@@ -182,6 +182,8 @@ def mission_yaml(base: str, windows: int, log_root: Path) -> str:
     raw = yaml.safe_load((REPO / "flight_configs" / base).read_text())
     raw["name"] = "bench_stream"
     raw["trajectory"]["lissajous"]["windows"] = windows
+    if base == "default.yaml":  # the cases without in-flight planning fly the default minimum jerk
+        raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
     raw.setdefault("link", {})["sim_link_dialect"] = "on"
     logging = raw.setdefault("logging", {})
     logging["root"] = str(log_root)

@@ -1,6 +1,9 @@
 # The rehearsal default (`make run`): the paper's Lissajous figure flown by a PX4-class vehicle
 # (PX4's SIH quadrotor model tracked by an emulation of PX4's OFFBOARD cascade), two 3 s
-# replanning windows, whole flight about 25 s. `groundstation rehearse` flies it against sim_link.
+# replanning windows, whole flight about 25 s, planned dynamics-aware with the shipped PX4 penalty
+# (inside its training domain: `groundstation plan` says so per window). `groundstation rehearse`
+# flies it against sim_link; the report puts the flown cost beside the model's rollout of minimum
+# jerk from the same start (the counterfactual), so that every run shows what the method buys.
 name: default
 vehicle:
   preset: px4_sih
@@ -21,10 +24,10 @@ link:
   target_compid: 1
   sim_link_dialect: auto
 penalty:
-  checkpoint: null             # min_jerk needs none; dynamics_aware will name one
+  checkpoint: shipped          # planner/checkpoints/quadrotor_px4_cascade_px4_sih.*
   rho: 10.0
 trajectory:
-  planner: min_jerk
+  planner: dynamics_aware       # min_jerk: the baseline, no penalty
   window_steps: 300
   dt_s: 0.01
   lissajous:                   # paper eq. (lissajous): 5 waypoints per 3 s period

@@ -75,7 +75,11 @@ def test_plan_infeasible_mission_exit_4(tmp_path, capsys):
     slow.write_text(DEFAULT.read_text().replace("max_speed_xy_m_s: 3.0", "max_speed_xy_m_s: 0.5"))
     assert main(["plan", str(slow)]) == 4
     err = capsys.readouterr().err
-    assert _one_line(err) and "infeasible" in err
+    # The default plans dynamics-aware: one progress line (planning takes seconds), then the
+    # refusal on one line of its own.
+    *progress, last = err.strip().splitlines()
+    assert [line for line in progress if not line.startswith("planning ")] == [], err
+    assert _one_line(last) and "plan infeasible" in last, err
 
 
 def test_kill_needs_the_typed_word_and_sends_nothing_otherwise(capsys):

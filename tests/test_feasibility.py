@@ -254,6 +254,9 @@ def test_every_ready_mission_plans_and_passes(path):
 def test_an_aggressive_mission_is_refused_with_the_reason(tmp_path):
     data = yaml.safe_load((ROOT / "flight_configs" / "default.yaml").read_text())
     data["trajectory"]["lissajous"]["amplitudes"] = {"x_m": 1.2, "y_m": 1.0, "z_m": 0.3, "yaw_deg": 30.0}
+    # Minimum jerk: the dynamics-aware default refuses this figure earlier, as outside its
+    # penalty's training domain (tests/test_trust.py), and this test is about the limits.
+    data["trajectory"]["planner"], data["penalty"]["checkpoint"] = "min_jerk", None
     f = tmp_path / "aggressive.yaml"
     f.write_text(yaml.safe_dump(data))
     m = load_mission(f)

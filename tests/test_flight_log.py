@@ -169,9 +169,14 @@ def test_rrd_rows_equal_the_records(flight):
     assert rows[rrd_file.ENT_VEHICLE] == n_odo
     assert rows[rrd_file.ENT_TRACK_POS] == rows[rrd_file.ENT_TRACK_YAW] == n_track
     assert rows[rrd_file.ENT_EVENTS] == len(by_topic[mcap_file.TOPIC_EVENTS])
-    # the plan is drawn again, windows and all, when the take-off point moved at arming
+    # the plan is drawn again, windows and all, when the take-off point moved at arming; each
+    # window re-solved in flight (the default plans dynamics-aware and replans) is one more row
     again = int(summary["anchor"]["moved_m"] >= runner.REDRAW_PLAN_M)
-    assert rows[rrd_file.ENT_PLAN] == 1 + again and rows[rrd_file.ENT_WINDOWS] == 2 * (1 + again)
+    plans = by_topic[mcap_file.TOPIC_PLAN]
+    resolved = [p for p in plans if p["kind"] == "window" and p["diagnostics"].get("replanned")]
+    assert len(resolved) == len(summary["replanning"]["spliced"]) + len(summary["replanning"]["kept"])
+    assert rows[rrd_file.ENT_PLAN] == 1 + again
+    assert rows[rrd_file.ENT_WINDOWS] == 2 * (1 + again) + len(resolved)
     # What the writer says it sent is what Rerun's reader finds.
     assert {k: v for k, v in rows.items() if k in summary["rrd_rows"]} == summary["rrd_rows"]
     # Same samples on both files: the reference x series against the MCAP setpoints.
@@ -354,8 +359,10 @@ def test_a_missing_checkpoint_is_written_as_no_penalty_with_the_reason(tmp_path)
     system, policy, qp = analysis.system_and_policy(mission, {})
     pen, info = analysis.load_checkpoint(log, system, policy, qp, 10.0, 300, 0.01)
     assert pen is None and info["available"] is False
-    # A mission without a learned penalty writes no checkpoint.json at all.
-    assert cli.penalty_checkpoint_record(load_mission(DEFAULT)) is None
+    # A mission without a learned penalty writes no checkpoint.json at all; the default names one.
+    assert cli.penalty_checkpoint_record(load_mission(DEFAULT))["path"].endswith("quadrotor_px4_cascade_px4_sih.json")
+    minimum_jerk = _mission_file(tmp_path, "minimum_jerk", trajectory={"planner": "min_jerk"}, penalty={"checkpoint": None})
+    assert cli.penalty_checkpoint_record(load_mission(minimum_jerk)) is None
 
 
 # ---------------------------------------------------------------------------------------------

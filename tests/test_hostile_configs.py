@@ -45,7 +45,7 @@ def _corrupt_checkpoint(tmp: Path) -> str:
     stem = "quadrotor_px4_cascade_px4_sih"
     (tmp / f"{stem}.json").write_bytes((CKPT / f"{stem}.json").read_bytes())
     (tmp / f"{stem}.msgpack").write_bytes((CKPT / f"{stem}.msgpack").read_bytes()[:500])
-    return _edit(**{"planner: min_jerk": "planner: dynamics_aware", "checkpoint: null": f"checkpoint: {tmp / stem}"})(
+    return _edit(**{"checkpoint: shipped": f"checkpoint: {tmp / stem}"})(
         tmp
     )
 
@@ -104,8 +104,7 @@ CASES = [
         "checkpoint_of_another_vehicle",
         _edit(
             **{
-                "planner: min_jerk": "planner: dynamics_aware",
-                "checkpoint: null": f"checkpoint: {CKPT / 'quadrotor_se3_hummingbird'}",
+                "checkpoint: shipped": f"checkpoint: {CKPT / 'quadrotor_se3_hummingbird'}",
             }
         ),
         [],
@@ -117,7 +116,7 @@ CASES = [
     (
         "missing_checkpoint",
         _edit(
-            **{"planner: min_jerk": "planner: dynamics_aware", "checkpoint: null": "checkpoint: /nonexistent/penalty"}
+            **{"checkpoint: shipped": "checkpoint: /nonexistent/penalty"}
         ),
         [],
         8,

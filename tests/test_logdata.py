@@ -37,6 +37,9 @@ def mission_for(policy: str, windows: int = 2):
     raw["name"] = f"synthetic_{policy}"
     raw["vehicle"]["policy"] = policy
     raw["trajectory"]["lissajous"]["windows"] = windows
+    # Minimum jerk: the analysis is under test, not the planner, and the shipped penalties are
+    # each for one (policy, vehicle): there is none for SE(3) on PX4's SIH vehicle.
+    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
     raw["timing"].update(hover_before_s=1.0, hover_after_s=1.0)
     return parse_mission(raw, source=f"<synthetic {policy}>")
 

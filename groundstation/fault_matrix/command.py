@@ -1,7 +1,10 @@
 """``groundstation faults``: run the fault matrix against sim_link vehicles and print its table.
 
-Each case is one seeded flight of the mission (default: the default mission) against its own
-sim_link process, through the fault relay; the verdicts, the observed outcomes and the figures go
+Each case is one seeded flight of the mission (default: the default mission flown minimum jerk,
+written to ``OUT/mission.yaml``: the link and process faults are drilled without a planning
+process beside each flight, whose faults are cases of their own on a replanned mission; several
+flights and their planning processes at once starve a 2-core machine's sim_links past the
+300 ms odometry watchdog, measured) against its own sim_link process, through the fault relay; the verdicts, the observed outcomes and the figures go
 to ``OUT/matrix.json`` and ``OUT/matrix.md``, each case's logs to ``OUT/<case>/``. Exit 0 when every
 case passed, 9 (``ExitCode.CHECK_FAILED``) when one did not, 2 for bad arguments.
 The PX4 SITL run of the same cases is ``tests/px4_faults.py`` (``make test-px4-faults``).
@@ -22,7 +25,11 @@ REPO = Path(__file__).resolve().parents[2]
 def add_faults_arguments(sp) -> None:
     sp.add_argument("--profile", choices=("short", "long"), default="short", help="short (CI) or long (all cases)")
     sp.add_argument("--case", action="append", default=[], metavar="NAME", help="run only this case (repeatable)")
-    sp.add_argument("--mission", default=str(REPO / "flight_configs" / "default.yaml"), help="mission YAML")
+    sp.add_argument(
+        "--mission",
+        default=None,
+        help="mission YAML (default: flight_configs/default.yaml flown minimum jerk, written to OUT/mission.yaml)",
+    )
     sp.add_argument("--out", default=None, help="folder for the results (default: logs/faults-<UTC time>)")
     sp.add_argument("--jobs", type=int, default=2, help="cases flown at once (default 2)")
     sp.add_argument("--seed", type=int, default=1, help="seed of the relay's and the vehicles' draws")
@@ -47,14 +54,14 @@ def run_faults(args) -> int:
     from groundstation.fault_matrix.run import mission_facts
     from groundstation.flight.mission_config import ConfigError
 
-    mission = Path(args.mission)
+    out = Path(args.out) if args.out else Path("logs") / time.strftime("faults-%Y%m%dT%H%M%SZ", time.gmtime())
+    out.mkdir(parents=True, exist_ok=True)
+    mission = Path(args.mission) if args.mission is not None else _default_min_jerk(out)
     try:
         facts = mission_facts(mission)
     except ConfigError as exc:
         print(f"config invalid: {exc}")
         return ExitCode.CONFIG
-    out = Path(args.out) if args.out else Path("logs") / time.strftime("faults-%Y%m%dT%H%M%SZ", time.gmtime())
-    out.mkdir(parents=True, exist_ok=True)
     results = asyncio.run(_run_all(cases, mission, facts, out, args.seed, args.jobs))
     from groundstation.fault_matrix.table import render, rows
 
@@ -65,6 +72,18 @@ def run_faults(args) -> int:
     (out / "matrix.json").write_text(json.dumps({"mission": str(mission), "seed": args.seed, "cases": table}, indent=1))
     print(f"results: {out / 'matrix.md'}")
     return ExitCode.OK if all(r["passed"] for r in table) else ExitCode.CHECK_FAILED
+
+
+def _default_min_jerk(out: Path) -> Path:
+    """flight_configs/default.yaml with ``trajectory.planner: min_jerk`` and no penalty, as
+    OUT/mission.yaml (the matrix's default mission; see the module docstring)."""
+    import yaml
+
+    raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
+    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    path = out / "mission.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
 
 
 def _case_mission(case):
