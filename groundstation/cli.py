@@ -634,7 +634,8 @@ def _print_summary(summary: dict) -> None:
             f"link: {lk.get('rx_messages')} in, {lk.get('tx_messages')} out, quality "
             f"{lk.get('link_quality', 0) * 100:.1f} %, rtt {'-' if rtt is None else f'{rtt:.2f} ms'}"
             + (
-                f", receive times from the kernel (longest wait to be read {lk['rx_read_delay_max_ms']:.0f} ms)"
+                f", receive times from the kernel (longest wait to be read {lk['rx_read_delay_max_ms']:.0f} ms"
+                f"{', in ' + lk['rx_read_delay_max_phase'] if lk.get('rx_read_delay_max_phase') else ''})"
                 if lk.get("rx_time_source") == "kernel"
                 else ", receive times taken at read"
             )

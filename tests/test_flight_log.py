@@ -107,6 +107,10 @@ def test_every_mavlink_message_received_or_sent_is_one_record(flight):
     assert sum(rx.values()) == link["rx_messages"] == summary["records"]["mavlink_in"]
     tx = link["tx_by_type"]
     assert _per_type(counts, mcap_file.TOPIC_MAVLINK_OUT) == tx
+    # the event loop's longest read wait says in which phase it ended
+    from groundstation.flight.phases import Phase
+
+    assert link["rx_read_delay_max_ms"] > 0 and link["rx_read_delay_max_phase"] in {p.value for p in Phase}
     assert sum(tx.values()) == summary["records"]["mavlink_out"]
     # What the ground station sent from its event loop is what the vehicle received.
     for kind, n in tx.items():
@@ -202,14 +206,23 @@ def test_the_plan_is_drawn_where_the_setpoints_were_flown(flight):
     def farthest(points, path):
         return np.min(np.linalg.norm(points[:, None, :] - path[None, :, :], axis=2), axis=1).max()
 
-    # (the latest drawing: the plan is drawn again when the take-off point moved at arming)
-    windows = [r for r in by_topic[mcap_file.TOPIC_PLAN] if r["kind"] == "window"][-2:]
-    for rec, strip in zip(windows, wstrips[-2:]):
+    # Each window as flown: its latest drawing (the plan is drawn again when the take-off point
+    # moved at arming) or, when it was re-solved in flight and spliced, the re-solved window; a
+    # re-solved window that was kept out flew as pre-planned.
+    records = [r for r in by_topic[mcap_file.TOPIC_PLAN] if r["kind"] == "window"]
+    assert len(records) == len(wstrips)
+    flown: dict = {}
+    for rec, strip in zip(records, wstrips, strict=True):
+        d = rec["diagnostics"]
+        if not (d.get("replanned") and not d.get("spliced")):
+            flown[rec["name"]] = (rec, np.asarray(strip[0], dtype=float).reshape(-1, 3))
+    assert sorted(flown) == ["mission[0]", "mission[1]"]
+    for rec, strip in flown.values():
         flown_in = sp[(t_plan >= rec["t0"]) & (t_plan <= rec["t1"])]
         assert len(flown_in) > 200, rec["name"]
         # the strips sample the plan every 0.05 s (a few cm apart at the windows' speed), and
         # the drawing may be up to REDRAW_PLAN_M from the frame the setpoints were sent in
-        for path in (plan_pts, np.asarray(strip[0], dtype=float).reshape(-1, 3)):
+        for path in (strip,) if rec["diagnostics"].get("spliced") else (plan_pts, strip):
             assert farthest(flown_in, path) < 0.1, rec["name"]
     # and the MCAP's plan path (Foxglove's 3D panel) is the same polyline, in the frame "world"
     path = by_topic[mcap_file.TOPIC_PLAN_PATH][-1]
@@ -361,7 +374,9 @@ def test_a_missing_checkpoint_is_written_as_no_penalty_with_the_reason(tmp_path)
     assert pen is None and info["available"] is False
     # A mission without a learned penalty writes no checkpoint.json at all; the default names one.
     assert cli.penalty_checkpoint_record(load_mission(DEFAULT))["path"].endswith("quadrotor_px4_cascade_px4_sih.json")
-    minimum_jerk = _mission_file(tmp_path, "minimum_jerk", trajectory={"planner": "min_jerk"}, penalty={"checkpoint": None})
+    minimum_jerk = _mission_file(
+        tmp_path, "minimum_jerk", trajectory={"planner": "min_jerk"}, penalty={"checkpoint": None}
+    )
     assert cli.penalty_checkpoint_record(load_mission(minimum_jerk)) is None
 
 

@@ -45,9 +45,7 @@ def _corrupt_checkpoint(tmp: Path) -> str:
     stem = "quadrotor_px4_cascade_px4_sih"
     (tmp / f"{stem}.json").write_bytes((CKPT / f"{stem}.json").read_bytes())
     (tmp / f"{stem}.msgpack").write_bytes((CKPT / f"{stem}.msgpack").read_bytes()[:500])
-    return _edit(**{"checkpoint: shipped": f"checkpoint: {tmp / stem}"})(
-        tmp
-    )
+    return _edit(**{"checkpoint: shipped": f"checkpoint: {tmp / stem}"})(tmp)
 
 
 # (id, file text or bytes maker, extra CLI args, exit code, words of the message, stage)
@@ -115,9 +113,7 @@ CASES = [
     ("corrupt_checkpoint", _corrupt_checkpoint, [], 8, "not flax msgpack", "load"),
     (
         "missing_checkpoint",
-        _edit(
-            **{"checkpoint: shipped": "checkpoint: /nonexistent/penalty"}
-        ),
+        _edit(**{"checkpoint: shipped": "checkpoint: /nonexistent/penalty"}),
         [],
         8,
         "not found",

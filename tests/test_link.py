@@ -94,6 +94,7 @@ async def test_receive_times_are_arrival_times_not_read_times():
     assert link.stats.rx_unstamped == 0
     assert times and max(times) <= t_sent + 0.05  # arrived before the block ended, and said so
     assert link.stats.rx_read_delay_max_s >= 0.8 * (t_unblocked - t_sent)
+    assert t_unblocked <= link.stats.rx_read_delay_max_at <= time.monotonic()  # when it was read
 
 
 async def test_a_second_vehicle_that_speaks_first_is_not_taken_for_ours():

@@ -858,6 +858,17 @@ class MissionRunner:
         )
         return rp
 
+    def _phase_at(self, t: float | None) -> str | None:
+        """The flight phase at time.monotonic() ``t`` (from the journal's transitions)."""
+        if t is None:
+            return None
+        phase = Phase.CONNECT.value
+        for tr in self.journal.result.transitions:
+            if tr["t"] > t:
+                break
+            phase = tr["to"]
+        return phase
+
     def _planner_pid(self) -> int | None:
         return self.replanner.worker.pid if self.replanner is not None else None
 
@@ -981,6 +992,7 @@ class MissionRunner:
             "rx_time_source": ls.rx_time_source,
             "rx_unstamped": ls.rx_unstamped,
             "rx_read_delay_max_ms": round(ls.rx_read_delay_max_s * 1e3, 3),
+            "rx_read_delay_max_phase": self._phase_at(ls.rx_read_delay_max_at),
             "rx_before_open": ls.rx_before_open,
             "rx_before_peer": ls.rx_before_peer,
             "rx_other_systems": {str(k): v for k, v in sorted(ls.rx_other_systems.items())},

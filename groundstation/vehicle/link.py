@@ -148,6 +148,7 @@ class LinkStats:
     #: longest wait of a datagram between arrival and read, of those that arrived after open()
     #: (the event loop's own lateness; those that waited for open() are rx_before_open)
     rx_read_delay_max_s: float = 0.0
+    rx_read_delay_max_at: float | None = None  # time.monotonic() of that read
     rx_before_open: int = 0  # datagrams that arrived before the link was opened (a start-up backlog)
     tx_messages: int = 0
     tx_bytes: int = 0
@@ -457,7 +458,7 @@ class Link:
             elif t < self.t_open:
                 st.rx_before_open += 1
             elif now - t > st.rx_read_delay_max_s:
-                st.rx_read_delay_max_s = now - t
+                st.rx_read_delay_max_s, st.rx_read_delay_max_at = now - t, now
             self._on_datagram(data, addr, t)
 
     def _on_datagram(self, data: bytes, addr, t: float) -> None:
