@@ -174,18 +174,19 @@ PX4_SIH = QuadParams(
 
 # PX4_SIH identified against SIH's ground truth (groundstation identify, 2026-12-24): 12 PX4 v1.16
 # SITL flights (paired seeds 101-106 of tests/px4_paired.py, 48 windows) replayed from the true
-# state with what PX4's controller saw; held out: 16 other flights (60 windows), on which the
-# position RMS difference per window went 5.9 -> 5.3 cm (median) and the yaw 2.9 -> 1.0 deg
-# (results/px4_sitl/identification.md). The yaw rate follows with 0.4 s, not 0.05: SIH's yaw
-# torque is small (SIH_Q_MAX) and PX4's yaw rate loop soft, so the yaw is the slow axis. Roll,
-# pitch and thrust respond faster than the motor lag suggests, and the drag is less than SIH_KDV:
-# these three trade off against each other on these flights (the fit moves them together).
+# state with what PX4's controller saw (EKF2's position, velocity and whole-attitude error); held
+# out: 16 other flights (60 windows), on which the yaw RMS difference per window went 2.9 -> 0.94
+# deg (median) and the position stayed 2.7-2.8 cm (results/px4_sitl/identification.md). The yaw
+# rate follows with 0.41 s, not 0.05: SIH's yaw torque is small (SIH_Q_MAX) and PX4's yaw rate
+# loop soft, so the yaw is the slow axis; roll, pitch, thrust and drag stay near PX4_SIH's.
+# (A first fit that gave the controller the heading error alone, not the tilt error, found roll,
+# pitch and thrust lags of 21 and 8 ms and a drag of 0.61: they stood in for the tilt error.)
 PX4_SIH_IDENTIFIED = dataclasses.replace(
     PX4_SIH,
     name="px4_sih_identified",
-    tau_rate=(0.0211, 0.0211, 0.403),
-    tau_thrust=0.00817,
-    drag=0.611,
+    tau_rate=(0.0638, 0.0638, 0.413),
+    tau_thrust=0.0191,
+    drag=0.938,
 )
 
 PRESETS: dict[str, QuadParams] = {p.name: p for p in (HUMMINGBIRD, CRAZYFLIE, PX4_SIH, PX4_SIH_IDENTIFIED)}

@@ -10,7 +10,9 @@ flights that ``make test-px4-paired`` recorded. From the campaigns' paired.json 
 2. ``groundstation dataset`` of the same split (labelled with SIH's truth) and ``groundstation
    correct``: the shipped penalty's prediction error of the true g on the held-out flights, before
    and after the correction fitted on the fit flights. -> OUT/correction.json
-3. OUT/real_px4.md: both, with the commands that made them.
+3. OUT/real_px4.md: both, with the commands that made them; OUT/real_px4.json their headline
+   figures, and the "Real PX4" section of the evaluation's README beside OUT (results/README.md,
+   which ``groundstation evaluate`` writes from that file) replaced by the new figures.
 
     python tests/px4_results.py --paired ROOT [--paired ROOT2] [--other FOLDER ...]
         [--fit-seeds 101-106] [--out results/px4_sitl]
@@ -168,7 +170,28 @@ def main(argv=None) -> int:
         + "\n"
     )
     print(f"wrote {out / 'real_px4.md'}")
+    readme = out.parent / "README.md"
+    if readme.is_file() and _refresh_real_px4(readme, json.loads((out / "real_px4.json").read_text())):
+        print(f"refreshed the Real PX4 section of {readme}")
     return 0
+
+
+def _refresh_real_px4(readme: Path, rp: dict) -> bool:
+    """Replace the "Real PX4" section of an evaluation's README.md (groundstation evaluate writes
+    it from real_px4.json) by the same section of the new figures, so that the README follows the
+    flights without a rerun of the whole evaluation. False when the README has no such section."""
+    from groundstation.research.evaluate.report import real_px4_section
+
+    text = readme.read_text()
+    head, sep, rest = text.partition("\n## Real PX4\n")
+    if not sep:
+        return False
+    _, sep2, tail = rest.partition("\n## Reproduce\n")
+    if not sep2:
+        return False
+    section = "\n".join(real_px4_section(rp)).strip("\n")
+    readme.write_text(head.rstrip("\n") + "\n\n" + section + "\n\n## Reproduce\n" + tail)
+    return True
 
 
 if __name__ == "__main__":

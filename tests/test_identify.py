@@ -40,6 +40,15 @@ def test_the_windows_of_a_real_flight_are_on_px4s_clock(windows):
         assert np.isfinite(w.r).all() and np.isfinite(w.e_yaw).all()
         # the window starts 3 s apart on the ground's clock; PX4 SITL's clock runs slow (0.98-0.99)
         assert abs(np.linalg.det(w.R0) - 1) < 1e-6
+        # the estimate's attitude error: a rotation whose heading is the heading error, and a
+        # tilt error besides (PX4 levels the attitude it estimates: the seen replay needs it)
+        E = w.e_R
+        assert np.allclose(np.einsum("nji,njk->nik", E, E), np.eye(3), atol=1e-5)
+        assert np.allclose(np.linalg.det(E), 1.0, atol=1e-5)
+        yaw_E = np.arctan2(E[:, 1, 0] - E[:, 0, 1], E[:, 0, 0] + E[:, 1, 1])  # small tilts
+        assert np.degrees(np.abs(identify.frames.wrap_pi(yaw_E - w.e_yaw))).max() < 1.0
+        tilt = np.degrees(np.arccos(np.clip(E[:, 2, 2], -1, 1)))
+        assert 0.01 < np.median(tilt) < 5.0
     dt_v = ws[1].t0_vehicle - ws[0].t0_vehicle
     assert 2.9 < dt_v < 3.0, dt_v
     # EKF2 is off SIH's truth by tenths of a metre in flight (the reason the blind replay misses)

@@ -95,3 +95,19 @@ def test_train_command_writes_checkpoint_dataset_and_report(tmp_path):
     assert len(list((tmp_path / "data").glob("*.npz"))) == 2
     bad = parser.parse_args(["--system", "unicycle", "--policy", "se3", "--out", str(tmp_path / "x")])
     assert train.run_train(bad) == 2
+
+
+def test_a_dataset_is_never_reused_for_a_changed_vehicle(monkeypatch):
+    """The dataset file is named by its vehicle preset's values, not only its name: a preset fitted
+    again (px4_sih_identified) must not find the rollouts of its old values."""
+    import dataclasses
+
+    from planner import dataset as dsm
+    from planner import params
+
+    cfg = dsm.DatasetConfig(policy="px4_cascade", vehicle="px4_sih_identified")
+    before = train._dataset_name("stem", 1, cfg)
+    assert before == train._dataset_name("stem", 1, cfg)  # deterministic
+    moved = dataclasses.replace(params.PRESETS["px4_sih_identified"], drag=0.5)
+    monkeypatch.setitem(params.PRESETS, "px4_sih_identified", moved)
+    assert train._dataset_name("stem", 1, cfg) != before

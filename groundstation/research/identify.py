@@ -14,8 +14,9 @@ PX4's SIH vehicle flew? For each flight folder with ``flight.mcap`` and PX4's ``
   the true state x_0 = (p, v, R, c = g, w) of SIH, with the velocity integrator at zero as
   planner.rollout starts it, and runs PX4's parameters from the ULog (PX4CascadeParams.from_mapping).
 
-Measured on the 12 fit flights of 2026-12-24 (48 windows; median position RMS difference of the
-seen replay, identified vehicle): from t_0, 4.9 cm (50 % of windows within 5 cm); with a warm-up of
+Measured on the 12 fit flights of 2026-12-24 with the heading error alone in the seen replay
+(before the whole attitude error, below; 48 windows; median position RMS difference, the first
+identified vehicle): from t_0, 4.9 cm (50 % of windows within 5 cm); with a warm-up of
 0.3 / 1 / 3 s, 5.6 / 7.0 / 7.8 cm: the model drifts from the truth the longer it runs, so a warm-up
 does not settle anything and the window starts where the planner's rollout starts. PX4's own
 velocity integrator, reconstructed from its logged controller output (vehicle_local_position_setpoint:
@@ -25,9 +26,16 @@ estimate made it worse too.
 
 Two replays per window:
 
-- **seen** (identification): the controller sees truth + (estimate - truth) of the log (position,
-  velocity, heading): what PX4's controller saw. The difference to the truth is then the model's
-  alone (rate loop, allocation, motors, drag), and this is what the fit minimises.
+- **seen** (identification): the controller sees truth + (estimate - truth) of the log: position
+  and velocity, and the whole attitude, R_seen = E R with E = R_est R_true^T of the log at each
+  step: what PX4's controller saw. The difference to the truth is then the model's alone (rate
+  loop, allocation, motors, drag), and this is what the fit minimises. The estimate's tilt error
+  matters as much as its position error: PX4 levels the attitude it estimates, so a tilt error of
+  e rad is a horizontal acceleration of g e (0.5 deg: 0.09 m/s^2) that the position loop only
+  slowly takes out. Measured on the 12 held-out flights of seeds 107-112 (48 windows, the
+  identified vehicle): with the heading error alone, median position RMS difference 5.4 cm
+  (42 % of windows within 5 cm, max 10.5 cm); with the whole attitude error 3.6 cm (81 %, max
+  8.1 cm); yaw 0.9 deg either way.
 - **blind** (prediction): the controller sees the truth. That is what the planner and its penalty
   can predict: they cannot know the estimate's error to come. The gap between the blind E and the
   true E is what EKF2's error costs.
@@ -96,6 +104,7 @@ class ReplayWindow:
     r (W+N+1, 14) the setpoint PX4 held at each step (ENU local, planner.reference layout);
     p_true, v_true (W+N+1, 3), yaw_true (W+N+1,) SIH's truth; R0, w0 the true attitude and body
     rates at k = -W; e_p, e_v (W+N+1, 3), e_yaw (W+N+1,) the estimate's error (estimate - truth);
+    e_R (W+N+1, 3, 3) the attitude's, R_est R_true^T (world frame: R_est = e_R R_true);
     p_est (W+N+1, 3), yaw_est the estimate itself; px4 the flight's PX4CascadeParams (from its
     ULog)."""
 
@@ -120,6 +129,7 @@ class ReplayWindow:
     e_p: np.ndarray
     e_v: np.ndarray
     e_yaw: np.ndarray
+    e_R: np.ndarray
     p_est: np.ndarray
     yaw_est: np.ndarray
     px4: object
@@ -133,9 +143,12 @@ def _interp_yaw(t, ts, yaw):
     return frames.wrap_pi(np.interp(t, ts, np.unwrap(yaw)))
 
 
-def _nearest_R(t, att):
-    i = np.clip(np.searchsorted(att.t, t), 0, len(att.t) - 1)
-    return att.R[i]
+def _slerp_R(t, att) -> np.ndarray:
+    """The attitude at times t (inside the log), slerped between its samples: (len(t), 3, 3)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    ts, keep = np.unique(np.asarray(att.t, float), return_index=True)
+    return Slerp(ts, Rotation.from_matrix(np.asarray(att.R, float)[keep]))(np.asarray(t, float)).as_matrix()
 
 
 def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list[ReplayWindow], list[str]]:
@@ -219,11 +232,12 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
                 p_true=p_true,
                 v_true=v_true,
                 yaw_true=yaw_true,
-                R0=_nearest_R(tv[:1], att_t)[0],
+                R0=_slerp_R(tv[:1], att_t)[0],
                 w0=_interp(tv[:1], att_t.t, att_t.w)[0],
                 e_p=p_est - p_true,
                 e_v=v_est - v_true,
                 e_yaw=frames.wrap_pi(yaw_est - yaw_true),
+                e_R=np.einsum("nij,nkj->nik", _slerp_R(tv, att_e), _slerp_R(tv, att_t)),
                 p_est=p_est,
                 yaw_est=yaw_est,
                 px4=px4,
@@ -254,10 +268,10 @@ def _replay_fn(qp, px4, dt: float):
     system = Quadrotor(qp)
     policy = PX4CascadePolicy(params=qp, px4=px4, dt=dt)
 
-    def seen(x, e_p, e_v, e_yaw):
-        return x._replace(p=x.p + e_p, v=x.v + e_v, R=geo.rot_z(e_yaw) @ x.R)
+    def seen(x, e_p, e_v, e_R):
+        return x._replace(p=x.p + e_p, v=x.v + e_v, R=e_R @ x.R)
 
-    def one(p0, v0, R0, w0, r, e_p, e_v, e_yaw):
+    def one(p0, v0, R0, w0, r, e_p, e_v, e_R):
         x0 = QuadState(p=p0, v=v0, R=R0, c=jnp.asarray(qp.gravity, p0.dtype), w=w0)
 
         def body(carry, inp):
@@ -267,8 +281,8 @@ def _replay_fn(qp, px4, dt: float):
             x = system.step(x, u, dt)
             return (x, cs), (system.position(x), system.yaw(x), u)
 
-        cs0 = policy.init(seen(x0, e_p[0], e_v[0], e_yaw[0]))
-        _, (ps, ys, us) = jax.lax.scan(body, (x0, cs0), (r[:-1], e_p[:-1], e_v[:-1], e_yaw[:-1]))
+        cs0 = policy.init(seen(x0, e_p[0], e_v[0], e_R[0]))
+        _, (ps, ys, us) = jax.lax.scan(body, (x0, cs0), (r[:-1], e_p[:-1], e_v[:-1], e_R[:-1]))
         return (
             jnp.concatenate([p0[None], ps], axis=0),
             jnp.concatenate([system.yaw(x0)[None], ys], axis=0),
@@ -301,6 +315,7 @@ def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True):
         return np.stack([np.asarray(getattr(w, name), f) for w in windows])
 
     k = 1.0 if seen else 0.0
+    e_R = stack("e_R") if seen else np.broadcast_to(np.eye(3, dtype=f), (len(windows), windows[0].r.shape[0], 3, 3))
     fn = _replay_fn(qp, px4, dts.pop())
     p, y, u = fn(
         stack("p_true")[:, 0],
@@ -310,7 +325,7 @@ def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True):
         stack("r"),
         k * stack("e_p"),
         k * stack("e_v"),
-        k * stack("e_yaw"),
+        e_R,
     )
     return np.asarray(p, float), np.asarray(y, float), np.asarray(u, float)
 

@@ -205,7 +205,22 @@ def _dataset_name(stem: str, seed: int, cfg) -> str:
     base = dsm.DatasetConfig()
     if (cfg.offset_vel, cfg.offset_tilt, cfg.offset_rate) != (base.offset_vel, base.offset_tilt, base.offset_rate):
         tag += f"_off{cfg.offset_vel:g}_{cfg.offset_tilt:g}_{cfg.offset_rate:g}"
-    return f"{stem}_seed{seed}_n{cfg.size}{tag}.npz"
+    return f"{stem}_seed{seed}_n{cfg.size}{tag}_{_vehicle_tag(cfg)}.npz"
+
+
+def _vehicle_tag(cfg) -> str:
+    """8 hex digits of the vehicle preset's parameters: the dataset's config names its vehicle by
+    preset, and a preset whose values change (an identified vehicle fitted again) must not find
+    the rollouts of its old values."""
+    import hashlib
+    import json
+
+    from planner.params import PRESETS
+
+    if getattr(cfg, "system", None) != "quadrotor" or getattr(cfg, "vehicle", None) not in PRESETS:
+        return "v0"
+    text = json.dumps(dataclasses.asdict(PRESETS[cfg.vehicle]), sort_keys=True, default=str)
+    return "v" + hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
 def _dataset(cfg, seed, path: Path, show: bool, penalty=None):
