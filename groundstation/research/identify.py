@@ -261,7 +261,6 @@ def _replay_fn(qp, px4, dt: float):
     import jax
     import jax.numpy as jnp
 
-    from planner import geometry as geo
     from planner.px4_cascade import PX4CascadePolicy
     from planner.quadrotor import Quadrotor, QuadState
 
