@@ -119,6 +119,15 @@ def test_paired_table_pairs_seeds_and_gives_ratios(windows):
     assert row["g_true_min_jerk"] > 0 and row["waypoint_rms_min_jerk_m"] > 0
     assert pr["arms"]["dynamics_aware (px4_sih_identified)"]["rows"][0]["g_ratio"] == pytest.approx(1.0)
     assert identify.paired([c]) is None
+    # pairs are made within one campaign (the folder a paired run writes): a second campaign's
+    # flights of the same seed pair among themselves, never summed into the first's
+    e = dataclasses.replace(w, planner="min_jerk", seed=5, folder="/y/e")
+    f = dataclasses.replace(b, folder="/y/f")
+    pr2 = identify.paired([a, b, e, f])["arms"]["dynamics_aware"]
+    assert pr2["pairs"] == 2 and [r["campaign"] for r in pr2["rows"]] == ["x", "y"]
+    assert pr2["rows"][0]["g_true_min_jerk"] == pytest.approx(pr2["rows"][1]["g_true_min_jerk"])
+    with pytest.raises(identify.IdentifyError, match="flown twice"):
+        identify.paired([a, b, dataclasses.replace(a, folder="/x/again")])
 
 
 def test_per_axis_rate_lag(tmp_path):

@@ -1,10 +1,11 @@
 """``groundstation faults``: run the fault matrix against sim_link vehicles and print its table.
 
-Each case is one seeded flight of the mission (default: the default mission flown minimum jerk,
-written to ``OUT/mission.yaml``: the link and process faults are drilled without a planning
-process beside each flight, whose faults are cases of their own on a replanned mission; several
-flights and their planning processes at once starve a 2-core machine's sim_links past the
-300 ms odometry watchdog, measured) against its own sim_link process, through the fault relay; the verdicts, the observed outcomes and the figures go
+Each case is one seeded flight of the mission against its own sim_link process, through the fault
+relay. The default mission is flight_configs/default.yaml flown minimum jerk, written to
+``OUT/mission.yaml``: the link and process faults are drilled without a planning process beside
+each flight (the planner's faults are cases of their own, on a replanned mission); two
+dynamics-aware flights at once and their planning processes starved a 2-core machine's sim_links
+past the 300 ms odometry watchdog. The verdicts, the observed outcomes and the figures go
 to ``OUT/matrix.json`` and ``OUT/matrix.md``, each case's logs to ``OUT/<case>/``. Exit 0 when every
 case passed, 9 (``ExitCode.CHECK_FAILED``) when one did not, 2 for bad arguments.
 The PX4 SITL run of the same cases is ``tests/px4_faults.py`` (``make test-px4-faults``).

@@ -33,9 +33,11 @@ Two replays per window:
   matters as much as its position error: PX4 levels the attitude it estimates, so a tilt error of
   e rad is a horizontal acceleration of g e (0.5 deg: 0.09 m/s^2) that the position loop only
   slowly takes out. Measured on the 12 held-out flights of seeds 107-112 (48 windows, the
-  identified vehicle): with the heading error alone, median position RMS difference 5.4 cm
-  (42 % of windows within 5 cm, max 10.5 cm); with the whole attitude error 3.6 cm (81 %, max
-  8.1 cm); yaw 0.9 deg either way.
+  vehicle first identified with the heading error alone): with the heading error alone, median
+  position RMS difference 5.4 cm (42 % of windows within 5 cm, max 10.5 cm); with the whole
+  attitude error 3.7 cm (79 %, max 8.1 cm); yaw 0.9 deg either way. Fitted again with the whole
+  attitude error, the identified vehicle (planner.params.PX4_SIH_IDENTIFIED) gives 2.8 cm
+  (93 %) on all 60 held-out windows (results/px4_sitl/identification.md).
 - **blind** (prediction): the controller sees the truth. That is what the planner and its penalty
   can predict: they cannot know the estimate's error to come. The gap between the blind E and the
   true E is what EKF2's error costs.
@@ -526,21 +528,30 @@ def arm(w: ReplayWindow) -> str:
 
 
 def paired(windows: list[ReplayWindow]) -> dict | None:
-    """Flights of the same mission seed flown by min_jerk and by another arm (``arm``): per seed the
+    """Flights of the same mission seed and campaign (the folder the flight folders sit in: one
+    ``tests/px4_paired.py`` run) flown by min_jerk and by another arm (``arm``): per seed the
     true g = rho E_truth summed over the flight's windows (U, logged at a few Hz only, left out: it
     is under 1 % of g), the estimate's g (what the ground station logged), and the flown waypoint
     RMS (the truth at the waypoint steps, every N / 5 steps of each window, against the reference
     there, which passes through the waypoints); per arm the mean of each and the per-seed ratio to
-    minimum jerk with its 95 % t interval, and the ratio of the mean true g."""
+    minimum jerk with its 95 % t interval, and the ratio of the mean true g. Two flights of one
+    seed, arm and campaign are refused (their windows would be summed into one flight's)."""
     by: dict = {}
+    seen_folder: dict = {}
     for w in windows:
         if w.seed is None:
             continue
+        key = (Path(w.folder).parent.name, w.seed)
+        other = seen_folder.setdefault((key, arm(w)), w.folder)
+        if other != w.folder:
+            raise IdentifyError(
+                f"seed {w.seed} flown twice by {arm(w)} in {key[0]} ({Path(other).name}, {Path(w.folder).name})"
+            )
         a = w.warmup
         E = _E(w.p_true[a:], w.yaw_true[a:], w.r[a:])
         k = np.arange(0, w.N + 1, max(1, w.N // 5)) + a
         wp = np.sum((w.p_true[k] - w.r[k, 0:3]) ** 2, axis=1)
-        d = by.setdefault(w.seed, {}).setdefault(
+        d = by.setdefault(key, {}).setdefault(
             arm(w), {"g": 0.0, "wp": [], "yaw": [], "g_est": 0.0, "folder": Path(w.folder).name}
         )
         d["g"] += w.rho * E
@@ -551,14 +562,15 @@ def paired(windows: list[ReplayWindow]) -> dict | None:
     out = {"arms": {}}
     for a in arms:
         rows = []
-        for seed in sorted(by):
-            d = by[seed]
+        for campaign, seed in sorted(by):
+            d = by[(campaign, seed)]
             if "min_jerk" not in d or a not in d:
                 continue
             mj, da = d["min_jerk"], d[a]
             rows.append(
                 {
                     "seed": seed,
+                    "campaign": campaign,
                     "g_true_min_jerk": mj["g"],
                     "g_true": da["g"],
                     "g_ratio": da["g"] / mj["g"],
@@ -710,12 +722,13 @@ def markdown(rec: dict) -> str:
         )
         L.append("")
         L.append(
-            "| seed | g true, min jerk | g true | ratio | g estimate, min jerk | g estimate | waypoint RMS, min jerk [m] | waypoint RMS [m] | ratio |"
+            "| campaign | seed | g true, min jerk | g true | ratio | g estimate, min jerk | g estimate | "
+            "waypoint RMS, min jerk [m] | waypoint RMS [m] | ratio | yaw RMS, min jerk [deg] | yaw RMS [deg] |"
         )
-        L.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        L.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in res["rows"]:
             L.append(
-                f"| {r['seed']} | {_fmt(r['g_true_min_jerk'], 4)} | {_fmt(r['g_true'], 4)} | {_fmt(r['g_ratio'])} | "
+                f"| {r.get('campaign', '')} | {r['seed']} | {_fmt(r['g_true_min_jerk'], 4)} | {_fmt(r['g_true'], 4)} | {_fmt(r['g_ratio'])} | "
                 f"{_fmt(r['g_estimate_min_jerk'], 4)} | {_fmt(r['g_estimate'], 4)} | "
                 f"{_fmt(r['waypoint_rms_min_jerk_m'])} | {_fmt(r['waypoint_rms_m'])} | {_fmt(r['waypoint_rms_ratio'])} | "
                 f"{_fmt(r['yaw_rms_min_jerk_deg'])} | {_fmt(r['yaw_rms_deg'])} |"
@@ -725,7 +738,7 @@ def markdown(rec: dict) -> str:
             return f"{_fmt(res[k]['mean'], 4)} ± {_fmt(res[k]['ci95'], 2)}"
 
         L.append(
-            f"| **mean ± 95 %** | {ci('g_true_min_jerk')} | {ci('g_true')} | {ci('g_ratio')} | "
+            f"| **mean ± 95 %** | | {ci('g_true_min_jerk')} | {ci('g_true')} | {ci('g_ratio')} | "
             f"{ci('g_estimate_min_jerk')} | {ci('g_estimate')} | {ci('waypoint_rms_min_jerk_m')} | "
             f"{ci('waypoint_rms_m')} | {ci('waypoint_rms_ratio')} | {ci('yaw_rms_min_jerk_deg')} | {ci('yaw_rms_deg')} |"
         )
@@ -757,6 +770,7 @@ def run_identify(args) -> int:
         fit_w = _load_all(args.fit, args.warmup_s, notes)
         test_w = _load_all(args.held_out, args.warmup_s, notes)
         extra_w = _load_all(args.paired_only, args.warmup_s, notes)
+        pairs = paired(fit_w + test_w + extra_w)  # before the fit: a refusal costs no minutes
     except flight_log.FlightLogError as exc:
         print(f"groundstation identify: {exc}", file=sys.stderr)
         return flight_log.FlightLogError.exit_code
@@ -792,7 +806,7 @@ def run_identify(args) -> int:
         "held_out_windows_px4_sih": held["px4_sih"],
         "fit_windows_identified": summary(window_figures(fit_w, qp_id)),
         "paired_only_folders": [Path(f).name for f in args.paired_only],
-        "paired": paired(fit_w + test_w + extra_w),
+        "paired": pairs,
         "notes": notes,
     }
     out = Path(args.out)
