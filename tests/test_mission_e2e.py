@@ -278,9 +278,19 @@ def test_estimator_reset_aborts_holds_and_lands(tmp_path):
     parameters put back on the disarmed vehicle."""
     # The vehicle's estimate jumps 1 m east at sim time 25 s, mid-flight (the flight spans about
     # 10-33 s of sim time; EKF2's heading realignment comes 5.75 s after take-off, before it).
+    # Minimum jerk: the reset is timed on sim_link's clock, and the dynamics-aware default's
+    # pre-flight (its planning process compiles: 13 s with a cold cache on a busy machine) moved
+    # the take-off past it.
     with SimLinkProcess(tmp_path / "sim", extra_args=["--position-reset", "25:1.0,0,0"]) as sim:
         url = sim.release_gcs_port()
-        mission = _mission(tmp_path, **{"url: udp://127.0.0.1:14640": f"url: {url}"})
+        mission = _mission(
+            tmp_path,
+            **{
+                "url: udp://127.0.0.1:14640": f"url: {url}",
+                "planner: dynamics_aware": "planner: min_jerk",
+                "checkpoint: shipped": "checkpoint: null",
+            },
+        )
         gs = GS("fly", str(mission), "--yes", cwd=REPO)
         rc = gs.wait(150)
         out = gs.output()
