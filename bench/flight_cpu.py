@@ -65,9 +65,11 @@ def mission_file(case: str, quick: bool, work: Path) -> Path:
     case) so that both flights fit in about a minute. The steady case flies minimum jerk."""
     if not quick and case != "steady":
         return MISSIONS[case]
+    from groundstation.flight.mission_config import flown_minimum_jerk
+
     raw = yaml.safe_load(MISSIONS[case].read_text())
     if case == "steady":
-        raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+        flown_minimum_jerk(raw)
     if quick:
         raw["timing"] = {**raw.get("timing", {}), "hover_before_s": 1.0, "hover_after_s": 1.0}
     if quick and case == "replanning":

@@ -123,12 +123,12 @@ def bench_mission(seconds: float, root: Path):
     """The default mission with as many 3 s Lissajous windows as make ~``seconds`` of flight."""
     import yaml
 
-    from groundstation.flight.mission_config import parse_mission
+    from groundstation.flight.mission_config import flown_minimum_jerk, parse_mission
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_recorder"
     # minimum jerk: what is measured is the recording, not in-flight planning
-    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    flown_minimum_jerk(raw)
     overhead = 4.0 + raw["timing"]["hover_before_s"] + raw["timing"]["hover_after_s"] + 4.0
     raw["trajectory"]["lissajous"]["windows"] = max(1, int(round((seconds - overhead) / 3.0)))
     raw["logging"]["root"] = str(root)
@@ -237,11 +237,12 @@ def analysis_check(tmp: Path) -> dict:
 
     import yaml
 
+    from groundstation.flight.mission_config import flown_minimum_jerk
     from groundstation.postflight import analysis, flight_log
 
     raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
     raw["name"] = "bench_analysis"
-    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    flown_minimum_jerk(raw)
     raw["trajectory"]["lissajous"]["windows"] = 1
     raw["timing"].update(hover_before_s=4.0, hover_after_s=1.0)
     raw["safety"].update(odometry_max_age_s=5.0, heartbeat_timeout_s=10.0)

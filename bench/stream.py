@@ -57,6 +57,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from groundstation import wire  # noqa: E402
+from groundstation.flight.mission_config import flown_minimum_jerk  # noqa: E402
 from groundstation.flight.rehearsal import SimLinkProcess  # noqa: E402
 
 MSG_84 = 84
@@ -183,7 +184,7 @@ def mission_yaml(base: str, windows: int, log_root: Path) -> str:
     raw["name"] = "bench_stream"
     raw["trajectory"]["lissajous"]["windows"] = windows
     if base == "default.yaml":  # the cases without in-flight planning fly the default minimum jerk
-        raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+        flown_minimum_jerk(raw)
     raw.setdefault("link", {})["sim_link_dialect"] = "on"
     logging = raw.setdefault("logging", {})
     logging["root"] = str(log_root)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from groundstation.flight.mission_config import load_mission, parse_mission
+from groundstation.flight.mission_config import flown_minimum_jerk, load_mission, parse_mission
 from groundstation.flight.planning import (
     InfeasiblePlan,
     MissionFrame,
@@ -256,7 +256,7 @@ def test_an_aggressive_mission_is_refused_with_the_reason(tmp_path):
     data["trajectory"]["lissajous"]["amplitudes"] = {"x_m": 1.2, "y_m": 1.0, "z_m": 0.3, "yaw_deg": 30.0}
     # Minimum jerk: the dynamics-aware default refuses this figure earlier, as outside its
     # penalty's training domain (tests/test_trust.py), and this test is about the limits.
-    data["trajectory"]["planner"], data["penalty"]["checkpoint"] = "min_jerk", None
+    flown_minimum_jerk(data)
     f = tmp_path / "aggressive.yaml"
     f.write_text(yaml.safe_dump(data))
     m = load_mission(f)

@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from groundstation import wire
-from groundstation.flight.mission_config import parse_mission
+from groundstation.flight.mission_config import flown_minimum_jerk, parse_mission
 from groundstation.flight.planning import MissionFrame, plan_mission
 from groundstation.postflight import analysis, flight_log, report, timealign
 from groundstation.recording.recorder import Recorder, RecorderConfig
@@ -39,7 +39,7 @@ def mission_for(policy: str, windows: int = 2):
     raw["trajectory"]["lissajous"]["windows"] = windows
     # Minimum jerk: the analysis is under test, not the planner, and the shipped penalties are
     # each for one (policy, vehicle): there is none for SE(3) on PX4's SIH vehicle.
-    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    flown_minimum_jerk(raw)
     raw["timing"].update(hover_before_s=1.0, hover_after_s=1.0)
     return parse_mission(raw, source=f"<synthetic {policy}>")
 

@@ -80,8 +80,9 @@ def _default_min_jerk(out: Path) -> Path:
     OUT/mission.yaml (the matrix's default mission; see the module docstring)."""
     import yaml
 
-    raw = yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text())
-    raw["trajectory"]["planner"], raw["penalty"]["checkpoint"] = "min_jerk", None
+    from groundstation.flight.mission_config import flown_minimum_jerk
+
+    raw = flown_minimum_jerk(yaml.safe_load((REPO / "flight_configs" / "default.yaml").read_text()))
     path = out / "mission.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path

@@ -127,6 +127,7 @@ __all__ = [
     "link_budget",
     "odometry_rate_needed_hz",
     "lissajous_windows",
+    "flown_minimum_jerk",
     "PRESETS",
     "POLICIES",
     "PLANNERS",
@@ -416,6 +417,16 @@ class LiveViewConfig:
     def text(self) -> str:
         """The target as the mission file and ``--live`` spell it."""
         return {"spawn": "spawn", "serve": f"serve:{self.port}"}.get(self.kind, self.url or "")
+
+
+def flown_minimum_jerk(raw: dict) -> dict:
+    """A mission's raw mapping (as read from its YAML) made to fly minimum jerk without a learned
+    penalty (``trajectory.planner: min_jerk``, ``penalty.checkpoint: null``), in place and returned:
+    the default mission plans dynamics-aware, and what measures or drills something else (the fault
+    matrix, the stream and CPU benches, tests of the limits) flies it without a planning process."""
+    raw["trajectory"]["planner"] = "min_jerk"
+    raw["penalty"]["checkpoint"] = None
+    return raw
 
 
 def check_live_bind(bind: str) -> None:

@@ -78,7 +78,7 @@ def load_truth(folder: str | os.PathLike) -> tuple[TruthTrack | None, str]:
         yaw = None
         if log.truth_attitude is not None:
             att = log.truth_attitude
-            yaw = frames.wrap_pi(np.interp(log.truth.t, att.t, np.unwrap(att.yaw())))
+            yaw = frames.interp_angle(log.truth.t, att.t, att.yaw())
         return TruthTrack(t=log.truth.t, p=log.truth.p, source="PX4 ULog (SIH ground truth)", yaw=yaw), ""
     if csv_path.is_file():
         try:

@@ -276,12 +276,9 @@ def run_dataset(args) -> int:
         meta = build_dataset(
             args.folders, args.out, flown_stride=args.flown_stride, skip_e_only=args.skip_e_only, label=args.label
         )
-    except flight_log.FlightLogError as exc:
+    except (flight_log.FlightLogError, FlightDatasetError) as exc:
         print(f"groundstation dataset: {exc}", file=sys.stderr)
-        return flight_log.FlightLogError.exit_code
-    except FlightDatasetError as exc:
-        print(f"groundstation dataset: {exc}", file=sys.stderr)
-        return FlightDatasetError.exit_code
+        return exc.exit_code
     print(
         f"{meta['samples']} samples ({meta['e_only_samples']} E only) from {len(meta['sources'])} flight(s), "
         f"policy {meta['policy']}, vehicle {meta['vehicle']} -> {args.out}"

@@ -141,10 +141,6 @@ def _interp(t, ts, y):
     return np.stack([np.interp(t, ts, y[:, k]) for k in range(y.shape[1])], axis=1)
 
 
-def _interp_yaw(t, ts, yaw):
-    return frames.wrap_pi(np.interp(t, ts, np.unwrap(yaw)))
-
-
 def _slerp_R(t, att) -> np.ndarray:
     """The attitude at times t (inside the log), slerped between its samples: (len(t), 3, 3)."""
     from scipy.spatial.transform import Rotation, Slerp
@@ -214,8 +210,8 @@ def load_windows(folder: str | os.PathLike, warmup_s: float = 0.0) -> tuple[list
             notes.append(f"{folder.name} {w.name}: NaN in the truth or the estimate")
             continue
         r = np.asarray(sp.r[idx], float)
-        yaw_true = _interp_yaw(tv, att_t.t, att_t.yaw())
-        yaw_est = _interp_yaw(tv, att_e.t, att_e.yaw())
+        yaw_true = frames.interp_angle(tv, att_t.t, att_t.yaw())
+        yaw_est = frames.interp_angle(tv, att_e.t, att_e.yaw())
         out.append(
             ReplayWindow(
                 folder=str(folder),
@@ -771,12 +767,9 @@ def run_identify(args) -> int:
         test_w = _load_all(args.held_out, args.warmup_s, notes)
         extra_w = _load_all(args.paired_only, args.warmup_s, notes)
         pairs = paired(fit_w + test_w + extra_w)  # before the fit: a refusal costs no minutes
-    except flight_log.FlightLogError as exc:
+    except (flight_log.FlightLogError, IdentifyError) as exc:
         print(f"groundstation identify: {exc}", file=sys.stderr)
-        return flight_log.FlightLogError.exit_code
-    except IdentifyError as exc:
-        print(f"groundstation identify: {exc}", file=sys.stderr)
-        return IdentifyError.exit_code
+        return exc.exit_code
     if not fit_w or not test_w:
         print(
             "groundstation identify: no usable window in the " + ("--fit" if not fit_w else "--held-out") + " flights",

@@ -217,7 +217,7 @@ def _vehicle_tag(cfg) -> str:
 
     from planner.params import PRESETS
 
-    if getattr(cfg, "system", None) != "quadrotor" or getattr(cfg, "vehicle", None) not in PRESETS:
+    if cfg.system != "quadrotor":  # the unicycle has no vehicle preset
         return "v0"
     text = json.dumps(dataclasses.asdict(PRESETS[cfg.vehicle]), sort_keys=True, default=str)
     return "v" + hashlib.sha256(text.encode()).hexdigest()[:8]

@@ -33,6 +33,12 @@ def wrap_pi(a):
     return (np.asarray(a, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def interp_angle(t, ts, angle):
+    """An angle sampled at ts (rad) interpolated at t through its unwrapped track (never the short
+    way round the wrong side of +-pi), wrapped to [-pi, pi)."""
+    return wrap_pi(np.interp(t, ts, np.unwrap(np.asarray(angle, dtype=float))))
+
+
 def yaw_enu_to_ned(yaw_enu):
     """ENU heading (from east, counter-clockwise) -> NED heading (from north, clockwise)."""
     return wrap_pi(math.pi / 2.0 - np.asarray(yaw_enu, dtype=float))
