@@ -12,7 +12,8 @@
 #   make test-px4-faults  the fault cases PX4 can show, against real PX4 SITL (PX4_SITL_BUILD)
 #   make test-px4-paired  seeded missions flown with minimum jerk and dynamics-aware on PX4 SITL
 #                    (SEEDS=101-112, PAIRED=logs/px4_paired, PRESET=px4_sih_identified for the retrained penalty)
-#   make px4-results  results/px4_sitl/real_px4.md from the paired flights (PAIRED=folder[,folder2])
+#   make px4-results  results/px4_sitl/real_px4.md from the paired flights (PAIRED=folder[,folder2];
+#                    COMPARE=folder[,...]: campaigns for the paired tables only)
 #   make screenshot  rehearse the default mission and regenerate docs/rerun_view.png (needs Vulkan)
 #   make foxglove-layout  regenerate flight_configs/foxglove_layout.json
 PYTHON ?= python3.11
@@ -24,6 +25,7 @@ FLIGHTS ?= 1
 SEEDS   ?= 101-112
 PAIRED  ?= logs/px4_paired
 PRESET  ?=
+COMPARE ?=
 LINT_PATHS := groundstation planner sim_link tests bench
 comma := ,
 
@@ -68,7 +70,7 @@ test-px4-paired: $(VENV)/.installed-test
 	$(BIN)/python tests/px4_paired.py --seeds $(SEEDS) --log-root $(PAIRED) $(if $(PRESET),--preset $(PRESET)) $(PX4_ARGS)
 
 px4-results: $(VENV)/.installed-test
-	$(BIN)/python tests/px4_results.py $(foreach p,$(subst $(comma), ,$(PAIRED)),--paired $(p)) $(PX4_ARGS)
+	$(BIN)/python tests/px4_results.py $(foreach p,$(subst $(comma), ,$(PAIRED)),--paired $(p)) $(foreach p,$(subst $(comma), ,$(COMPARE)),--compare $(p)) $(PX4_ARGS)
 
 faults: $(VENV)/.installed-test
 	$(BIN)/python -m groundstation faults --profile long

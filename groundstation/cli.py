@@ -206,6 +206,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip the post-flight analysis (report.md, analysis.json, plots) of the log",
     )
+    sp.add_argument(
+        "--arm-at-boot-s",
+        type=_boot_seconds,
+        metavar="SECONDS",
+        help="paired experiments on PX4 SITL (SIH repeats its sensor noise with its boot clock): after "
+        "planning, hold until the vehicle's boot clock reads SECONDS, then stream and arm; a vehicle "
+        "already past it stops the flight before anything is streamed (exit 2)",
+    )
 
     sp = sub.add_parser(
         "check",
@@ -770,6 +778,7 @@ def cmd_fly(args) -> int:
         confirm=confirm,
         private_dialect=mission.link.sim_link_dialect,
         signing=sign,
+        arm_at_boot_s=args.arm_at_boot_s,
     )
     code, summary = _fly(mission, options, log_root=args.log_root, quiet=args.quiet, drill=args.drill)
     if summary:
@@ -777,6 +786,17 @@ def cmd_fly(args) -> int:
         if not args.no_report and summary.get("log_folder"):
             _report(Path(summary["log_folder"]))
     return code
+
+
+def _boot_seconds(text: str) -> float:
+    """--arm-at-boot-s: a finite time in seconds, 0 < SECONDS <= 3600."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (0.0 < v <= 3600.0):
+        raise argparse.ArgumentTypeError(f"{text} s is outside 0 < SECONDS <= 3600")
+    return v
 
 
 def _typed_confirmation(question: str) -> bool:

@@ -136,7 +136,14 @@ def _analysis(folder: Path) -> dict:
 
 
 def fly_once(
-    mission: str, build: Path, px4: Path, log_root: Path, instance: int, timeout_s: float, scheduling: str
+    mission: str,
+    build: Path,
+    px4: Path,
+    log_root: Path,
+    instance: int,
+    timeout_s: float,
+    scheduling: str,
+    fly_args: tuple[str, ...] = (),
 ) -> dict:
     rundir = Path(tempfile.mkdtemp(prefix="px4_run_"))
     proc = _start_px4(build, px4, rundir, instance, scheduling)
@@ -147,7 +154,7 @@ def fly_once(
         t0, px4_cpu0 = time.monotonic(), process_cpu_s(proc.pid)
         gs = subprocess.run(
             [sys.executable, "-m", "groundstation", "fly", str(REPO / mission), "--yes", "--quiet"]
-            + ["--log-root", str(log_root)],
+            + ["--log-root", str(log_root), *fly_args],
             cwd=REPO,
             capture_output=True,
             text=True,

@@ -10,6 +10,15 @@ that a drift of the machine over the session does not favour either. Only the pl
 within a pair: the waypoints, the limits, the checkpoint (for g_hat in both reports) and the frame
 are the same.
 
+Both arms arm at the same PX4 boot time (``fly --arm-at-boot-s``, default 30 s). SIH seeds its
+sensor noise once at start (``srand(1234)``), so every fresh PX4 meets the same GPS and baro noise
+at the same boot time, and EKF2's position error is a function of the boot clock: in the first two
+campaigns (s26, s27, 2026-12-24) minimum jerk reached the mission at boot 15.3-16.6 s and
+dynamics-aware, which plans longer before take-off, at 19-26 s, and the windows' estimate error
+followed the arm, not the plan (minimum jerk's third window 0.37-0.41 m RMS in every seed,
+dynamics-aware's 0.13-0.16 m). With the common start both arms meet the same noise (common random
+numbers), and the pair's difference is the planner's.
+
     PX4_SITL_BUILD=/path/to/build/px4_sitl_default python tests/px4_paired.py --seeds 101-110
         [--base flight_configs/px4_long_figure.yaml] [--log-root logs/px4_paired]
 
@@ -79,6 +88,12 @@ def main(argv=None) -> int:
         "--planners", default=",".join(PLANNERS), help="comma-separated, flown in turn per seed (default both)"
     )
     ap.add_argument("--preset", default=None, help="vehicle preset the missions plan for (default the base's)")
+    ap.add_argument(
+        "--arm-at-boot-s",
+        type=float,
+        default=30.0,
+        help="the PX4 boot time both arms hold for before streaming and arming (default 30; 0: no hold)",
+    )
     a = ap.parse_args(argv)
     try:
         seeds = parse_seeds(a.seeds)
@@ -103,7 +118,8 @@ def main(argv=None) -> int:
         for planner in order:
             path = root / "missions" / f"s{seed}_{planner}{'_' + a.preset if a.preset else ''}.yaml"
             path.write_text(yaml.safe_dump(paired_mission(base, seed, planner, a.preset), sort_keys=False))
-            r = harness.fly_once(str(path), build, px4, root, 0, a.timeout, "as-launched")
+            hold = ("--arm-at-boot-s", f"{a.arm_at_boot_s:g}") if a.arm_at_boot_s > 0 else ()
+            r = harness.fly_once(str(path), build, px4, root, 0, a.timeout, "as-launched", hold)
             rec = {
                 "seed": seed,
                 "planner": planner,
@@ -120,7 +136,7 @@ def main(argv=None) -> int:
                 f" truth-reference RMS {r.get('truth_vs_reference_rms_m')} m ({r.get('folder')})",
                 flush=True,
             )
-    out = {"base": a.base, "preset": a.preset, "seeds": seeds, "flights": flights}
+    out = {"base": a.base, "preset": a.preset, "seeds": seeds, "arm_at_boot_s": a.arm_at_boot_s, "flights": flights}
     (root / "paired.json").write_text(json.dumps(out, indent=1))
     print(json.dumps(out))
     return 0 if all(f["passed"] for f in flights) else 1

@@ -27,6 +27,9 @@ def _one_line(text: str) -> bool:
         ["plan"],
         ["fly", str(DEFAULT), "--url", "udp://127.0.0.1"],  # no port
         ["fly", str(DEFAULT), "--url", "tcp://1.2.3.4:5"],
+        ["fly", str(DEFAULT), "--arm-at-boot-s", "nan"],
+        ["fly", str(DEFAULT), "--arm-at-boot-s", "-3"],
+        ["fly", str(DEFAULT), "--arm-at-boot-s", "soon"],
         ["check", "udp://127.0.0.1"],
         ["check", "udp://127.0.0.1:0", "--timeout", "-1"],
         ["check", "udp://127.0.0.1:0", "--backend", "grpc"],

@@ -199,10 +199,24 @@ def test_results_readme_has_a_real_px4_section():
                 "g_ratio": {"mean": 0.81, "ci95": 0.15},
                 "g_ratio_of_means": 0.76,
                 "waypoint_rms_ratio": {"mean": 0.89, "ci95": 0.09},
-            }
+            },
+            "s28: dynamics_aware": {
+                "pairs": 12,
+                "g_ratio": {"mean": 1.005, "ci95": 0.1},
+                "g_ratio_of_means": 0.99,
+                "waypoint_rms_ratio": {"mean": 1.0, "ci95": 0.055},
+                "g_ideal_ratio": {"mean": 0.852, "ci95": 0.056},
+                "g_ideal_share_min_jerk": 0.0264,
+                "floor_ratio": {"mean": 0.981, "ci95": 0.1},
+            },
         },
         "correction": {"g_hat": e, "level_only": e, "corrected": e},
     }
     md = "\n".join(real_px4_section(rp))
     assert "## Real PX4" in md and "| identified | seen | 0.053 (0.105) |" in md
     assert "| dynamics_aware | 12 | 0.810 ± 0.150 | 0.760 |" in md and "| corrected | 2.000 |" in md
+    # the split of the true g into the plan's own part and EKF2's, where the campaign has it
+    assert (
+        "| s28: dynamics_aware | 12 | 1.005 ± 0.100 | 0.990 | 1.000 ± 0.055 | 0.852 ± 0.056 | 2.6 % | 0.981 ± 0.100 |"
+        in md
+    )

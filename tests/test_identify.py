@@ -110,22 +110,25 @@ def test_paired_table_pairs_seeds_and_gives_ratios(windows):
     # a third arm: dynamics-aware planned for another vehicle preset, flown as min jerk was
     d = dataclasses.replace(w, planner="dynamics_aware", preset="px4_sih_identified", seed=5, folder="/x/d")
     pr = identify.paired([a, b, c, d])
-    assert set(pr["arms"]) == {"dynamics_aware", "dynamics_aware (px4_sih_identified)"}
-    res = pr["arms"]["dynamics_aware"]
+    assert set(pr["arms"]) == {"x: dynamics_aware", "x: dynamics_aware (px4_sih_identified)"}
+    res = pr["arms"]["x: dynamics_aware"]
     assert res["pairs"] == 1 and res["seeds"] == [5]
     row = res["rows"][0]
     assert row["g_true"] == pytest.approx(0.0, abs=1e-9)
     assert row["g_ratio"] == pytest.approx(0.0, abs=1e-9)
     assert row["g_true_min_jerk"] > 0 and row["waypoint_rms_min_jerk_m"] > 0
-    assert pr["arms"]["dynamics_aware (px4_sih_identified)"]["rows"][0]["g_ratio"] == pytest.approx(1.0)
+    assert pr["arms"]["x: dynamics_aware (px4_sih_identified)"]["rows"][0]["g_ratio"] == pytest.approx(1.0)
     assert identify.paired([c]) is None
     # pairs are made within one campaign (the folder a paired run writes): a second campaign's
-    # flights of the same seed pair among themselves, never summed into the first's
+    # flights of the same seed pair among themselves, in a table of their own, never pooled
     e = dataclasses.replace(w, planner="min_jerk", seed=5, folder="/y/e")
     f = dataclasses.replace(b, folder="/y/f")
-    pr2 = identify.paired([a, b, e, f])["arms"]["dynamics_aware"]
-    assert pr2["pairs"] == 2 and [r["campaign"] for r in pr2["rows"]] == ["x", "y"]
-    assert pr2["rows"][0]["g_true_min_jerk"] == pytest.approx(pr2["rows"][1]["g_true_min_jerk"])
+    pr2 = identify.paired([a, b, e, f])["arms"]
+    assert set(pr2) == {"x: dynamics_aware", "y: dynamics_aware"}
+    assert [r["campaign"] for r in pr2["y: dynamics_aware"]["rows"]] == ["y"] and pr2["y: dynamics_aware"]["pairs"] == 1
+    assert pr2["x: dynamics_aware"]["rows"][0]["g_true_min_jerk"] == pytest.approx(
+        pr2["y: dynamics_aware"]["rows"][0]["g_true_min_jerk"]
+    )
     with pytest.raises(identify.IdentifyError, match="flown twice"):
         identify.paired([a, b, dataclasses.replace(a, folder="/x/again")])
 
@@ -174,6 +177,59 @@ def test_command_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "both fitted on and held out" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_paired_split_into_the_plans_part_and_the_estimators(windows):
+    """ideal_E: the flight's setpoints flown by the emulation with a perfect estimate from a perfect
+    start (hover on the first setpoint). It depends on the plan alone, not on the truth or the
+    estimate of the flight; the true g splits into it and the rest (EKF2's doing). A flight whose
+    truth is that ideal path has no rest, and the floor is what the rest leaves of minimum jerk."""
+    from planner.geometry import rot_z
+
+    ws, _ = windows
+    w0 = dataclasses.replace(ws[0], warmup=0, r=ws[0].r[ws[0].warmup :])
+    cut = {
+        k: getattr(ws[0], k)[ws[0].warmup :]
+        for k in ("p_true", "v_true", "yaw_true", "e_p", "e_v", "e_yaw", "e_R", "p_est", "yaw_est")
+    }
+    w0 = dataclasses.replace(w0, **cut)
+    start = dataclasses.replace(
+        w0,
+        p_true=np.repeat(w0.r[:1, 0:3], w0.r.shape[0], 0),
+        v_true=np.zeros_like(w0.v_true),
+        R0=np.asarray(rot_z(float(w0.r[0, 12]))),
+        w0=np.zeros(3),
+    )
+    P, Y, _ = identify.replay([start], PX4_SIH, seen=False)
+    real = dataclasses.replace(w0, planner="min_jerk", seed=5, folder="/x/a")
+    exact = dataclasses.replace(
+        w0,
+        planner="dynamics_aware",
+        seed=5,
+        folder="/x/b",
+        p_true=P[0],
+        yaw_true=Y[0],
+        e_p=np.zeros_like(w0.e_p),
+        e_yaw=np.zeros_like(w0.e_yaw),
+    )
+    ideal = identify.ideal_E([real, exact], PX4_SIH)
+    e_direct = identify._E(P[0], Y[0], w0.r)
+    assert ideal[("/x/a", w0.name)] == pytest.approx(e_direct, rel=1e-5)
+    assert ideal[("/x/b", w0.name)] == pytest.approx(e_direct, rel=1e-5)  # the truth does not enter
+    res = identify.paired([real, exact], ideal)["arms"]["x: dynamics_aware"]
+    row = res["rows"][0]
+    assert row["g_rest"] == pytest.approx(0.0, abs=1e-4 * row["g_ideal"])
+    assert row["g_ideal_ratio"] == pytest.approx(1.0, rel=1e-6)
+    assert row["g_estimate_error"] == 0.0 and row["g_estimate_error_min_jerk"] > 0
+    # the real flight's truth is far from the ideal path: EKF2's error is most of its g
+    assert row["g_rest_min_jerk"] > row["g_ideal_min_jerk"]
+    assert row["floor_ratio"] == pytest.approx(0.0, abs=1e-4)
+    assert row["mission_start_boot_s"] == pytest.approx(w0.t0_vehicle)
+    assert any("| x | 5 |" in line for line in identify._split_table(res))
+    # a flight's windows must be consecutive on PX4's clock
+    late = dataclasses.replace(ws[1], t0_vehicle=ws[1].t0_vehicle + 1.0, warmup=0)
+    with pytest.raises(identify.IdentifyError, match="not consecutive"):
+        identify.ideal_E([w0, late], PX4_SIH)
 
 
 def test_command_writes_its_tables(tmp_path, capsys):

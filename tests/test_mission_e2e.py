@@ -192,6 +192,37 @@ def test_a_vehicle_of_another_identity_is_not_flown(tmp_path):
     assert stats["state_changing_total"] == 0 and stats["arm_events"] == [] and stats["params_set"] == []
 
 
+def test_arm_at_boot_time_holds_until_the_vehicle_clock_and_refuses_a_passed_one(tmp_path):
+    """``fly --arm-at-boot-s`` (paired PX4 SITL flights: SIH's noise repeats with its boot clock).
+    A boot time the vehicle has passed: exit 2 before anything that changes the vehicle is sent
+    (its own counters are the witness). A coming one: the ground station holds, then flies, and
+    the vehicle records its arming at or after that boot time."""
+    mission = _mission(tmp_path, **{"planner: dynamics_aware": "planner: min_jerk"})
+    with SimLinkProcess(tmp_path / "sim_past") as sim:
+        url = sim.release_gcs_port()
+        time.sleep(1.0)
+        gs = GS("fly", str(mission), "--url", url, "--yes", "--arm-at-boot-s", "0.5", cwd=REPO)
+        rc = gs.wait(90)
+        out = gs.output()
+        time.sleep(1.2)  # one more stats period
+        stats = sim.stats()
+    assert rc == 2, out
+    assert "boot clock already reads" in out, out
+    assert stats["state_changing_total"] == 0 and stats["arm_events"] == [] and stats["params_set"] == []
+
+    with SimLinkProcess(tmp_path / "sim_hold") as sim:
+        url = sim.release_gcs_port()
+        gs = GS("fly", str(mission), "--url", url, "--yes", "--arm-at-boot-s", "25", cwd=REPO)
+        rc = gs.wait(240)
+        out = gs.output()
+        time.sleep(1.2)
+        stats = sim.stats()
+    assert rc == 0, out
+    assert "holding until the vehicle's boot clock reads 25 s" in out, out
+    armed = [e for e in stats["arm_events"] if e[1] is True]
+    assert armed and armed[0][0] >= 25.0, stats["arm_events"]
+
+
 def test_ctrl_c_mid_flight_holds_then_lands(tmp_path):
     """One Ctrl-C holds, then lands. The operator keeps pressing it (every 0.1 s) until the flight's
     summary is printed: the landing, the logs' close and the rehearsal's tear-down all finish, and

@@ -98,6 +98,8 @@ ANCHOR_MAX_M = 0.5
 # The plan's path is drawn again (3D views) when the take-off point moved this much at arming;
 # less is within the odometry's noise on the ground (sim_link: 1 cm per axis, moves of 2-4 cm).
 REDRAW_PLAN_M = 0.05
+#: --arm-at-boot-s: the hold gives up when no ATTITUDE came for this long (PX4 sends it at 50 Hz+)
+BOOT_HOLD_SILENCE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,11 @@ class FlightOptions:
     status_period_s: float = 0.5  # terminal status line at ~2 Hz
     sock: object = None  # an already bound UDP socket to adopt (rehearse)
     signing: object = None  # wire.signing.SigningConfig: sign all we send (--signing-key)
+    #: paired experiments on a simulator whose sensor noise repeats with its boot clock (PX4 SIH
+    #: seeds its noise once, srand(1234)): hold before PRESTREAM until the vehicle's boot clock
+    #: reads this many seconds, so that every flight meets the same noise at the same mission
+    #: time (``fly --arm-at-boot-s``; None: no hold)
+    arm_at_boot_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -405,6 +412,8 @@ class MissionRunner:
         checked = await self._phase_check()
         start_local = await self._phase_plan(checked)
         await self._phase_confirm()
+        if self.opt.arm_at_boot_s is not None:
+            self._boot_clock_reachable(self.opt.arm_at_boot_s)  # before PIN: a refusal changes nothing
         # ---- from here on the vehicle's state changes ------------------------------------------
         await self._phase_pin(checked)
         await self._phase_prestream(start_local)
@@ -568,12 +577,54 @@ class MissionRunner:
         # reads this deliberate pause as a dead loop and stops the stream for good.
         await asyncio.sleep(2 * self.loop_health.period)
         self.journal.event("gc_before_flight", {"seconds": round(gc_s, 4)})
+        if self.opt.arm_at_boot_s is not None:
+            await self._hold_for_boot_clock(self.opt.arm_at_boot_s)
         self.gc_pauses.reset()  # count the pauses of the flight only
         self.journal.transition(Phase.PRESTREAM, f"{m.timing.prestream_s:g} s of setpoints at {m.stream.rate_hz:g} Hz")
         self._start_streamer(start_local)
         await asyncio.sleep(m.timing.prestream_s)
         if not self.streamer.running:
             raise MissionFailure(ExitCode.VEHICLE_CHECK, f"streamer stopped: {self.streamer.stats.stop_reason}")
+
+    def _vehicle_boot_s(self) -> float | None:
+        """The vehicle's boot clock now (s): its last ATTITUDE's time_boot_ms carried forward by
+        our clock since it arrived (PX4 SITL's clock runs ~0.7 % slow: milliseconds here)."""
+        att = self.link.state.attitude if self.link is not None else None
+        if att is None:
+            return None
+        return att.time_boot_ms / 1000.0 + (time.monotonic() - att.t_recv)
+
+    def _boot_clock_reachable(self, target_s: float) -> float:
+        """The vehicle's boot clock now, if it has not yet passed ``target_s``; else MissionFailure."""
+        now = self._vehicle_boot_s()
+        if now is None:
+            raise MissionFailure(
+                ExitCode.VEHICLE_CHECK, "--arm-at-boot-s: the vehicle sends no ATTITUDE (no boot clock)"
+            )
+        if now > target_s:
+            raise MissionFailure(
+                ExitCode.USAGE,
+                f"--arm-at-boot-s {target_s:g}: the vehicle's boot clock already reads {now:.1f} s (choose a later time)",
+            )
+        return now
+
+    async def _hold_for_boot_clock(self, target_s: float) -> None:
+        """Wait, sending nothing, until the vehicle's boot clock reads ``target_s`` (FlightOptions.
+        arm_at_boot_s). Already past it: the flight stops before anything is streamed (a paired
+        flight at another boot time would meet other sensor noise and silently bias the pair)."""
+        now = self._boot_clock_reachable(target_s)
+        self.console.line(f"holding until the vehicle's boot clock reads {target_s:g} s (now {now:.1f} s)")
+        while True:
+            now = self._vehicle_boot_s()
+            silent = time.monotonic() - self.link.state.attitude.t_recv
+            if silent > BOOT_HOLD_SILENCE_S:
+                raise MissionFailure(
+                    ExitCode.VEHICLE_CHECK, f"the vehicle fell silent ({silent:.1f} s) while holding for its boot clock"
+                )
+            if now >= target_s:
+                break
+            await asyncio.sleep(min(0.05, target_s - now))
+        self.journal.event("boot_clock_hold", {"target_s": target_s, "reached_s": round(now, 3)})
 
     async def _phase_arm(self, checked: CheckedVehicle) -> None:
         """ARM (PX4's early TEMPORARILY_REJECTED retried until ``arm_deadline_s``); from here the

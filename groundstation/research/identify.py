@@ -42,6 +42,15 @@ Two replays per window:
   can predict: they cannot know the estimate's error to come. The gap between the blind E and the
   true E is what EKF2's error costs.
 
+And one per flight for the paired table (``ideal_E``): **ideal**, the flight's setpoints, window
+after window, flown by the emulation with a perfect estimate from a perfect start (hover on the
+first setpoint): what the plan alone costs PX4's loop. On the paired campaigns of 2026-12-24 it was
+2-3 % of minimum jerk's true g: the rest is EKF2's error, which SIH's noise (seeded once at start,
+srand(1234): the same at the same boot time in every fresh PX4) makes a function of PX4's boot
+clock. Pairs are therefore flown at the same boot time (tests/px4_paired.py, ``fly
+--arm-at-boot-s``); unaligned, the two arms met different noise and the ratio of the true g was
+the noise's (s26: 0.81, s27: 1.45; aligned s28: 1.01).
+
 Figures per window: RMS position and yaw difference model - truth, lag of the truth behind the model
 (the shift of the truth that best matches the model), E = sum_k |p_k - p_ref,k|^2 +
 wrap(psi_k - psi_ref,k)^2 over the N + 1 steps (planner.cost.tracking_error) of the truth, of the
@@ -523,15 +532,73 @@ def arm(w: ReplayWindow) -> str:
     return w.planner if w.planner == "min_jerk" or w.preset == "px4_sih" else f"{w.planner} ({w.preset})"
 
 
-def paired(windows: list[ReplayWindow]) -> dict | None:
+def ideal_E(windows: list[ReplayWindow], qp) -> dict[tuple[str, str], float]:
+    """E per window, keyed (folder, window name), of the flight's whole mission flown by PX4's closed
+    loop (the emulation of ``qp``) with a perfect estimate from a perfect start: one replay per
+    flight, from rest on the first setpoint (hover there, level, the setpoint's heading) through
+    the setpoints as PX4 held them, window after window, the controller seeing the truth. It is
+    what the plan alone costs: what a planner can predict and change. E of window k sums the same
+    N + 1 steps as the truth's (the windows share their boundary step). A flight's windows must
+    be consecutive (window k + 1 starts within 0.1 s of window k's end on PX4's clock)."""
+    from planner.geometry import rot_z
+
+    flights: dict = {}
+    for w in windows:
+        flights.setdefault(w.folder, []).append(w)
+    groups: dict = {}
+    for folder, ws in flights.items():
+        ws = sorted(ws, key=lambda w: w.t0_vehicle)
+        for a, b in zip(ws, ws[1:]):
+            if abs(b.t0_vehicle - (a.t0_vehicle + a.N * a.dt)) > 0.1 or b.warmup or a.warmup:
+                raise IdentifyError(f"{Path(folder).name}: windows {a.name} and {b.name} are not consecutive")
+        r = np.concatenate([w.r[:-1] for w in ws] + [ws[-1].r[-1:]])
+        groups.setdefault((ws[0].px4, ws[0].dt, r.shape[0]), []).append((ws, r))
+    out = {}
+    f = np.float32
+    for (px4, dt, n), items in groups.items():
+        B = len(items)
+        r = np.stack([rr for _, rr in items]).astype(f)
+        R0 = np.stack([np.asarray(rot_z(float(rr[0, 12])), f) for _, rr in items])
+        zeros = np.zeros((B, n, 3), f)
+        P, Y, _ = _replay_fn(qp, px4, dt)(
+            r[:, 0, 0:3],
+            np.zeros((B, 3), f),
+            R0,
+            np.zeros((B, 3), f),
+            r,
+            zeros,
+            zeros,
+            np.broadcast_to(np.eye(3, dtype=f), (B, n, 3, 3)),
+        )
+        P, Y = np.asarray(P, float), np.asarray(Y, float)
+        for b, (ws, rr) in enumerate(items):
+            k = 0
+            for w in ws:
+                sl = slice(k, k + w.N + 1)
+                out[(w.folder, w.name)] = _E(P[b, sl], Y[b, sl], rr[sl])
+                k += w.N
+    return out
+
+
+def paired(windows: list[ReplayWindow], ideal: dict[tuple[str, str], float] | None = None) -> dict | None:
     """Flights of the same mission seed and campaign (the folder the flight folders sit in: one
     ``tests/px4_paired.py`` run) flown by min_jerk and by another arm (``arm``): per seed the
     true g = rho E_truth summed over the flight's windows (U, logged at a few Hz only, left out: it
     is under 1 % of g), the estimate's g (what the ground station logged), and the flown waypoint
     RMS (the truth at the waypoint steps, every N / 5 steps of each window, against the reference
     there, which passes through the waypoints); per arm the mean of each and the per-seed ratio to
-    minimum jerk with its 95 % t interval, and the ratio of the mean true g. Two flights of one
-    seed, arm and campaign are refused (their windows would be summed into one flight's)."""
+    minimum jerk with its 95 % t interval, and the ratio of the mean true g; one result per campaign
+    and arm, keyed "CAMPAIGN: ARM" (campaigns are never pooled). Two flights of one
+    seed, arm and campaign are refused (their windows would be summed into one flight's).
+
+    With ``ideal`` (``ideal_E``) each row also splits the true g into what the plan alone costs
+    PX4's closed loop (g_ideal: the flight's setpoints flown with a perfect estimate from a perfect
+    start) and the rest, what EKF2's error adds (the seen replay, which reproduces the truth within
+    a few centimetres given that error, says the rest is the estimate's doing); the estimate's own
+    error costs g_estimate_error = rho sum |p_est - p_true|^2 + wrap(psi_est - psi_true)^2.
+    floor_ratio = (g_true - g_ideal) / g_true of minimum jerk: this arm's ratio had its plan been
+    tracked perfectly and EKF2's error cost what it did, the best that planning could reach.
+    """
     by: dict = {}
     seen_folder: dict = {}
     for w in windows:
@@ -548,19 +615,26 @@ def paired(windows: list[ReplayWindow]) -> dict | None:
         k = np.arange(0, w.N + 1, max(1, w.N // 5)) + a
         wp = np.sum((w.p_true[k] - w.r[k, 0:3]) ** 2, axis=1)
         d = by.setdefault(key, {}).setdefault(
-            arm(w), {"g": 0.0, "wp": [], "yaw": [], "g_est": 0.0, "folder": Path(w.folder).name}
+            arm(w),
+            {"g": 0.0, "wp": [], "yaw": [], "g_est": 0.0, "g_ideal": 0.0, "g_err": 0.0, "folder": Path(w.folder).name},
         )
         d["g"] += w.rho * E
+        d["t0_boot"] = min(d.get("t0_boot", math.inf), w.t0_vehicle)
         d["wp"].extend(wp.tolist())
         d["yaw"].extend((frames.wrap_pi(w.yaw_true[a:] - w.r[a:, 12]) ** 2).tolist())
         d["g_est"] += w.rho * _E(w.p_est[a:], w.yaw_est[a:], w.r[a:])
-    arms = sorted({name for d in by.values() for name in d if name != "min_jerk"})
+        d["g_err"] += w.rho * float(np.sum(w.e_p[a:] ** 2) + np.sum(frames.wrap_pi(w.e_yaw[a:]) ** 2))
+        if ideal is not None:
+            d["g_ideal"] += w.rho * ideal[(w.folder, w.name)]
+    # one table per campaign and arm: campaigns are separate experiments (flown on other days,
+    # other alignments of SIH's noise), never pooled
+    arms = sorted({(c, name) for (c, _), d in by.items() for name in d if name != "min_jerk"})
     out = {"arms": {}}
-    for a in arms:
+    for camp, a in arms:
         rows = []
         for campaign, seed in sorted(by):
             d = by[(campaign, seed)]
-            if "min_jerk" not in d or a not in d:
+            if campaign != camp or "min_jerk" not in d or a not in d:
                 continue
             mj, da = d["min_jerk"], d[a]
             rows.append(
@@ -576,9 +650,25 @@ def paired(windows: list[ReplayWindow]) -> dict | None:
                     "waypoint_rms_m": math.sqrt(np.mean(da["wp"])),
                     "yaw_rms_min_jerk_deg": math.degrees(math.sqrt(np.mean(mj["yaw"]))),
                     "yaw_rms_deg": math.degrees(math.sqrt(np.mean(da["yaw"]))),
+                    "mission_start_boot_s_min_jerk": mj["t0_boot"],
+                    "mission_start_boot_s": da["t0_boot"],
+                    "g_estimate_error_min_jerk": mj["g_err"],
+                    "g_estimate_error": da["g_err"],
                     "folders": [mj["folder"], da["folder"]],
                 }
             )
+            if ideal is not None:
+                rows[-1].update(
+                    {
+                        "g_ideal_min_jerk": mj["g_ideal"],
+                        "g_ideal": da["g_ideal"],
+                        "g_ideal_ratio": da["g_ideal"] / mj["g_ideal"],
+                        "g_rest_min_jerk": mj["g"] - mj["g_ideal"],
+                        "g_rest": da["g"] - da["g_ideal"],
+                        "g_rest_ratio": (da["g"] - da["g_ideal"]) / (mj["g"] - mj["g_ideal"]),
+                        "floor_ratio": (da["g"] - da["g_ideal"]) / mj["g"],
+                    }
+                )
         if not rows:
             continue
         for r in rows:
@@ -595,11 +685,21 @@ def paired(windows: list[ReplayWindow]) -> dict | None:
             "waypoint_rms_ratio",
             "yaw_rms_min_jerk_deg",
             "yaw_rms_deg",
+            "g_estimate_error_min_jerk",
+            "g_estimate_error",
+        ) + (
+            ("g_ideal_min_jerk", "g_ideal", "g_ideal_ratio", "g_rest_min_jerk", "g_rest", "g_rest_ratio", "floor_ratio")
+            if ideal is not None
+            else ()
         ):
             m, h = _mean_ci([r[key] for r in rows])
             res[key] = {"mean": m, "ci95": h}
         res["g_ratio_of_means"] = res["g_true"]["mean"] / res["g_true_min_jerk"]["mean"]
-        out["arms"][a] = res
+        if ideal is not None:
+            res["g_ideal_ratio_of_means"] = res["g_ideal"]["mean"] / res["g_ideal_min_jerk"]["mean"]
+            res["g_ideal_share_min_jerk"] = res["g_ideal_min_jerk"]["mean"] / res["g_true_min_jerk"]["mean"]
+        res["campaign"], res["arm"] = camp, a
+        out["arms"][f"{camp}: {a}"] = res
     return out if out["arms"] else None
 
 
@@ -658,6 +758,45 @@ def held_out_table(held_out: dict) -> list[str]:
     return L
 
 
+def _split_table(res: dict) -> list[str]:
+    """The paired true g split into the plan's part and EKF2's (``paired`` with ``ideal``)."""
+    L = [
+        "",
+        "What the plan can change: the true g split into g_ideal, the flight's setpoints flown by PX4's "
+        "closed loop (the identified emulation) with a perfect estimate from a perfect start, and the "
+        "rest, what EKF2's error adds; g of the estimate's own error (rho sum |p_est - p_true|^2 + yaw); "
+        "the mission's start on PX4's boot clock (SIH's sensor noise repeats with it); "
+        "floor = (g_true - g_ideal) / g_true of minimum jerk: this arm's ratio had its plan been "
+        "tracked perfectly.",
+        "",
+        "| campaign | seed | start [boot s] MJ / DA | g_ideal MJ | g_ideal | ratio | rest MJ | rest | ratio | "
+        "estimate error g MJ | estimate error g | floor |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in res["rows"]:
+        L.append(
+            f"| {r.get('campaign', '')} | {r['seed']} | {r['mission_start_boot_s_min_jerk']:.1f} / {r['mission_start_boot_s']:.1f} | "
+            f"{_fmt(r['g_ideal_min_jerk'], 4)} | {_fmt(r['g_ideal'], 4)} | {_fmt(r['g_ideal_ratio'])} | "
+            f"{_fmt(r['g_rest_min_jerk'], 4)} | {_fmt(r['g_rest'], 4)} | {_fmt(r['g_rest_ratio'])} | "
+            f"{_fmt(r['g_estimate_error_min_jerk'], 4)} | {_fmt(r['g_estimate_error'], 4)} | {_fmt(r['floor_ratio'])} |"
+        )
+
+    def ci(k):
+        return f"{_fmt(res[k]['mean'], 4)} ± {_fmt(res[k]['ci95'], 2)}"
+
+    L.append(
+        f"| **mean ± 95 %** | | | {ci('g_ideal_min_jerk')} | {ci('g_ideal')} | {ci('g_ideal_ratio')} | "
+        f"{ci('g_rest_min_jerk')} | {ci('g_rest')} | {ci('g_rest_ratio')} | {ci('g_estimate_error_min_jerk')} | "
+        f"{ci('g_estimate_error')} | {ci('floor_ratio')} |"
+    )
+    L.append("")
+    L.append(
+        f"g_ideal is {_fmt(100 * res['g_ideal_share_min_jerk'], 3)} % of minimum jerk's true g; ratio of the mean g_ideal "
+        f"{_fmt(res['g_ideal_ratio_of_means'])}."
+    )
+    return L
+
+
 def markdown(rec: dict) -> str:
     """The identification's tables (identification.md)."""
     L = ["# The PX4 emulation against SIH's ground truth", ""]
@@ -707,7 +846,8 @@ def markdown(rec: dict) -> str:
     for name, res in (pr or {}).get("arms", {}).items():
         L.append("")
         L.append(
-            f"## Paired flights: minimum jerk and {name} on the same waypoints ({res['pairs']} seeds: {res['seeds']})"
+            f"## Paired flights of {res.get('campaign', '')}: minimum jerk and {res.get('arm', name)} on the same "
+            f"waypoints ({res['pairs']} seeds: {res['seeds']})"
         )
         L.append("")
         L.append(
@@ -740,6 +880,8 @@ def markdown(rec: dict) -> str:
         )
         L.append("")
         L.append(f"Ratio of the mean true g: {_fmt(res['g_ratio_of_means'])}.")
+        if "g_ideal" in res:
+            L.extend(_split_table(res))
     if rec.get("notes"):
         L.append("")
         L.append("## Notes")
@@ -783,6 +925,8 @@ def run_identify(args) -> int:
         flush=True,
     )
     held = {"px4_sih": window_figures(test_w, PX4_SIH), "identified": window_figures(test_w, qp_id)}
+    if pairs is not None:
+        pairs = paired(fit_w + test_w + extra_w, ideal_E(fit_w + test_w + extra_w, qp_id))
     rec = {
         # the flights by name (fit_folders, held_out_folders): their folders stay on the machine that flew them
         "command": f"groundstation identify --fit <{len(args.fit)} flights> --held-out <{len(args.held_out)} flights>"

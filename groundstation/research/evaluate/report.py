@@ -386,14 +386,26 @@ def real_px4_section(rp: dict | None) -> list[str]:
             "",
             "Paired flights (the same seeded waypoints; ratio per seed to minimum jerk, mean ± 95 % t interval):",
             "",
-            "| arm | pairs | true g ratio | ratio of mean true g | flown waypoint RMS ratio |",
-            "|---|---:|---:|---:|---:|",
+            "| campaign: arm | pairs | true g ratio | ratio of mean true g | flown waypoint RMS ratio | "
+            "plan's own g ratio (perfect estimate) | plan's share of min jerk's true g | floor |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
+
+        def ci(r, k):
+            return f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" if k in r else "-"
+
         for arm, r in rp["paired"].items():
+            share = f"{100 * r['g_ideal_share_min_jerk']:.1f} %" if "g_ideal_share_min_jerk" in r else "-"
             L.append(
-                f"| {arm} | {r['pairs']} | {r['g_ratio']['mean']:.3f} ± {r['g_ratio']['ci95']:.3f} | "
-                f"{r['g_ratio_of_means']:.3f} | {r['waypoint_rms_ratio']['mean']:.3f} ± {r['waypoint_rms_ratio']['ci95']:.3f} |"
+                f"| {arm} | {r['pairs']} | {ci(r, 'g_ratio')} | {r['g_ratio_of_means']:.3f} | {ci(r, 'waypoint_rms_ratio')} | "
+                f"{ci(r, 'g_ideal_ratio')} | {share} | {ci(r, 'floor_ratio')} |"
             )
+        L += [
+            "",
+            "The plan's own g: the flight's setpoints flown by PX4's closed loop (the identified emulation) "
+            "with a perfect estimate from a perfect start; the rest of the true g is EKF2's error. Floor: the "
+            "ratio had the plan been tracked perfectly (real_px4.md).",
+        ]
     c = rp.get("correction")
     if c:
         L += [
