@@ -8,7 +8,9 @@ PX4's defaults, its ULog with SIH's ground truth copied into the flight folder, 
 re-analysed with it). The two planners alternate which flies first from one seed to the next, so
 that a drift of the machine over the session does not favour either. Only the planner differs
 within a pair: the waypoints, the limits, the checkpoint (for g_hat in both reports) and the frame
-are the same.
+are the same. Any mission can be the base (``--base flight_configs/default.yaml``): the flights
+are sent to PX4 instance 0's offboard port (``fly --url udp://127.0.0.1:14540``) whatever its
+``link.url`` says.
 
 Both arms arm at the same PX4 boot time (``fly --arm-at-boot-s``, default 30 s). SIH seeds its
 sensor noise once at start (``srand(1234)``), so every fresh PX4 meets the same GPS and baro noise
@@ -42,6 +44,8 @@ import px4_missions as harness
 
 REPO = harness.REPO
 PLANNERS = ("min_jerk", "dynamics_aware")
+#: PX4 SITL instance 0's offboard MAVLink port (the harness starts instance 0)
+PX4_URL = "udp://127.0.0.1:14540"
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -119,7 +123,10 @@ def main(argv=None) -> int:
             path = root / "missions" / f"s{seed}_{planner}{'_' + a.preset if a.preset else ''}.yaml"
             path.write_text(yaml.safe_dump(paired_mission(base, seed, planner, a.preset), sort_keys=False))
             hold = ("--arm-at-boot-s", f"{a.arm_at_boot_s:g}") if a.arm_at_boot_s > 0 else ()
-            r = harness.fly_once(str(path), build, px4, root, 0, a.timeout, "as-launched", hold)
+            # PX4 instance 0's offboard link, whatever the base mission's link.url says (so that
+            # flight_configs/default.yaml, written for sim_link, flies on PX4 as it is)
+            args = ("--url", PX4_URL, *hold)
+            r = harness.fly_once(str(path), build, px4, root, 0, a.timeout, "as-launched", args)
             rec = {
                 "seed": seed,
                 "planner": planner,
