@@ -320,19 +320,22 @@ def replay(windows: list[ReplayWindow], qp, px4=None, seen: bool = True):
     def stack(name):
         return np.stack([np.asarray(getattr(w, name), f) for w in windows])
 
-    k = 1.0 if seen else 0.0
-    e_R = stack("e_R") if seen else np.broadcast_to(np.eye(3, dtype=f), (len(windows), windows[0].r.shape[0], 3, 3))
-    fn = _replay_fn(qp, px4, dts.pop())
-    p, y, u = fn(
-        stack("p_true")[:, 0],
-        stack("v_true")[:, 0],
-        stack("R0"),
-        stack("w0"),
-        stack("r"),
-        k * stack("e_p"),
-        k * stack("e_v"),
-        e_R,
+    errors = (stack("e_p"), stack("e_v"), stack("e_R")) if seen else None
+    return _replay_from(
+        qp, px4, dts.pop(), stack("p_true")[:, 0], stack("v_true")[:, 0], stack("R0"), stack("w0"), stack("r"), errors
     )
+
+
+def _replay_from(qp, px4, dt: float, p0, v0, R0, w0, r, errors=None):
+    """The emulation's flight of a batch from start states (B, 3) / (B, 3, 3) along setpoints r
+    (B, n, 14): positions (B, n, 3), yaws (B, n), inputs (B, n-1, 4). errors = (e_p, e_v, e_R), the
+    estimate's error the controller sees at each step, or None: it sees the truth."""
+    f = np.float32
+    if errors is None:
+        B, n = r.shape[:2]
+        zeros = np.zeros((B, n, 3), f)
+        errors = (zeros, zeros, np.broadcast_to(np.eye(3, dtype=f), (B, n, 3, 3)))
+    p, y, u = _replay_fn(qp, px4, dt)(*(np.asarray(a, f) for a in (p0, v0, R0, w0, r, *errors)))
     return np.asarray(p, float), np.asarray(y, float), np.asarray(u, float)
 
 
@@ -538,8 +541,9 @@ def ideal_E(windows: list[ReplayWindow], qp) -> dict[tuple[str, str], float]:
     flight, from rest on the first setpoint (hover there, level, the setpoint's heading) through
     the setpoints as PX4 held them, window after window, the controller seeing the truth. It is
     what the plan alone costs: what a planner can predict and change. E of window k sums the same
-    N + 1 steps as the truth's (the windows share their boundary step). A flight's windows must
-    be consecutive (window k + 1 starts within 0.1 s of window k's end on PX4's clock)."""
+    N + 1 steps as the truth's from the window's start (the windows share their boundary step; a
+    warm-up is left out). A flight's windows must be consecutive (window k + 1 starts within 0.1 s
+    of window k's end on PX4's clock)."""
     from planner.geometry import rot_z
 
     flights: dict = {}
@@ -549,28 +553,17 @@ def ideal_E(windows: list[ReplayWindow], qp) -> dict[tuple[str, str], float]:
     for folder, ws in flights.items():
         ws = sorted(ws, key=lambda w: w.t0_vehicle)
         for a, b in zip(ws, ws[1:]):
-            if abs(b.t0_vehicle - (a.t0_vehicle + a.N * a.dt)) > 0.1 or b.warmup or a.warmup:
+            if abs(b.t0_vehicle - (a.t0_vehicle + a.N * a.dt)) > 0.1:
                 raise IdentifyError(f"{Path(folder).name}: windows {a.name} and {b.name} are not consecutive")
-        r = np.concatenate([w.r[:-1] for w in ws] + [ws[-1].r[-1:]])
+        # from each window's start (its warm-up is the previous window's end)
+        r = np.concatenate([w.r[w.warmup : -1] for w in ws] + [ws[-1].r[-1:]])
         groups.setdefault((ws[0].px4, ws[0].dt, r.shape[0]), []).append((ws, r))
     out = {}
-    f = np.float32
-    for (px4, dt, n), items in groups.items():
-        B = len(items)
-        r = np.stack([rr for _, rr in items]).astype(f)
-        R0 = np.stack([np.asarray(rot_z(float(rr[0, 12])), f) for _, rr in items])
-        zeros = np.zeros((B, n, 3), f)
-        P, Y, _ = _replay_fn(qp, px4, dt)(
-            r[:, 0, 0:3],
-            np.zeros((B, 3), f),
-            R0,
-            np.zeros((B, 3), f),
-            r,
-            zeros,
-            zeros,
-            np.broadcast_to(np.eye(3, dtype=f), (B, n, 3, 3)),
-        )
-        P, Y = np.asarray(P, float), np.asarray(Y, float)
+    for (px4, dt, _), items in groups.items():
+        r = np.stack([rr for _, rr in items])
+        R0 = np.stack([np.asarray(rot_z(float(rr[0, 12]))) for _, rr in items])
+        still = np.zeros((len(items), 3))
+        P, Y, _ = _replay_from(qp, px4, dt, r[:, 0, 0:3], still, R0, still, r)
         for b, (ws, rr) in enumerate(items):
             k = 0
             for w in ws:
@@ -616,10 +609,19 @@ def paired(windows: list[ReplayWindow], ideal: dict[tuple[str, str], float] | No
         wp = np.sum((w.p_true[k] - w.r[k, 0:3]) ** 2, axis=1)
         d = by.setdefault(key, {}).setdefault(
             arm(w),
-            {"g": 0.0, "wp": [], "yaw": [], "g_est": 0.0, "g_ideal": 0.0, "g_err": 0.0, "folder": Path(w.folder).name},
+            {
+                "g": 0.0,
+                "wp": [],
+                "yaw": [],
+                "g_est": 0.0,
+                "g_ideal": 0.0,
+                "g_err": 0.0,
+                "t0_boot": math.inf,
+                "folder": Path(w.folder).name,
+            },
         )
         d["g"] += w.rho * E
-        d["t0_boot"] = min(d.get("t0_boot", math.inf), w.t0_vehicle)
+        d["t0_boot"] = min(d["t0_boot"], w.t0_vehicle)
         d["wp"].extend(wp.tolist())
         d["yaw"].extend((frames.wrap_pi(w.yaw_true[a:] - w.r[a:, 12]) ** 2).tolist())
         d["g_est"] += w.rho * _E(w.p_est[a:], w.yaw_est[a:], w.r[a:])
@@ -758,6 +760,11 @@ def held_out_table(held_out: dict) -> list[str]:
     return L
 
 
+def _fmt_ci(res: dict, k: str) -> str:
+    """'mean ± half-width' of a paired figure (``_mean_ci``'s pair)."""
+    return f"{_fmt(res[k]['mean'], 4)} ± {_fmt(res[k]['ci95'], 2)}"
+
+
 def _split_table(res: dict) -> list[str]:
     """The paired true g split into the plan's part and EKF2's (``paired`` with ``ideal``)."""
     L = [
@@ -782,7 +789,7 @@ def _split_table(res: dict) -> list[str]:
         )
 
     def ci(k):
-        return f"{_fmt(res[k]['mean'], 4)} ± {_fmt(res[k]['ci95'], 2)}"
+        return _fmt_ci(res, k)
 
     L.append(
         f"| **mean ± 95 %** | | | {ci('g_ideal_min_jerk')} | {ci('g_ideal')} | {ci('g_ideal_ratio')} | "
@@ -871,7 +878,7 @@ def markdown(rec: dict) -> str:
             )
 
         def ci(k, res=res):
-            return f"{_fmt(res[k]['mean'], 4)} ± {_fmt(res[k]['ci95'], 2)}"
+            return _fmt_ci(res, k)
 
         L.append(
             f"| **mean ± 95 %** | | {ci('g_true_min_jerk')} | {ci('g_true')} | {ci('g_ratio')} | "
@@ -925,8 +932,9 @@ def run_identify(args) -> int:
         flush=True,
     )
     held = {"px4_sih": window_figures(test_w, PX4_SIH), "identified": window_figures(test_w, qp_id)}
-    if pairs is not None:
-        pairs = paired(fit_w + test_w + extra_w, ideal_E(fit_w + test_w + extra_w, qp_id))
+    if pairs is not None:  # again, with the ideal replay of the flights it pairs (seeded ones)
+        seeded = [w for w in fit_w + test_w + extra_w if w.seed is not None]
+        pairs = paired(seeded, ideal_E(seeded, qp_id))
     rec = {
         # the flights by name (fit_folders, held_out_folders): their folders stay on the machine that flew them
         "command": f"groundstation identify --fit <{len(args.fit)} flights> --held-out <{len(args.held_out)} flights>"
