@@ -156,6 +156,7 @@ def fly_once(mission, workdir: Path, recording: bool) -> dict:
     from groundstation.flight.console import Console
     from groundstation.flight.rehearsal import SimLinkProcess
     from groundstation.flight.runner import FlightOptions, MissionRunner
+    from groundstation.flight.streamer import GIL_SWITCH_INTERVAL_S
     from groundstation.recording.recorder import Recorder, RecorderConfig
     from groundstation.vehicle.link import GCSIdentity
 
@@ -178,7 +179,7 @@ def fly_once(mission, workdir: Path, recording: bool) -> dict:
     try:
         sim.start()
         sim.gcs_sock.close()  # sim_link talks to the relay, not to this socket
-        sys.setswitchinterval(0.0005)  # as the CLI's _fly
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as the CLI's _fly
         options = FlightOptions(
             url=f"udp://127.0.0.1:{gcs_sock.getsockname()[1]}",
             identity=GCSIdentity(mission.link.gcs_sysid, mission.link.gcs_compid),

@@ -1,9 +1,9 @@
 """Setpoint timing measured at the RECEIVER, during a rehearsal flight with logging on.
 
-    .venv/bin/python bench/stream.py                      # every case, long flights
-    .venv/bin/python bench/stream.py --quick              # the plain case, 15 s flight
-    .venv/bin/python bench/stream.py --quick --case all   # every case, short flights
-    .venv/bin/python bench/stream.py --quick --case plain,live   # with and without --live
+    .venv/bin/python bench/stream.py                      # every case, long flights, 3 of each
+    .venv/bin/python bench/stream.py --quick              # the plain case, one 20 s flight
+    .venv/bin/python bench/stream.py --quick --case all   # every case, one short flight each
+    .venv/bin/python bench/stream.py --quick --case plain,replanning --repeats 4   # 4 of each, interleaved
 
 Cases (``--case``): ``plain`` (flight_configs/default.yaml flown minimum jerk: nothing is planned in
 flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
@@ -21,7 +21,17 @@ Set-up (all on 127.0.0.1, ephemeral ports):
 The tap forwards every datagram both ways and timestamps each SET_POSITION_TARGET_LOCAL_NED (84)
 with the KERNEL's receive time (SO_TIMESTAMPNS), so that the receiver's own scheduling does not
 enter the figures. In the same run, a bare sender (a minimal loop sending message 84 on absolute
-deadlines with time.sleep, nothing else) streams to a second tap socket, for the baseline.
+deadlines with time.sleep, nothing else, in a process of its own at the streamer thread's nice
+value, so that neither is favoured by the kernel) streams to a second tap socket, for the baseline.
+
+Repeats (``--repeats N``, default 3, ``--quick`` 1): the cases are flown N times each, interleaved
+(a slow spell of the machine meets every case), and a case's p50 / p99 are those of all its
+flights' deviations pooled, each sender's over the same spans: one 20 s flight's p99 rests on its
+~20 worst periods, and on this 2-core machine one flight's ratio moved 0.6-3.6 x between flights
+minutes apart. Every flight's own ratio is listed beside it (``p99_ratio_runs``). The sender's own
+side is given too: how late each woke behind its deadline (wake_late_p50/p99_ms from the flight's
+MCAP, bare_wake_late_p50/p99_ms from the bare sender), which for the streamer thread includes
+taking the GIL back.
 
 Figures (ms; the period's deviation from nominal 1/rate): p50_ms, p99_ms, max_ms, max_gap_ms (the
 longest interval), skipped (deadlines the streamer itself counted as skipped), bursts (intervals
@@ -59,6 +69,7 @@ sys.path.insert(0, str(REPO))
 from groundstation import wire  # noqa: E402
 from groundstation.flight.mission_config import flown_minimum_jerk  # noqa: E402
 from groundstation.flight.rehearsal import SimLinkProcess  # noqa: E402
+from groundstation.flight.streamer import STREAMER_NICE  # noqa: E402
 
 MSG_84 = 84
 # Linux: SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35; Python does not export the name.
@@ -126,11 +137,19 @@ class Tap(threading.Thread):
                         self.t_bare.append(t)
 
 
-def bare_sender(port: int, rate: float, stop: threading.Event) -> None:
-    """The baseline: message 84 on absolute deadlines, time.sleep, nothing else."""
+def bare_sender(
+    port: int, rate: float, stop: threading.Event, nice: int | None = None, lateness_out: str | None = None
+) -> None:
+    """The baseline: message 84 on absolute deadlines, time.sleep, nothing else; at the streamer
+    thread's own nice value (the ground station's streamer runs at STREAMER_NICE where permitted:
+    a baseline at nice 0 would lose the cores to it and flatter the ratio)."""
+    from groundstation.flight.streamer import raise_thread_priority
+
+    raise_thread_priority(nice)
     codec = wire.make_codec(250, 1)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     period = 1.0 / rate
+    late = []  # wake-up lateness behind the deadline [s], as the streamer logs its own
     t0 = time.monotonic()
     k = 0
     while not stop.is_set():
@@ -143,8 +162,11 @@ def bare_sender(port: int, rate: float, stop: threading.Event) -> None:
         k = max(k, due)
         msg = codec.set_position_target_local_ned_encode(int(now * 1000) & 0xFFFFFFFF, 1, 1, 1, 0, *([0.0] * 11))
         s.sendto(msg.pack(codec), ("127.0.0.1", port))
+        late.append(now - (t0 + k * period))
         k += 1
     s.close()
+    if lateness_out:
+        np.save(lateness_out, np.asarray(late))
 
 
 def figures(t: list[float], rate: float) -> dict:
@@ -234,7 +256,18 @@ def run_case(case: str, quick: bool) -> dict:
             time.sleep(0.05)
         # The bare sender is a process of its own (it used to be a thread of this process and
         # shared the GIL with the tap, which made the baseline depend on the traffic).
-        bare = subprocess.Popen([sys.executable, __file__, "--bare-sender", str(tap.bare_side.getsockname()[1])])
+        bare = subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--bare-sender",
+                str(tap.bare_side.getsockname()[1]),
+                "--bare-nice",
+                str(STREAMER_NICE),
+                "--bare-lateness",
+                str(work / "bare_lateness.npy"),
+            ]
+        )
         rc = gs.wait(timeout=300)
     finally:
         if bare is not None:
@@ -310,8 +343,12 @@ def run_case(case: str, quick: bool) -> dict:
         result["recorder_writer_errors"] = summary.get("writer_errors")
         if live:
             result["live_view"] = _live_check(folder, work / "live.rrd", summary)
+        result.update(_wake_lateness(folder, work / "bare_lateness.npy"))
     except (AttributeError, OSError, ValueError):
         pass
+    # the raw period deviations, for the figures pooled over repeats (not printed)
+    result["_dev"] = _deviations(t84, rate)
+    result["_bare_dev"] = _deviations(tb, rate)
     result["targets_met"] = bool(
         result["p99_ratio"] is not None
         and result["p99_ratio"] <= 1.25
@@ -327,7 +364,69 @@ def run_case(case: str, quick: bool) -> dict:
         f"[{case}] bare sender (same run):                 n={b['n']} p50 {b['p50_ms']:.3f} ms, "
         f"p99 {b['p99_ms']:.3f} ms, max {b['max_ms']:.2f} ms, max gap {b['max_gap_ms']:.2f} ms"
     )
+    if "wake_late_p99_ms" in result:
+        print(
+            f"[{case}] wake-up behind the deadline, p99: streamer thread {result['wake_late_p99_ms']:.3f} ms, "
+            f"bare sender {result.get('bare_wake_late_p99_ms', float('nan')):.3f} ms"
+        )
     return result
+
+
+def _deviations(t: list[float], rate: float) -> np.ndarray:
+    return np.abs(np.diff(np.asarray(t)) - 1.0 / rate) * 1e3
+
+
+def _wake_lateness(folder: Path, bare_file: Path) -> dict:
+    """The SENDER's side of the same figures: how late each sender woke behind its deadline
+    (time.monotonic after time.sleep; for the streamer thread that includes taking the GIL back,
+    which the bare sender's process never waits for), p50 / p99 in ms over the same flight."""
+    from groundstation.postflight import flight_log
+
+    late = flight_log.load_flight(folder).setpoints.lateness * 1e3
+    late = late[np.isfinite(late)]
+    out = {
+        "wake_late_p50_ms": round(float(np.percentile(late, 50)), 4),
+        "wake_late_p99_ms": round(float(np.percentile(late, 99)), 4),
+    }
+    if bare_file.exists():
+        bare = np.load(bare_file) * 1e3
+        out["bare_wake_late_p50_ms"] = round(float(np.percentile(bare, 50)), 4)
+        out["bare_wake_late_p99_ms"] = round(float(np.percentile(bare, 99)), 4)
+    return out
+
+
+def summarise(runs: list[dict]) -> dict:
+    """One case's figures over its repeated flights. p50_ms / p99_ms / bare_p50_ms / bare_p99_ms
+    are percentiles of ALL the case's period deviations pooled (each sender's over the same spans),
+    and p99_ratio is their ratio: one run's p99 rests on its ~20 worst periods and moved 0.6-3.6 x
+    between runs minutes apart here, the pooled one on every flight's. Beside them: every run's
+    own ratio (and their median), the worst max and gap, the total skipped and bursts."""
+    if len(runs) == 1:
+        return {k: v for k, v in runs[0].items() if not k.startswith("_")}
+
+    def med(key: str) -> float:
+        return round(float(np.median([r[key] for r in runs])), 4)
+
+    out = {k: v for k, v in runs[-1].items() if not k.startswith("_")}
+    dev = np.concatenate([r["_dev"] for r in runs])
+    bare = np.concatenate([r["_bare_dev"] for r in runs])
+    for key, x, q in (("p50_ms", dev, 50), ("p99_ms", dev, 99), ("bare_p50_ms", bare, 50), ("bare_p99_ms", bare, 99)):
+        out[key] = round(float(np.percentile(x, q)), 4)
+    out["p99_ratio"] = round(out["p99_ms"] / out["bare_p99_ms"], 3)
+    out["p99_ratio_runs"] = [r["p99_ratio"] for r in runs]
+    out["p99_ratio_median_of_runs"] = med("p99_ratio")
+    out["load_avg_1min"] = med("load_avg_1min")
+    for key in ("wake_late_p50_ms", "wake_late_p99_ms", "bare_wake_late_p50_ms", "bare_wake_late_p99_ms"):
+        if all(key in r for r in runs):
+            out[key] = med(key)  # medians over runs (the lateness arrays are not kept)
+    for key in ("max_ms", "max_gap_ms", "bare_max_ms", "bare_max_gap_ms"):
+        out[key] = max(r[key] for r in runs)
+    for key in ("n", "skipped", "bursts", "receiver_missing"):
+        out[key] = sum(r[key] for r in runs)
+    out["exit_code"] = max(r["exit_code"] for r in runs)
+    out["repeats"] = len(runs)
+    out["targets_met"] = bool(out["p99_ratio"] <= 1.25 and out["max_gap_ms"] <= 250 and out["bursts"] == 0)
+    return out
 
 
 def _viewer(work: Path) -> tuple[subprocess.Popen, str]:
@@ -389,12 +488,20 @@ def main(argv=None) -> int:
         default=None,
         help="which flight(s), comma-separated: plain, replanning, hog, live, or all (default: all; --quick: plain)",
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="flights per case, interleaved (default 3; --quick 1): the figures are medians over them",
+    )
     ap.add_argument("--bare-sender", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    ap.add_argument("--bare-nice", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--bare-lateness", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.bare_sender:  # the baseline's own process (run_case starts it)
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        bare_sender(a.bare_sender, 100.0, stop)
+        bare_sender(a.bare_sender, 100.0, stop, a.bare_nice, a.bare_lateness)
         return 0
     # SIGTERM: unwind (the finally in run_case stops the vehicle and the ground station).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
@@ -403,7 +510,16 @@ def main(argv=None) -> int:
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         ap.error(f"--case: unknown {', '.join(unknown)} (known: {', '.join(CASES)}, all)")
-    results = {case: run_case(case, a.quick) for case in cases}
+    repeats = a.repeats if a.repeats is not None else (1 if a.quick else 3)
+    if repeats < 1:
+        ap.error("--repeats: at least 1")
+    runs: dict[str, list[dict]] = {case: [] for case in cases}
+    for i in range(repeats):  # interleaved, so that a slow spell of the machine meets every case
+        for case in cases:
+            if repeats > 1:
+                print(f"[{case}] flight {i + 1} of {repeats}")
+            runs[case].append(run_case(case, a.quick))
+    results = {case: summarise(runs[case]) for case in cases}
     # The stream's own keys are the first case's (plain, when it ran); every case in full below.
     first = results[cases[0]]
     out = {k: v for k, v in first.items() if k not in ("gs_cpu", "replanning_outcomes")}
