@@ -29,11 +29,13 @@ objective at 100; rtol = 1e-3 at 59, 0.15 % above. The true closed-loop g is les
 the learned objective: in ``groundstation evaluate`` (PX4 cascade, 50 held-out sets, rho 1, 3, 10,
 30, 100, paired against the gradient rule and the cap alone, same code) rtol = 5e-3 raised the mean
 g by +3.2, +3.8, +1.6, +4.2, +2.5 %, rtol = 1e-3 by +1.8, +1.1, -0.6, +1.6, +1.1 % (paired 95 %
-intervals +-2.2, 1.8, 1.3, 1.4, 1.0 %) in 57-62 iterations instead of 93, and the median
-per-trajectory ratio to minimum jerk stayed within 0.007 of the cap's (lower at three rhos).
-``PLANNING_SOLVER`` (P = 10, rtol = 1e-3) is what a mission's windows are solved with: bench/plan.py
-measured its PX4 window at 28.6 ms median and 38.5 ms p95 against 32.7 and 60.7 ms for the cap
-alone in the same run (the tail 1.6 x shorter, the median 1.14 x), for at most 2 % of g.
+intervals +-2.2, 1.8, 1.3, 1.4, 1.0 %: worse than the cap at rho 30 and 100) in 57-62 iterations
+instead of 93. rtol = 3e-4 (the same sets, planned and scored by evaluate's own
+``scoring.plan_and_score``): +0.04, -0.20, -0.92, +0.16, -0.53 % (+-0.84, 1.64, 1.41, 1.37, 1.06 %)
+in 70-77 iterations instead of 93-94: the same g as the cap at every rho; SE(3) at rho 10: the
+same g (-0.00 %) in 20.1 iterations instead of 21.9. ``PLANNING_SOLVER`` (P = 10, rtol = 3e-4) is
+what a mission's windows are solved with; bench/plan.py measures its PX4 window against the cap
+alone in the same run.
 
 JAXopt is unmaintained and warns so at import; that one warning is filtered here, around the
 import, and nowhere else.
@@ -112,8 +114,8 @@ class SolverConfig:
 
 
 #: what a mission's windows are solved with: L-BFGS, at most 100 iterations, gradient rule and the
-#: progress rule (P = 10, rtol = 1e-3; measured in the module docstring)
-PLANNING_SOLVER = SolverConfig(progress_window=10, progress_rtol=1e-3)
+#: progress rule (P = 10, rtol = 3e-4; measured in the module docstring)
+PLANNING_SOLVER = SolverConfig(progress_window=10, progress_rtol=3e-4)
 
 
 class SolverResult(NamedTuple):

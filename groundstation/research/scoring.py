@@ -26,7 +26,7 @@ MISSION_MAXITER = 100
 #: planner.solvers.PLANNING_SOLVER's progress rule, what a mission's windows also stop on: P
 #: iterations that gain at most rtol of the objective (rtol 0: off, the gradient rule and the cap only)
 MISSION_PROGRESS_WINDOW = 10
-MISSION_PROGRESS_RTOL = 1e-3
+MISSION_PROGRESS_RTOL = 3e-4
 #: one planning window: N steps of dt (planner.lissajous: 5 waypoints over 3 s)
 WINDOW_STEPS = 300
 DT = 0.01
