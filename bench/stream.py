@@ -400,7 +400,9 @@ def summarise(runs: list[dict]) -> dict:
     are percentiles of ALL the case's period deviations pooled (each sender's over the same spans),
     and p99_ratio is their ratio: one run's p99 rests on its ~20 worst periods and moved 0.6-3.6 x
     between runs minutes apart here, the pooled one on every flight's. Beside them: every run's
-    own ratio (and their median), the worst max and gap, the total skipped and bursts."""
+    own ratio (and their median), the worst max and gap, the total skipped, bursts and replanning
+    outcomes; the case's other keys (its CPU, the vehicle's lateness, the live check) are its last
+    flight's."""
     if len(runs) == 1:
         return {k: v for k, v in runs[0].items() if not k.startswith("_")}
 
@@ -423,6 +425,9 @@ def summarise(runs: list[dict]) -> dict:
         out[key] = max(r[key] for r in runs)
     for key in ("n", "skipped", "bursts", "receiver_missing"):
         out[key] = sum(r[key] for r in runs)
+    outcomes = [r["replanning_outcomes"] for r in runs if r.get("replanning_outcomes")]
+    if outcomes:
+        out["replanning_outcomes"] = {k: sum(o[k] for o in outcomes) for k in ("spliced", "kept")}
     out["exit_code"] = max(r["exit_code"] for r in runs)
     out["repeats"] = len(runs)
     out["targets_met"] = bool(out["p99_ratio"] <= 1.25 and out["max_gap_ms"] <= 250 and out["bursts"] == 0)
@@ -492,7 +497,7 @@ def main(argv=None) -> int:
         "--repeats",
         type=int,
         default=None,
-        help="flights per case, interleaved (default 3; --quick 1): the figures are medians over them",
+        help="flights per case, interleaved (default 3; --quick 1): each case's figures pool their deviations",
     )
     ap.add_argument("--bare-sender", type=int, metavar="PORT", help=argparse.SUPPRESS)
     ap.add_argument("--bare-nice", type=int, default=None, help=argparse.SUPPRESS)

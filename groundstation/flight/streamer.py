@@ -54,10 +54,12 @@ STREAMER_NICE = -10
 #: The interpreter's GIL switch interval while a mission flies (sys.setswitchinterval; Python's
 #: default is 5 ms). Woken at its deadline while another thread holds the GIL (the event loop
 #: parsing MAVLink, the recorder's writer), the streamer thread waits this long before it asks
-#: for it, and then until the holder reaches its next bytecode. Measured at the receiver (bench/stream.py --quick --case plain, 9 interleaved
-#: flights per setting, the deviations pooled, against a bare sender process at the streamer's
-#: nice in the same runs, 2-core machine): 0.5 ms 2.04 x the bare sender's p99 (1.22-2.51 per
-#: flight), 0.1 ms 0.79 x (0.75-1.92 per flight); 0.05 ms 2.45 x over 4 flights (the event loop and
+#: for it, and then until the holder reaches its next bytecode. Measured at the receiver
+#: (bench/stream.py --quick --case plain, 14 flights per setting interleaved in three sessions, the
+#: deviations pooled, against a bare sender process at the streamer's nice in the same runs,
+#: 2-core machine): 0.5 ms 1.92 x the bare sender's p99 (per flight median 1.85, 0.47-2.90),
+#: 0.1 ms 0.98 x (median 1.18, 0.75-2.22); one session of the three (5 flights each) saw no
+#: difference. 0.05 ms: 2.45 x over 4 flights (the event loop and
 #: the writer then trade the GIL so often that the woken streamer loses it to them). Its cost is
 #: below what bench/flight_cpu.py --quick can see here: steady flight 8.7-21.7 % of one core
 #: (median 12.9, 4 flights) at 0.1 ms against 10.7-17.5 % (median 14.4, 3 flights) at 0.5 ms.
