@@ -70,6 +70,7 @@ from groundstation import wire  # noqa: E402
 from groundstation.flight.mission_config import flown_minimum_jerk  # noqa: E402
 from groundstation.flight.rehearsal import SimLinkProcess  # noqa: E402
 from groundstation.flight.streamer import STREAMER_NICE  # noqa: E402
+from groundstation.postflight import flight_log  # noqa: E402
 
 MSG_84 = 84
 # Linux: SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35; Python does not export the name.
@@ -338,12 +339,13 @@ def run_case(case: str, quick: bool) -> dict:
         folder = Path(re.search(r"^log folder: (.+)$", out, re.M).group(1))
         summary = json.loads((folder / "summary.json").read_text())
         result["gs_cpu"] = summary.get("cpu")
-        result["replanning_outcomes"] = _replanning_outcomes(folder)
+        log = flight_log.load_flight(folder)  # read once: the outcomes and the lateness both come from it
+        result["replanning_outcomes"] = _replanning_outcomes(log)
         result["recorder_dropped"] = summary.get("dropped_records")
         result["recorder_writer_errors"] = summary.get("writer_errors")
         if live:
             result["live_view"] = _live_check(folder, work / "live.rrd", summary)
-        result.update(_wake_lateness(folder, work / "bare_lateness.npy"))
+        result.update(_wake_lateness(log, work / "bare_lateness.npy"))
     except (AttributeError, OSError, ValueError):
         pass
     # the raw period deviations, for the figures pooled over repeats (not printed)
@@ -376,13 +378,12 @@ def _deviations(t: list[float], rate: float) -> np.ndarray:
     return np.abs(np.diff(np.asarray(t)) - 1.0 / rate) * 1e3
 
 
-def _wake_lateness(folder: Path, bare_file: Path) -> dict:
+def _wake_lateness(log, bare_file: Path) -> dict:
     """The SENDER's side of the same figures: how late each sender woke behind its deadline
     (time.monotonic after time.sleep; for the streamer thread that includes taking the GIL back,
-    which the bare sender's process never waits for), p50 / p99 in ms over the same flight."""
-    from groundstation.postflight import flight_log
-
-    late = flight_log.load_flight(folder).setpoints.lateness * 1e3
+    which the bare sender's process never waits for), p50 / p99 in ms over the same flight (``log``:
+    the flight's groundstation.postflight.flight_log.FlightLog)."""
+    late = log.setpoints.lateness * 1e3
     late = late[np.isfinite(late)]
     out = {
         "wake_late_p50_ms": round(float(np.percentile(late, 50)), 4),
@@ -471,11 +472,8 @@ def _live_check(folder: Path, live_rrd: Path, summary: dict) -> dict:
     }
 
 
-def _replanning_outcomes(folder: Path) -> dict | None:
+def _replanning_outcomes(log) -> dict | None:
     """{"spliced": n, "kept": n} of the flight's in-flight re-solves, from its MCAP events."""
-    from groundstation.postflight import flight_log
-
-    log = flight_log.load_flight(folder)
     outs = [e for e in log.events if e.message.startswith("replan mission[")]
     if not outs:
         return None

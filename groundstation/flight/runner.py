@@ -586,21 +586,24 @@ class MissionRunner:
         if not self.streamer.running:
             raise MissionFailure(ExitCode.VEHICLE_CHECK, f"streamer stopped: {self.streamer.stats.stop_reason}")
 
-    def _vehicle_boot_s(self) -> float | None:
-        """The vehicle's boot clock now (s): its last ATTITUDE's time_boot_ms carried forward by
-        our clock since it arrived (PX4 SITL's clock runs ~0.7 % slow: milliseconds here)."""
+    def _vehicle_boot_s(self) -> tuple[float, float] | None:
+        """(the vehicle's boot clock now, the age of what it rests on) in s: its last ATTITUDE's
+        time_boot_ms carried forward by our clock since it arrived (PX4 SITL's clock runs ~0.7 %
+        slow: milliseconds here)."""
         att = self.link.state.attitude if self.link is not None else None
         if att is None:
             return None
-        return att.time_boot_ms / 1000.0 + (time.monotonic() - att.t_recv)
+        age = time.monotonic() - att.t_recv
+        return att.time_boot_ms / 1000.0 + age, age
 
     def _boot_clock_reachable(self, target_s: float) -> float:
         """The vehicle's boot clock now, if it has not yet passed ``target_s``; else MissionFailure."""
-        now = self._vehicle_boot_s()
-        if now is None:
+        clock = self._vehicle_boot_s()
+        if clock is None:
             raise MissionFailure(
                 ExitCode.VEHICLE_CHECK, "--arm-at-boot-s: the vehicle sends no ATTITUDE (no boot clock)"
             )
+        now = clock[0]
         if now > target_s:
             raise MissionFailure(
                 ExitCode.USAGE,
@@ -615,8 +618,7 @@ class MissionRunner:
         now = self._boot_clock_reachable(target_s)
         self.console.line(f"holding until the vehicle's boot clock reads {target_s:g} s (now {now:.1f} s)")
         while True:
-            now = self._vehicle_boot_s()
-            silent = time.monotonic() - self.link.state.attitude.t_recv
+            now, silent = self._vehicle_boot_s()
             if silent > BOOT_HOLD_SILENCE_S:
                 raise MissionFailure(
                     ExitCode.VEHICLE_CHECK, f"the vehicle fell silent ({silent:.1f} s) while holding for its boot clock"
