@@ -15,9 +15,10 @@ with two missions and reads each flight's ``cpu`` report from summary.json
 Baseline, in the same run: a bare 100 Hz sender in a process of its own (message 84 on absolute
 deadlines with time.sleep, nothing else: bench/stream.py's), whose CPU is the least any Python
 ground station streaming at 100 Hz can cost on this machine. Figures (medians over the flights):
-cpu_pct_one_core (the ground station process in steady flight; target <= 15), its split
-steady_by_thread_pct, cpu_pct_replanning (the ground station process AND its planning process in
-the replanning flight), replanning_gs_pct and replanning_planner_pct, cpu_s_per_flight_minute,
+cpu_pct_one_core (the ground station in steady flight: its process and its setpoint sender
+process, steady_process_pct + steady_sender_pct; target <= 15), the process's split
+steady_by_thread_pct, cpu_pct_replanning (all of it, the planning process too, in the replanning
+flight), replanning_gs_pct (without the planning process) and replanning_planner_pct, cpu_s_per_flight_minute,
 bare_sender_pct, ratio = cpu_pct_one_core / bare_sender_pct. The LAST line is one JSON object.
 
 Beside PX4 (``--px4 BUILD``, default $PX4_SITL_BUILD when ``--vehicle px4``): the same figures for
@@ -60,14 +61,17 @@ BARE = (
 )
 
 
-def mission_file(case: str, quick: bool, work: Path) -> Path:
+def mission_file(case: str, quick: bool, work: Path, sender: str | None = None) -> Path:
     """The case's mission; --quick shortens it (hovers of 1 s, 2 windows for the replanning
-    case) so that both flights fit in about a minute. The steady case flies minimum jerk."""
-    if not quick and case != "steady":
+    case) so that both flights fit in about a minute. The steady case flies minimum jerk.
+    ``sender``: the mission's stream.sender (None: the mission's own, the sender process)."""
+    if not quick and case != "steady" and sender is None:
         return MISSIONS[case]
     from groundstation.flight.mission_config import flown_minimum_jerk
 
     raw = yaml.safe_load(MISSIONS[case].read_text())
+    if sender is not None:
+        raw.setdefault("stream", {})["sender"] = sender
     if case == "steady":
         flown_minimum_jerk(raw)
     if quick:
@@ -129,6 +133,12 @@ def bare_sender_pct(seconds: float) -> float:
     return 100.0 * cpu / wall
 
 
+def _gs_pct(rep: dict) -> float:
+    """The ground station's CPU without its planning process: its own process and the setpoint
+    sender process's (groundstation.flight.sender_process)."""
+    return rep["process_pct_one_core"] + rep.get("sender_process_pct", 0.0)
+
+
 def median(xs):
     return round(statistics.median(xs), 2) if xs else None
 
@@ -141,6 +151,12 @@ def main(argv=None) -> int:
         "--vehicle", choices=("sim_link", "px4"), default="sim_link", help="what is flown (default sim_link)"
     )
     ap.add_argument("--px4", default=os.environ.get("PX4_SITL_BUILD"), help="PX4 SITL build (default $PX4_SITL_BUILD)")
+    ap.add_argument(
+        "--sender",
+        choices=("process", "thread"),
+        default=None,
+        help="the missions' stream.sender (sim_link only; default: theirs, the sender process)",
+    )
     a = ap.parse_args(argv)
     if a.vehicle == "px4" and not a.px4:
         ap.error("--vehicle px4 needs --px4 BUILD or $PX4_SITL_BUILD")
@@ -153,7 +169,7 @@ def main(argv=None) -> int:
             if a.vehicle == "px4":
                 rep = fly_px4(PX4_MISSIONS[case], root / case, a.px4)
             else:
-                rep = fly(mission_file(case, a.quick, root), root / case)
+                rep = fly(mission_file(case, a.quick, root, a.sender), root / case)
             runs[case].append(rep)
             print(f"{case} flight {i + 1}: " + json.dumps(rep), flush=True)
         bare.append(bare_sender_pct(10.0 if a.quick else 20.0))
@@ -164,13 +180,17 @@ def main(argv=None) -> int:
         "vehicle": a.vehicle,
         "missions": {k: v.name for k, v in (PX4_MISSIONS if a.vehicle == "px4" else MISSIONS).items()},
         "flights_per_mission": n,
-        "cpu_pct_one_core": median([r["process_pct_one_core"] for r in steady]),
+        "sender": a.sender or "process",
+        # the ground station: its process and its setpoint sender process
+        "cpu_pct_one_core": median([_gs_pct(r) for r in steady]),
+        "steady_process_pct": median([r["process_pct_one_core"] for r in steady]),
+        "steady_sender_pct": median([r.get("sender_process_pct", 0.0) for r in steady]),
         "steady_by_thread_pct": {
             g: median([(r.get("by_thread_pct") or {}).get(g, 0.0) for r in steady]) for g in groups
         },
         "steady_cpu_s_per_flight_minute": median([r["cpu_s_per_flight_minute"] for r in steady]),
         "cpu_pct_replanning": median([r["total_pct_one_core"] for r in repl]),
-        "replanning_gs_pct": median([r["process_pct_one_core"] for r in repl]),
+        "replanning_gs_pct": median([_gs_pct(r) for r in repl]),
         "replanning_planner_pct": median([r.get("planner_process_pct", 0.0) for r in repl]),
         "replanning_cpu_s_per_flight_minute": median([r["cpu_s_per_flight_minute"] for r in repl]),
         "steady_skipped": [r["skipped"] for r in steady],

@@ -6,7 +6,8 @@
     .venv/bin/python bench/stream.py --quick --case plain,replanning --repeats 4   # 4 of each, interleaved
 
 Cases (``--case``): ``plain`` (flight_configs/default.yaml flown minimum jerk: nothing is planned in
-flight), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
+flight), ``thread`` (the plain flight with ``stream.sender: thread``: the streamer thread sends
+instead of the sender process, as before it existed), ``replanning`` (flight_configs/long_figure.yaml: every window re-solved in flight by the
 planning process while the stream runs), ``hog`` (the plain flight with one busy process
 beside it) and ``live`` (the plain flight with ``--live``: the Rerun recording also streamed to a
 viewer process on loopback, ``rerun --save``, which receives it as a viewer does without drawing
@@ -21,8 +22,10 @@ Set-up (all on 127.0.0.1, ephemeral ports):
 The tap forwards every datagram both ways and timestamps each SET_POSITION_TARGET_LOCAL_NED (84)
 with the KERNEL's receive time (SO_TIMESTAMPNS), so that the receiver's own scheduling does not
 enter the figures. In the same run, a bare sender (a minimal loop sending message 84 on absolute
-deadlines with time.sleep, nothing else, in a process of its own at the streamer thread's nice
-value, so that neither is favoured by the kernel) streams to a second tap socket, for the baseline.
+deadlines with time.sleep, nothing else, in a process of its own scheduled as the ground station's
+sender is: SCHED_FIFO at SENDER_RT_PRIORITY beside the sender process, nice STREAMER_NICE beside
+the streamer thread, so that neither is favoured by the kernel) streams to a second tap socket,
+for the baseline.
 
 Repeats (``--repeats N``, default 3, ``--quick`` 1): the cases are flown N times each, interleaved
 (a slow spell of the machine meets every case), and a case's p50 / p99 are those of all its
@@ -30,8 +33,8 @@ flights' deviations pooled, each sender's over the same spans: one 20 s flight's
 ~20 worst periods, and on this 2-core machine one flight's ratio moved 0.6-3.6 x between flights
 minutes apart. Every flight's own ratio is listed beside it (``p99_ratio_runs``). The sender's own
 side is given too: how late each woke behind its deadline (wake_late_p50/p99_ms from the flight's
-MCAP, bare_wake_late_p50/p99_ms from the bare sender), which for the streamer thread includes
-taking the GIL back.
+MCAP, bare_wake_late_p50/p99_ms from the bare sender), which for the streamer thread (case
+``thread``) includes taking the GIL back.
 
 Figures (ms; the period's deviation from nominal 1/rate): p50_ms, p99_ms, max_ms, max_gap_ms (the
 longest interval), skipped (deadlines the streamer itself counted as skipped), bursts (intervals
@@ -69,7 +72,7 @@ sys.path.insert(0, str(REPO))
 from groundstation import wire  # noqa: E402
 from groundstation.flight.mission_config import flown_minimum_jerk  # noqa: E402
 from groundstation.flight.rehearsal import SimLinkProcess  # noqa: E402
-from groundstation.flight.streamer import STREAMER_NICE  # noqa: E402
+from groundstation.flight.streamer import SENDER_RT_PRIORITY, STREAMER_NICE  # noqa: E402
 from groundstation.postflight import flight_log  # noqa: E402
 
 MSG_84 = 84
@@ -139,14 +142,20 @@ class Tap(threading.Thread):
 
 
 def bare_sender(
-    port: int, rate: float, stop: threading.Event, nice: int | None = None, lateness_out: str | None = None
+    port: int,
+    rate: float,
+    stop: threading.Event,
+    nice: int | None = None,
+    lateness_out: str | None = None,
+    rt_priority: int | None = None,
 ) -> None:
-    """The baseline: message 84 on absolute deadlines, time.sleep, nothing else; at the streamer
-    thread's own nice value (the ground station's streamer runs at STREAMER_NICE where permitted:
-    a baseline at nice 0 would lose the cores to it and flatter the ratio)."""
-    from groundstation.flight.streamer import raise_thread_priority
+    """The baseline: message 84 on absolute deadlines, time.sleep, nothing else; scheduled as
+    the ground station's sender is (the sender process SCHED_FIFO at SENDER_RT_PRIORITY where
+    permitted, else at STREAMER_NICE; the streamer thread at STREAMER_NICE): a baseline scheduled
+    below it would lose the cores to it and flatter the ratio."""
+    from groundstation.flight.streamer import raise_process_priority
 
-    raise_thread_priority(nice)
+    raise_process_priority(os.getpid(), nice, rt_priority)
     codec = wire.make_codec(250, 1)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     period = 1.0 / rate
@@ -187,23 +196,28 @@ def figures(t: list[float], rate: float) -> dict:
     }
 
 
-#: The cases: the mission flown, whether a CPU hog runs beside the flight, whether it is live.
+#: The cases: the mission flown, whether a CPU hog runs beside the flight, whether it is live, and
+#: who sends the setpoints (stream.sender: the sender process, or the streamer thread itself).
 CASES = {
     # minimum jerk, nothing planned in flight
-    "plain": ("default.yaml", False, False),
+    "plain": ("default.yaml", False, False, "process"),
     # dynamics-aware with the shipped PX4 penalty: every window re-solved in flight by the
     # planning process (groundstation.flight.replan_worker) while the stream runs
-    "replanning": ("long_figure.yaml", False, False),
+    "replanning": ("long_figure.yaml", False, False, "process"),
     # the plain flight with one busy process beside it (a browser tab, a video decoder)
-    "hog": ("default.yaml", True, False),
+    "hog": ("default.yaml", True, False, "process"),
     # the plain flight streamed live to a viewer process (--live)
-    "live": ("default.yaml", False, True),
+    "live": ("default.yaml", False, True, "process"),
+    # the plain flight with the streamer thread sending (stream.sender: thread, the design before
+    # the sender process): what the sender process buys, in the same run
+    "thread": ("default.yaml", False, False, "thread"),
 }
 HOG = "import time\nwhile True:\n    pass\n"
 
 
-def mission_yaml(base: str, windows: int, log_root: Path) -> str:
+def mission_yaml(base: str, windows: int, log_root: Path, sender: str = "process") -> str:
     raw = yaml.safe_load((REPO / "flight_configs" / base).read_text())
+    raw.setdefault("stream", {})["sender"] = sender
     raw["name"] = "bench_stream"
     raw["trajectory"]["lissajous"]["windows"] = windows
     if base == "default.yaml":  # the cases without in-flight planning fly the default minimum jerk
@@ -220,13 +234,13 @@ def mission_yaml(base: str, windows: int, log_root: Path) -> str:
 
 def run_case(case: str, quick: bool) -> dict:
     """One flight of the case, measured at the receiver beside the bare sender."""
-    base, hog, live = CASES[case]
+    base, hog, live, sender = CASES[case]
     # Flight length = take-off 5.75 s + windows x 3 s + landing 7.6 s (+ AUTO.LAND).
     windows = (2 if case == "replanning" else 1) if quick else (8 if case == "replanning" else 16)
     rate = 100.0
     work = Path(tempfile.mkdtemp(prefix=f"bench_stream_{case}_"))
     mission = work / "bench_stream.yaml"
-    mission.write_text(mission_yaml(base, windows, work / "logs"))
+    mission.write_text(mission_yaml(base, windows, work / "logs", sender))
     hog_proc = subprocess.Popen([sys.executable, "-c", HOG]) if hog else None
     tap = Tap()
     tap.start()
@@ -267,6 +281,8 @@ def run_case(case: str, quick: bool) -> dict:
                 str(STREAMER_NICE),
                 "--bare-lateness",
                 str(work / "bare_lateness.npy"),
+                # the sender process's own scheduling (SCHED_FIFO where permitted), the thread's nice
+                *(["--bare-rt", str(SENDER_RT_PRIORITY)] if sender == "process" else []),
             ]
         )
         rc = gs.wait(timeout=300)
@@ -313,6 +329,7 @@ def run_case(case: str, quick: bool) -> dict:
         "mission": base,
         "windows": windows,
         "cpu_hog": hog,
+        "sender": sender,
         "flight_s": round(t84[-1] - t84[0], 2),
         "rate_hz": rate,
         "n": f["n"],
@@ -368,7 +385,7 @@ def run_case(case: str, quick: bool) -> dict:
     )
     if "wake_late_p99_ms" in result:
         print(
-            f"[{case}] wake-up behind the deadline, p99: streamer thread {result['wake_late_p99_ms']:.3f} ms, "
+            f"[{case}] wake-up behind the deadline, p99: the {sender} sending {result['wake_late_p99_ms']:.3f} ms, "
             f"bare sender {result.get('bare_wake_late_p99_ms', float('nan')):.3f} ms"
         )
     return result
@@ -380,8 +397,8 @@ def _deviations(t: list[float], rate: float) -> np.ndarray:
 
 def _wake_lateness(log, bare_file: Path) -> dict:
     """The SENDER's side of the same figures: how late each sender woke behind its deadline
-    (time.monotonic after time.sleep; for the streamer thread that includes taking the GIL back,
-    which the bare sender's process never waits for), p50 / p99 in ms over the same flight (``log``:
+    (the send times the flight logged: the sender process's, or the streamer thread's after
+    time.sleep, which includes taking the GIL back; the bare sender's from its own clock), p50 / p99 in ms over the same flight (``log``:
     the flight's groundstation.postflight.flight_log.FlightLog)."""
     late = log.setpoints.lateness * 1e3
     late = late[np.isfinite(late)]
@@ -499,12 +516,13 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--bare-sender", type=int, metavar="PORT", help=argparse.SUPPRESS)
     ap.add_argument("--bare-nice", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--bare-rt", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--bare-lateness", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.bare_sender:  # the baseline's own process (run_case starts it)
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        bare_sender(a.bare_sender, 100.0, stop, a.bare_nice, a.bare_lateness)
+        bare_sender(a.bare_sender, 100.0, stop, a.bare_nice, a.bare_lateness, a.bare_rt)
         return 0
     # SIGTERM: unwind (the finally in run_case stops the vehicle and the ground station).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

@@ -634,6 +634,9 @@ def _print_summary(summary: dict) -> None:
         )
         if s.get("thread_priority"):
             print(f"streamer thread priority: {s['thread_priority']}")
+        if s.get("sender"):
+            dropped = s.get("sender_dropped") or 0
+            print(f"setpoint sender: {s['sender']}" + (f", {dropped} ticks it woke too late for" if dropped else ""))
     if t:
         print(f"tracking (setpoint vs odometry, 2 Hz samples): RMS {t['rms_m']:.3f} m, max {t['max_m']:.3f} m")
     if lk:

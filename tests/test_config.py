@@ -138,6 +138,7 @@ BAD = [
     ("unit_in_value", [("frame.takeoff_height_m", "1.5 m")], "frame.takeoff_height_m", "unit is in the key name"),
     ("bool_is_not_number", [("stream.rate_hz", True)], "stream.rate_hz", "expected a number"),
     ("yaml_1e2_is_text", [("stream.rate_hz", "1e2")], "stream.rate_hz", "write 1.0e+3"),
+    ("unknown_sender", [("stream.sender", "socket")], "stream.sender", "expected one of process, thread"),
     ("wrong_type_int", [("link.target_sysid", 1.5)], "link.target_sysid", "expected an integer"),
     ("wrong_type_bool", [("logging.rerun", "yes")], "logging.rerun", "expected true or false"),
     ("times_not_increasing", [("trajectory.waypoints.2.t", 1.5)], "trajectory.waypoints[2].t", "times must increase"),
@@ -242,6 +243,7 @@ def test_base_of_the_table_is_valid(tmp_path):
     f.write_text(yaml.safe_dump(BASE))
     m = load_mission(f)
     assert m.stream.rate_hz == 100.0 and m.safety.heartbeat_timeout_s == 3.0
+    assert m.stream.sender == "process"  # the default: a sender process of its own
     assert (m.link.gcs_sysid, m.link.gcs_compid) == (217, 190)
 
 

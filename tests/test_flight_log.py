@@ -133,8 +133,11 @@ def test_setpoint_records_equal_setpoints_sent_and_received(flight):
     # sim_link understands the private dialect: the jerk and sequence messages followed each one.
     assert st["sent_by_type"]["GS_SETPOINT_JERK"] == st["sent_by_type"]["GS_SETPOINT_SEQ"] == n
     assert vehicle["rx_by_type"]["GS_SETPOINT_JERK"] == vehicle["rx_by_type"]["GS_SETPOINT_SEQ"] == n
-    seq = [r["seq"] for r in by_topic[mcap_file.TOPIC_SETPOINT]]
-    assert seq == list(range(n))
+    # Sequence numbers count up; a gap only where the sender process woke so late that the next
+    # tick took the late one's slot (each such drop counted in the summary).
+    seq = np.array([r["seq"] for r in by_topic[mcap_file.TOPIC_SETPOINT]])
+    assert seq[0] == 0 and np.all(np.diff(seq) >= 1)
+    assert seq[-1] + 1 - n == st["sender_dropped"]
 
 
 def test_odometry_records_equal_odometry_received(flight):

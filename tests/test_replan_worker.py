@@ -32,7 +32,7 @@ from groundstation.flight.replan_worker import (
     WorkerInit,
 )
 from groundstation.flight.replanner import FlightReplanner
-from groundstation.flight.streamer import raise_thread_priority
+from groundstation.flight.streamer import raise_process_priority, raise_thread_priority
 from planner import compile_cache
 
 REPO = Path(__file__).resolve().parents[1]
@@ -186,29 +186,54 @@ def test_the_flight_keeps_the_window_whose_solve_raised_and_replans_the_next(two
 
 
 def test_cpu_meter_charges_each_thread_and_the_planning_process_with_what_they_used():
+    """The meter's shares against each one's own clock over the same span: the spinning thread's
+    CLOCK_THREAD_CPUTIME_ID, the spinning process's rusage. How much CPU a busy machine leaves
+    them does not matter; that the meter charges each with what it got does."""
+    hog = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nprint(time.process_time(), flush=True)\n"
+            "t = time.monotonic()\nwhile time.monotonic() - t < 30: pass",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    hog_cpu0 = float(hog.stdout.readline())  # its start-up, before the span
     meter = CpuMeter()
-    hog = subprocess.Popen([sys.executable, "-c", "import time\nt=time.monotonic()\nwhile time.monotonic()-t<3: pass"])
     stop = threading.Event()
+    spun = [0.0]
 
     def spin():
         while not stop.is_set():
-            pass
+            spun[0] = time.thread_time()
 
     t = threading.Thread(target=spin, name="setpoint-streamer-test")
     meter.start(planner_pid=hog.pid)
     t.start()
     time.sleep(1.0)
+    before = spun[0]
+    t_report = time.monotonic()
     rep = meter.report("test", planner_pid=hog.pid)  # while the thread runs: a thread that ended
+    after = spun[0]
+    hog.kill()
+    elapsed = time.monotonic() - t_report
+    _, _, usage = os.wait4(hog.pid, 0)
+    hog.returncode = -9
     stop.set()  # is in the process total only (ended_threads_pct)
     t.join()
-    hog.kill()
-    hog.wait()
+    hog_cpu = usage.ru_utime + usage.ru_stime - hog_cpu0
+    wall = rep["wall_s"]
     by = rep["by_thread_pct"]
-    # the spinning thread (named as the streamer) held about one core; the main thread slept.
-    # Bounds leave room for a busy 2-core host (the GIL is shared with nothing else here).
-    assert by["streamer"] > 40, rep
-    assert by.get("event_loop_and_link", 0.0) < 20, rep
-    assert rep["planner_process_pct"] > 25, rep
+    # /proc counts whole clock ticks (10 ms): over a 1 s span a share is good to 2 % of a core.
+    # The thread's own clock was read just before and just after the meter's reading; the
+    # process's rusage after the kill, at most `elapsed` of CPU later than the meter's reading.
+    tick = 2.5
+    assert 100.0 * before / wall - tick <= by["streamer"] <= 100.0 * after / wall + tick, (rep, before, after)
+    assert after > 0.0
+    hog_pct = rep["planner_process_pct"]
+    assert 100.0 * (hog_cpu - elapsed) / wall - tick <= hog_pct <= 100.0 * hog_cpu / wall + tick, (rep, hog_cpu)
+    assert by.get("event_loop_and_link", 0.0) < 20, rep  # the main thread slept
     assert rep["total_pct_one_core"] >= rep["process_pct_one_core"] + rep["planner_process_pct"] - 1
     assert "CPU: ground station" in CpuMeter.line(rep)
     # The machine: what this process and the hog used is part of what all the cores did (steal is
@@ -218,6 +243,16 @@ def test_cpu_meter_charges_each_thread_and_the_planning_process_with_what_they_u
     assert host["busy_pct_of_all_cores"] + host["steal_pct_of_all_cores"] >= 0.8 * used, rep
     assert 0.0 <= host["steal_pct_of_all_cores"] <= 100.0 and "hypervisor" in CpuMeter.line(rep)
     assert set(rep["run_queue_wait_pct"]) >= {"streamer", "event_loop_and_link"}, rep
+
+
+def test_cpu_meter_adds_the_sender_process():
+    meter = CpuMeter()
+    meter.start(sender_cpu_s=2.0)
+    time.sleep(0.2)
+    rep = meter.report("test", sender_cpu_s=2.05)
+    assert abs(rep["sender_process_pct"] - 100.0 * 0.05 / rep["wall_s"]) < 0.5
+    assert rep["total_pct_one_core"] >= rep["process_pct_one_core"] + rep["sender_process_pct"] - 0.1
+    assert "setpoint sender process" in CpuMeter.line(rep)
 
 
 def test_streamer_priority_is_raised_or_the_reason_is_given(monkeypatch):
@@ -234,3 +269,34 @@ def test_streamer_priority_is_raised_or_the_reason_is_given(monkeypatch):
 
     monkeypatch.setattr(os, "setpriority", refuse)
     assert "nice -10 needs CAP_SYS_NICE" in raise_thread_priority(-10)
+
+
+def test_sender_process_priority_is_real_time_or_the_reason_is_given(monkeypatch):
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        got = raise_process_priority(child.pid, -10, 10)
+        # root (or CAP_SYS_NICE): SCHED_FIFO, as the kernel reports it; otherwise why not
+        if got.startswith("SCHED_FIFO"):
+            assert got == "SCHED_FIFO 10"
+            assert os.sched_getscheduler(child.pid) == os.SCHED_FIFO
+            assert os.sched_getparam(child.pid).sched_priority == 10
+        else:
+            assert "needs CAP_SYS_NICE" in got, got
+
+        def refuse(*_):
+            raise PermissionError(13, "Permission denied")
+
+        # SCHED_FIFO refused: the nice is tried, and the summary says what was done
+        monkeypatch.setattr(os, "sched_setscheduler", refuse)
+        other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+        try:
+            got = raise_process_priority(other.pid, -10, 10)
+            assert got == "nice -10" or "needs CAP_SYS_NICE" in got, got
+            assert os.sched_getscheduler(other.pid) == os.SCHED_OTHER
+        finally:
+            other.kill()
+            other.wait()
+        assert raise_process_priority(child.pid, None, None) == "priority unchanged (not asked)"
+    finally:
+        child.kill()
+        child.wait()

@@ -8,8 +8,10 @@ import socket
 import time
 
 import numpy as np
+import pytest
 
 from groundstation import wire
+from groundstation.flight import sender_process
 from groundstation.flight.streamer import LoopHealth, Streamer, StreamerConfig, encode_setpoint
 from groundstation.vehicle.link import GCSIdentity, Link
 
@@ -59,7 +61,8 @@ def _ramp_program(t0):
     return program
 
 
-async def test_absolute_deadlines_and_no_burst_after_a_stall():
+@pytest.mark.parametrize("sender", ["process", "thread"])
+async def test_absolute_deadlines_and_no_burst_after_a_stall(sender):
     rx = _receiver()
     codec = wire.make_codec(1, 1)
     port = rx.getsockname()[1]
@@ -69,18 +72,20 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
     def stall(k):
         # A blocking sleep inside the streaming loop: the thread misses ~30 deadlines.
         if k == stall_at and not stalled:
-            stalled.append(k)
+            t_stall = time.monotonic()
             time.sleep(0.3)
+            stalled.append((t_stall, time.monotonic()))
 
     async with Link(f"udpout://127.0.0.1:{port}", GCSIdentity(217, 190)) as link:
         t0 = time.monotonic()
         slots = []  # the time of the deadline each send was given (on_sent's ``late`` is from it)
+        lates = []
         s = Streamer(
             link,
-            StreamerConfig(RATE, send_private=True),
+            StreamerConfig(RATE, send_private=True, sender=sender),
             _ramp_program(t0),
             stall_hook=stall,
-            on_sent=lambda now, t_plan, seq, r, ned, late: slots.append(now - late),
+            on_sent=lambda now, t_plan, seq, r, ned, late: (slots.append(now - late), lates.append(late)),
         )
         s.start()
         got = await _collect(rx, codec, 1.2)
@@ -89,12 +94,21 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall():
         got += await _collect(rx, codec, 0.05)
     rx.close()
     assert reason == "test over"
+    st = s.stats
+    # The sender process sent them (a UDP link), and what it holds ran dry during the stall: it
+    # sends only what the streamer handed over, up to LEAD_PERIODS ahead, never a setpoint of its own.
+    assert st.sender.startswith("process (pid ") if sender == "process" else st.sender == "thread"
+    ((t_stall, t_resume),) = stalled
+    sends = np.array(slots) + np.array(lates)  # the send times the sender process reported
+    dry = (sends > t_stall + sender_process.LEAD_PERIODS / RATE + 0.005) & (sends < t_resume)
+    assert not dry.any(), f"{int(dry.sum())} setpoints sent while the streamer stalled"
     seqs = [(t, m.seq, m.plan_time) for t, m in got if m.get_type() == "GS_SETPOINT_SEQ"]
     n84 = sum(1 for _, m in got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
-    st = s.stats
-    # Every setpoint sent arrived (loopback) and sequence numbers count without gaps.
+    # Every setpoint sent arrived (loopback) and sequence numbers count up; a gap only where the
+    # sender process woke so late that it dropped a tick for the next one (counted).
     assert n84 == st.sent == len(seqs)
-    assert [q for _, q, _ in seqs] == list(range(st.sent))
+    q = np.array([q for _, q, _ in seqs])
+    assert np.all(np.diff(q) >= 1) and q[-1] + 1 - len(q) == st.sender_dropped
     # The stall was seen and its deadlines skipped, not made up.
     assert st.stalls >= 1 and st.skipped >= 20
     plan_times = np.array([p for _, _, p in seqs])
@@ -192,3 +206,86 @@ def test_message_84_is_type_mask_0_local_ned_in_ned():
     assert jerk.get_type() == "GS_SETPOINT_JERK" and (jerk.jx, jerk.jy, jerk.jz) == (5.0, 4.0, -6.0)
     assert seq.seq == 7 and abs(seq.plan_time - 2.5) < 1e-6
     assert ned["x"] == 2.0
+
+
+_STREAMING_GROUND_STATION = """
+import asyncio, sys
+import numpy as np
+from groundstation.flight.streamer import Streamer, StreamerConfig
+from groundstation.vehicle.link import GCSIdentity, Link
+
+def program(base):
+    # east = the deadline's monotonic time less `base`: the receiver reads each tick's deadline
+    return lambda now: (0.0, np.r_[now - base, np.zeros(13)])
+
+async def main(port, base):
+    async with Link(f"udpout://127.0.0.1:{port}", GCSIdentity(217, 190)) as link:
+        s = Streamer(link, StreamerConfig(100.0), program(base))
+        s.start()
+        while s.stats.sent < 20:
+            await asyncio.sleep(0.01)
+        print(s.stats.sender, flush=True)
+        await asyncio.sleep(60)
+
+asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
+"""
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (a container's init may never reap an orphan)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_killed_ground_station_leaves_no_sender_streaming():
+    """SIGKILL the ground station mid-stream: its sender process sees the pipe close, discards
+    what it holds and exits; nothing reaches the vehicle after the kill (PX4's offboard-loss
+    failsafe takes over, as when the thread stopped)."""
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    rx = _receiver()
+    codec = wire.make_codec(1, 1)
+    base = time.monotonic()
+    gs = subprocess.Popen(
+        [sys.executable, "-c", _STREAMING_GROUND_STATION, str(rx.getsockname()[1]), repr(base)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = gs.stdout.readline()
+        m = re.match(r"process \(pid (\d+),", line)
+        assert m, f"the ground station's sender: {line!r}"
+        pid = int(m.group(1))
+        assert _alive(pid)
+        time.sleep(0.2)
+        _drain(rx, codec)
+        t_kill = time.monotonic()
+        gs.send_signal(signal.SIGKILL)
+        gs.wait(5)
+        t_end = time.monotonic() + 0.5
+        got = []
+        while time.monotonic() < t_end:
+            got += _drain(rx, codec)
+            time.sleep(0.002)
+        t_gone = time.monotonic() + 5.0
+        while _alive(pid) and time.monotonic() < t_gone:
+            time.sleep(0.01)
+        assert not _alive(pid), "the sender process outlived its ground station"
+    finally:
+        if gs.poll() is None:
+            gs.kill()
+        rx.close()
+    deadlines = [base + m.y for _, m in got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]  # NED y = east
+    # What arrived after the kill had been handed over before it: at most LEAD_PERIODS ahead (float32 on
+    # the wire: 1e-4 s). The sender streamed nothing of its own once its ground station was gone.
+    late = [d - t_kill for d in deadlines if d > t_kill + sender_process.LEAD_PERIODS / 100.0 + 1e-3]
+    assert not late, f"{len(late)} setpoints handed over after the kill (deadlines {late[:3]} s after it)"
+    assert len(set(deadlines)) == len(deadlines), "a setpoint was sent twice"
+    held = [d for d in deadlines if d > t_kill]
+    assert len(held) <= int(sender_process.LEAD_PERIODS) + 1, held

@@ -123,6 +123,7 @@ class CpuMeter:
         self._proc0 = 0.0
         self._threads0: dict[int, tuple[str, float]] | None = None
         self._planner0: float | None = None
+        self._sender0: float | None = None
         self._host0: dict[str, float] | None = None
         self._wait0: dict[int, float] | None = None
 
@@ -130,20 +131,22 @@ class CpuMeter:
     def started(self) -> bool:
         return self.t0 is not None
 
-    def start(self, planner_pid: int | None = None) -> None:
+    def start(self, planner_pid: int | None = None, sender_cpu_s: float | None = None) -> None:
+        """``sender_cpu_s``: the setpoint sender process's CPU so far (Streamer.sender_cpu_s)."""
         self.t0 = time.monotonic()
+        self._sender0 = sender_cpu_s
         self._proc0 = time.process_time()
         self._threads0 = thread_cpu_s()
         self._planner0 = process_cpu_s(planner_pid) if planner_pid is not None else None
         self._host0 = host_cpu_s()
         self._wait0 = run_queue_wait_s()
 
-    def report(self, span: str, planner_pid: int | None = None) -> dict:
+    def report(self, span: str, planner_pid: int | None = None, sender_cpu_s: float | None = None) -> dict:
         """The span's figures: wall_s, process_pct_one_core (this process), by_thread_pct (the
         groups of THREAD_GROUPS, ``native`` and ``other_python``), native_threads_pct (the native
         threads by kernel name, above 0.5 %), ended_threads_pct, planner_process_pct (the
-        planning process, when there is one), total_pct_one_core and cpu_s_per_flight_minute
-        (both processes)."""
+        planning process, when there is one), sender_process_pct (the setpoint sender process,
+        when there is one), total_pct_one_core and cpu_s_per_flight_minute (all the processes)."""
         if self.t0 is None:
             raise RuntimeError("CpuMeter.report before start")
         wall = max(time.monotonic() - self.t0, 1e-9)
@@ -176,7 +179,11 @@ class CpuMeter:
         if planner is not None:
             out["planner_pid"] = planner_pid
             out["planner_process_pct"] = pct(planner)
-        total = proc + (planner or 0.0)
+        sender = None
+        if sender_cpu_s is not None and self._sender0 is not None:
+            sender = max(sender_cpu_s - self._sender0, 0.0)
+            out["sender_process_pct"] = pct(sender)
+        total = proc + (planner or 0.0) + (sender or 0.0)
         out["total_pct_one_core"] = pct(total)
         out["cpu_s_per_flight_minute"] = round(60.0 * total / wall, 2)
         host = host_cpu_s()
@@ -205,6 +212,8 @@ class CpuMeter:
         by = rep.get("by_thread_pct")
         if isinstance(by, dict):
             parts[0] += " (" + ", ".join(f"{g} {v:.1f}" for g, v in by.items() if v >= 0.1) + ")"
+        if "sender_process_pct" in rep:
+            parts.append(f"setpoint sender process {rep['sender_process_pct']:.1f} %")
         if "planner_process_pct" in rep:
             parts.append(f"planning process {rep['planner_process_pct']:.1f} %")
         parts.append(f"{rep['cpu_s_per_flight_minute']:.1f} CPU-s per flight minute ({rep['span']})")

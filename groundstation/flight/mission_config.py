@@ -67,6 +67,7 @@ Schema (``*`` = required; defaults in the dataclasses below)::
       rc_loss_action: land               # NAV_RCL_ACT: hold | return | land | terminate | disarm
     stream:
       rate_hz: 100
+      sender: process | thread           # who sends each setpoint at its deadline (see streamer)
     safety:
       heartbeat_timeout_s: 3.0
       odometry_max_age_s: 0.3
@@ -378,6 +379,9 @@ class FailsafeConfig:
 @dataclass(frozen=True)
 class StreamConfig:
     rate_hz: float = 100.0
+    #: "process": a sender process of its own puts each prepared setpoint on the wire at its
+    #: deadline (groundstation.flight.sender_process); "thread": the streamer thread sends it.
+    sender: str = "process"
 
 
 @dataclass(frozen=True)
@@ -1190,7 +1194,10 @@ def parse_mission(data: Any, source: str = "<string>", base_dir: Path | None = N
     geofence = _parse_geofence(top.section("geofence"))
     failsafe = _parse_failsafe(top.section("failsafe", required=False))
     st = top.section("stream", required=False)
-    stream = StreamConfig(rate_hz=st.number("rate_hz", 100.0, lo=10.0, hi=250.0))
+    stream = StreamConfig(
+        rate_hz=st.number("rate_hz", 100.0, lo=10.0, hi=250.0),
+        sender=st.choice("sender", ("process", "thread"), "process"),
+    )
     st.done()
     safety = _parse_safety(top.section("safety", required=False))
     logging_ = _parse_logging(top.section("logging", required=False))
@@ -1379,7 +1386,7 @@ def _mission_to_dict(m: Mission) -> dict:
         "frame": frame,
         "geofence": fence,
         "failsafe": {fl.name: getattr(m.failsafe, fl.name) for fl in fields(FailsafeConfig)},
-        "stream": {"rate_hz": m.stream.rate_hz},
+        "stream": {"rate_hz": m.stream.rate_hz, "sender": m.stream.sender},
         "safety": {fl.name: getattr(m.safety, fl.name) for fl in fields(SafetyConfig)},
         "logging": {
             "root": str(m.logging.root),

@@ -333,6 +333,8 @@ class MissionRunner:
             "rate_hz": round(s.rate(), 2),
             "stop_reason": s.stop_reason,
             "thread_priority": s.priority,
+            "sender": s.sender,
+            "sender_dropped": s.sender_dropped,
             "gc_max_pause_ms": round(self.gc_pauses.max_s * 1e3, 2),
             "gc_collections": self.gc_pauses.count,
         }
@@ -706,7 +708,7 @@ class MissionRunner:
         self.t_plan0 = now - lead
         self.journal.event("plan_clock", {"armed_for_s": now - self.t_armed, "lead_s": lead})
         self.streamer.set_program(self._plan_program())
-        self.cpu.start(self._planner_pid())
+        self.cpu.start(self._planner_pid(), self.streamer.sender_cpu_s())
         if not await self.safe.wait_mode({wire.PX4Mode.OFFBOARD.custom_mode}, 3.0):
             raise MissionFailure(ExitCode.ABORTED, "OFFBOARD accepted but the heartbeat never showed it")
         self.safety.expected_modes = frozenset({wire.PX4Mode.OFFBOARD.custom_mode})
@@ -791,7 +793,7 @@ class MissionRunner:
         self._spawn(self.safety.run(), "safety")
         self.streamer = Streamer(
             self.link,
-            StreamerConfig(self.mission.stream.rate_hz, send_private=self._private),
+            StreamerConfig(self.mission.stream.rate_hz, send_private=self._private, sender=self.mission.stream.sender),
             lambda now: (t_start, hold),
             health=[self.loop_health.check, self.safety.alive],
             on_sent=self._on_setpoint_sent,
@@ -927,7 +929,7 @@ class MissionRunner:
 
     def _report_cpu(self, span: str) -> None:
         """The flight's CPU (groundstation.flight.cpu_meter): in the result, the log, the console."""
-        rep = self.cpu.report(span, self._planner_pid())
+        rep = self.cpu.report(span, self._planner_pid(), self.streamer.sender_cpu_s() if self.streamer else None)
         self.result.cpu = rep
         self.journal.event("cpu", rep)
         self.console.line("               " + CpuMeter.line(rep))

@@ -1,9 +1,19 @@
 """The setpoint streamer: SET_POSITION_TARGET_LOCAL_NED at the mission's rate on absolute deadlines.
 
-Tick k is due at t_k = t_0 + k / rate on ``time.monotonic``; the streamer sleeps until the
-deadline (a dedicated thread with ``time.sleep``: an asyncio timer rounds up to the millisecond and
-waits behind whatever the event loop is doing). After a stall it sends the setpoint for NOW and
-counts the deadlines it skipped: never a burst of stale setpoints. Each setpoint is time-indexed:
+Tick k is due at t_k = t_0 + k / rate on ``time.monotonic``. Who puts it on the wire
+(``StreamerConfig.sender``, the mission's ``stream.sender``):
+
+- ``process`` (the default, on a UDP link): the streamer thread prepares tick k at t_k - LEAD_PERIODS / rate
+  (the setpoint for t_k, packed) and a sender process of its own sends it at t_k from the link's
+  socket (``groundstation.flight.sender_process``: no GIL in common with the ground station, so
+  the event loop, the recorder and the garbage collector cannot delay a send). A tick the thread
+  could not hand over in time is skipped; the sender sends nothing it was not given.
+- ``thread`` (and on a serial line, where two writers would interleave their packets' bytes):
+  the thread sleeps until the deadline (``time.sleep``: an asyncio timer rounds up to the
+  millisecond and waits behind whatever the event loop is doing) and sends. After a stall it sends
+  the setpoint for NOW.
+
+Either way it counts the deadlines it skipped: never a burst of stale setpoints. Each setpoint is time-indexed:
 the program maps the monotonic time of the send to (t_plan, r(t_plan)), r the 14-value ENU
 reference of ``planner.plan.Plan.setpoint``; ``wire.setpoint_enu_to_ned`` makes the NED fields.
 
@@ -12,9 +22,11 @@ the vehicle understands the private dialect (sim_link), GS_SETPOINT_JERK and GS_
 each message 84 (in addition to it, never instead).
 
 It STOPS, for good, as soon as its producer is unhealthy (a health check returns a reason, the
-program raises or returns a non-finite setpoint): a stale setpoint must never be flown, so PX4's own
-offboard-loss failsafe (COM_OF_LOSS_T, pinned by the mission) takes over. The only call it makes
-per tick besides sending is ``on_sent`` (the recorder's non-blocking enqueue).
+program raises or returns a non-finite setpoint, the sender process ends or falls silent): a stale
+setpoint must never be flown, so PX4's own offboard-loss failsafe (COM_OF_LOSS_T, pinned by the
+mission) takes over; ``stop`` makes the sender process discard what it holds at once. The only call
+it makes per tick besides sending is ``on_sent`` (the recorder's non-blocking enqueue), with the
+time the setpoint was really sent.
 """
 
 from __future__ import annotations
@@ -29,6 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from groundstation import wire
+from groundstation.flight import sender_process
+from groundstation.wire import signing as mavsign
 
 #: program(t_mono) -> (t_plan, r14 in the vehicle's local ENU frame)
 Program = Callable[[float], tuple[float, np.ndarray]]
@@ -66,15 +80,34 @@ STREAMER_NICE = -10
 GIL_SWITCH_INTERVAL_S = 0.0001
 
 
+#: The sender process's real-time priority (SCHED_FIFO, 1-99). Measured (bench/stream.py, this
+#: 2-core machine): at nice -10 the sender woke within 0.2 ms of its deadline at p99, but now and
+#: then 1-3 ms late, whatever ran on its core finishing its time slice first (the kernel's EEVDF
+#: scheduler lets the running task run to its slice's end): those few wake-ups were the stream's
+#: p99 at the receiver. A SCHED_FIFO process preempts every normal task at once. It sleeps 99 %
+#: of the time and uses 1-2 % of a core, so it takes nothing the others would use; PX4 SITL's own
+#: real-time threads (run as root: 25 of its 27, priorities up to 99) above 10 still preempt it.
+SENDER_RT_PRIORITY = 10
+
+
 @dataclass(frozen=True)
 class StreamerConfig:
     rate_hz: float = 100.0
     send_private: bool = False  # GS_SETPOINT_JERK + GS_SETPOINT_SEQ (sim_link dialect)
     thread_nice: int | None = STREAMER_NICE  # None: leave the thread's priority alone
+    #: "process": the thread prepares each tick ahead and a sender process of its own sends it at
+    #: its deadline (groundstation.flight.sender_process; UDP links); "thread": the thread sends.
+    sender: str = "process"
+    #: the sender process's SCHED_FIFO priority (None: only the nice above)
+    sender_rt_priority: int | None = SENDER_RT_PRIORITY
 
     def __post_init__(self):
         if not (1.0 <= self.rate_hz <= 1000.0):
             raise ValueError(f"stream rate {self.rate_hz} Hz outside 1..1000")
+        if self.sender_rt_priority is not None and not (1 <= self.sender_rt_priority <= 99):
+            raise ValueError(f"sender real-time priority {self.sender_rt_priority} outside 1..99")
+        if self.sender not in ("process", "thread"):
+            raise ValueError(f"stream sender {self.sender!r}: 'process' or 'thread'")
         if self.thread_nice is not None and not (-20 <= self.thread_nice <= 19):
             raise ValueError(f"thread nice {self.thread_nice} outside -20..19")
 
@@ -111,6 +144,9 @@ class StreamerStats:
     t_last: float | None = None
     stop_reason: str | None = None
     priority: str | None = None  # the thread's priority as raise_thread_priority left it
+    #: who sends: "process (pid N, nice -10)", or "thread" and why not a process
+    sender: str | None = None
+    sender_dropped: int = 0  # ticks the sender process woke too late for (counted in skipped too)
 
     def rate(self) -> float:
         if self.t_first is None or self.t_last is None or self.t_last <= self.t_first:
@@ -234,11 +270,17 @@ class Streamer:
         self._thread: threading.Thread | None = None
         self._done: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._sender: sender_process.SenderProcess | None = None
 
     # ------------------------------------------------------------------------------------------
     def set_program(self, program: Program) -> None:
         """Swap the program (one assignment: the thread sees the old or the new, atomically)."""
         self._program = program
+
+    def sender_cpu_s(self) -> float | None:
+        """The sender process's CPU so far (s), None without one (thread mode, not started)."""
+        sender = self._sender
+        return None if sender is None else sender.cpu_s()
 
     @property
     def running(self) -> bool:
@@ -259,6 +301,9 @@ class Streamer:
         if self.stats.stop_reason is None:
             self.stats.stop_reason = reason
         self._stop.set()
+        sender = self._sender
+        if sender is not None:
+            sender.stop()  # at once, from this thread: what it holds is never sent
 
     def join(self, timeout: float | None = None) -> None:
         if self._thread is not None:
@@ -275,7 +320,16 @@ class Streamer:
         reason = "stopped"
         self.stats.priority = raise_thread_priority(self.config.thread_nice)
         try:
-            reason = self._loop_body()
+            endpoint = self.link.udp_endpoint() if self.config.sender == "process" else None
+            if endpoint is not None:
+                reason = self._process_body(*endpoint)
+            else:
+                self.stats.sender = (
+                    "thread"
+                    if self.config.sender == "thread"
+                    else "thread (a sender process needs a UDP link with a known vehicle address)"
+                )
+                reason = self._loop_body()
         except BaseException as exc:  # a bug: stop streaming, say why
             reason = f"streamer error: {exc!r}"
         finally:
@@ -294,6 +348,9 @@ class Streamer:
                     pass
 
     def _evaluate(self, t: float, seq: int, time_boot_ms: int):
+        return self._evaluate_with(self.link.codec, t, seq, time_boot_ms)
+
+    def _evaluate_with(self, codec, t: float, seq: int, time_boot_ms: int):
         """(t_plan, r, msgs, ned) for monotonic time t, or a stop reason (str)."""
         try:
             t_plan, r = self._program(t)
@@ -303,7 +360,7 @@ class Streamer:
         if r.shape != (14,) or not np.all(np.isfinite(r)) or not math.isfinite(t_plan):
             return "unhealthy: setpoint producer returned a non-finite setpoint"
         msgs, ned = encode_setpoint(
-            self.link.codec, None, self.link.target, time_boot_ms, seq, t_plan, r, self.config.send_private
+            codec, None, self.link.target, time_boot_ms, seq, t_plan, r, self.config.send_private
         )
         return t_plan, r, msgs, ned
 
@@ -369,6 +426,148 @@ class Streamer:
             seq += 1
             k += 1
         return self.stats.stop_reason or "stopped"
+
+    # ------------------------------------------------------------------------------------------
+    def _process_body(self, sock, peer) -> str:
+        """Process mode: tick k is prepared ``LEAD_PERIODS`` periods before its deadline (the same setpoint,
+        evaluated at the deadline's time, as the thread would send) and handed to the sender
+        process, which sends it at the deadline. A tick that can no longer be handed over in time
+        is skipped (the first deadline far enough ahead is handed over next: never a burst);
+        the sender's reports give the real send times, which are what ``on_sent`` and the stats
+        see."""
+        period = 1.0 / self.config.rate_hz
+        rate = self.config.rate_hz
+        lead = max(sender_process.LEAD_PERIODS * period, 1.5 * sender_process.MIN_HANDOVER_S)
+        link = self.link
+        st = self.stats
+        stop = self._stop
+        codec = link.second_stream_codec()
+        sender = sender_process.SenderProcess(sock, peer, period)
+        self._sender = sender
+        if stop.is_set():
+            sender.stop()
+        pending: dict[int, tuple] = {}  # k -> (deadline, seq, t_plan, r, ned, types, n_bytes)
+        st.sender = f"process (pid {sender.proc.pid}, {raise_process_priority(sender.proc.pid, self.config.thread_nice, self.config.sender_rt_priority)})"
+        try:
+            if not sender.wait_ready(5.0):
+                return "unhealthy: the setpoint sender process did not start"
+            t0 = time.monotonic() + lead
+            k = 0
+            seq = 0
+            while not stop.is_set():
+                if self.stall_hook is not None:
+                    self.stall_hook(k)
+                deadline = t0 + k * period
+                now = time.monotonic()
+                if now < deadline - lead:
+                    time.sleep(deadline - lead - now)
+                self._take_reports(sender.reports(), pending)
+                if stop.is_set():
+                    break
+                now = time.monotonic()
+                if deadline - now < sender_process.MIN_HANDOVER_S:
+                    # Too late to hand this deadline over: skip to the first one far enough ahead.
+                    due = math.ceil((now + sender_process.MIN_HANDOVER_S - t0) * rate)
+                    st.skipped += due - k
+                    st.stalls += 1
+                    k = due
+                    continue
+                for check in self.health:
+                    why = check(now)
+                    if why is not None:
+                        return f"unhealthy: {why}"
+                why = self._sender_health(sender, pending, now)
+                if why is not None:
+                    return f"unhealthy: {why}"
+                prepared = self._evaluate_with(codec, deadline, seq, link.time_boot_ms(deadline))
+                if isinstance(prepared, str):
+                    return prepared
+                t_plan, r, msgs, ned = prepared
+                datagrams = []
+                for msg in msgs:
+                    mavsign.before_pack(codec)
+                    datagrams.append(msg.pack(codec))
+                why = sender.hand_over(sender_process.pack_tick(deadline, k, datagrams))
+                if why is not None:
+                    return f"unhealthy: {why}"
+                pending[k & 0xFFFFFFFF] = (
+                    deadline,
+                    seq,
+                    t_plan,
+                    r,
+                    ned,
+                    [m.get_type() for m in msgs],
+                    sum(len(d) for d in datagrams),
+                )
+                seq += 1
+                k += 1
+            return self.stats.stop_reason or "stopped"
+        finally:
+            self._take_reports(sender.close(), pending)
+
+    def _sender_health(self, sender, pending: dict, now: float) -> str | None:
+        code = sender.proc.poll()
+        if code is not None:
+            return f"the setpoint sender process exited (status {code})"
+        if pending:
+            oldest = min(v[0] for v in pending.values())
+            if now - oldest > 0.25:
+                return f"the setpoint sender process silent for {now - oldest:.2f} s"
+        return None
+
+    def _take_reports(self, reports, pending: dict) -> None:
+        st = self.stats
+        by_type = st.sent_by_type
+        for k, t_send, status, refused in reports:
+            entry = pending.pop(k, None)
+            if entry is None:
+                continue
+            deadline, seq, t_plan, r, ned, types, n_bytes = entry
+            if status == sender_process.DROPPED:
+                st.skipped += 1
+                st.stalls += 1
+                st.sender_dropped += 1
+                continue
+            late = t_send - deadline
+            if late > st.max_late_s:
+                st.max_late_s = late
+            st.send_failed += refused
+            if refused == 0:
+                for kind in types:
+                    by_type[kind] = by_type.get(kind, 0) + 1
+            self.link.count_sent(len(types) - refused, n_bytes, refused)
+            self.last_setpoint = (t_send, t_plan, r)
+            st.sent += 1
+            if st.t_first is None:
+                st.t_first = t_send
+            st.t_last = t_send
+            if self.on_sent is not None:
+                self.on_sent(t_send, t_plan, seq, r, ned, late)
+
+
+def raise_process_priority(pid: int, nice: int | None, rt_priority: int | None = None) -> str:
+    """Make another process (the sender) SCHED_FIFO at ``rt_priority``, or where that is refused
+    (it needs CAP_SYS_NICE, as a negative nice does) give it ``nice``; returns what was done, as
+    raise_thread_priority does."""
+    import os
+
+    if rt_priority is not None and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(rt_priority))
+            return f"SCHED_FIFO {os.sched_getparam(pid).sched_priority}"
+        except PermissionError:
+            pass  # no CAP_SYS_NICE: the nice below is refused too, and says so
+        except OSError as exc:
+            return f"priority unchanged ({exc.strerror})"
+    if nice is None:
+        return "priority unchanged (not asked)"
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+    except PermissionError:
+        return f"nice {os.getpriority(os.PRIO_PROCESS, pid)} (SCHED_FIFO or nice {nice} needs CAP_SYS_NICE)"
+    except OSError as exc:
+        return f"priority unchanged ({exc.strerror})"
+    return f"nice {os.getpriority(os.PRIO_PROCESS, pid)}"
 
 
 def _set_once(fut: asyncio.Future, value) -> None:

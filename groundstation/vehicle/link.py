@@ -678,6 +678,33 @@ class Link:
         with self._pack_lock:
             return self.send_bytes(self._pack(msg), on_loop=False)
 
+    def udp_endpoint(self) -> tuple[socket.socket, tuple] | None:
+        """The link's UDP socket and the vehicle's address, for a sender process that sends from
+        the same source port; None on a serial line (two writers would interleave bytes of their
+        packets) or before the vehicle's address is known."""
+        if self._serial_fd is not None or self._sock is None or self.peer is None or self._closed:
+            return None
+        return self._sock, self.peer
+
+    def second_stream_codec(self):
+        """A codec for a second sending stream of ours (the setpoint sender's): the same system
+        and component, a sequence number of its own, and with signing the next link id, so that
+        its signing timestamps form a stream of their own (MAVLink signing: one per link id,
+        system and component). The setpoints are packed ahead of their send, so in one stream
+        with the event loop's messages a later HEARTBEAT would carry a newer timestamp than a
+        setpoint sent after it, which a vehicle that requires signing refuses as a replay."""
+        codec = wire.make_codec(self.identity.sysid, self.identity.compid)
+        if self.signing is not None:
+            mavsign.enable(codec, self.signing.key, (self.signing.link_id + 1) % 256)
+        return codec
+
+    def count_sent(self, n_messages: int, n_bytes: int, refused: int) -> None:
+        """Account for messages a sender process put on the wire from this link's socket."""
+        st = self.stats
+        st.tx_messages += n_messages
+        st.tx_bytes += n_bytes
+        st.tx_dropped += refused
+
     def _serial_write(self, buf: bytes) -> None:
         if self._serial_out:
             self._serial_out += buf
