@@ -416,13 +416,7 @@ class Streamer:
                     by_type[kind] = by_type.get(kind, 0) + 1
                 else:
                     st.send_failed += 1
-            self.last_setpoint = (now, t_plan, r)
-            st.sent += 1
-            if st.t_first is None:
-                st.t_first = now
-            st.t_last = now
-            if self.on_sent is not None:
-                self.on_sent(now, t_plan, seq, r, ned, late)
+            self._record_sent(now, t_plan, seq, r, ned, late)
             seq += 1
             k += 1
         return self.stats.stop_reason or "stopped"
@@ -536,13 +530,18 @@ class Streamer:
                 for kind in types:
                     by_type[kind] = by_type.get(kind, 0) + 1
             self.link.count_sent(len(types) - refused, n_bytes, refused)
-            self.last_setpoint = (t_send, t_plan, r)
-            st.sent += 1
-            if st.t_first is None:
-                st.t_first = t_send
-            st.t_last = t_send
-            if self.on_sent is not None:
-                self.on_sent(t_send, t_plan, seq, r, ned, late)
+            self._record_sent(t_send, t_plan, seq, r, ned, late)
+
+    def _record_sent(self, t: float, t_plan: float, seq: int, r: np.ndarray, ned: dict, late: float) -> None:
+        """One setpoint on the wire at ``t``: the stats, ``last_setpoint`` and ``on_sent``."""
+        st = self.stats
+        self.last_setpoint = (t, t_plan, r)
+        st.sent += 1
+        if st.t_first is None:
+            st.t_first = t
+        st.t_last = t
+        if self.on_sent is not None:
+            self.on_sent(t, t_plan, seq, r, ned, late)
 
 
 def raise_process_priority(pid: int, nice: int | None, rt_priority: int | None = None) -> str:
