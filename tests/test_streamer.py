@@ -289,3 +289,37 @@ def test_a_killed_ground_station_leaves_no_sender_streaming():
     assert len(set(deadlines)) == len(deadlines), "a setpoint was sent twice"
     held = [d for d in deadlines if d > t_kill]
     assert len(held) <= int(sender_process.LEAD_PERIODS) + 1, held
+
+
+def test_the_sender_never_sends_a_stale_tick():
+    """A tick handed over after its deadline (a ground station stalled between preparing and
+    handing it over) is dropped and reported, never sent; a tick in time is sent at its deadline."""
+    rx = _receiver()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.01)
+    reports = []
+    try:
+        assert sender.wait_ready(10.0)
+        now = time.monotonic()
+        stale, fresh = now - 0.05, now + 0.03
+        assert sender.hand_over(sender_process.pack_tick(stale, 1, [b"stale"])) is None
+        assert sender.hand_over(sender_process.pack_tick(fresh, 2, [b"fresh"])) is None
+        t_end = time.monotonic() + 3.0
+        while len(reports) < 2 and time.monotonic() < t_end:
+            time.sleep(0.01)
+            reports += sender.reports()
+        got = []
+        while True:
+            try:
+                got.append(rx.recv(64))
+            except BlockingIOError:
+                break
+    finally:
+        reports += sender.close()
+        tx.close()
+        rx.close()
+    by_k = {k: (t, status) for k, t, status, _ in reports}
+    assert by_k[1][1] == sender_process.DROPPED
+    assert by_k[2][1] == sender_process.SENT and by_k[2][0] >= fresh
+    assert got == [b"fresh"]

@@ -17,7 +17,8 @@ discards its queue and exits on a STOP record, when the pipe from the ground sta
 ground station ended, even killed: what it holds then, at most ``LEAD_PERIODS`` of ticks, may go out
 while the kernel tears the dead process down) or when its parent process changes. Woken more
 than half a period late, it sends the next tick in the late one's slot and drops the late one
-(counted): never a burst of two.
+(counted): never a burst of two; a tick more than half a period past its deadline with no newer
+one (handed over late by a stalled ground station) is dropped, never sent stale.
 
 Pipes (both little-endian, each record far below PIPE_BUF, so that every write is atomic):
 - ground station -> sender: records ``<B d I H`` (kind 1 = tick, 2 = stop; deadline on
@@ -121,6 +122,13 @@ def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float
                 _, k, _ = queue.popleft()
                 os.write(out_fd, REPORT.pack(k, now, DROPPED, 0))
             deadline, k, datagrams = queue.popleft()
+            if now - deadline > 0.5 * period:
+                # Stale (handed over late by a stalled ground station, or woken late with no
+                # newer tick): never sent. The thread, too, never sends a setpoint for a time
+                # more than a millisecond past; this process cannot make the one for NOW.
+                os.write(out_fd, REPORT.pack(k, now, DROPPED, 0))
+                now = time.monotonic()
+                continue
             refused = 0
             for d in datagrams:
                 try:
