@@ -184,7 +184,6 @@ class SenderProcess:
         os.set_blocking(self._from_child, False)
         os.set_blocking(self._to_child, False)  # a stuck sender must never block the streamer
         self._rx = bytearray()
-        self._final_cpu_s: float | None = None
         self.stopped = False
 
     def wait_ready(self, timeout: float) -> bool:
@@ -238,21 +237,8 @@ class SenderProcess:
                 pass  # gone already, or its pipe full: the close below ends it just the same
             os.close(self._to_child)
 
-    def cpu_s(self) -> float | None:
-        """The process's CPU so far (utime + stime, s; Linux /proc), its last reading once it has
-        been closed; None where there is no /proc."""
-        if self._final_cpu_s is not None or self.proc.returncode is not None:
-            return self._final_cpu_s
-        try:
-            with open(f"/proc/{self.proc.pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, IndexError, ValueError):
-            return None
-
     def close(self, timeout: float = 1.0) -> list[tuple[int, float, int, int]]:
         """Stop, wait for the process (kill it after ``timeout``) and return its last reports."""
-        self._final_cpu_s = self.cpu_s()
         self.stop()
         try:
             self.proc.wait(timeout)

@@ -42,6 +42,7 @@ import numpy as np
 
 from groundstation import wire
 from groundstation.flight import sender_process
+from groundstation.flight.cpu_meter import process_cpu_s
 from groundstation.wire import signing as mavsign
 
 #: program(t_mono) -> (t_plan, r14 in the vehicle's local ENU frame)
@@ -271,6 +272,7 @@ class Streamer:
         self._done: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sender: sender_process.SenderProcess | None = None
+        self._sender_final_cpu_s: float | None = None
 
     # ------------------------------------------------------------------------------------------
     def set_program(self, program: Program) -> None:
@@ -278,9 +280,13 @@ class Streamer:
         self._program = program
 
     def sender_cpu_s(self) -> float | None:
-        """The sender process's CPU so far (s), None without one (thread mode, not started)."""
+        """The sender process's CPU so far (s; its last reading once it has ended), None without
+        one (thread mode, not started) or without /proc."""
         sender = self._sender
-        return None if sender is None else sender.cpu_s()
+        if sender is None:
+            return None
+        final = self._sender_final_cpu_s
+        return final if final is not None else process_cpu_s(sender.proc.pid)
 
     @property
     def running(self) -> bool:
@@ -400,10 +406,9 @@ class Streamer:
             late = now - (t0 + k * period)  # negative when this send took the next slot
             if late > st.max_late_s:
                 st.max_late_s = late
-            for check in self.health:
-                why = check(now)
-                if why is not None:
-                    return f"unhealthy: {why}"
+            why = self._unhealthy(now)
+            if why is not None:
+                return why
             if now - deadline > PREPARED_MAX_AGE_S:
                 # Woke late: the prepared setpoint is for a time already past; send NOW's.
                 prepared = self._evaluate(now, seq, link.time_boot_ms(now))
@@ -466,13 +471,9 @@ class Streamer:
                     st.stalls += 1
                     k = due
                     continue
-                for check in self.health:
-                    why = check(now)
-                    if why is not None:
-                        return f"unhealthy: {why}"
-                why = self._sender_health(sender, pending, now)
+                why = self._unhealthy(now) or self._sender_health(sender, pending, now)
                 if why is not None:
-                    return f"unhealthy: {why}"
+                    return why
                 prepared = self._evaluate_with(codec, deadline, seq, link.time_boot_ms(deadline))
                 if isinstance(prepared, str):
                     return prepared
@@ -497,16 +498,25 @@ class Streamer:
                 k += 1
             return self.stats.stop_reason or "stopped"
         finally:
+            self._sender_final_cpu_s = process_cpu_s(sender.proc.pid)
             self._take_reports(sender.close(), pending)
+
+    def _unhealthy(self, now: float) -> str | None:
+        """The stop reason of the first health check that fails, else None."""
+        for check in self.health:
+            why = check(now)
+            if why is not None:
+                return f"unhealthy: {why}"
+        return None
 
     def _sender_health(self, sender, pending: dict, now: float) -> str | None:
         code = sender.proc.poll()
         if code is not None:
-            return f"the setpoint sender process exited (status {code})"
+            return f"unhealthy: the setpoint sender process exited (status {code})"
         if pending:
-            oldest = min(v[0] for v in pending.values())
+            oldest = next(iter(pending.values()))[0]  # handed over in deadline order
             if now - oldest > 0.25:
-                return f"the setpoint sender process silent for {now - oldest:.2f} s"
+                return f"unhealthy: the setpoint sender process silent for {now - oldest:.2f} s"
         return None
 
     def _take_reports(self, reports, pending: dict) -> None:
