@@ -55,9 +55,8 @@ PX4_MISSIONS = {
 BARE = (
     "import json, sys, threading, time, socket; sys.path.insert(0, {bench!r}); from stream import bare_sender; "
     "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(('127.0.0.1', 0)); stop = threading.Event(); "
-    "threading.Timer({secs}, stop.set).start(); c0, t0 = time.process_time(), time.monotonic(); "
-    "bare_sender(s.getsockname()[1], 100.0, stop); "
-    "print(json.dumps([time.process_time() - c0, time.monotonic() - t0]))"
+    "threading.Timer({secs}, stop.set).start(); "
+    "print(json.dumps(bare_sender(s.getsockname()[1], 100.0, stop)))"
 )
 
 

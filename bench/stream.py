@@ -148,18 +148,31 @@ def bare_sender(
     nice: int | None = None,
     lateness_out: str | None = None,
     rt_priority: int | None = None,
-) -> None:
+    wait_go: bool = False,
+) -> tuple[float, float]:
     """The baseline: message 84 on absolute deadlines, time.sleep, nothing else; scheduled as
     the ground station's sender is (the sender process SCHED_FIFO at SENDER_RT_PRIORITY where
     permitted, else at STREAMER_NICE; the streamer thread at STREAMER_NICE): a baseline scheduled
-    below it would lose the cores to it and flatter the ratio."""
+    below it would lose the cores to it and flatter the ratio. Returns its CPU and wall time
+    over the sending loop alone (s), for bench/flight_cpu.py's baseline.
+
+    Everything it needs is made BEFORE its priority is raised, and it sends only once told to
+    (``wait_go``: a line on stdin, when the flight's stream starts): pymavlink's dialect takes 0.4 s of CPU to
+    build, and built at SCHED_FIFO it held one of the two cores from the ground station's
+    process 0.3 s into every stream (beside the hog, the only other core was the hog's: the
+    30-80 ms "start-of-stream stall" of the earlier runs, which was this baseline's, not the
+    ground station's)."""
     from groundstation.flight.streamer import raise_process_priority
 
-    raise_process_priority(os.getpid(), nice, rt_priority)
     codec = wire.make_codec(250, 1)
+    codec.set_position_target_local_ned_encode(0, 1, 1, 1, 0, *([0.0] * 11)).pack(codec)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     period = 1.0 / rate
     late = []  # wake-up lateness behind the deadline [s], as the streamer logs its own
+    if wait_go and not sys.stdin.readline():  # the go: the flight's first setpoint reached the tap
+        return 0.0, 0.0  # no go (the flight ended before it streamed): nothing to measure
+    raise_process_priority(os.getpid(), nice, rt_priority)
+    c0 = time.process_time()
     t0 = time.monotonic()
     k = 0
     while not stop.is_set():
@@ -174,9 +187,11 @@ def bare_sender(
         s.sendto(msg.pack(codec), ("127.0.0.1", port))
         late.append(now - (t0 + k * period))
         k += 1
+    used = time.process_time() - c0, time.monotonic() - t0
     s.close()
     if lateness_out:
         np.save(lateness_out, np.asarray(late))
+    return used
 
 
 def figures(t: list[float], rate: float) -> dict:
@@ -254,6 +269,24 @@ def run_case(case: str, quick: bool) -> dict:
     if live:
         viewer, live_url = _viewer(work)
         live_args = ["--live", live_url]
+    # The bare sender is a process of its own (it used to be a thread of this process and
+    # shared the GIL with the tap, which made the baseline depend on the traffic), started now
+    # and made ready while the flight is planned; it sends from the flight's first setpoint on.
+    bare = subprocess.Popen(
+        [
+            sys.executable,
+            __file__,
+            "--bare-sender",
+            str(tap.bare_side.getsockname()[1]),
+            "--bare-nice",
+            str(STREAMER_NICE),
+            "--bare-lateness",
+            str(work / "bare_lateness.npy"),
+            # the sender process's own scheduling (SCHED_FIFO where permitted), the thread's nice
+            *(["--bare-rt", str(SENDER_RT_PRIORITY)] if sender == "process" else []),
+        ],
+        stdin=subprocess.PIPE,
+    )
     gs = subprocess.Popen(
         [sys.executable, "-m", "groundstation", "fly", str(mission), "--url", gs_url, "--yes", "--quiet", *live_args],
         stdout=subprocess.PIPE,
@@ -261,7 +294,6 @@ def run_case(case: str, quick: bool) -> dict:
         text=True,
         env=env,
     )
-    bare = None
     out_lines: list[str] = []
     reader = threading.Thread(target=lambda: out_lines.extend(gs.stdout), daemon=True)
     reader.start()
@@ -269,27 +301,13 @@ def run_case(case: str, quick: bool) -> dict:
         t_limit = time.monotonic() + 300
         while not tap.t84 and gs.poll() is None and time.monotonic() < t_limit:
             time.sleep(0.05)
-        # The bare sender is a process of its own (it used to be a thread of this process and
-        # shared the GIL with the tap, which made the baseline depend on the traffic).
-        bare = subprocess.Popen(
-            [
-                sys.executable,
-                __file__,
-                "--bare-sender",
-                str(tap.bare_side.getsockname()[1]),
-                "--bare-nice",
-                str(STREAMER_NICE),
-                "--bare-lateness",
-                str(work / "bare_lateness.npy"),
-                # the sender process's own scheduling (SCHED_FIFO where permitted), the thread's nice
-                *(["--bare-rt", str(SENDER_RT_PRIORITY)] if sender == "process" else []),
-            ]
-        )
+        bare.stdin.write(b"go\n")  # it was made ready (and kept quiet) while the flight was planned
+        bare.stdin.flush()
         rc = gs.wait(timeout=300)
     finally:
-        if bare is not None:
-            bare.terminate()
-            bare.wait(10)
+        bare.stdin.close()  # a sender still waiting for its go ends (SIGTERM would not wake it)
+        bare.terminate()
+        bare.wait(10)
         if gs.poll() is None:
             gs.send_signal(signal.SIGINT)
             gs.wait(60)
@@ -522,7 +540,7 @@ def main(argv=None) -> int:
     if a.bare_sender:  # the baseline's own process (run_case starts it)
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        bare_sender(a.bare_sender, 100.0, stop, a.bare_nice, a.bare_lateness, a.bare_rt)
+        bare_sender(a.bare_sender, 100.0, stop, a.bare_nice, a.bare_lateness, a.bare_rt, wait_go=True)
         return 0
     # SIGTERM: unwind (the finally in run_case stops the vehicle and the ground station).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

@@ -107,6 +107,19 @@ def test_setpoint_round_trip(r):
     assert back[13] == pytest.approx(r[13])
 
 
+@given(st.lists(finite, min_size=14, max_size=14))
+def test_setpoint_conversion_is_the_vector_and_yaw_rules(r):
+    """setpoint_enu_to_ned (one gather, for the 100 Hz path) field by field against the
+    conversions it stands for: enu_to_ned per triple, yaw_enu_to_ned, yaw_rate_enu_to_ned."""
+    r = np.array(r)
+    f = wire.setpoint_enu_to_ned(r)
+    for i, keys in zip((0, 3, 6, 9), (("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"), ("jx", "jy", "jz"))):
+        assert [f[k] for k in keys] == wire.enu_to_ned(r[i : i + 3]).tolist()
+    assert f["yaw"] == pytest.approx(float(wire.yaw_enu_to_ned(r[12])), abs=1e-9)
+    assert f["yaw_rate"] == float(wire.yaw_rate_enu_to_ned(r[13]))
+    assert all(type(v) is float for v in f.values())
+
+
 def test_setpoint_shape_is_checked():
     with pytest.raises(ValueError, match="14 values"):
         wire.setpoint_enu_to_ned(np.zeros(13))

@@ -217,9 +217,9 @@ class SenderProcess:
                 chunk = os.read(self._from_child, 65536)
             except BlockingIOError:
                 break
-            if not chunk:
-                break
             self._rx += chunk
+            if len(chunk) < 65536:
+                break  # the pipe is empty now (or closed): no second read to learn it
         n = len(self._rx) // REPORT.size * REPORT.size
         out = [REPORT.unpack_from(self._rx, i) for i in range(0, n, REPORT.size)]
         del self._rx[:n]

@@ -446,10 +446,15 @@ class Streamer:
         if stop.is_set():
             sender.stop()
         pending: dict[int, tuple] = {}  # k -> (deadline, seq, t_plan, r, ned, types, n_bytes)
-        st.sender = f"process (pid {sender.proc.pid}, {raise_process_priority(sender.proc.pid, self.config.thread_nice, self.config.sender_rt_priority)})"
+        st.sender = f"process (pid {sender.proc.pid}, starting)"
         try:
             if not sender.wait_ready(5.0):
                 return "unhealthy: the setpoint sender process did not start"
+            # Raised once it is ready, not while its interpreter starts (20-40 ms of CPU that, at
+            # SCHED_FIFO, would hold a core from everything else; the bench's baseline did
+            # worse, building pymavlink's dialect at SCHED_FIFO: 0.4 s of a core).
+            prio = raise_process_priority(sender.proc.pid, self.config.thread_nice, self.config.sender_rt_priority)
+            st.sender = f"process (pid {sender.proc.pid}, {prio})"
             t0 = time.monotonic() + lead
             k = 0
             seq = 0
@@ -471,7 +476,7 @@ class Streamer:
                     st.stalls += 1
                     k = due
                     continue
-                why = self._unhealthy(now) or self._sender_health(sender, pending, now)
+                why = self._unhealthy(now) or self._sender_health(sender, pending, now, k)
                 if why is not None:
                     return why
                 prepared = self._evaluate_with(codec, deadline, seq, link.time_boot_ms(deadline))
@@ -509,8 +514,10 @@ class Streamer:
                 return f"unhealthy: {why}"
         return None
 
-    def _sender_health(self, sender, pending: dict, now: float) -> str | None:
-        code = sender.proc.poll()
+    def _sender_health(self, sender, pending: dict, now: float, k: int) -> str | None:
+        # Its exit is looked for every 10th tick (a waitpid each: a system call per tick saved);
+        # a sender that has ended also falls silent, which the check below sees at every tick.
+        code = sender.proc.poll() if k % 10 == 0 else None
         if code is not None:
             return f"unhealthy: the setpoint sender process exited (status {code})"
         if pending:

@@ -122,31 +122,29 @@ def body_rates_frd_to_flu(w) -> np.ndarray:
 body_rates_flu_to_frd = body_rates_frd_to_flu
 
 
+#: setpoint_enu_to_ned's gather and signs: enu_to_ned (swap x and y, negate z) applied to each of
+#: the p, v, a, j triples of a 14-value reference at once.
+_SP_NED_INDEX = np.array([1, 0, 2, 4, 3, 5, 7, 6, 8, 10, 9, 11])
+_SP_NED_SIGN = np.tile([1.0, 1.0, -1.0], 4)
+_SP_NED_KEYS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "jx", "jy", "jz")
+
+
 def setpoint_enu_to_ned(r14) -> dict:
     """A 14-value ENU reference [p, v, a, j, yaw, yaw_rate] -> the NED fields of message 84 + jerk.
 
-    Returns plain floats: x, y, z, vx, vy, vz, afx, afy, afz, jx, jy, jz, yaw, yaw_rate.
+    Returns plain floats: x, y, z, vx, vy, vz, afx, afy, afz, jx, jy, jz, yaw, yaw_rate. The
+    streamer calls it at 100 Hz: one gather for the twelve vector entries (``enu_to_ned``'s rule,
+    tests/test_wire.py holds the two equal) and float arithmetic for yaw (``yaw_enu_to_ned``,
+    ``yaw_rate_enu_to_ned``), not a NumPy call chain per field.
     """
     r = np.asarray(r14, dtype=float)
     if r.shape != (14,):
         raise ValueError(f"setpoint must have 14 values, got shape {r.shape}")
-    p, v, a, j = (enu_to_ned(r[i : i + 3]) for i in (0, 3, 6, 9))
-    return {
-        "x": float(p[0]),
-        "y": float(p[1]),
-        "z": float(p[2]),
-        "vx": float(v[0]),
-        "vy": float(v[1]),
-        "vz": float(v[2]),
-        "afx": float(a[0]),
-        "afy": float(a[1]),
-        "afz": float(a[2]),
-        "jx": float(j[0]),
-        "jy": float(j[1]),
-        "jz": float(j[2]),
-        "yaw": float(yaw_enu_to_ned(r[12])),
-        "yaw_rate": float(yaw_rate_enu_to_ned(r[13])),
-    }
+    out = dict(zip(_SP_NED_KEYS, (r[_SP_NED_INDEX] * _SP_NED_SIGN).tolist()))
+    yaw, rate = r[12:14].tolist()
+    out["yaw"] = (math.pi / 2.0 - yaw + math.pi) % (2.0 * math.pi) - math.pi
+    out["yaw_rate"] = -rate
+    return out
 
 
 def setpoint_ned_to_enu(x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate, jx=0.0, jy=0.0, jz=0.0) -> np.ndarray:
