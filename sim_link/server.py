@@ -582,6 +582,9 @@ class SimVehicle:
         out = []
         for m in msgs:
             typ = m.get_type()
+            if typ != "BAD_DATA":
+                # every packet that parsed counts for the sequence, as in PX4's receiver
+                self.stats_.rx_seq.add(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
             if typ == "BAD_DATA":
                 reason = getattr(m, "reason", "")
                 self.stats_.bad["bad_crc" if "CRC" in reason.upper() else "garbage"] += 1

@@ -674,3 +674,19 @@ async def test_a_stalled_vehicle_loses_the_time_instead_of_making_it_up():
         assert lag1 - lag0 == pytest.approx(0.5, abs=0.1)
         assert st.late_ticks - late0 >= 1
         c.close()
+
+
+def test_sequence_losses_are_counted_as_px4_counts_them():
+    """sim_link's rx_seq_lost is PX4 v1.16's update_rx_stats, quirks included: a wrap is no loss,
+    a gap of n is n, a repeat reads as 254, each source on its own."""
+    from sim_link.stats import RxSequence
+
+    rx = RxSequence()
+    for seq in (250, 251, 252, 253, 254, 255, 0, 1):  # wraps: nothing lost
+        rx.add(1, 1, seq)
+    rx.add(1, 1, 5)  # 2, 3, 4 lost
+    rx.add(1, 1, 5)  # a repeat: PX4 reads seq < expected as (5 + 255) - 6
+    for seq in (0, 0, 0):  # a sender that never advances: 254 per message after the first
+        rx.add(2, 190, seq)
+    assert rx.lost_by_source() == {"1/1": 3 + 254, "2/190": 2 * 254}
+    assert rx.received_by_source() == {"1/1": 10, "2/190": 3}

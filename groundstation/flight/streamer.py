@@ -43,7 +43,6 @@ import numpy as np
 from groundstation import wire
 from groundstation.flight import sender_process
 from groundstation.flight.cpu_meter import process_cpu_s
-from groundstation.wire import signing as mavsign
 
 #: program(t_mono) -> (t_plan, r14 in the vehicle's local ENU frame)
 Program = Callable[[float], tuple[float, np.ndarray]]
@@ -485,8 +484,7 @@ class Streamer:
                 t_plan, r, msgs, ned = prepared
                 datagrams = []
                 for msg in msgs:
-                    mavsign.before_pack(codec)
-                    datagrams.append(msg.pack(codec))
+                    datagrams.append(wire.pack_next(codec, msg))
                 why = sender.hand_over(sender_process.pack_tick(deadline, k, datagrams))
                 if why is not None:
                     return f"unhealthy: {why}"

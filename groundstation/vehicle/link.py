@@ -626,8 +626,7 @@ class Link:
         the bytes are on the wire: two threads send, and a message packed first but sent second
         would reach the vehicle with an older sequence number and an older signing timestamp,
         which a vehicle that requires signing refuses as a replay (it did, once in 6720)."""
-        mavsign.before_pack(self.codec)
-        return msg.pack(self.codec)
+        return wire.pack_next(self.codec, msg)
 
     def send(self, msg) -> bool:
         """Send one message (event-loop thread). False if it could not be sent (no peer yet)."""

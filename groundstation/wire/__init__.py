@@ -22,6 +22,7 @@ from groundstation.wire.codec import (
     SERIAL_BAUDS,
     dialect,
     make_codec,
+    pack_next,
     parse_datagram,
 )
 from groundstation.wire.encoding import (
@@ -115,6 +116,7 @@ __all__ = [
     "DIALECT_NAME",
     "dialect",
     "make_codec",
+    "pack_next",
     "parse_datagram",
     "MAV_TYPE_QUADROTOR",
     "MAV_TYPE_GCS",

@@ -90,6 +90,22 @@ def make_codec(src_system: int, src_component: int):
     return codec
 
 
+def pack_next(codec, msg) -> bytes:
+    """Pack ``msg`` with the codec's sequence number and signature, then advance the sequence.
+
+    MAVLink's sequence counts each sender's packets (mod 256), and PX4 counts a gap as messages
+    lost (mavlink_receiver.cpp, ``update_rx_stats``, per source system and component): pymavlink
+    advances it only in ``MAVLink.send``, not in ``pack``, and every packet of ours once carried 0,
+    which PX4 v1.16 SITL logged as 254 messages lost for each one received (telemetry_status
+    rx_message_lost_rate 253.9 in a flight of px4_long_figure.yaml)."""
+    from groundstation.wire import signing
+
+    signing.before_pack(codec)
+    buf = msg.pack(codec)
+    codec.seq = (codec.seq + 1) % 256
+    return buf
+
+
 def parse_datagram(codec, data: bytes) -> list:
     """All complete messages in one datagram; unknown ids and bad bytes are skipped quietly.
 
