@@ -324,19 +324,21 @@ async def test_param_bytewise_round_trip(sim):
     assert all(v < 1e-30 for v in ints)  # denormal floats, never 3.0
 
 
-async def test_every_packet_of_ours_advances_the_mavlink_sequence(sim):
+@pytest.mark.parametrize("sender, sysid", [("thread", 218), ("process", 219)])
+async def test_every_packet_of_ours_advances_the_mavlink_sequence(sim, sender, sysid):
     """PX4 counts a gap in a source's MAVLink sequence as messages lost (update_rx_stats; once
     every packet of ours carried 0 and PX4 SITL logged 254 lost per message received). The event
-    loop's messages and the streamer thread's setpoints share one counter, in wire order: the
-    vehicle, counting like PX4, sees none lost. (A source of its own, 218/190: the other tests'
-    links restart their sequence at 0 on this same vehicle.)"""
+    loop's messages and the setpoints, sent by the streamer thread or by the sender process
+    (packed ahead, numbered at their send from the counter it shares with the link), form one
+    sequence in wire order: the vehicle, counting like PX4, sees none lost. (A source of its own
+    per case: the other tests' links restart their sequence at 0 on this same vehicle.)"""
     import numpy as np
 
     from groundstation.flight.streamer import Streamer, StreamerConfig
 
-    async with Link(sim.url_released, GCSIdentity(218, 190)) as link:
+    async with Link(sim.url_released, GCSIdentity(sysid, 190)) as link:
         assert await link.wait_heartbeat(10.0)
-        s = Streamer(link, StreamerConfig(100.0, sender="thread"), lambda now: (0.0, np.zeros(14)))
+        s = Streamer(link, StreamerConfig(100.0, sender=sender), lambda now: (0.0, np.zeros(14)))
         s.start()
         cmd = Commands(link)
         for name in ("COM_OF_LOSS_T", "NAV_RCL_ACT", "COM_OBL_RC_ACT"):
@@ -346,11 +348,12 @@ async def test_every_packet_of_ours_advances_the_mavlink_sequence(sim):
         await s.wait()
         sent = link.stats.tx_messages
         assert s.stats.sent >= 50 and sent > s.stats.sent
+        assert s.stats.sender.startswith(sender), s.stats.sender
     t_end = time.monotonic() + 5.0
     while time.monotonic() < t_end:  # the stats file is rewritten every second
         st = sim.stats()
-        if st["rx_seq_received"].get("218/190", 0) >= sent:
+        if st["rx_seq_received"].get(f"{sysid}/190", 0) >= sent:
             break
         await asyncio.sleep(0.2)
-    assert st["rx_seq_received"]["218/190"] == sent  # more than 256: the counter wrapped
-    assert st["rx_seq_lost"]["218/190"] == 0
+    assert st["rx_seq_received"][f"{sysid}/190"] == sent  # more than 256: the counter wrapped
+    assert st["rx_seq_lost"][f"{sysid}/190"] == 0

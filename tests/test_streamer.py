@@ -294,17 +294,22 @@ def test_a_killed_ground_station_leaves_no_sender_streaming():
 def test_the_sender_never_sends_a_stale_tick():
     """A tick handed over after its deadline (a ground station stalled between preparing and
     handing it over) is dropped and reported, never sent; a tick in time is sent at its deadline."""
+    from groundstation.wire.sequence import SharedSequence
+
     rx = _receiver()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.bind(("127.0.0.1", 0))
-    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.01)
+    seq = SharedSequence.create(7)
+    codec = wire.make_codec(217, 190)
+    stale_pkt, fresh_pkt = (codec.heartbeat_encode(6, 8, 0, mode, 4).pack(codec) for mode in (1, 2))
+    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.01, seq.fd)
     reports = []
     try:
         assert sender.wait_ready(10.0)
         now = time.monotonic()
         stale, fresh = now - 0.05, now + 0.03
-        assert sender.hand_over(sender_process.pack_tick(stale, 1, [b"stale"])) is None
-        assert sender.hand_over(sender_process.pack_tick(fresh, 2, [b"fresh"])) is None
+        assert sender.hand_over(sender_process.pack_tick(stale, 1, [stale_pkt])) is None
+        assert sender.hand_over(sender_process.pack_tick(fresh, 2, [fresh_pkt])) is None
         t_end = time.monotonic() + 3.0
         while len(reports) < 2 and time.monotonic() < t_end:
             time.sleep(0.01)
@@ -322,4 +327,7 @@ def test_the_sender_never_sends_a_stale_tick():
     by_k = {k: (t, status) for k, t, status, _ in reports}
     assert by_k[1][1] == sender_process.DROPPED
     assert by_k[2][1] == sender_process.SENT and by_k[2][0] >= fresh
-    assert got == [b"fresh"]
+    # only the fresh one, numbered from the shared counter at its send (the stale one took none)
+    assert [(m.custom_mode, m.get_seq()) for m in wire.parse_datagram(wire.make_codec(1, 1), b"".join(got))] == [(2, 7)]
+    assert seq.next == 8
+    seq.close()

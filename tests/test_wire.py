@@ -201,3 +201,29 @@ def test_statustext_chunks_like_px4():
     assert len(chunks) == 2 and all(len(c) <= 50 for c in chunks)
     assert wire.join_statustext(chunks) == "Arming denied: Resolve system health failures first"
     assert wire.statustext_chunks("Takeoff detected") == [b"Takeoff detected\t"]
+
+
+@given(
+    st.integers(0, 255),
+    st.integers(0, 255),
+    st.booleans(),
+    st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=11, max_size=11),
+)
+def test_a_packet_renumbered_at_its_send_is_the_packet_packed_with_that_number(a, b, signed, fields):
+    """groundstation.wire.sequence.set_seq (the sender process numbers packets packed ahead):
+    the same bytes, CRC and signature included, as pymavlink packing with that number."""
+    from groundstation.wire import sequence, signing
+
+    codec = wire.make_codec(217, 190)
+    key = bytes(range(32))
+    if signed:
+        signing.enable(codec, key, 3)
+    msg = codec.set_position_target_local_ned_encode(123, 1, 1, 1, 0, *fields)
+    codec.seq = a
+    ts = codec.signing.timestamp
+    first = bytearray(msg.pack(codec))
+    codec.seq = b
+    codec.signing.timestamp = ts
+    want = msg.pack(codec)
+    sequence.set_seq(first, b, key if signed else None)
+    assert bytes(first) == want

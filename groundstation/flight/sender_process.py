@@ -8,7 +8,9 @@ at p99). Here the streamer thread PREPARES each tick ``LEAD_PERIODS`` periods be
 of the deadline's time, packed (sequence number, signature) into the bytes of its MAVLink messages;
 this process, single-threaded and importing nothing but the standard library, holds them and sends
 them at their deadlines from the link's own UDP socket (the same source port: the vehicle sees one
-ground station). Nothing the ground station does can hold this process's interpreter.
+ground station), each packet numbered as it leaves from the MAVLink sequence counter it shares with
+the ground station (``groundstation/wire/sequence.py``, loaded by path): one sequence on the wire,
+as PX4 counts it. Nothing the ground station does can hold this process's interpreter.
 
 Safety, the same as the thread's. It sends only what it was given, each tick at most once, and
 nothing when its queue runs dry: a stalled or dead ground station stops the stream within
@@ -91,7 +93,7 @@ def parse_records(buf: bytearray) -> list[tuple[int, float, int, list[bytes]]]:
     return out
 
 
-def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float, ppid: int) -> int:
+def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float, ppid: int, seq) -> int:
     """The sender's loop (the child process). Returns its exit status: 0 on STOP or a closed pipe."""
     os.set_blocking(in_fd, False)
     queue: deque = deque()
@@ -129,12 +131,9 @@ def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float
                 os.write(out_fd, REPORT.pack(k, now, DROPPED, 0))
                 now = time.monotonic()
                 continue
-            refused = 0
-            for d in datagrams:
-                try:
-                    sock.sendto(d, peer)
-                except OSError:  # a full send buffer, or an ICMP error reported on this call
-                    refused += 1
+            # each numbered at the moment it leaves, from the counter shared with the ground
+            # station (groundstation/wire/sequence.py): one MAVLink sequence on the wire
+            refused = sum(e is not None for e in seq.send(sock, peer, datagrams))
             os.write(out_fd, REPORT.pack(k, now, SENT, refused))
             now = time.monotonic()
         if os.getppid() != ppid:
@@ -154,7 +153,7 @@ class SenderProcess:
     """The ground station's handle on one sender process (used by the streamer thread alone, but
     ``stop`` may come from any thread)."""
 
-    def __init__(self, sock: socket.socket, peer: tuple, period: float):
+    def __init__(self, sock: socket.socket, peer: tuple, period: float, seq_fd: int):
         import subprocess
         import threading
 
@@ -174,8 +173,9 @@ class SenderProcess:
                     str(peer[1]),
                     repr(period),
                     str(os.getpid()),
+                    str(seq_fd),
                 ],
-                pass_fds=(sock.fileno(), to_child_r, from_child_w),
+                pass_fds=(sock.fileno(), to_child_r, from_child_w, seq_fd),
                 stdin=subprocess.DEVNULL,
             )
         finally:
@@ -250,11 +250,23 @@ class SenderProcess:
         return last
 
 
+def _sequence_module():
+    """groundstation/wire/sequence.py, loaded by path (standard library only, like this file)."""
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "wire", "sequence.py")
+    spec = importlib.util.spec_from_file_location("_mavlink_sequence", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def main(argv: list[str]) -> int:
-    sock_fd, in_fd, out_fd, host, port, period, ppid = argv
+    sock_fd, in_fd, out_fd, host, port, period, ppid, seq_fd = argv
     sock = socket.socket(fileno=int(sock_fd))
+    seq = _sequence_module().SharedSequence(int(seq_fd))
     try:
-        return run(sock, (host, int(port)), int(in_fd), int(out_fd), float(period), int(ppid))
+        return run(sock, (host, int(port)), int(in_fd), int(out_fd), float(period), int(ppid), seq)
     except BrokenPipeError:
         return 0  # the ground station stopped reading: it is gone
     finally:

@@ -426,7 +426,7 @@ class Streamer:
         return self.stats.stop_reason or "stopped"
 
     # ------------------------------------------------------------------------------------------
-    def _process_body(self, sock, peer) -> str:
+    def _process_body(self, sock, peer, shared_seq) -> str:
         """Process mode: tick k is prepared ``LEAD_PERIODS`` periods before its deadline (the same setpoint,
         evaluated at the deadline's time, as the thread would send) and handed to the sender
         process, which sends it at the deadline. A tick that can no longer be handed over in time
@@ -440,7 +440,7 @@ class Streamer:
         st = self.stats
         stop = self._stop
         codec = link.second_stream_codec()
-        sender = sender_process.SenderProcess(sock, peer, period)
+        sender = sender_process.SenderProcess(sock, peer, period, shared_seq.fd)
         self._sender = sender
         if stop.is_set():
             sender.stop()

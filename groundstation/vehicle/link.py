@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from groundstation import wire
 from groundstation.vehicle.state import StatusText, VehicleState
 from groundstation.wire import signing as mavsign
+from groundstation.wire.sequence import SharedSequence
 
 RCVBUF_BYTES = 4 << 20
 
@@ -302,6 +303,9 @@ class Link:
         self.last_error: str | None = None
         self.t_open = time.monotonic()
         self._pack_lock = threading.Lock()
+        # From the first sender process on, every packet gets its sequence number from the
+        # counter it shares with it, at the moment it is sent (groundstation.wire.sequence).
+        self._shared_seq: SharedSequence | None = None
         self._subs: list[Subscriber] = []
         self._text_subs: list[Callable[[StatusText], None]] = []
         self._sock: socket.socket | None = None
@@ -404,6 +408,10 @@ class Link:
             except (ValueError, OSError):  # already closed
                 pass
             self._sock.close()
+        if self._shared_seq is not None:
+            with self._pack_lock:  # a streamer thread's last send finishes first
+                self._shared_seq.close()
+                self._shared_seq = None
         if self._serial_fd is not None:
             self._loop.remove_reader(self._serial_fd)
             try:
@@ -661,7 +669,12 @@ class Link:
             return False
         else:
             try:
-                self._sock.sendto(buf, self.peer)
+                if self._shared_seq is not None:
+                    exc = self._shared_seq.send(self._sock, self.peer, (buf,))[0]
+                    if exc is not None:
+                        raise exc
+                else:
+                    self._sock.sendto(buf, self.peer)
             except (BlockingIOError, InterruptedError, OSError) as exc:
                 # A full send buffer (or an ICMP error reported on this call).
                 self.last_error = repr(exc)
@@ -677,17 +690,26 @@ class Link:
         with self._pack_lock:
             return self.send_bytes(self._pack(msg), on_loop=False)
 
-    def udp_endpoint(self) -> tuple[socket.socket, tuple] | None:
-        """The link's UDP socket and the vehicle's address, for a sender process that sends from
-        the same source port; None on a serial line (two writers would interleave bytes of their
-        packets) or before the vehicle's address is known."""
+    def udp_endpoint(self) -> tuple[socket.socket, tuple, SharedSequence] | None:
+        """The link's UDP socket, the vehicle's address and the sequence counter shared with a
+        sender process that sends from the same source port (from now on every packet of this
+        link takes its number from it); None on a serial line (two writers would interleave
+        bytes of their packets), before the vehicle's address is known, or without memfd."""
         if self._serial_fd is not None or self._sock is None or self.peer is None or self._closed:
             return None
-        return self._sock, self.peer
+        if self._shared_seq is None:
+            if not hasattr(os, "memfd_create"):
+                return None
+            with self._pack_lock:
+                self._shared_seq = SharedSequence.create(
+                    self.codec.seq, self.signing.key if self.signing is not None else None
+                )
+        return self._sock, self.peer, self._shared_seq
 
     def second_stream_codec(self):
         """A codec for a second sending stream of ours (the setpoint sender's): the same system
-        and component, a sequence number of its own, and with signing the next link id, so that
+        and component (the sequence number it packs with is replaced at the send, from the
+        counter shared with the link: udp_endpoint), and with signing the next link id, so that
         its signing timestamps form a stream of their own (MAVLink signing: one per link id,
         system and component). The setpoints are packed ahead of their send, so in one stream
         with the event loop's messages a later HEARTBEAT would carry a newer timestamp than a
