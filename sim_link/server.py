@@ -582,13 +582,13 @@ class SimVehicle:
         out = []
         for m in msgs:
             typ = m.get_type()
-            if typ != "BAD_DATA":
-                # every packet that parsed counts for the sequence, as in PX4's receiver
-                self.stats_.rx_seq.add(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
             if typ == "BAD_DATA":
                 reason = getattr(m, "reason", "")
                 self.stats_.bad["bad_crc" if "CRC" in reason.upper() else "garbage"] += 1
-            elif typ.startswith("UNKNOWN"):
+                continue
+            # every packet that parsed counts for the sequence, as in PX4's receiver
+            self.stats_.rx_seq.add(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
+            if typ.startswith("UNKNOWN"):
                 self.stats_.bad["unknown_id"] += 1
             elif self._verifier is None or self._signature_ok(m, typ):
                 out.append(m)

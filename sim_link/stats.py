@@ -248,6 +248,36 @@ class TruthLog:
             self._f.close()
 
 
+class RxSequence:
+    """Messages lost by their MAVLink sequence numbers, per source (system, component), counted as
+    PX4 v1.16 counts them (src/modules/mavlink/mavlink_receiver.cpp, ``update_rx_stats``; it
+    feeds telemetry_status.rx_message_lost_count and ``mavlink status``' "rx loss"): the first
+    message of a source sets its sequence; after that, with ``expected = last + 1`` (mod 256),
+    a message with ``seq < expected`` counts ``seq + 255 - expected`` lost (PX4's 255, not 256:
+    a repeat or a reordering reads as 254 lost) and any other ``seq - expected``."""
+
+    def __init__(self):
+        self._last: dict[tuple[int, int], int] = {}
+        self._lost: Counter = Counter()
+        self._received: Counter = Counter()
+
+    def add(self, sysid: int, compid: int, seq: int) -> None:
+        key = (sysid, compid)
+        self._received[key] += 1
+        last = self._last.get(key)
+        self._last[key] = seq
+        if last is None:
+            return
+        expected = (last + 1) & 0xFF
+        self._lost[key] += seq + 255 - expected if seq < expected else seq - expected
+
+    def lost_by_source(self) -> dict[str, int]:
+        return {f"{s}/{c}": self._lost[(s, c)] for (s, c) in self._received}
+
+    def received_by_source(self) -> dict[str, int]:
+        return {f"{s}/{c}": n for (s, c), n in self._received.items()}
+
+
 @dataclass
 class Stats:
     """The mutable counters the vehicle updates (single-threaded: the asyncio loop)."""
@@ -285,7 +315,7 @@ class Stats:
     heading_resets: list = field(default_factory=list)
     estimate_error: ErrorSummary = field(default_factory=ErrorSummary)
     gcs_seen: bool = False
-    rx_seq: RxSequence = field(default_factory=lambda: RxSequence())
+    rx_seq: RxSequence = field(default_factory=RxSequence)
 
     _MAX_LIST = 5000
 
@@ -354,36 +384,6 @@ class Stats:
             rx_seq_lost=self.rx_seq.lost_by_source(),
             rx_seq_received=self.rx_seq.received_by_source(),
         )
-
-
-class RxSequence:
-    """Messages lost by their MAVLink sequence numbers, per source (system, component), counted as
-    PX4 v1.16 counts them (src/modules/mavlink/mavlink_receiver.cpp, ``update_rx_stats``; it
-    feeds telemetry_status.rx_message_lost_count and ``mavlink status``' "rx loss"): the first
-    message of a source sets its sequence; after that, with ``expected = last + 1`` (mod 256),
-    a message with ``seq < expected`` counts ``seq + 255 - expected`` lost (PX4's 255, not 256:
-    a repeat or a reordering reads as 254 lost) and any other ``seq - expected``."""
-
-    def __init__(self):
-        self._last: dict[tuple[int, int], int] = {}
-        self._lost: Counter = Counter()
-        self._received: Counter = Counter()
-
-    def add(self, sysid: int, compid: int, seq: int) -> None:
-        key = (sysid, compid)
-        self._received[key] += 1
-        last = self._last.get(key)
-        self._last[key] = seq
-        if last is None:
-            return
-        expected = (last + 1) & 0xFF
-        self._lost[key] += seq + 255 - expected if seq < expected else seq - expected
-
-    def lost_by_source(self) -> dict[str, int]:
-        return {f"{s}/{c}": self._lost[(s, c)] for (s, c) in self._received}
-
-    def received_by_source(self) -> dict[str, int]:
-        return {f"{s}/{c}": n for (s, c), n in self._received.items()}
 
 
 def write_json_atomic(path: str, text: str) -> None:
