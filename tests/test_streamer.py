@@ -302,12 +302,14 @@ def test_the_sender_never_sends_a_stale_tick():
     seq = SharedSequence.create(7)
     codec = wire.make_codec(217, 190)
     stale_pkt, fresh_pkt = (codec.heartbeat_encode(6, 8, 0, mode, 4).pack(codec) for mode in (1, 2))
-    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.01, seq.fd)
+    # A 0.2 s period: "stale" is 0.1 s past the deadline, so that the fresh tick is sent even by
+    # a sender that, at nice 0 on a busy machine (the suite beside it), wakes several ms late.
+    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.2, seq.fd)
     reports = []
     try:
         assert sender.wait_ready(10.0)
         now = time.monotonic()
-        stale, fresh = now - 0.05, now + 0.03
+        stale, fresh = now - 0.5, now + 0.3
         assert sender.hand_over(sender_process.pack_tick(stale, 1, [stale_pkt])) is None
         assert sender.hand_over(sender_process.pack_tick(fresh, 2, [fresh_pkt])) is None
         t_end = time.monotonic() + 3.0
