@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from groundstation import wire
 from groundstation.recording.log_folder import read_json
@@ -643,3 +645,34 @@ def test_summary_keeps_the_callers_link_and_streamer_counters(tmp_path):
     on_disk = read_json(rec.folder.summary_json)
     assert summary["link"] == on_disk["link"] == {"rx_by_type": {"HEARTBEAT": 3}}
     assert on_disk["streamer"]["sent"] == 7
+
+
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(roll=_F32, rates=st.lists(_F32, min_size=3, max_size=3), q=st.lists(_F32, min_size=4, max_size=4))
+def test_mavlink_float_fields_are_written_as_their_shortest_float32(roll, rates, q):
+    """A MAVLink float reaches the JSON as the shortest decimal that reads back as the same float32
+    (what ``handlers.f32`` gives, one str per value), NaN and infinities as null; arrays stay arrays."""
+    from groundstation.recording import handlers, mcap_file
+
+    codec = wire.make_codec(1, 1)
+    raw = [
+        codec.attitude_encode(1234, roll, 0.5, -0.25, *rates).pack(codec),
+        codec.attitude_quaternion_encode(1234, *q, *rates, [float("nan"), 0.1, 0.0, -0.0]).pack(codec),
+    ]
+    for buf in raw:
+        (msg,) = codec.parse_buffer(buf)
+        decoded = msg.to_dict()
+        written = dict(decoded)
+        handlers._compact_float32(msg, written)
+        back = json.loads(mcap_file.json_payload(written))
+        for name, ty in zip(msg.fieldnames, msg.fieldtypes):
+            want = decoded[name]
+            if ty != "float":
+                assert back[name] == want
+            elif isinstance(want, list):
+                assert back[name] == [handlers.f32(v) if math.isfinite(v) else None for v in want]
+            else:
+                assert back[name] == (handlers.f32(want) if math.isfinite(want) else None)

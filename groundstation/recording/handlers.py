@@ -242,22 +242,29 @@ def _vec(a) -> dict:
     return {"x": sig9(float(a[0])), "y": sig9(float(a[1])), "z": sig9(float(a[2]))}
 
 
-_FLOAT32_FIELDS: dict[str, tuple[str, ...]] = {}
+#: Per MAVLink type: its ``float`` fields, (scalars, arrays).
+_FLOAT32_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
 
 
 def _compact_float32(msg, fields: dict) -> None:
-    """Every MAVLink ``float`` field of ``fields`` (scalars and arrays) through :func:`f32`."""
+    """Every MAVLink ``float`` field of ``fields`` as numpy float32 (scalars and arrays, exact: the
+    values were float32 on the wire), which ``mcap_file.json_payload`` writes as the shortest
+    decimal that reads back as that float32, as :func:`f32` does (one conversion per message
+    instead of one ``str`` per value: this was a quarter of the recorder's time per message)."""
     mtype = msg.get_type()
     names = _FLOAT32_FIELDS.get(mtype)
     if names is None:
-        names = tuple(n for n, ty in zip(msg.fieldnames, msg.fieldtypes) if ty == "float")
+        floats = [n for n, ty in zip(msg.fieldnames, msg.fieldtypes) if ty == "float"]
+        names = (
+            tuple(n for n in floats if isinstance(fields.get(n), float)),
+            tuple(n for n in floats if isinstance(fields.get(n), list)),
+        )
         _FLOAT32_FIELDS[mtype] = names
-    for n in names:
-        v = fields.get(n)
-        if isinstance(v, float):
-            fields[n] = f32(v)
-        elif isinstance(v, list):
-            fields[n] = [f32(x) if isinstance(x, float) else x for x in v]
+    scalars, arrays = names
+    if scalars:
+        fields.update(zip(scalars, np.array([fields[n] for n in scalars], np.float32)))
+    for n in arrays:
+        fields[n] = np.array(fields[n], np.float32)
 
 
 def _vehicle_time(fields: Mapping) -> float | None:
@@ -285,19 +292,21 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
     mc = target.mcap
     if mc is None:  # no flight.mcap: only the derived events (and the counts) remain
         return fields
-    if getattr(msg, "fieldtypes", None):
-        _compact_float32(msg, fields)
     topic = prefix + mtype
-    if not mc.has_json_channel(topic):
+    if not mc.has_json_channel(topic):  # the schema from the decoded shapes (lists are arrays)
         types = dict(zip(getattr(msg, "fieldnames", ()), getattr(msg, "fieldtypes", ())))
         mc.add_json_channel(topic, mcap_file.mavlink_schema(mtype, fields, types))
     tv = _vehicle_time(fields)
+    written = fields
+    if getattr(msg, "fieldtypes", None):
+        written = dict(fields)  # the caller reads the decoded values; the record gets float32
+        _compact_float32(msg, written)
     record = {
         "t": target.time.flight(t),
         "t_vehicle": tv,
         "sysid": msg.get_srcSystem(),
         "compid": msg.get_srcComponent(),
-        "msg": fields,
+        "msg": written,
     }
     mc.write_json(topic, mcap_file.json_payload(record), target.time.ns(t))
     return fields

@@ -32,6 +32,8 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+import orjson
+
 from groundstation.exit_codes import ExitCode
 from groundstation.storage import jsonio
 
@@ -231,11 +233,13 @@ def mavlink_schema(msg_type: str, fields: Mapping, fieldtypes: Mapping[str, str]
 
 
 def json_payload(obj) -> bytes:
-    """Compact JSON bytes with non-finite floats as null. The fast path is one ``json.dumps``; only a
-    record that actually holds a NaN (PX4 sends them for unused fields) pays for the clean-up."""
+    """Compact JSON bytes with non-finite floats as null (PX4 sends NaN for unused fields), numpy
+    arrays and scalars as lists and numbers (a float32 as the shortest decimal that reads back as
+    it: lossless). orjson does all of it in one call; an object it cannot encode (a non-str key, an
+    integer beyond 64 bits, an unknown type) goes through ``jsonio.dumps``, which makes it plain."""
     try:
-        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
-    except ValueError:
+        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:  # orjson.JSONEncodeError is one
         return jsonio.dumps(obj, separators=(",", ":")).encode()
 
 
