@@ -253,7 +253,14 @@ def test_takeoff_point_is_read_again_at_arming(tmp_path):
     """The estimate jumps 0.3 m east on the ground after the plan was made (PX4's estimate wanders
     there): the frame is read again at arming, the reset is reported and does not abort, and the
     vehicle takes off from where it now is."""
-    mission = _mission(tmp_path)
+    # The reset is classified from two odometry samples, each with sim_link's telemetry noise
+    # (0.01 m per axis): at the default limit (0.25 m, 0.262 m with the allowance for
+    # acceleration over the samples' 0.04 s) a 0.3 m jump cleared it by 2.7 sigma, and a
+    # fresh-clone run once measured 0.258 m. At 0.17 m it clears by 8 sigma, and the in-flight
+    # heading realignment (position jumps of 0.02-0.05 m measured) stays as far below.
+    mission = _mission(
+        tmp_path, **{"  odometry_max_age_s: 1.0": "  odometry_max_age_s: 1.0\n  reset_position_jump_m: 0.17"}
+    )
     # EKF2's counters and bias as PX4's, without its ground wander (0.04 m in x and y, 0.09 m in z,
     # over seconds): it would move the frame between planning and arming by as much as the
     # tolerance below (a fresh-clone run measured 0.363 m). The jump is what is measured here.
