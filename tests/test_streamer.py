@@ -96,11 +96,11 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall(sender):
     assert reason == "test over"
     st = s.stats
     # The sender process sent them (a UDP link), and what it holds ran dry during the stall: it
-    # sends only what the streamer handed over, up to LEAD_PERIODS ahead, never a setpoint of its own.
+    # sends only what the streamer handed over, up to HORIZON_PERIODS ahead, never a setpoint of its own.
     assert st.sender.startswith("process (pid ") if sender == "process" else st.sender == "thread"
     ((t_stall, t_resume),) = stalled
     sends = np.array(slots) + np.array(lates)  # the send times the sender process reported
-    dry = (sends > t_stall + sender_process.LEAD_PERIODS / RATE + 0.005) & (sends < t_resume)
+    dry = (sends > t_stall + sender_process.HORIZON_PERIODS / RATE + 0.005) & (sends < t_resume)
     assert not dry.any(), f"{int(dry.sum())} setpoints sent while the streamer stalled"
     seqs = [(t, m.seq, m.plan_time) for t, m in got if m.get_type() == "GS_SETPOINT_SEQ"]
     n84 = sum(1 for _, m in got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
@@ -282,13 +282,13 @@ def test_a_killed_ground_station_leaves_no_sender_streaming():
             gs.kill()
         rx.close()
     deadlines = [base + m.y for _, m in got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]  # NED y = east
-    # What arrived after the kill had been handed over before it: at most LEAD_PERIODS ahead (float32 on
+    # What arrived after the kill had been handed over before it: at most HORIZON_PERIODS ahead (float32 on
     # the wire: 1e-4 s). The sender streamed nothing of its own once its ground station was gone.
-    late = [d - t_kill for d in deadlines if d > t_kill + sender_process.LEAD_PERIODS / 100.0 + 1e-3]
+    late = [d - t_kill for d in deadlines if d > t_kill + sender_process.HORIZON_PERIODS / 100.0 + 1e-3]
     assert not late, f"{len(late)} setpoints handed over after the kill (deadlines {late[:3]} s after it)"
     assert len(set(deadlines)) == len(deadlines), "a setpoint was sent twice"
     held = [d for d in deadlines if d > t_kill]
-    assert len(held) <= int(sender_process.LEAD_PERIODS) + 1, held
+    assert len(held) <= int(sender_process.HORIZON_PERIODS) + 1, held
 
 
 def test_the_sender_never_sends_a_stale_tick():
@@ -333,3 +333,115 @@ def test_the_sender_never_sends_a_stale_tick():
     assert [(m.custom_mode, m.get_seq()) for m in wire.parse_datagram(wire.make_codec(1, 1), b"".join(got))] == [(2, 7)]
     assert seq.next == 8
     seq.close()
+
+
+def test_a_held_slot_is_replaced_and_each_slot_goes_out_once():
+    """The sender process: a record for a slot it holds replaces the held tick (reported
+    SUPERSEDED; the new one is sent at the slot's deadline); one for a slot already sent is
+    reported TOO_LATE and never sent."""
+    from groundstation.wire.sequence import SharedSequence
+
+    rx = _receiver()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    seq = SharedSequence.create(0)
+    codec = wire.make_codec(217, 190)
+    pkt = {mode: codec.heartbeat_encode(6, 8, 0, mode, 4).pack(codec) for mode in range(1, 6)}
+    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.2, seq.fd)
+    reports = []
+
+    def wait_reports(n):
+        t_end = time.monotonic() + 5.0
+        while len(reports) < n and time.monotonic() < t_end:
+            time.sleep(0.01)
+            reports.extend(sender.reports())
+
+    try:
+        assert sender.wait_ready(10.0)
+        now = time.monotonic()
+        d = [now + 0.3 + 0.2 * i for i in range(3)]  # slots 0, 1, 2; a 0.2 s period
+        records = [sender_process.pack_tick(d[i], i, [pkt[i + 1]], h=10 + i) for i in range(3)]
+        assert sender.hand_over(b"".join(records)) is None
+        # slot 1 again (h 20), before its deadline: it replaces h 11
+        assert sender.hand_over(sender_process.pack_tick(d[1], 1, [pkt[4]], h=20)) is None
+        wait_reports(2)  # h 11 superseded, h 10 sent
+        # slot 0 again once it has gone out: too late, never sent
+        assert sender.hand_over(sender_process.pack_tick(d[0], 0, [pkt[5]], h=21)) is None
+        wait_reports(6)
+        got = []
+        while True:
+            try:
+                got.append(rx.recv(64))
+            except BlockingIOError:
+                break
+    finally:
+        reports += sender.close()
+        tx.close()
+        rx.close()
+        seq.close()
+    status = {h: st for h, _, st, _ in reports}
+    assert status == {
+        10: sender_process.SENT,
+        11: sender_process.SUPERSEDED,
+        12: sender_process.SENT,
+        20: sender_process.SENT,
+        21: sender_process.TOO_LATE,
+    }, reports
+    sent_at = {h: t for h, t, st, _ in reports if st == sender_process.SENT}
+    assert sent_at[20] >= d[1] and sent_at[12] >= d[2]
+    modes = [m.custom_mode for m in wire.parse_datagram(wire.make_codec(1, 1), b"".join(got))]
+    assert modes == [1, 4, 3]  # slot 0 as first given, slot 1 as replaced, slot 2
+
+
+async def test_a_new_program_reaches_the_wire_before_the_ticks_held_ahead():
+    """Process mode prepares ticks a batch ahead (up to HORIZON_PERIODS): a new program (a hold)
+    must not wait behind them. At 20 Hz the sender holds up to 325 ms of the old program and the
+    first tick after a switch would come 125-325 ms later without the replacement; with it, the
+    next deadline the sender can still reach carries the new program. Every slot goes out once,
+    and what on_sent reports is the version that went out."""
+    rate = 20.0
+    rx = _receiver()
+    codec = wire.make_codec(1, 1)
+
+    def program(value):
+        def f(now):
+            r = np.zeros(14)
+            r[1] = value  # ENU north: NED x on the wire
+            return now, r
+
+        return f
+
+    async with Link(f"udpout://127.0.0.1:{rx.getsockname()[1]}", GCSIdentity(217, 190)) as link:
+        sent = {}
+        s = Streamer(
+            link,
+            StreamerConfig(rate, send_private=True, sender="process"),
+            program(1.0),
+            on_sent=lambda now, t_plan, seq, r, ned, late: sent.setdefault(seq, []).append(r[1]),
+        )
+        s.start()
+        got = await _collect(rx, codec, 1.0)
+        t_switch = time.monotonic()
+        s.set_program(program(2.0))
+        got += await _collect(rx, codec, 1.0)
+        s.stop("test over")
+        await s.wait()
+        got += await _collect(rx, codec, 0.05)
+    rx.close()
+    assert s.stats.sender.startswith("process (pid ")
+    pairs = []  # (receive time, NED x, GS_SETPOINT_SEQ seq) per tick
+    for t, m in got:
+        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            pairs.append([t, m.x, None])
+        elif m.get_type() == "GS_SETPOINT_SEQ" and pairs and pairs[-1][2] is None:
+            pairs[-1][2] = m.seq
+    values = [x for _, x, _ in pairs]
+    first_new = next(i for i, x in enumerate(values) if x == 2.0)
+    assert set(values[:first_new]) == {1.0} and set(values[first_new:]) == {2.0}, values
+    assert pairs[first_new][0] - t_switch < 0.1, "the new program waited behind the held ticks"
+    assert s.stats.replaced >= 1
+    seqs = [q for _, _, q in pairs]
+    assert len(set(seqs)) == len(seqs), "a slot went out twice"
+    # on_sent saw each seq once, with the value that went out
+    assert all(len(v) == 1 for v in sent.values())
+    assert {q: x for _, x, q in pairs} == {q: v[0] for q, v in sent.items()}

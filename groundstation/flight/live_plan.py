@@ -101,6 +101,9 @@ class LivePlan:
         self._plan = plan
         self._lock = threading.Lock()
         self.swaps = 0
+        #: called after each swap (the streamer's ``reprogram``: the ticks it prepared ahead
+        #: from the old plan are prepared again)
+        self.on_swap: Callable[[], None] | None = None
 
     @property
     def plan(self):
@@ -115,7 +118,9 @@ class LivePlan:
                 return False
             self._plan = new
             self.swaps += 1
-            return True
+        if self.on_swap is not None:
+            self.on_swap()
+        return True
 
 
 def replace_segment(plan, segment):

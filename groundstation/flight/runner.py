@@ -335,6 +335,8 @@ class MissionRunner:
             "thread_priority": s.priority,
             "sender": s.sender,
             "sender_dropped": s.sender_dropped,
+            "replaced": s.replaced,
+            "replace_too_late": s.replace_too_late,
             "gc_max_pause_ms": round(self.gc_pauses.max_s * 1e3, 2),
             "gc_collections": self.gc_pauses.count,
         }
@@ -860,6 +862,10 @@ class MissionRunner:
         # attribute read: the old or the new Plan, never a mixture; a swap only ever replaces a
         # window that starts in the future).
         live = self.replanner.live if self.replanner is not None else None
+
+        if live is not None and self.streamer is not None:
+            # a swapped plan reaches the ticks the sender process already holds, too
+            live.on_swap = self.streamer.reprogram
 
         def program(now: float):
             plan = live.plan if live is not None else fixed

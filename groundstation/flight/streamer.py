@@ -3,11 +3,14 @@
 Tick k is due at t_k = t_0 + k / rate on ``time.monotonic``. Who puts it on the wire
 (``StreamerConfig.sender``, the mission's ``stream.sender``):
 
-- ``process`` (the default, on a UDP link): the streamer thread prepares tick k at t_k - LEAD_PERIODS / rate
-  (the setpoint for t_k, packed) and a sender process of its own sends it at t_k from the link's
+- ``process`` (the default, on a UDP link): the streamer thread prepares the ticks BATCH at a time,
+  tick k of a batch at t_k - LEAD_PERIODS / rate (the setpoint for t_k, packed: one wake-up of the
+  thread for BATCH ticks), and a sender process of its own sends each at t_k from the link's
   socket (``groundstation.flight.sender_process``: no GIL in common with the ground station, so
   the event loop, the recorder and the garbage collector cannot delay a send). A tick the thread
-  could not hand over in time is skipped; the sender sends nothing it was not given.
+  could not hand over in time is skipped; the sender sends nothing it was not given. A new
+  program (a hold, a swapped plan: ``reprogram``) wakes the thread, which replaces every tick
+  the sender holds and can still send: a change reaches the wire within milliseconds.
 - ``thread`` (and on a serial line, where two writers would interleave their packets' bytes):
   the thread sleeps until the deadline (``time.sleep``: an asyncio timer rounds up to the
   millisecond and waits behind whatever the event loop is doing) and sends. After a stall it sends
@@ -147,6 +150,8 @@ class StreamerStats:
     #: who sends: "process (pid N, nice -10)", or "thread" and why not a process
     sender: str | None = None
     sender_dropped: int = 0  # ticks the sender process woke too late for (counted in skipped too)
+    replaced: int = 0  # process mode: held ticks prepared again for a new program
+    replace_too_late: int = 0  # ... of which the sender had already sent (or dropped) the old one
 
     def rate(self) -> float:
         if self.t_first is None or self.t_last is None or self.t_last <= self.t_first:
@@ -267,6 +272,8 @@ class Streamer:
         self.stats = StreamerStats()
         self.last_setpoint: tuple[float, float, np.ndarray] | None = None  # (t_mono, t_plan, r14)
         self._stop = threading.Event()
+        self._wake = threading.Event()  # process mode: a new program, or the stop
+        self._generation = 0  # counts reprogram() calls
         self._thread: threading.Thread | None = None
         self._done: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -275,8 +282,18 @@ class Streamer:
 
     # ------------------------------------------------------------------------------------------
     def set_program(self, program: Program) -> None:
-        """Swap the program (one assignment: the thread sees the old or the new, atomically)."""
+        """Swap the program (one assignment: the thread sees the old or the new, atomically).
+        In process mode the ticks already handed over are prepared again from it (``reprogram``)."""
         self._program = program
+        self.reprogram()
+
+    def reprogram(self) -> None:
+        """What the program returns has changed (a new program, or a plan swapped under it):
+        wake the thread, which prepares again every tick the sender process holds and can
+        still send (any thread; the thread-mode streamer evaluates each tick just before its
+        send and has nothing to redo)."""
+        self._generation += 1
+        self._wake.set()
 
     def sender_cpu_s(self) -> float | None:
         """The sender process's CPU so far (s; its last reading once it has ended), None without
@@ -306,6 +323,7 @@ class Streamer:
         if self.stats.stop_reason is None:
             self.stats.stop_reason = reason
         self._stop.set()
+        self._wake.set()
         sender = self._sender
         if sender is not None:
             sender.stop()  # at once, from this thread: what it holds is never sent
@@ -427,25 +445,56 @@ class Streamer:
 
     # ------------------------------------------------------------------------------------------
     def _process_body(self, sock, peer, shared_seq) -> str:
-        """Process mode: tick k is prepared ``LEAD_PERIODS`` periods before its deadline (the same setpoint,
-        evaluated at the deadline's time, as the thread would send) and handed to the sender
-        process, which sends it at the deadline. A tick that can no longer be handed over in time
-        is skipped (the first deadline far enough ahead is handed over next: never a burst);
-        the sender's reports give the real send times, which are what ``on_sent`` and the stats
-        see."""
+        """Process mode: the ticks are prepared ``sender_process.BATCH`` at a time, the first of a
+        batch ``LEAD_PERIODS`` periods before its deadline (each the same setpoint, evaluated at
+        its deadline's time, as the thread would send), and handed to the sender process, which
+        sends each at its deadline. A tick that can no longer be handed over in time is skipped
+        (the first deadline far enough ahead is handed over next: never a burst). A new program
+        (``set_program``, ``reprogram``) wakes the thread at once: every slot the sender still
+        holds and can still send is prepared again and replaces the old one there. The sender's
+        reports give the real send times (and which version of a slot went out), which are what
+        ``on_sent`` and the stats see."""
         period = 1.0 / self.config.rate_hz
         rate = self.config.rate_hz
         lead = max(sender_process.LEAD_PERIODS * period, 1.5 * sender_process.MIN_HANDOVER_S)
+        batch = sender_process.BATCH
+        min_handover = sender_process.MIN_HANDOVER_S
         link = self.link
         st = self.stats
         stop = self._stop
+        wake = self._wake
         codec = link.second_stream_codec()
         sender = sender_process.SenderProcess(sock, peer, period, shared_seq.fd)
         self._sender = sender
         if stop.is_set():
             sender.stop()
-        pending: dict[int, tuple] = {}  # k -> (deadline, seq, t_plan, r, ned, types, n_bytes)
+        # h -> (deadline, seq, t_plan, r, ned, types, n_bytes, k): each hand-over until its report
+        pending: dict[int, tuple] = {}
+        held: dict[int, tuple[int, int]] = {}  # slot k -> (h, seq) of its latest hand-over, until reported
         st.sender = f"process (pid {sender.proc.pid}, starting)"
+        h = 0
+
+        def prepare(j: int, seq: int) -> bytes | str:
+            """Slot j's record (a new hand-over id), or why the stream must stop."""
+            nonlocal h
+            deadline = t0 + j * period
+            prepared = self._evaluate_with(codec, deadline, seq, link.time_boot_ms(deadline))
+            if isinstance(prepared, str):
+                return prepared
+            t_plan, r, msgs, ned = prepared
+            datagrams = [wire.pack_next(codec, msg) for msg in msgs]
+            h = (h + 1) % sender_process.READY_K  # never READY's id
+            pending[h] = (deadline, seq, t_plan, r, ned, [m.get_type() for m in msgs], sum(map(len, datagrams)), j)
+            held[j] = (h, seq)
+            return sender_process.pack_tick(deadline, j, datagrams, h)
+
+        def take_reports(reports) -> None:
+            for h_done, *_ in reports:
+                entry = pending.get(h_done)
+                if entry is not None and held.get(entry[7], (None,))[0] == h_done:
+                    del held[entry[7]]
+            self._take_reports(reports, pending)
+
         try:
             if not sender.wait_ready(5.0):
                 return "unhealthy: the setpoint sender process did not start"
@@ -455,50 +504,61 @@ class Streamer:
             prio = raise_process_priority(sender.proc.pid, self.config.thread_nice, self.config.sender_rt_priority)
             st.sender = f"process (pid {sender.proc.pid}, {prio})"
             t0 = time.monotonic() + lead
-            k = 0
+            k = 0  # the next slot to prepare
             seq = 0
+            generation = self._generation
             while not stop.is_set():
-                if self.stall_hook is not None:
-                    self.stall_hook(k)
-                deadline = t0 + k * period
+                wake_at = t0 + k * period - lead
                 now = time.monotonic()
-                if now < deadline - lead:
-                    time.sleep(deadline - lead - now)
-                self._take_reports(sender.reports(), pending)
+                if now < wake_at:
+                    wake.wait(wake_at - now)
+                    wake.clear()  # before the generation is read: a change after it wakes the next wait
+                take_reports(sender.reports())
                 if stop.is_set():
                     break
                 now = time.monotonic()
-                if deadline - now < sender_process.MIN_HANDOVER_S:
+                if self._generation != generation:
+                    # A new program: every held slot the sender can still send, prepared again.
+                    generation = self._generation
+                    first = math.ceil((now + min_handover - t0) * rate)
+                    records = []
+                    for j in sorted(held):
+                        if j >= first:
+                            rec = prepare(j, held[j][1])
+                            if isinstance(rec, str):
+                                return rec
+                            records.append(rec)
+                    if records:
+                        st.replaced += len(records)
+                        why = sender.hand_over(b"".join(records))
+                        if why is not None:
+                            return f"unhealthy: {why}"
+                    now = time.monotonic()
+                if now < wake_at:
+                    continue  # woken early (a new program): back to sleep until the batch is due
+                if t0 + k * period - now < min_handover:
                     # Too late to hand this deadline over: skip to the first one far enough ahead.
-                    due = math.ceil((now + sender_process.MIN_HANDOVER_S - t0) * rate)
+                    due = math.ceil((now + min_handover - t0) * rate)
                     st.skipped += due - k
                     st.stalls += 1
                     k = due
                     continue
-                why = self._unhealthy(now) or self._sender_health(sender, pending, now, k)
+                why = self._unhealthy(now) or self._sender_health(sender, pending, now)
                 if why is not None:
                     return why
-                prepared = self._evaluate_with(codec, deadline, seq, link.time_boot_ms(deadline))
-                if isinstance(prepared, str):
-                    return prepared
-                t_plan, r, msgs, ned = prepared
-                datagrams = []
-                for msg in msgs:
-                    datagrams.append(wire.pack_next(codec, msg))
-                why = sender.hand_over(sender_process.pack_tick(deadline, k, datagrams))
+                records = []
+                for j in range(k, k + batch):
+                    if self.stall_hook is not None:
+                        self.stall_hook(j)
+                    rec = prepare(j, seq)
+                    if isinstance(rec, str):
+                        return rec
+                    records.append(rec)
+                    seq += 1
+                why = sender.hand_over(b"".join(records))
                 if why is not None:
                     return f"unhealthy: {why}"
-                pending[k & 0xFFFFFFFF] = (
-                    deadline,
-                    seq,
-                    t_plan,
-                    r,
-                    ned,
-                    [m.get_type() for m in msgs],
-                    sum(len(d) for d in datagrams),
-                )
-                seq += 1
-                k += 1
+                k += batch
             return self.stats.stop_reason or "stopped"
         finally:
             self._sender_final_cpu_s = process_cpu_s(sender.proc.pid)
@@ -512,10 +572,8 @@ class Streamer:
                 return f"unhealthy: {why}"
         return None
 
-    def _sender_health(self, sender, pending: dict, now: float, k: int) -> str | None:
-        # Its exit is looked for every 10th tick (a waitpid each: a system call per tick saved);
-        # a sender that has ended also falls silent, which the check below sees at every tick.
-        code = sender.proc.poll() if k % 10 == 0 else None
+    def _sender_health(self, sender, pending: dict, now: float) -> str | None:
+        code = sender.proc.poll()
         if code is not None:
             return f"unhealthy: the setpoint sender process exited (status {code})"
         if pending:
@@ -527,11 +585,16 @@ class Streamer:
     def _take_reports(self, reports, pending: dict) -> None:
         st = self.stats
         by_type = st.sent_by_type
-        for k, t_send, status, refused in reports:
-            entry = pending.pop(k, None)
+        for h, t_send, status, refused in reports:
+            entry = pending.pop(h, None)
             if entry is None:
                 continue
-            deadline, seq, t_plan, r, ned, types, n_bytes = entry
+            deadline, seq, t_plan, r, ned, types, n_bytes, _k = entry
+            if status == sender_process.SUPERSEDED:
+                continue  # its slot went out (or not) as the newer hand-over, reported as that
+            if status == sender_process.TOO_LATE:
+                st.replace_too_late += 1  # the older version of its slot had gone out already
+                continue
             if status == sender_process.DROPPED:
                 st.skipped += 1
                 st.stalls += 1

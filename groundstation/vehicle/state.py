@@ -10,6 +10,7 @@ Frames: everything stored here is already in the project's ENU / FLU frame (conv
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -69,10 +70,23 @@ class Odometry:
 
 @dataclass(frozen=True)
 class Attitude:
+    """ATTITUDE_QUATERNION as it came (PX4: 41 Hz); its ENU/FLU forms are made when read, not
+    for every message: the flight reads only ``time_boot_ms`` (the vehicle's boot clock)."""
+
     t_recv: float
     time_boot_ms: int
-    q: np.ndarray  # ENU from FLU (w, x, y, z)
-    w: np.ndarray  # body rates FLU (rad/s)
+    q_frd_ned: tuple[float, float, float, float]  # body FRD to NED (w, x, y, z), as on the wire
+    w_frd: tuple[float, float, float]  # body rates FRD (rad/s), as on the wire
+
+    @functools.cached_property
+    def q(self) -> np.ndarray:
+        """ENU from FLU (w, x, y, z)."""
+        return wire.quat_frd_ned_to_flu_enu(self.q_frd_ned)
+
+    @functools.cached_property
+    def w(self) -> np.ndarray:
+        """Body rates FLU (rad/s)."""
+        return wire.body_rates_frd_to_flu(self.w_frd)
 
 
 @dataclass(frozen=True)
@@ -136,7 +150,6 @@ class VehicleState:
     compid: int | None = None
     heartbeat: Heartbeat | None = None
     odometry: Odometry | None = None
-    local_position: tuple[float, np.ndarray, np.ndarray] | None = None  # (t_recv, p ENU, v ENU)
     attitude: Attitude | None = None
     battery: Battery | None = None
     landed_state: int = wire.LandedState.UNDEFINED
@@ -237,18 +250,11 @@ class VehicleState:
         self.odometry = new
         self.clock_rate.add(t, new.time_usec * 1e-6)
 
-    def _on_local_position(self, m, t):
-        self.local_position = (t, wire.ned_to_enu([m.x, m.y, m.z]), wire.ned_to_enu([m.vx, m.vy, m.vz]))
-
     def _on_attitude_quaternion(self, m, t):
-        q_ned = [m.q1, m.q2, m.q3, m.q4]
-        try:
-            q = wire.quat_frd_ned_to_flu_enu(q_ned)
-        except ValueError:
-            return
-        self.attitude = Attitude(
-            t, int(m.time_boot_ms), q, wire.body_rates_frd_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed])
-        )
+        q = (m.q1, m.q2, m.q3, m.q4)
+        if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] == 0.0:
+            return  # no attitude (quat_wxyz_to_matrix's one refusal)
+        self.attitude = Attitude(t, int(m.time_boot_ms), q, (m.rollspeed, m.pitchspeed, m.yawspeed))
 
     def _on_sys_status(self, m, t):
         # SYS_STATUS: voltage in mV (UINT16_MAX unknown), remaining in % (-1 unknown).
@@ -305,7 +311,6 @@ class VehicleState:
 _HANDLERS = {
     "HEARTBEAT": VehicleState._on_heartbeat,
     "ODOMETRY": VehicleState._on_odometry,
-    "LOCAL_POSITION_NED": VehicleState._on_local_position,
     "ATTITUDE_QUATERNION": VehicleState._on_attitude_quaternion,
     "SYS_STATUS": VehicleState._on_sys_status,
     "BATTERY_STATUS": VehicleState._on_battery_status,
