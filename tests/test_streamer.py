@@ -70,8 +70,9 @@ async def test_absolute_deadlines_and_no_burst_after_a_stall(sender):
     stalled = []
 
     def stall(k):
-        # A blocking sleep inside the streaming loop: the thread misses ~30 deadlines.
-        if k == stall_at and not stalled:
+        # A blocking sleep inside the streaming loop: the thread misses ~30 deadlines. (At or
+        # after: on a busy machine slot 40 itself may be among the skipped.)
+        if k >= stall_at and not stalled:
             t_stall = time.monotonic()
             time.sleep(0.3)
             stalled.append((t_stall, time.monotonic()))

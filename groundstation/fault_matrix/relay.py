@@ -76,6 +76,23 @@ def split_packets(data: bytes) -> list[tuple[int | None, bytes]]:
     return out
 
 
+def _ids(*names: str) -> frozenset[int]:
+    d = wire.dialect()
+    return frozenset(int(getattr(d, f"MAVLINK_MSG_ID_{n}")) for n in names)
+
+
+#: The messages the witness reads, each way: only these are parsed (two fault cases run in one
+#: process, each relaying ~600 datagrams a second; parsing all of them stalled the relay).
+_DOWN_READ = _ids("ATTITUDE", "SYSTEM_TIME", "ODOMETRY", "HEARTBEAT", "EXTENDED_SYS_STATE")
+_UP_READ = _ids("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG")
+
+
+def _parse_only(codec, data: bytes, ids: frozenset[int]) -> list:
+    """The messages of ``data`` whose id is in ``ids``, parsed (the rest only looked at)."""
+    wanted = [p for mid, p in split_packets(data) if mid in ids]
+    return wire.parse_datagram(codec, b"".join(wanted)) if wanted else []
+
+
 @dataclass
 class VehicleEvent:
     """One change the witness saw in the vehicle's heartbeat or landed state."""
@@ -112,7 +129,7 @@ class Witness:
         return boot + (t - t_recv)
 
     def on_down(self, data: bytes, t: float) -> None:
-        for m in wire.parse_datagram(self._down, data):
+        for m in _parse_only(self._down, data, _DOWN_READ):
             if m.get_srcSystem() != self.target_sysid:
                 continue
             kind = m.get_type()
@@ -132,7 +149,7 @@ class Witness:
     def on_up(self, data: bytes, t: float, *, foreign: bool = False) -> None:
         """``foreign``: injected by another system (a second GCS): its commands count, with their
         source, but no setpoint of it is taken for ours."""
-        for m in wire.parse_datagram(self._up, data):
+        for m in _parse_only(self._up, data, _UP_READ):
             kind = m.get_type()
             if kind == "SET_POSITION_TARGET_LOCAL_NED" and not foreign:
                 self.setpoint_times.append(t)
@@ -272,9 +289,10 @@ class FaultRelay:
             return
         t = time.monotonic()
         self.forwarded[direction] += 1
-        # The witness sees what reached the far side, at the time it reached it.
-        (self.witness.on_down if direction == DOWN else self.witness.on_up)(data, t)
         try:
             out.sendto(data, dest)
         except OSError:
             self.send_errors += 1
+        # The witness sees what reached the far side, at the time it reached it (read after the
+        # send: its parsing never delays the datagram).
+        (self.witness.on_down if direction == DOWN else self.witness.on_up)(data, t)
