@@ -547,17 +547,25 @@ class Streamer:
                 if why is not None:
                     return why
                 records = []
+                late = 0
                 for j in range(k, k + batch):
                     if self.stall_hook is not None:
                         self.stall_hook(j)
+                    if t0 + j * period - time.monotonic() < min_handover:
+                        late += 1  # stalled while preparing: this slot can no longer be reached
+                        continue
                     rec = prepare(j, seq)
                     if isinstance(rec, str):
                         return rec
                     records.append(rec)
                     seq += 1
-                why = sender.hand_over(b"".join(records))
-                if why is not None:
-                    return f"unhealthy: {why}"
+                if late:
+                    st.skipped += late
+                    st.stalls += 1
+                if records:
+                    why = sender.hand_over(b"".join(records))
+                    if why is not None:
+                        return f"unhealthy: {why}"
                 k += batch
             return self.stats.stop_reason or "stopped"
         finally:
