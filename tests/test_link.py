@@ -357,3 +357,110 @@ async def test_every_packet_of_ours_advances_the_mavlink_sequence(sim, sender, s
         await asyncio.sleep(0.2)
     assert st["rx_seq_received"][f"{sysid}/190"] == sent  # more than 256: the counter wrapped
     assert st["rx_seq_lost"][f"{sysid}/190"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Telemetry nothing reads, recorded undecoded (Link.record_raw)
+# ---------------------------------------------------------------------------------------------
+async def _replay_capture(link) -> int:
+    """PX4's captured telemetry into ``link`` over UDP, with flow control; returns the count."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dest = ("127.0.0.1", link.local_port)
+    n = 0
+    for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
+        tx.sendto(pkt, dest)
+        n += 1
+        if i % 8 == 0:
+            for _ in range(2000):
+                await asyncio.sleep(0.0002)
+                if link.stats.rx_datagrams >= n - 64:
+                    break
+    for _ in range(200):
+        if link.stats.rx_datagrams >= n:
+            break
+        await asyncio.sleep(0.02)
+    tx.close()
+    return n
+
+
+async def test_telemetry_nothing_reads_is_recorded_undecoded_and_the_same(tmp_path):
+    """With ``record_raw`` the vehicle's messages that nothing on the event loop reads reach the
+    recorder as bytes and are decoded there: the flight.mcap holds the same records, message for
+    message, as when the link decodes everything, and the link's counts and state are the same."""
+    from groundstation.recording.mcap_file import read_messages
+    from groundstation.recording.recorder import Recorder, RecorderConfig
+
+    runs = {}
+    for raw in (False, True):
+        rec = Recorder(tmp_path / str(raw), "replay", config=RecorderConfig(rerun=False))
+        rec.start()
+        raw_calls = []
+        async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:
+            link.on_receive.append(rec.record_mavlink_in)
+            if raw:
+                link.record_raw = lambda d, t, calls=raw_calls, r=rec: (calls.append(1), r.record_mavlink_raw(d, t))
+            acks = []
+            link.subscribe(lambda m, t, a=acks: a.append(m.command), ("COMMAND_ACK",))
+            assert await _replay_capture(link) == link.stats.rx_datagrams == 16201
+            st = link.stats
+            runs[raw] = {
+                "by_type": dict(st.rx_by_type),
+                "messages": st.rx_messages,
+                "seq_lost": st.seq_lost,
+                "acks": acks,
+                "odometry": link.state.odometry.time_usec,
+                "mode": link.state.heartbeat.custom_mode,
+                "raw_calls": len(raw_calls),
+            }
+        rec.close()
+        topics: dict[str, list] = {}
+        for m in read_messages(rec.folder.mcap):
+            if m.topic.startswith("/mavlink/in/"):
+                body = dict(m.data)
+                body.pop("t")  # the receive time: another replay
+                topics.setdefault(m.topic, []).append(body)
+        runs[raw]["mcap"] = topics
+    plain, raw = runs[False], runs[True]
+    # Most of PX4's telemetry took the undecoded path (ATTITUDE, HIGHRES_IMU, GLOBAL_POSITION_INT...)
+    assert raw["raw_calls"] > 0.5 * raw["messages"]
+    assert plain["raw_calls"] == 0
+    for key in ("by_type", "messages", "seq_lost", "acks", "odometry", "mode"):
+        assert raw[key] == plain[key], key
+    assert raw["mcap"].keys() == plain["mcap"].keys()
+    for topic, bodies in plain["mcap"].items():
+        # as multisets: the replay sends ~100 x faster than PX4, and datagrams microseconds apart
+        # can swap places in log time (kernel stamps mapped onto the monotonic clock)
+        assert sorted(map(repr, raw["mcap"][topic])) == sorted(map(repr, bodies)), topic
+        assert len(bodies) == plain["by_type"][topic.removeprefix("/mavlink/in/")]
+
+
+async def test_a_subscriber_sees_the_types_it_asked_for_and_all_disables_the_raw_path():
+    async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:
+        raw, att = [], []
+        link.record_raw = lambda d, t: raw.append(wire.peek_packet(d)[0])
+        link.subscribe(lambda m, t: att.append(m.get_type()), ("ATTITUDE",))
+        unsub_all = None
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        n = 0
+        everything = []
+        for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
+            if i == 8000:  # from here a subscriber wants every message
+                unsub_all = link.subscribe(lambda m, t: everything.append(m.get_type()))
+                n_raw_before = len(raw)
+            tx.sendto(pkt, ("127.0.0.1", link.local_port))
+            n += 1
+            if i % 8 == 0:
+                for _ in range(2000):
+                    await asyncio.sleep(0.0002)
+                    if link.stats.rx_datagrams >= n - 64:
+                        break
+        for _ in range(200):
+            if link.stats.rx_datagrams >= n:
+                break
+            await asyncio.sleep(0.02)
+        tx.close()
+        unsub_all()
+    assert "ATTITUDE" not in raw and att.count("ATTITUDE") == link.stats.rx_by_type["ATTITUDE"]
+    assert "HIGHRES_IMU" in raw and not {"HEARTBEAT", "ODOMETRY", "STATUSTEXT", "COMMAND_ACK"} & set(raw)
+    # once everything was wanted, nothing more went undecoded, and the subscriber saw it all
+    assert len(raw) == n_raw_before and "HIGHRES_IMU" in everything

@@ -227,3 +227,32 @@ def test_a_packet_renumbered_at_its_send_is_the_packet_packed_with_that_number(a
     want = msg.pack(codec)
     sequence.set_seq(first, b, key if signed else None)
     assert bytes(first) == want
+
+
+def test_peek_packet_agrees_with_pymavlink_and_leaves_the_rest_to_it():
+    """``peek_packet`` reads (type, sysid, compid, seq) of a datagram of one unsigned MAVLink 2
+    packet of a known id with a good checksum, exactly as pymavlink decodes it; anything else
+    is None (the full parser's)."""
+    codec = wire.make_codec(1, 1)
+    seen = 0
+    for pkt in tlog_packets("main/px4_to_gcs.tlog"):
+        head = wire.peek_packet(pkt)
+        (m,) = codec.parse_buffer(pkt)
+        if m.get_type().startswith("UNKNOWN"):
+            assert head is None
+            continue
+        assert head == (m.get_type(), m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
+        seen += 1
+    assert seen > 16000
+    good = wire.make_codec(8, 1).heartbeat_encode(2, 12, 29, 0, 3).pack(wire.make_codec(8, 1))
+    assert wire.peek_packet(good) == ("HEARTBEAT", 8, 1, 0)
+    for i in range(1, len(good)):  # any byte changed: the checksum (or the framing) says no
+        bad = bytearray(good)
+        bad[i] ^= 0x40
+        assert wire.peek_packet(bytes(bad)) is None, i
+    assert wire.peek_packet(good + good) is None  # two packets
+    assert wire.peek_packet(good[:-1]) is None  # truncated
+    signed = bytearray(good)
+    signed[2] |= 0x01
+    assert wire.peek_packet(bytes(signed) + bytes(13)) is None
+    assert wire.peek_packet(b"\xfe" + good[1:]) is None  # not MAVLink 2

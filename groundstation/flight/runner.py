@@ -244,7 +244,8 @@ class MissionRunner:
                     )
                     # Every message the link counts (stats.rx_by_type) is recorded, one for one.
                     link.on_receive.append(self.rec.record_mavlink_in)
-                    link.subscribe(self._on_message)
+                    link.record_raw = self.rec.record_mavlink_raw  # what nothing here reads
+                    link.subscribe(self._on_message, ("ODOMETRY",))
                     link.on_send.append(self.rec.record_mavlink_out)
                     link.on_statustext(self._on_statustext)
                     try:

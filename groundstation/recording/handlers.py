@@ -121,6 +121,13 @@ class WriterState:
     heartbeats: dict[int, tuple] = field(default_factory=dict)
     tracking: TrackingTotals = field(default_factory=TrackingTotals)
     trail: collections.deque = field(default_factory=collections.deque)  # (ft, x, y, z, yaw)
+    _codec: object = None  # pymavlink's, for received datagrams (made on the first)
+
+    def rx_codec(self):
+        """The codec that decodes received datagrams (``Recorder.record_mavlink_raw``)."""
+        if self._codec is None:
+            self._codec = wire.make_codec(0, 0)
+        return self._codec
 
 
 #: The flown path in flight.mcap (``/vehicle/trail``): the last TRAIL_S seconds, a pose every
@@ -313,8 +320,13 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
 
 
 def mavlink_in(target: Target, t: float, msg) -> None:
-    """A received message: its raw record, plus the events derived from STATUSTEXT, COMMAND_ACK
-    and a vehicle's HEARTBEAT whose (custom mode, armed) changed."""
+    """A received message (pymavlink's, or the bytes of its datagram: decoded here): its raw
+    record, plus the events derived from STATUSTEXT, COMMAND_ACK and a vehicle's HEARTBEAT whose
+    (custom mode, armed) changed."""
+    if isinstance(msg, (bytes, bytearray)):
+        for m in wire.parse_datagram(target.state.rx_codec(), msg):
+            mavlink_in(target, t, m)
+        return
     fields = _mavlink(target, mcap_file.TOPIC_MAVLINK_IN, t, msg)
     mtype = msg.get_type()
     if mtype == "STATUSTEXT":

@@ -394,6 +394,12 @@ class Recorder:
         """A received pymavlink message (any type, unknown ids included) and its receive time."""
         self._put((_MAV_IN, t_rx, msg))
 
+    def record_mavlink_raw(self, datagram: bytes, t_rx: float) -> None:
+        """A received message as the bytes of its datagram (``Link.record_raw``: one MAVLink
+        packet, checksum verified): decoded on the writer thread, then recorded as
+        ``record_mavlink_in`` records it."""
+        self._put((_MAV_IN, t_rx, datagram))
+
     def record_mavlink_out(self, msg, t_tx: float) -> None:
         """A sent pymavlink message (commands, parameter sets...; the 100 Hz setpoints go through
         ``record_setpoint``) and its send time."""

@@ -124,7 +124,7 @@ class Commands:
             if msg.get_type() == "COMMAND_ACK" and msg.command == command:
                 queue.put_nowait((t, int(msg.result)))
 
-        unsub = link.subscribe(sub)
+        unsub = link.subscribe(sub, ("COMMAND_ACK",))
         t_start = time.monotonic()
         acks: list = []
         attempts = 0
@@ -257,7 +257,7 @@ class Commands:
 
         wanted = set(names)
         answered = asyncio.Event()
-        unsubscribe = link.subscribe(take)
+        unsubscribe = link.subscribe(take, ("PARAM_VALUE",))
         try:
             for _ in range(rounds):
                 missing = [n for n in names if n not in got]
@@ -300,7 +300,9 @@ class Commands:
         for _ in range(retries + 1):
             waiter = asyncio.ensure_future(
                 link.wait_for(
-                    lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name, timeout
+                    lambda m: m.get_type() == "PARAM_VALUE" and wire.param_id_str(m.param_id) == name,
+                    timeout,
+                    ("PARAM_VALUE",),
                 )
             )
             await asyncio.sleep(0)

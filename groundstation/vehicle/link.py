@@ -29,11 +29,11 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from groundstation import wire
-from groundstation.vehicle.state import StatusText, VehicleState
+from groundstation.vehicle.state import HANDLED_TYPES, StatusText, VehicleState
 from groundstation.wire import signing as mavsign
 from groundstation.wire.sequence import SharedSequence
 
@@ -227,6 +227,13 @@ def arrival_time(ancillary, now_mono: float, now_real: float) -> float | None:
     return None
 
 
+#: The messages the link itself reads (VehicleState's handlers, its HEARTBEAT, TIMESYNC and
+#: command handling): always decoded. So are the types its subscribers asked for, and everything
+#: while one subscriber asked for all. With ``Link.record_raw`` set, the vehicle's other messages
+#: go to the recorder undecoded.
+READ_TYPES = frozenset({*HANDLED_TYPES, "HEARTBEAT", "TIMESYNC", "COMMAND_LONG", "COMMAND_INT", "COMMAND_ACK"})
+
+
 def _is_autopilot_heartbeat(msg) -> bool:
     """A vehicle's HEARTBEAT: not a GCS's, not a component's without an autopilot."""
     return (
@@ -262,8 +269,11 @@ class Link:
     HEARTBEAT (PX4 starts streaming telemetry about 1 s before its first HEARTBEAT: with the
     component pinned, ``state`` follows those first messages too).
     Subscribers ``fn(msg, t_recv)`` see every message of the vehicle (any component) on the event
-    loop, except commands and ACKs addressed to someone else; ``on_receive`` hooks see every
-    message counted in ``stats.rx_messages`` / ``stats.rx_by_type`` (the recorder). Neither may block.
+    loop, or those of the types they subscribed to, except commands and ACKs addressed to someone
+    else; ``on_receive`` hooks see every message counted in ``stats.rx_messages`` /
+    ``stats.rx_by_type`` (the recorder), except, once ``record_raw`` is set, those that nothing
+    on the event loop reads (``READ_TYPES`` and the subscribers' types): their datagrams go to
+    ``record_raw`` undecoded. Neither may block.
     ``task_group``: the asyncio.TaskGroup the link's periodic tasks (HEARTBEAT, TIMESYNC) belong
     to (the mission's flight group); None creates plain tasks. Either way ``close()`` ends them.
     """
@@ -306,7 +316,8 @@ class Link:
         # From the first sender process on, every packet gets its sequence number from the
         # counter it shares with it, at the moment it is sent (groundstation.wire.sequence).
         self._shared_seq: SharedSequence | None = None
-        self._subs: list[Subscriber] = []
+        self._subs: list[tuple[Subscriber, frozenset[str] | None]] = []  # (fn, its types; None: all)
+        self._read: frozenset[str] | None = READ_TYPES  # what is decoded here (None: everything)
         self._text_subs: list[Callable[[StatusText], None]] = []
         self._sock: socket.socket | None = None
         self._serial_fd: int | None = None
@@ -322,6 +333,10 @@ class Link:
         self.on_send: list[Callable[[object, float], None]] = []
         #: fn(msg, t_rx) for every message of the vehicle counted in stats.rx_by_type
         self.on_receive: list[Subscriber] = []
+        #: fn(datagram, t_rx): when set, a message of the vehicle that nothing here reads
+        #: (not in READ_TYPES) is not decoded on the event loop: it is counted and handed over
+        #: as its bytes (the recorder decodes it on its own thread) instead of to on_receive
+        self.record_raw: Callable[[bytes, float], None] | None = None
 
     # ------------------------------------------------------------------------------------------
     async def __aenter__(self) -> Link:
@@ -424,9 +439,23 @@ class Link:
     # ------------------------------------------------------------------------------------------
     # Receive
     # ------------------------------------------------------------------------------------------
-    def subscribe(self, fn: Subscriber) -> Callable[[], None]:
-        self._subs.append(fn)
-        return lambda: self._subs.remove(fn) if fn in self._subs else None
+    def subscribe(self, fn: Subscriber, types: Iterable[str] | None = None) -> Callable[[], None]:
+        """``fn(msg, t_recv)`` for each message of the vehicle, of ``types`` only when given (the
+        link then need not decode the others: ``record_raw``); returns the unsubscribe."""
+        entry = (fn, None if types is None else frozenset(types))
+        self._subs.append(entry)
+        self._update_read()
+
+        def unsubscribe() -> None:
+            if entry in self._subs:
+                self._subs.remove(entry)
+                self._update_read()
+
+        return unsubscribe
+
+    def _update_read(self) -> None:
+        wanted = [types for _, types in self._subs]
+        self._read = None if None in wanted else READ_TYPES.union(*wanted)
 
     def on_statustext(self, fn: Callable[[StatusText], None]) -> None:
         self._text_subs.append(fn)
@@ -479,6 +508,8 @@ class Link:
             return
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
+        if self.record_raw is not None and not learning and self._verifier is None and self._record_only(data, t):
+            return
         try:
             msgs = self._rx_codec.parse_buffer(data) or []
         except Exception:
@@ -508,6 +539,27 @@ class Link:
                 if verdict not in ("signed", "unsigned"):
                     continue  # a wrong key, a replay or a stale stream: never seen by anyone
             self._dispatch(msg, t)
+
+    def _record_only(self, data: bytes, t: float) -> bool:
+        """A datagram of one packet of our vehicle's autopilot that nothing on the event loop
+        reads (PX4's ATTITUDE at 83 Hz, HIGHRES_IMU, GLOBAL_POSITION_INT...: about 60 % of its
+        telemetry): counted as ``_dispatch`` counts it and handed to ``record_raw`` undecoded.
+        Decoding it here cost the event loop about 60 us a message at PX4's rates (cold caches
+        between datagrams); the recorder decodes its batch in a few. False: parse it."""
+        head = wire.peek_packet(data)
+        if head is None:
+            return False
+        kind, src_sys, src_comp, seq = head
+        read = self._read
+        if read is None or kind in read or src_sys != self.target_system or src_comp != self.target_component:
+            return False
+        st = self.stats
+        st.rx_messages += 1
+        st.rx_by_type[kind] = st.rx_by_type.get(kind, 0) + 1
+        st.last_rx = t
+        self._count_seq_raw(src_comp, seq)
+        self.record_raw(data, t)
+        return True
 
     @property
     def signing_verdicts(self) -> dict[str, int]:
@@ -570,8 +622,9 @@ class Link:
                 if text is not None:
                     for fn in list(self._text_subs):
                         fn(text)
-        for fn in list(self._subs):
-            fn(msg, t)
+        for fn, types in list(self._subs):
+            if types is None or kind in types:
+                fn(msg, t)
 
     def _count_seq(self, msg) -> None:
         self._count_seq_raw(msg.get_srcComponent(), msg.get_seq())
@@ -610,15 +663,16 @@ class Link:
         except TimeoutError:
             return False
 
-    async def wait_for(self, predicate: Callable[[object], bool], timeout: float):
-        """The first message of the vehicle for which ``predicate(msg)`` is true, or None on timeout."""
+    async def wait_for(self, predicate: Callable[[object], bool], timeout: float, types: Iterable[str] | None = None):
+        """The first message of the vehicle (of ``types``, when given) for which
+        ``predicate(msg)`` is true, or None on timeout."""
         fut = self._loop.create_future()
 
         def sub(msg, t):
             if not fut.done() and predicate(msg):
                 fut.set_result(msg)
 
-        unsub = self.subscribe(sub)
+        unsub = self.subscribe(sub, types)
         try:
             return await asyncio.wait_for(fut, timeout)
         except TimeoutError:

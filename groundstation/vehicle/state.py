@@ -321,3 +321,6 @@ _HANDLERS = {
     "COMMAND_ACK": VehicleState._on_command_ack,
     "STATUSTEXT": VehicleState._on_statustext,
 }
+
+#: The message types VehicleState reads (the link decodes these on its event loop).
+HANDLED_TYPES = frozenset(_HANDLERS)

@@ -24,6 +24,7 @@ from groundstation.wire.codec import (
     make_codec,
     pack_next,
     parse_datagram,
+    peek_packet,
 )
 from groundstation.wire.encoding import (
     MAV_PARAM_TYPE_INT8,
@@ -118,6 +119,7 @@ __all__ = [
     "make_codec",
     "pack_next",
     "parse_datagram",
+    "peek_packet",
     "MAV_TYPE_QUADROTOR",
     "MAV_TYPE_GCS",
     "MAV_AUTOPILOT_PX4",

@@ -126,6 +126,34 @@ def parse_datagram(codec, data: bytes) -> list:
     return out
 
 
+@lru_cache(maxsize=1)
+def _packet_table() -> tuple[dict[int, tuple[str, bytes]], object]:
+    """Message id -> (type name, CRC_EXTRA as one byte), and the dialect's CRC-16/MCRF4XX
+    (fastcrc's; None without it)."""
+    d = dialect()
+    table = {mid: (cls.msgname, bytes((cls.crc_extra,))) for mid, cls in d.mavlink_map.items()}
+    return table, getattr(d, "mcrf4xx", None)
+
+
+def peek_packet(data: bytes) -> tuple[str, int, int, int] | None:
+    """(type name, source system, source component, sequence) of a datagram that is exactly one
+    unsigned MAVLink 2 packet of a message the dialect knows, its checksum (with the message's
+    CRC_EXTRA) verified; None for anything else (signed, MAVLink 1, two packets, a bad checksum,
+    an unknown id), which is the full parser's to judge. PX4 sends one packet per datagram
+    (px4-capture): its telemetry is read this way without being decoded."""
+    n = len(data)
+    if n < 12 or data[0] != 0xFD or data[2] != 0 or n != data[1] + 12:
+        return None
+    table, crc16 = _packet_table()
+    entry = table.get(data[7] | data[8] << 8 | data[9] << 16)
+    if entry is None or crc16 is None:
+        return None
+    name, extra = entry
+    if crc16(extra, crc16(data[1 : n - 2], 0xFFFF)) != data[n - 2] | data[n - 1] << 8:
+        return None
+    return name, data[5], data[6], data[4]
+
+
 # The serial rates a link may use (the mission config and the link check the same list).
 SERIAL_BAUDS = (
     9600,
