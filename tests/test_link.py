@@ -168,6 +168,32 @@ def test_arrival_time_moves_a_realtime_stamp_to_the_monotonic_clock():
 # ---------------------------------------------------------------------------------------------
 # Real PX4 traffic (the v1.16 SITL capture), replayed datagram by datagram over UDP
 # ---------------------------------------------------------------------------------------------
+async def _replay_capture(link, before=None) -> int:
+    """PX4's captured telemetry into ``link`` over UDP; ``before(i)`` is called before packet i
+    is sent. Returns the number sent, once the link has read them all."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dest = ("127.0.0.1", link.local_port)
+    n = 0
+    for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
+        if before is not None:
+            before(i)
+        tx.sendto(pkt, dest)
+        n += 1
+        if i % 8 == 0:
+            # Flow control: the replay runs ~100x faster than PX4 sends; wait for the link to
+            # catch up so that a loaded machine does not drop datagrams in the kernel.
+            for _ in range(2000):
+                await asyncio.sleep(0.0002)
+                if link.stats.rx_datagrams >= n - 64:
+                    break
+    for _ in range(200):
+        if link.stats.rx_datagrams >= n:
+            break
+        await asyncio.sleep(0.02)
+    tx.close()
+    return n
+
+
 async def test_real_px4_traffic_updates_state_and_is_filtered():
     seen = {"COMMAND_LONG": 0, "acks": 0, "types": set()}
     async with Link("udp://127.0.0.1:0", GCSIdentity(42, 191)) as link:  # the capture's GCS identity
@@ -179,26 +205,12 @@ async def test_real_px4_traffic_updates_state_and_is_filtered():
 
         link.subscribe(sub)
         modes = set()
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        dest = ("127.0.0.1", link.local_port)
-        n_sent = 0
-        for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
-            tx.sendto(pkt, dest)
-            n_sent += 1
-            if i % 8 == 0:
-                # Flow control: the replay runs ~100x faster than PX4 sends; wait for the link to
-                # catch up so that a loaded machine does not drop datagrams in the kernel.
-                for _ in range(2000):
-                    await asyncio.sleep(0.0002)
-                    if link.stats.rx_datagrams >= n_sent - 64:
-                        break
-                if link.state.heartbeat is not None:
-                    modes.add(link.state.heartbeat.mode_label)
-        for _ in range(100):
-            if link.stats.rx_datagrams >= n_sent:
-                break
-            await asyncio.sleep(0.02)
-        tx.close()
+
+        def mode(i):
+            if link.state.heartbeat is not None:
+                modes.add(link.state.heartbeat.mode_label)
+
+        n_sent = await _replay_capture(link, mode)
         st = link.state
         assert link.target_system == 8 and link.target_component == 1
         # Unknown development-dialect ids (410, 411, 8, 380) were skipped without a trace.
@@ -362,27 +374,6 @@ async def test_every_packet_of_ours_advances_the_mavlink_sequence(sim, sender, s
 # ---------------------------------------------------------------------------------------------
 # Telemetry nothing reads, recorded undecoded (Link.record_raw)
 # ---------------------------------------------------------------------------------------------
-async def _replay_capture(link) -> int:
-    """PX4's captured telemetry into ``link`` over UDP, with flow control; returns the count."""
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    dest = ("127.0.0.1", link.local_port)
-    n = 0
-    for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
-        tx.sendto(pkt, dest)
-        n += 1
-        if i % 8 == 0:
-            for _ in range(2000):
-                await asyncio.sleep(0.0002)
-                if link.stats.rx_datagrams >= n - 64:
-                    break
-    for _ in range(200):
-        if link.stats.rx_datagrams >= n:
-            break
-        await asyncio.sleep(0.02)
-    tx.close()
-    return n
-
-
 async def test_telemetry_nothing_reads_is_recorded_undecoded_and_the_same(tmp_path):
     """With ``record_raw`` the vehicle's messages that nothing on the event loop reads reach the
     recorder as bytes and are decoded there: the flight.mcap holds the same records, message for
@@ -439,28 +430,17 @@ async def test_a_subscriber_sees_the_types_it_asked_for_and_all_disables_the_raw
         raw, att = [], []
         link.record_raw = lambda d, t: raw.append(wire.peek_packet(d)[0])
         link.subscribe(lambda m, t: att.append(m.get_type()), ("ATTITUDE",))
-        unsub_all = None
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        n = 0
         everything = []
-        for i, pkt in enumerate(tlog_packets("main/px4_to_gcs.tlog")):
+        state = {}
+
+        def from_8000(i):
             if i == 8000:  # from here a subscriber wants every message
-                unsub_all = link.subscribe(lambda m, t: everything.append(m.get_type()))
-                n_raw_before = len(raw)
-            tx.sendto(pkt, ("127.0.0.1", link.local_port))
-            n += 1
-            if i % 8 == 0:
-                for _ in range(2000):
-                    await asyncio.sleep(0.0002)
-                    if link.stats.rx_datagrams >= n - 64:
-                        break
-        for _ in range(200):
-            if link.stats.rx_datagrams >= n:
-                break
-            await asyncio.sleep(0.02)
-        tx.close()
-        unsub_all()
+                state["unsub"] = link.subscribe(lambda m, t: everything.append(m.get_type()))
+                state["raw_before"] = len(raw)
+
+        await _replay_capture(link, from_8000)
+        state["unsub"]()
     assert "ATTITUDE" not in raw and att.count("ATTITUDE") == link.stats.rx_by_type["ATTITUDE"]
     assert "HIGHRES_IMU" in raw and not {"HEARTBEAT", "ODOMETRY", "STATUSTEXT", "COMMAND_ACK"} & set(raw)
     # once everything was wanted, nothing more went undecoded, and the subscriber saw it all
-    assert len(raw) == n_raw_before and "HIGHRES_IMU" in everything
+    assert len(raw) == state["raw_before"] and "HIGHRES_IMU" in everything

@@ -4,6 +4,7 @@ when its producer is unhealthy, message 84 as PX4 wants it (type_mask 0, LOCAL_N
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import time
 
@@ -292,23 +293,46 @@ def test_a_killed_ground_station_leaves_no_sender_streaming():
     assert len(held) <= int(sender_process.HORIZON_PERIODS) + 1, held
 
 
-def test_the_sender_never_sends_a_stale_tick():
-    """A tick handed over after its deadline (a ground station stalled between preparing and
-    handing it over) is dropped and reported, never sent; a tick in time is sent at its deadline."""
+@contextlib.contextmanager
+def _sender_rig(period: float, first_seq: int):
+    """A sender process on a socket of its own, sending to a receiver, numbering from a shared
+    MAVLink sequence that starts at ``first_seq``: yields (sender, rx, seq, reports); the sender's
+    last reports are added to ``reports`` at the end."""
     from groundstation.wire.sequence import SharedSequence
 
     rx = _receiver()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.bind(("127.0.0.1", 0))
-    seq = SharedSequence.create(7)
+    seq = SharedSequence.create(first_seq)
+    sender = sender_process.SenderProcess(tx, rx.getsockname(), period, seq.fd)
+    reports: list = []
+    try:
+        assert sender.wait_ready(10.0)
+        yield sender, rx, seq, reports
+    finally:
+        reports += sender.close()
+        tx.close()
+        rx.close()
+        seq.close()
+
+
+def _received(rx) -> list[bytes]:
+    got = []
+    while True:
+        try:
+            got.append(rx.recv(64))
+        except BlockingIOError:
+            return got
+
+
+def test_the_sender_never_sends_a_stale_tick():
+    """A tick handed over after its deadline (a ground station stalled between preparing and
+    handing it over) is dropped and reported, never sent; a tick in time is sent at its deadline."""
     codec = wire.make_codec(217, 190)
     stale_pkt, fresh_pkt = (codec.heartbeat_encode(6, 8, 0, mode, 4).pack(codec) for mode in (1, 2))
     # A 0.2 s period: "stale" is 0.1 s past the deadline, so that the fresh tick is sent even by
     # a sender that, at nice 0 on a busy machine (the suite beside it), wakes several ms late.
-    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.2, seq.fd)
-    reports = []
-    try:
-        assert sender.wait_ready(10.0)
+    with _sender_rig(0.2, 7) as (sender, rx, seq, reports):
         now = time.monotonic()
         stale, fresh = now - 0.5, now + 0.3
         assert sender.hand_over(sender_process.pack_tick(stale, 1, [stale_pkt])) is None
@@ -317,48 +341,30 @@ def test_the_sender_never_sends_a_stale_tick():
         while len(reports) < 2 and time.monotonic() < t_end:
             time.sleep(0.01)
             reports += sender.reports()
-        got = []
-        while True:
-            try:
-                got.append(rx.recv(64))
-            except BlockingIOError:
-                break
-    finally:
-        reports += sender.close()
-        tx.close()
-        rx.close()
+        got = _received(rx)
+        next_seq = seq.next
     by_k = {k: (t, status) for k, t, status, _ in reports}
     assert by_k[1][1] == sender_process.DROPPED
     assert by_k[2][1] == sender_process.SENT and by_k[2][0] >= fresh
     # only the fresh one, numbered from the shared counter at its send (the stale one took none)
     assert [(m.custom_mode, m.get_seq()) for m in wire.parse_datagram(wire.make_codec(1, 1), b"".join(got))] == [(2, 7)]
-    assert seq.next == 8
-    seq.close()
+    assert next_seq == 8
 
 
 def test_a_held_slot_is_replaced_and_each_slot_goes_out_once():
     """The sender process: a record for a slot it holds replaces the held tick (reported
     SUPERSEDED; the new one is sent at the slot's deadline); one for a slot already sent is
     reported TOO_LATE and never sent."""
-    from groundstation.wire.sequence import SharedSequence
-
-    rx = _receiver()
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    tx.bind(("127.0.0.1", 0))
-    seq = SharedSequence.create(0)
     codec = wire.make_codec(217, 190)
     pkt = {mode: codec.heartbeat_encode(6, 8, 0, mode, 4).pack(codec) for mode in range(1, 6)}
-    sender = sender_process.SenderProcess(tx, rx.getsockname(), 0.2, seq.fd)
-    reports = []
+    with _sender_rig(0.2, 0) as (sender, rx, _seq, reports):
 
-    def wait_reports(n):
-        t_end = time.monotonic() + 5.0
-        while len(reports) < n and time.monotonic() < t_end:
-            time.sleep(0.01)
-            reports.extend(sender.reports())
+        def wait_reports(n):
+            t_end = time.monotonic() + 5.0
+            while len(reports) < n and time.monotonic() < t_end:
+                time.sleep(0.01)
+                reports.extend(sender.reports())
 
-    try:
-        assert sender.wait_ready(10.0)
         now = time.monotonic()
         d = [now + 0.3 + 0.2 * i for i in range(3)]  # slots 0, 1, 2; a 0.2 s period
         records = [sender_process.pack_tick(d[i], i, [pkt[i + 1]], h=10 + i) for i in range(3)]
@@ -369,17 +375,7 @@ def test_a_held_slot_is_replaced_and_each_slot_goes_out_once():
         # slot 0 again once it has gone out: too late, never sent
         assert sender.hand_over(sender_process.pack_tick(d[0], 0, [pkt[5]], h=21)) is None
         wait_reports(6)
-        got = []
-        while True:
-            try:
-                got.append(rx.recv(64))
-            except BlockingIOError:
-                break
-    finally:
-        reports += sender.close()
-        tx.close()
-        rx.close()
-        seq.close()
+        got = _received(rx)
     status = {h: st for h, _, st, _ in reports}
     assert status == {
         10: sender_process.SENT,

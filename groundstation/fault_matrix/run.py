@@ -6,6 +6,7 @@ the outcome measured from the relay's witness, the vehicle's counters (sim_link)
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import re
@@ -431,17 +432,24 @@ async def run_case(
         relay.close()
         await loop.run_in_executor(None, vehicle.stop)
     stats = vehicle.stats()
-    obs = _observe(
-        case,
-        vehicle.name,
-        relay,
-        facts,
-        exit_code=code,
-        gs=gs,
-        t_trig=t_trig,
-        t_kill_epoch=t_kill,
-        folder=folder,
-        stats=stats,
+    # Off the event loop: reading the flight's MCAP took hundreds of ms on a busy machine, and
+    # this loop relays the other case's flight meanwhile (--jobs 2): that relay stalled 340 ms
+    # and the other case's odometry watchdog tripped on it.
+    obs = await loop.run_in_executor(
+        None,
+        functools.partial(
+            _observe,
+            case,
+            vehicle.name,
+            relay,
+            facts,
+            exit_code=code,
+            gs=gs,
+            t_trig=t_trig,
+            t_kill_epoch=t_kill,
+            folder=folder,
+            stats=stats,
+        ),
     )
     obs.notes.append(
         f"relay forwarded up {relay.forwarded[UP]} down {relay.forwarded[DOWN]}, "
