@@ -650,11 +650,17 @@ def test_summary_keeps_the_callers_link_and_streamer_counters(tmp_path):
 _F32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
 
 
+def _f32(v: float) -> float:
+    """The shortest decimal that reads back as the float32 ``v`` (finite)."""
+    return float(str(np.float32(v)))
+
+
 @settings(max_examples=300, deadline=None)
 @given(roll=_F32, rates=st.lists(_F32, min_size=3, max_size=3), q=st.lists(_F32, min_size=4, max_size=4))
 def test_mavlink_float_fields_are_written_as_their_shortest_float32(roll, rates, q):
     """A MAVLink float reaches the JSON as the shortest decimal that reads back as the same float32
-    (what ``handlers.f32`` gives, one str per value), NaN and infinities as null; arrays stay arrays."""
+    (``_f32``: one str per value, as the recorder wrote them before), NaN and infinities as null;
+    arrays stay arrays."""
     from groundstation.recording import handlers, mcap_file
 
     codec = wire.make_codec(1, 1)
@@ -673,6 +679,6 @@ def test_mavlink_float_fields_are_written_as_their_shortest_float32(roll, rates,
             if ty != "float":
                 assert back[name] == want
             elif isinstance(want, list):
-                assert back[name] == [handlers.f32(v) if math.isfinite(v) else None for v in want]
+                assert back[name] == [_f32(v) if math.isfinite(v) else None for v in want]
             else:
-                assert back[name] == (handlers.f32(want) if math.isfinite(want) else None)
+                assert back[name] == (_f32(want) if math.isfinite(want) else None)

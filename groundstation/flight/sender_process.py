@@ -132,12 +132,10 @@ def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float
         for kind, deadline, k, h, datagrams in parse_records(buf):
             if kind == STOP:
                 return 0
-            if k <= last_k:
-                os.write(out_fd, REPORT.pack(h, time.monotonic(), TOO_LATE, 0))
-            elif queue and k <= queue[-1][1]:
-                _replace(queue, (deadline, k, h, datagrams), out_fd)
-            else:
+            if k > (queue[-1][1] if queue else last_k):
                 queue.append((deadline, k, h, datagrams))
+            else:
+                _replace(queue, (deadline, k, h, datagrams), out_fd)
         now = time.monotonic()
         while queue and queue[0][0] <= now:
             # Woken more than half a period late, the next tick is nearly due too: it takes this
@@ -174,17 +172,15 @@ def run(sock: socket.socket, peer: tuple, in_fd: int, out_fd: int, period: float
 
 
 def _replace(queue: deque, tick: tuple, out_fd: int) -> None:
-    """Put ``tick`` (deadline, k, h, datagrams) in place of the queued tick of its slot k (reported
-    SUPERSEDED); a slot between two queued ones (skipped before) is inserted in order."""
+    """Put ``tick`` (deadline, k, h, datagrams) in place of the queued tick of its slot k (that one
+    reported SUPERSEDED); a slot no longer held (sent, dropped) is reported TOO_LATE, never sent."""
     k = tick[1]
     for i, held in enumerate(queue):
         if held[1] == k:
             queue[i] = tick
             os.write(out_fd, REPORT.pack(held[2], time.monotonic(), SUPERSEDED, 0))
             return
-        if held[1] > k:
-            queue.insert(i, tick)
-            return
+    os.write(out_fd, REPORT.pack(tick[2], time.monotonic(), TOO_LATE, 0))
 
 
 class SenderProcess:

@@ -469,8 +469,8 @@ class Streamer:
         if stop.is_set():
             sender.stop()
         # h -> (deadline, seq, t_plan, r, ned, types, n_bytes, k): each hand-over until its report
+        # (in hand-over order: the last entry of a slot is its latest version)
         pending: dict[int, tuple] = {}
-        held: dict[int, tuple[int, int]] = {}  # slot k -> (h, seq) of its latest hand-over, until reported
         st.sender = f"process (pid {sender.proc.pid}, starting)"
         h = 0
 
@@ -485,15 +485,7 @@ class Streamer:
             datagrams = [wire.pack_next(codec, msg) for msg in msgs]
             h = (h + 1) % sender_process.READY_K  # never READY's id
             pending[h] = (deadline, seq, t_plan, r, ned, [m.get_type() for m in msgs], sum(map(len, datagrams)), j)
-            held[j] = (h, seq)
             return sender_process.pack_tick(deadline, j, datagrams, h)
-
-        def take_reports(reports) -> None:
-            for h_done, *_ in reports:
-                entry = pending.get(h_done)
-                if entry is not None and held.get(entry[7], (None,))[0] == h_done:
-                    del held[entry[7]]
-            self._take_reports(reports, pending)
 
         try:
             if not sender.wait_ready(5.0):
@@ -513,7 +505,7 @@ class Streamer:
                 if now < wake_at:
                     wake.wait(wake_at - now)
                     wake.clear()  # before the generation is read: a change after it wakes the next wait
-                take_reports(sender.reports())
+                self._take_reports(sender.reports(), pending)
                 if stop.is_set():
                     break
                 now = time.monotonic()
@@ -521,10 +513,11 @@ class Streamer:
                     # A new program: every held slot the sender can still send, prepared again.
                     generation = self._generation
                     first = math.ceil((now + min_handover - t0) * rate)
+                    held = {e[7]: e[1] for e in pending.values()}  # slot -> seq, not yet reported
                     records = []
                     for j in sorted(held):
                         if j >= first:
-                            rec = prepare(j, held[j][1])
+                            rec = prepare(j, held[j])
                             if isinstance(rec, str):
                                 return rec
                             records.append(rec)

@@ -14,7 +14,7 @@ MCAP log times epoch_start + (t - t0) in ns (``TimeBase``). Frames are converted
 
 Numbers are written as short as they are exact (a third of the bytes of Python's float64 repr,
 which printed every MAVLink float32 with 17 digits): a MAVLink ``float`` field as the shortest
-decimal that reads back as the same float32 (:func:`f32`, lossless); the flight time rounded to
+decimal that reads back as the same float32 (lossless: numpy float32 through orjson); the flight time rounded to
 the nanosecond (the monotonic clock's resolution) and the vehicle time to its field's unit (ms or
 us); values computed in float64 from float32 inputs or sent as float32 (odometry's quaternion and
 yaw, the tracking error, the setpoint) to 9 significant digits (:func:`sig9`: 1e-9 relative,
@@ -234,12 +234,6 @@ class Target:
     cols: Columns
 
 
-def f32(v: float) -> float:
-    """The shortest decimal that reads back as the float32 ``v`` is (v: a value decoded from a
-    MAVLink float field; non-finite values pass through): lossless, and 7-9 digits instead of 17."""
-    return float(str(np.float32(v))) if math.isfinite(v) else v
-
-
 def sig9(v: float) -> float:
     """``v`` to 9 significant digits (non-finite values pass through)."""
     return float(f"{v:.9g}") if math.isfinite(v) else v
@@ -256,8 +250,9 @@ _FLOAT32_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
 def _compact_float32(msg, fields: dict) -> None:
     """Every MAVLink ``float`` field of ``fields`` as numpy float32 (scalars and arrays, exact: the
     values were float32 on the wire), which ``mcap_file.json_payload`` writes as the shortest
-    decimal that reads back as that float32, as :func:`f32` does (one conversion per message
-    instead of one ``str`` per value: this was a quarter of the recorder's time per message)."""
+    decimal that reads back as that float32: lossless, and 7-9 digits instead of 17 (one
+    conversion per message, not one ``str`` per value: that was a quarter of the recorder's time
+    per message)."""
     mtype = msg.get_type()
     names = _FLOAT32_FIELDS.get(mtype)
     if names is None:
@@ -304,16 +299,14 @@ def _mavlink(target: Target, prefix: str, t: float, msg) -> dict:
         types = dict(zip(getattr(msg, "fieldnames", ()), getattr(msg, "fieldtypes", ())))
         mc.add_json_channel(topic, mcap_file.mavlink_schema(mtype, fields, types))
     tv = _vehicle_time(fields)
-    written = fields
     if getattr(msg, "fieldtypes", None):
-        written = dict(fields)  # the caller reads the decoded values; the record gets float32
-        _compact_float32(msg, written)
+        _compact_float32(msg, fields)
     record = {
         "t": target.time.flight(t),
         "t_vehicle": tv,
         "sysid": msg.get_srcSystem(),
         "compid": msg.get_srcComponent(),
-        "msg": written,
+        "msg": fields,
     }
     mc.write_json(topic, mcap_file.json_payload(record), target.time.ns(t))
     return fields

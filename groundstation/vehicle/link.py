@@ -333,9 +333,9 @@ class Link:
         self.on_send: list[Callable[[object, float], None]] = []
         #: fn(msg, t_rx) for every message of the vehicle counted in stats.rx_by_type
         self.on_receive: list[Subscriber] = []
-        #: fn(datagram, t_rx): when set, a message of the vehicle that nothing here reads
-        #: (not in READ_TYPES) is not decoded on the event loop: it is counted and handed over
-        #: as its bytes (the recorder decodes it on its own thread) instead of to on_receive
+        #: fn(datagram, t_rx): when set, a message of the vehicle that nothing here reads (not in
+        #: READ_TYPES nor a subscriber's types) is not decoded on the event loop: it is counted
+        #: and handed over as its bytes (the recorder decodes it on its thread), not to on_receive
         self.record_raw: Callable[[bytes, float], None] | None = None
 
     # ------------------------------------------------------------------------------------------
@@ -542,7 +542,7 @@ class Link:
 
     def _record_only(self, data: bytes, t: float) -> bool:
         """A datagram of one packet of our vehicle's autopilot that nothing on the event loop
-        reads (PX4's ATTITUDE at 83 Hz, HIGHRES_IMU, GLOBAL_POSITION_INT...: about 60 % of its
+        reads (PX4's ATTITUDE at 83 Hz, HIGHRES_IMU, GLOBAL_POSITION_INT...: about 70 % of its
         telemetry): counted as ``_dispatch`` counts it and handed to ``record_raw`` undecoded.
         Decoding it here cost the event loop about 60 us a message at PX4's rates (cold caches
         between datagrams); the recorder decodes its batch in a few. False: parse it."""
@@ -553,13 +553,18 @@ class Link:
         read = self._read
         if read is None or kind in read or src_sys != self.target_system or src_comp != self.target_component:
             return False
+        self._count_received(kind, src_comp, seq, t)
+        self.record_raw(data, t)
+        return True
+
+    def _count_received(self, kind: str, src_comp: int, seq: int, t: float) -> None:
+        """One message of our vehicle received (``stats.rx_messages``, ``rx_by_type``, the loss
+        by sequence number): decoded or not, it counts the same."""
         st = self.stats
         st.rx_messages += 1
         st.rx_by_type[kind] = st.rx_by_type.get(kind, 0) + 1
         st.last_rx = t
         self._count_seq_raw(src_comp, seq)
-        self.record_raw(data, t)
-        return True
 
     @property
     def signing_verdicts(self) -> dict[str, int]:
@@ -595,10 +600,7 @@ class Link:
                 self.target_component = src_comp
             elif src_comp != self.target_component:
                 st.rx_other_autopilot += 1
-        st.rx_messages += 1
-        st.rx_by_type[kind] = st.rx_by_type.get(kind, 0) + 1
-        st.last_rx = t
-        self._count_seq(msg)
+        self._count_received(kind, src_comp, msg.get_seq(), t)
         for fn in self.on_receive:
             fn(msg, t)
         if kind == "COMMAND_LONG" or kind == "COMMAND_INT":
@@ -625,9 +627,6 @@ class Link:
         for fn, types in list(self._subs):
             if types is None or kind in types:
                 fn(msg, t)
-
-    def _count_seq(self, msg) -> None:
-        self._count_seq_raw(msg.get_srcComponent(), msg.get_seq())
 
     def _count_seq_raw(self, compid: int, seq: int) -> None:
         """Loss from the autopilot component's MAVLink sequence numbers."""
